@@ -1,0 +1,13 @@
+"""Errors the database layer raises; callers never see SQLAlchemy's own."""
+
+
+class DatabaseError(Exception):
+    """The database could not do what was asked (unreachable, locked, schema mismatch)."""
+
+
+class DuplicateError(DatabaseError):
+    """A row that must be unique already exists (a snapshot or evaluation recorded twice)."""
+
+
+class NotFoundError(DatabaseError):
+    """A named experiment or row does not exist."""

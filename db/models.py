@@ -1,0 +1,218 @@
+"""The results database: typed SQLAlchemy 2.0 models. Table names are part of the public contract."""
+
+from __future__ import annotations
+
+import enum
+from datetime import datetime, timezone
+
+from sqlalchemy import (
+    Boolean,
+    CheckConstraint,
+    DateTime,
+    Enum,
+    Float,
+    ForeignKey,
+    Index,
+    Integer,
+    String,
+    Text,
+    UniqueConstraint,
+)
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+
+SCHEMA_VERSION = 1
+
+
+def utcnow() -> datetime:
+    return datetime.now(timezone.utc).replace(tzinfo=None)
+
+
+class ExperimentStatus(str, enum.Enum):
+    PENDING = "pending"
+    RUNNING = "running"
+    FINISHED = "finished"
+    FAILED = "failed"
+    CANCELLED = "cancelled"
+
+
+class RunStatus(str, enum.Enum):
+    PENDING = "pending"
+    RUNNING = "running"
+    FINISHED = "finished"
+    FAILED = "failed"
+    CANCELLED = "cancelled"
+
+
+class Role(str, enum.Enum):
+    PROTAGONIST = "protagonist"
+    ADVERSARY = "adversary"
+
+
+def _enum(cls: type[enum.Enum], name: str) -> Enum:
+    return Enum(
+        cls,
+        name=name,
+        native_enum=False,
+        validate_strings=True,
+        values_callable=lambda e: [m.value for m in e],
+        length=16,
+    )
+
+
+class Base(DeclarativeBase):
+    pass
+
+
+class SchemaInfo(Base):
+    __tablename__ = "schema_info"
+    version: Mapped[int] = mapped_column(Integer, primary_key=True)
+
+
+class Experiment(Base):
+    __tablename__ = "experiments"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    name: Mapped[str] = mapped_column(String(128), unique=True)
+    spec_yaml: Mapped[str] = mapped_column(Text)
+    source: Mapped[str] = mapped_column(String(256))
+    evaluate_json: Mapped[str] = mapped_column(Text)
+    created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+    status: Mapped[ExperimentStatus] = mapped_column(
+        _enum(ExperimentStatus, "experiment_status"), default=ExperimentStatus.PENDING
+    )
+    runs: Mapped[list[Run]] = relationship(back_populates="experiment")
+
+
+class Run(Base):
+    __tablename__ = "runs"
+    __table_args__ = (UniqueConstraint("experiment_id", "key"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    experiment_id: Mapped[int] = mapped_column(ForeignKey("experiments.id", ondelete="CASCADE"))
+    key: Mapped[str] = mapped_column(String(64))
+    algorithm: Mapped[str] = mapped_column(String(32))
+    clip: Mapped[float] = mapped_column(Float)
+    seed: Mapped[int] = mapped_column(Integer)
+    config_json: Mapped[str] = mapped_column(Text)
+    status: Mapped[RunStatus] = mapped_column(_enum(RunStatus, "run_status"), default=RunStatus.PENDING)
+    attempts: Mapped[int] = mapped_column(Integer, default=0)
+    error: Mapped[str | None] = mapped_column(Text, nullable=True)
+    iterations_done: Mapped[int] = mapped_column(Integer, default=0)
+    total_iterations: Mapped[int] = mapped_column(Integer)
+    timesteps_done: Mapped[int] = mapped_column(Integer, default=0)
+    total_timesteps: Mapped[int] = mapped_column(Integer)
+    planned_snapshots: Mapped[int] = mapped_column(Integer, default=0)
+    node: Mapped[str | None] = mapped_column(String(256), nullable=True)
+    started_at: Mapped[datetime | None] = mapped_column(DateTime, nullable=True)
+    finished_at: Mapped[datetime | None] = mapped_column(DateTime, nullable=True)
+    experiment: Mapped[Experiment] = relationship(back_populates="runs")
+
+
+class TrainMetric(Base):
+    """One row per training iteration (per phase for the RARL family)."""
+
+    __tablename__ = "train_metrics"
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"), primary_key=True)
+    iteration: Mapped[int] = mapped_column(Integer, primary_key=True)
+    phase: Mapped[Role] = mapped_column(_enum(Role, "train_phase"), primary_key=True)
+    timesteps: Mapped[int] = mapped_column(Integer)
+    train_return: Mapped[float | None] = mapped_column(Float, nullable=True)
+    train_length: Mapped[float | None] = mapped_column(Float, nullable=True)
+    policy_loss: Mapped[float | None] = mapped_column(Float, nullable=True)
+    value_loss: Mapped[float | None] = mapped_column(Float, nullable=True)
+    entropy: Mapped[float | None] = mapped_column(Float, nullable=True)
+    approx_kl: Mapped[float | None] = mapped_column(Float, nullable=True)
+    clip_fraction: Mapped[float | None] = mapped_column(Float, nullable=True)
+    clip: Mapped[float | None] = mapped_column(Float, nullable=True)
+    lr: Mapped[float | None] = mapped_column(Float, nullable=True)
+    steps_per_s: Mapped[float | None] = mapped_column(Float, nullable=True)
+    extra_json: Mapped[str | None] = mapped_column(Text, nullable=True)
+
+
+class Snapshot(Base):
+    __tablename__ = "snapshots"
+    __table_args__ = (UniqueConstraint("run_id", "role", "iteration"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"))
+    role: Mapped[Role] = mapped_column(_enum(Role, "snapshot_role"))
+    iteration: Mapped[int] = mapped_column(Integer)
+    timesteps: Mapped[int] = mapped_column(Integer)
+    train_return: Mapped[float | None] = mapped_column(Float, nullable=True)
+    uri: Mapped[str] = mapped_column(Text)
+    sha256: Mapped[str] = mapped_column(String(64))
+    bytes: Mapped[int] = mapped_column(Integer)
+    created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+
+
+class TargetEnv(Base):
+    __tablename__ = "target_envs"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    name: Mapped[str] = mapped_column(String(256), unique=True)
+    base: Mapped[str] = mapped_column(String(64))
+    params_json: Mapped[str] = mapped_column(Text)
+
+
+class ExperimentTarget(Base):
+    """Which target envs an experiment evaluates its snapshots on."""
+
+    __tablename__ = "experiment_targets"
+    experiment_id: Mapped[int] = mapped_column(
+        ForeignKey("experiments.id", ondelete="CASCADE"), primary_key=True
+    )
+    target_env_id: Mapped[int] = mapped_column(ForeignKey("target_envs.id"), primary_key=True)
+
+
+class Evaluation(Base):
+    __tablename__ = "evaluations"
+    __table_args__ = (UniqueConstraint("snapshot_id", "target_env_id"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    snapshot_id: Mapped[int] = mapped_column(ForeignKey("snapshots.id", ondelete="CASCADE"))
+    target_env_id: Mapped[int] = mapped_column(ForeignKey("target_envs.id"))
+    episodes: Mapped[int] = mapped_column(Integer)
+    mean_return: Mapped[float] = mapped_column(Float)
+    std_return: Mapped[float] = mapped_column(Float)
+    mean_length: Mapped[float] = mapped_column(Float)
+    created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+
+
+class Episode(Base):
+    __tablename__ = "episodes"
+    evaluation_id: Mapped[int] = mapped_column(
+        ForeignKey("evaluations.id", ondelete="CASCADE"), primary_key=True
+    )
+    seed: Mapped[int] = mapped_column(Integer, primary_key=True)
+    episode: Mapped[int] = mapped_column(Integer, primary_key=True)
+    return_: Mapped[float] = mapped_column("return", Float)
+    length: Mapped[int] = mapped_column(Integer)
+    complete: Mapped[bool] = mapped_column(Boolean, default=True)
+
+
+class SchedulerProcess(Base):
+    """A scheduler's heartbeat: `orch status` uses it to tell whether work is going on."""
+
+    __tablename__ = "schedulers"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    experiment_id: Mapped[int] = mapped_column(ForeignKey("experiments.id", ondelete="CASCADE"))
+    host: Mapped[str] = mapped_column(String(256))
+    pid: Mapped[int] = mapped_column(Integer)
+    log_path: Mapped[str | None] = mapped_column(Text, nullable=True)
+    started_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+    heartbeat_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+    stopped_at: Mapped[datetime | None] = mapped_column(DateTime, nullable=True)
+    __table_args__ = (CheckConstraint("pid > 0"),)
+
+
+Index("ix_runs_experiment_status", Run.experiment_id, Run.status)
+Index("ix_snapshots_run", Snapshot.run_id)
+Index("ix_evaluations_target", Evaluation.target_env_id)
+
+BUFFER_RESULTS_VIEW = """
+CREATE VIEW IF NOT EXISTS buffer_results AS
+SELECT e.name AS experiment, r.id AS run_id, r.algorithm AS algorithm, r.clip AS clip, r.seed AS seed,
+       s.role AS role, s.iteration AS iteration, s.timesteps AS timesteps, t.name AS target,
+       v.episodes AS episodes, v.mean_return AS mean_return, v.std_return AS std_return,
+       s.id AS snapshot_id, r.key AS run_key, v.mean_length AS mean_length
+FROM evaluations v
+JOIN snapshots s ON s.id = v.snapshot_id
+JOIN runs r ON r.id = s.run_id
+JOIN experiments e ON e.id = r.experiment_id
+JOIN target_envs t ON t.id = v.target_env_id
+"""

@@ -1,0 +1,271 @@
+"""Read models: frozen records built from the database, so callers never hold ORM rows."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from datetime import datetime
+
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session
+
+from db.errors import NotFoundError
+from db.models import (
+    Evaluation,
+    Experiment,
+    ExperimentTarget,
+    Role,
+    Run,
+    RunStatus,
+    SchedulerProcess,
+    Snapshot,
+    TargetEnv,
+    utcnow,
+)
+
+HEARTBEAT_STALE_S = 20.0
+
+
+@dataclass(frozen=True)
+class SchedulerInfo:
+    pid: int
+    host: str
+    log_path: str | None
+    started_at: datetime
+    heartbeat_at: datetime
+    stopped_at: datetime | None
+
+    @property
+    def heartbeat_age_s(self) -> float:
+        return (utcnow() - self.heartbeat_at).total_seconds()
+
+    @property
+    def alive(self) -> bool:
+        return self.stopped_at is None and self.heartbeat_age_s < HEARTBEAT_STALE_S
+
+
+@dataclass(frozen=True)
+class RunInfo:
+    id: int
+    key: str
+    algorithm: str
+    clip: float
+    seed: int
+    status: str
+    attempts: int
+    error: str | None
+    iterations_done: int
+    total_iterations: int
+    timesteps_done: int
+    total_timesteps: int
+    config: dict[str, object]
+
+
+@dataclass(frozen=True)
+class ExperimentSummary:
+    id: int
+    name: str
+    status: str
+    created_at: datetime
+    runs: int
+    runs_by_status: dict[str, int]
+    timesteps_done: int
+    total_timesteps: int
+    snapshots: int
+    targets: int
+    evaluations_done: int
+    evaluations_expected: int
+    scheduler: SchedulerInfo | None
+    run_details: tuple[RunInfo, ...] = field(default=())
+
+    def to_dict(self) -> dict[str, object]:
+        sched = self.scheduler
+        return {
+            "name": self.name,
+            "status": self.status,
+            "created_at": self.created_at.isoformat(),
+            "runs": self.runs,
+            "runs_by_status": self.runs_by_status,
+            "timesteps_done": self.timesteps_done,
+            "total_timesteps": self.total_timesteps,
+            "snapshots": self.snapshots,
+            "targets": self.targets,
+            "evaluations_done": self.evaluations_done,
+            "evaluations_expected": self.evaluations_expected,
+            "scheduler": None
+            if sched is None
+            else {
+                "alive": sched.alive,
+                "pid": sched.pid,
+                "host": sched.host,
+                "log_path": sched.log_path,
+                "heartbeat_age_s": round(sched.heartbeat_age_s, 1),
+            },
+            "run_details": [
+                {
+                    "id": r.id,
+                    "key": r.key,
+                    "algorithm": r.algorithm,
+                    "clip": r.clip,
+                    "seed": r.seed,
+                    "status": r.status,
+                    "attempts": r.attempts,
+                    "error": r.error,
+                    "iterations_done": r.iterations_done,
+                    "total_iterations": r.total_iterations,
+                    "timesteps_done": r.timesteps_done,
+                    "total_timesteps": r.total_timesteps,
+                }
+                for r in self.run_details
+            ],
+        }
+
+
+def get_experiment(session: Session, name: str) -> Experiment:
+    exp = session.scalar(select(Experiment).where(Experiment.name == name))
+    if exp is None:
+        raise NotFoundError(f"no experiment named {name!r}")
+    return exp
+
+
+def latest_scheduler(session: Session, experiment_id: int) -> SchedulerInfo | None:
+    row = session.scalar(
+        select(SchedulerProcess)
+        .where(SchedulerProcess.experiment_id == experiment_id)
+        .order_by(SchedulerProcess.id.desc())
+        .limit(1)
+    )
+    if row is None:
+        return None
+    return SchedulerInfo(
+        pid=row.pid,
+        host=row.host,
+        log_path=row.log_path,
+        started_at=row.started_at,
+        heartbeat_at=row.heartbeat_at,
+        stopped_at=row.stopped_at,
+    )
+
+
+def run_infos(session: Session, experiment_id: int) -> tuple[RunInfo, ...]:
+    rows = session.scalars(select(Run).where(Run.experiment_id == experiment_id).order_by(Run.id))
+    return tuple(
+        RunInfo(
+            id=r.id,
+            key=r.key,
+            algorithm=r.algorithm,
+            clip=r.clip,
+            seed=r.seed,
+            status=r.status.value,
+            attempts=r.attempts,
+            error=r.error,
+            iterations_done=r.iterations_done,
+            total_iterations=r.total_iterations,
+            timesteps_done=r.timesteps_done,
+            total_timesteps=r.total_timesteps,
+            config=json.loads(r.config_json),
+        )
+        for r in rows
+    )
+
+
+def experiment_summaries(
+    session: Session, name: str | None = None, *, with_runs: bool = False
+) -> list[ExperimentSummary]:
+    """Progress of one experiment or all; aggregate queries only, so it stays fast on big databases."""
+    stmt = select(Experiment).order_by(Experiment.id)
+    if name is not None:
+        stmt = stmt.where(Experiment.name == name)
+    experiments = list(session.scalars(stmt))
+    if name is not None and not experiments:
+        raise NotFoundError(f"no experiment named {name!r}")
+    out = []
+    for exp in experiments:
+        by_status = {
+            s.value if isinstance(s, RunStatus) else str(s): n
+            for s, n in session.execute(
+                select(Run.status, func.count()).where(Run.experiment_id == exp.id).group_by(Run.status)
+            )
+        }
+        done, total, planned_snaps = session.execute(
+            select(
+                func.coalesce(func.sum(Run.timesteps_done), 0),
+                func.coalesce(func.sum(Run.total_timesteps), 0),
+                func.coalesce(func.sum(Run.planned_snapshots), 0),
+            ).where(Run.experiment_id == exp.id)
+        ).one()
+        snapshots = session.scalar(
+            select(func.count())
+            .select_from(Snapshot)
+            .join(Run, Run.id == Snapshot.run_id)
+            .where(Run.experiment_id == exp.id, Snapshot.role == Role.PROTAGONIST)
+        )
+        targets = session.scalar(
+            select(func.count()).select_from(ExperimentTarget).where(ExperimentTarget.experiment_id == exp.id)
+        )
+        evaluations = session.scalar(
+            select(func.count())
+            .select_from(Evaluation)
+            .join(Snapshot, Snapshot.id == Evaluation.snapshot_id)
+            .join(Run, Run.id == Snapshot.run_id)
+            .join(
+                ExperimentTarget,
+                (ExperimentTarget.experiment_id == exp.id)
+                & (ExperimentTarget.target_env_id == Evaluation.target_env_id),
+            )
+            .where(Run.experiment_id == exp.id)
+        )
+        out.append(
+            ExperimentSummary(
+                id=exp.id,
+                name=exp.name,
+                status=exp.status.value,
+                created_at=exp.created_at,
+                runs=sum(by_status.values()),
+                runs_by_status=by_status,
+                timesteps_done=int(done),
+                total_timesteps=int(total),
+                snapshots=int(snapshots or 0),
+                targets=int(targets or 0),
+                evaluations_done=int(evaluations or 0),
+                evaluations_expected=int(max(planned_snaps, snapshots or 0) * (targets or 0)),
+                scheduler=latest_scheduler(session, exp.id),
+                run_details=run_infos(session, exp.id) if with_runs else (),
+            )
+        )
+    return out
+
+
+def experiment_targets(session: Session, experiment_id: int) -> list[tuple[int, str]]:
+    rows = session.execute(
+        select(TargetEnv.id, TargetEnv.name)
+        .join(ExperimentTarget, ExperimentTarget.target_env_id == TargetEnv.id)
+        .where(ExperimentTarget.experiment_id == experiment_id)
+        .order_by(TargetEnv.id)
+    )
+    return [(int(i), str(n)) for i, n in rows]
+
+
+def pending_evaluations(session: Session, experiment_id: int) -> list[tuple[int, str, int, str]]:
+    """(snapshot_id, uri, target_env_id, target_name) of protagonist snapshots not yet evaluated."""
+    targets = experiment_targets(session, experiment_id)
+    snaps = session.execute(
+        select(Snapshot.id, Snapshot.uri)
+        .join(Run, Run.id == Snapshot.run_id)
+        .where(Run.experiment_id == experiment_id, Snapshot.role == Role.PROTAGONIST)
+        .order_by(Snapshot.id)
+    ).all()
+    done = set(
+        session.execute(
+            select(Evaluation.snapshot_id, Evaluation.target_env_id)
+            .join(Snapshot, Snapshot.id == Evaluation.snapshot_id)
+            .join(Run, Run.id == Snapshot.run_id)
+            .where(Run.experiment_id == experiment_id)
+        ).all()
+    )
+    return [
+        (int(sid), str(uri), tid, tname)
+        for sid, uri in snaps
+        for tid, tname in targets
+        if (sid, tid) not in done
+    ]

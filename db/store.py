@@ -1,0 +1,122 @@
+"""Content-addressed snapshot store behind an fsspec URL.
+
+Objects live at ``<root>/objects/<sha[:2]>/<sha>.safetensors``; the object's name is the sha256 of its
+bytes, so a retried write is harmless and a read verifies what it got.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import posixpath
+import struct
+import uuid
+from dataclasses import dataclass
+
+import fsspec
+import torch
+from safetensors.torch import load as load_safetensors
+from safetensors.torch import save as save_safetensors
+
+SUFFIX = ".safetensors"
+
+
+class StoreError(Exception):
+    """A snapshot could not be written or read."""
+
+
+class CorruptObjectError(StoreError):
+    """An object's bytes do not match the sha256 it is named by."""
+
+
+@dataclass(frozen=True)
+class StoredObject:
+    uri: str
+    sha256: str
+    bytes: int
+
+
+def sha256_of_uri(uri: str) -> str:
+    name = posixpath.basename(uri)
+    if not name.endswith(SUFFIX) or len(name) != 64 + len(SUFFIX):
+        raise StoreError(f"not a snapshot object URI: {uri}")
+    return name[: -len(SUFFIX)]
+
+
+class SnapshotStore:
+    """Write-once object store; ``url`` is any fsspec URL (``file://./orch-store``, ``s3://bucket/x``)."""
+
+    def __init__(self, url: str) -> None:
+        self.url = url.rstrip("/")
+        self._fs, root = fsspec.core.url_to_fs(self.url)
+        self._root = root.rstrip("/") or "/"
+        self._protocol = self._fs.protocol if isinstance(self._fs.protocol, str) else self._fs.protocol[0]
+
+    def _path(self, sha: str) -> str:
+        return posixpath.join(self._root, "objects", sha[:2], sha + SUFFIX)
+
+    def _uri(self, path: str) -> str:
+        return f"{self._protocol}://{path}"
+
+    def put(self, data: bytes) -> StoredObject:
+        sha = hashlib.sha256(data).hexdigest()
+        path = self._path(sha)
+        if not self._fs.exists(path):
+            self._fs.makedirs(posixpath.dirname(path), exist_ok=True)
+            tmp = f"{path}.{uuid.uuid4().hex}.tmp"
+            try:
+                with self._fs.open(tmp, "wb") as f:
+                    f.write(data)
+                self._fs.mv(tmp, path)
+            except OSError as exc:
+                raise StoreError(f"cannot write snapshot {sha[:12]} to {self.url}: {exc}") from exc
+        return StoredObject(uri=self._uri(path), sha256=sha, bytes=len(data))
+
+    def get(self, uri: str) -> bytes:
+        expected = sha256_of_uri(uri)
+        fs, path = fsspec.core.url_to_fs(uri)
+        try:
+            with fs.open(path, "rb") as f:
+                data = f.read()
+        except FileNotFoundError as exc:
+            raise StoreError(f"snapshot object missing: {uri}") from exc
+        actual = hashlib.sha256(data).hexdigest()
+        if actual != expected:
+            raise CorruptObjectError(
+                f"snapshot {uri} is corrupt: its bytes hash to {actual[:12]}…, not {expected[:12]}…"
+            )
+        return data
+
+    def put_tensors(self, tensors: dict[str, torch.Tensor], metadata: dict[str, str]) -> StoredObject:
+        return self.put(encode_tensors(tensors, metadata))
+
+    def get_tensors(self, uri: str) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+        data = self.get(uri)
+        try:
+            return load_safetensors(data), _read_metadata(data)
+        except Exception as exc:  # safetensors raises its own error type for anything malformed
+            raise StoreError(f"snapshot {uri} is not a safetensors file: {exc}") from exc
+
+
+def encode_tensors(tensors: dict[str, torch.Tensor], metadata: dict[str, str]) -> bytes:
+    """safetensors bytes that depend only on ``tensors`` and ``metadata``.
+
+    ``safetensors.save`` writes the metadata in hash-map order, which changes from call to call, so the
+    same snapshot would get a new sha256 each time and a retried write would not be recognised. Here the
+    header is rewritten with the metadata sorted; the tensor data is safetensors' own.
+    """
+    data = save_safetensors({k: v.detach().contiguous().cpu() for k, v in tensors.items()})
+    (header_len,) = struct.unpack("<Q", data[:8])
+    entries = json.loads(data[8 : 8 + header_len])
+    entries.pop("__metadata__", None)
+    ordered = sorted(entries.items(), key=lambda item: item[1]["data_offsets"])
+    header = {"__metadata__": dict(sorted(metadata.items())), **dict(ordered)}
+    encoded = json.dumps(header, separators=(",", ":")).encode()
+    encoded += b" " * (-len(encoded) % 8)  # safetensors aligns the data to 8 bytes
+    return struct.pack("<Q", len(encoded)) + encoded + data[8 + header_len :]
+
+
+def _read_metadata(data: bytes) -> dict[str, str]:
+    (header_len,) = struct.unpack("<Q", data[:8])
+    header = json.loads(data[8 : 8 + header_len])
+    return dict(header.get("__metadata__", {}))

@@ -1,0 +1,92 @@
+"""`orch envs`: the base envs, their parameters, the named target sets; `--render DIR` for PNGs."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Any
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from orchestrator.commands.common import fail, out_console, print_json
+from workers.envs import describe
+from workers.envs.registry import format_default
+from workers.envs.sets import TargetSet, default_sets_dir, read_target_sets
+
+
+def envs_command(
+    render: Path | None = typer.Option(
+        None,
+        "--render",
+        help="Write one PNG per named target into this directory (headless).",
+    ),
+    json_output: bool = typer.Option(False, "--json", help="Print one JSON document instead."),
+) -> None:
+    """List target env names: base envs, their parameters with defaults and ranges, named sets."""
+    sets_dir = default_sets_dir()
+    try:
+        sets = read_target_sets(sets_dir)
+    except ValueError as e:
+        raise fail(str(e), code=2) from None
+    if render is not None:
+        _render(sets, render)
+        return
+    if json_output:
+        print_json(_document(sets, sets_dir))
+        return
+    _print_tables(out_console(), sets, sets_dir)
+
+
+def _document(sets: list[TargetSet], sets_dir: Path) -> dict[str, Any]:
+    return {
+        "name_format": "base?key=value&key=value (keys sorted)",
+        "envs": [info.as_dict() for info in describe()],
+        "target_sets_dir": str(sets_dir),
+        "target_sets": [
+            {"name": s.name, "description": s.description, "targets": list(s.names)} for s in sets
+        ],
+    }
+
+
+def _print_tables(console: Console, sets: list[TargetSet], sets_dir: Path) -> None:
+    envs = Table(title="Base envs and parameters (name: base?key=value&key=value, keys sorted)")
+    for column in ("env", "parameter", "type", "default", "valid", "meaning"):
+        envs.add_column(column, overflow="fold")
+    for info in describe():
+        envs.add_row(info.name, "", "", "", "", f"Gymnasium {info.gym_id}", end_section=False)
+        for p in info.params:
+            default = format_default(p.default) + (f" {p.unit}" if p.unit and p.default else "")
+            envs.add_row("", p.name, p.type, default, p.valid_range, p.doc)
+        envs.add_row(
+            "",
+            "adversary",
+            f"{info.adversary_dim}-D force",
+            f"{format_default(info.adversary_default_max_force)} N",
+            ">= 0",
+            info.adversary_doc,
+            end_section=True,
+        )
+    console.print(envs)
+
+    named = Table(title=f"Named target sets ({sets_dir})")
+    for column in ("set", "targets", "description"):
+        named.add_column(column, overflow="fold")
+    for s in sets:
+        named.add_row(s.name, "\n".join(s.names), s.description, end_section=True)
+    console.print(named)
+    if not sets:
+        console.print(f"no target sets in {sets_dir}")
+
+
+def _render(sets: list[TargetSet], out_dir: Path) -> None:
+    from workers.envs.render import NoGLBackendError, png_filename, render_targets
+
+    names = list(dict.fromkeys(["hopper", "humanoid", *(n for s in sets for n in s.names)]))
+    try:
+        render_targets(names, out_dir)
+    except NoGLBackendError as e:
+        raise fail(str(e), code=1) from None
+    for name in names:
+        sys.stdout.write(f"{name}\t{out_dir / png_filename(name)}\n")

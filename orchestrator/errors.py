@@ -1,0 +1,68 @@
+"""The project's exceptions, and how the CLI shows them: one line on stderr, a hint, an exit code."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+EXIT_BAD_INPUT = 2
+EXIT_FAILURE = 1
+
+
+class OrchError(Exception):
+    """Base of errors shown to users as one line (plus an optional hint)."""
+
+    exit_code = EXIT_FAILURE
+    hint: str | None = None
+
+    def __init__(self, message: str, *, hint: str | None = None) -> None:
+        super().__init__(message)
+        if hint is not None:
+            self.hint = hint
+
+
+class SpecError(OrchError):
+    """A grid or tune file is invalid. The message names the file and the key."""
+
+    exit_code = EXIT_BAD_INPUT
+
+    def __init__(self, path: str, key: str | None, message: str, *, hint: str | None = None) -> None:
+        where = f"{path}: {key}: " if key else f"{path}: "
+        super().__init__(where + message, hint=hint)
+        self.path = path
+        self.key = key
+
+
+class BadInputError(OrchError):
+    """Bad arguments on the command line (unknown experiment, forbidden SQL, ...)."""
+
+    exit_code = EXIT_BAD_INPUT
+
+
+class NotFound(BadInputError):
+    pass
+
+
+@dataclass(frozen=True)
+class ShownError:
+    message: str
+    hint: str | None
+    exit_code: int
+
+
+def describe_error(exc: BaseException) -> ShownError | None:
+    """Map an exception to what the CLI prints; None for errors that are bugs (let them raise)."""
+    from db.errors import DatabaseError
+    from db.readonly import ReadOnlyViolation
+    from db.store import CorruptObjectError, StoreError
+
+    if isinstance(exc, OrchError):
+        return ShownError(str(exc), exc.hint, exc.exit_code)
+    if isinstance(exc, ReadOnlyViolation):
+        return ShownError(str(exc), "orch sql runs one SELECT or WITH statement", EXIT_BAD_INPUT)
+    if isinstance(exc, CorruptObjectError):
+        return ShownError(str(exc), "the object store was modified; re-run the snapshot's run", 1)
+    if isinstance(exc, StoreError):
+        return ShownError(str(exc), "check ORCH_STORE_URL", 1)
+    if isinstance(exc, DatabaseError):
+        return ShownError(str(exc), "check ORCH_DB_URL", 1)
+    return None

@@ -1,0 +1,148 @@
+"""`orch submit --dry-run`: what a grid expands to and what it will cost."""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from dataclasses import dataclass
+
+from rich.table import Table
+
+from orchestrator.commands.common import out_console, print_json
+from orchestrator.settings import Settings
+from orchestrator.spec import GridSpec
+
+MEASURE_S = 0.5
+
+
+@dataclass(frozen=True)
+class StepRates:
+    train_steps_per_s: float
+    train_basis: str
+    eval_steps_per_s: float
+    eval_basis: str
+
+
+def measure_env_rate(name: str, seconds: float = MEASURE_S) -> float:
+    """Env steps/s of one env on one core with a 2x64 tanh policy forward per step."""
+    import numpy as np
+    import torch
+
+    from workers.envs import make
+
+    env = make(name)
+    obs_dim = env.observation_space.shape[0]
+    act_dim = env.action_space.shape[0]
+    net = torch.nn.Sequential(
+        torch.nn.Linear(obs_dim, 64),
+        torch.nn.Tanh(),
+        torch.nn.Linear(64, 64),
+        torch.nn.Tanh(),
+        torch.nn.Linear(64, act_dim),
+    )
+    obs, _ = env.reset(seed=0)
+    steps = 0
+    start = time.perf_counter()
+    with torch.no_grad():
+        while time.perf_counter() - start < seconds:
+            action = net(torch.as_tensor(obs, dtype=torch.float32)).numpy().astype(np.float64)
+            obs, _, term, trunc, _ = env.step(action)
+            steps += 1
+            if term or trunc:
+                obs, _ = env.reset()
+    env.close()
+    return steps / (time.perf_counter() - start)
+
+
+def recorded_train_rate(settings: Settings, source: str) -> float | None:
+    """Median training steps/s of earlier runs on the same source env, per training job."""
+    from pathlib import Path
+
+    from sqlalchemy import select
+
+    from db.models import Experiment, Run, TrainMetric
+    from db.session import Database
+
+    if settings.db_url.startswith("sqlite:///") and not Path(settings.db_url[len("sqlite:///") :]).exists():
+        return None
+    db = Database(settings.db_url, create=False)
+    try:
+        with db.session() as s:
+            rates = sorted(
+                r
+                for r in s.scalars(
+                    select(TrainMetric.steps_per_s)
+                    .join(Run, Run.id == TrainMetric.run_id)
+                    .join(Experiment, Experiment.id == Run.experiment_id)
+                    .where(Experiment.source == source, TrainMetric.steps_per_s.is_not(None))
+                    .limit(10_000)
+                )
+                if r
+            )
+    except Exception:
+        return None
+    finally:
+        db.dispose()
+    return rates[len(rates) // 2] if rates else None
+
+
+def step_rates(grid: GridSpec, settings: Settings) -> StepRates:
+    env_rate = measure_env_rate(grid.source)
+    recorded = recorded_train_rate(settings, grid.source)
+    if recorded is not None:
+        train, basis = recorded, "median steps/s of earlier training iterations on this source env"
+    else:
+        train, basis = env_rate, "measured env + policy step rate (PPO updates not included: a lower bound)"
+    return StepRates(train, basis, env_rate, f"measured {grid.source} step rate with policy inference")
+
+
+def describe_grid(grid: GridSpec, settings: Settings, *, json_output: bool) -> None:
+    rates = step_rates(grid, settings)
+    train_h = grid.train_timesteps / rates.train_steps_per_s / 3600
+    eval_h = grid.eval_timesteps / rates.eval_steps_per_s / 3600
+    by_algo = Counter(r.algorithm for r in grid.runs)
+    data = {
+        "experiment": grid.name,
+        "source": grid.source,
+        "runs": len(grid.runs),
+        "runs_by_algorithm": dict(by_algo),
+        "axes": sorted(
+            {k for r in grid.runs for k in r.config if len({str(x.config[k]) for x in grid.runs}) > 1}
+        ),
+        "train_timesteps": grid.train_timesteps,
+        "snapshots": grid.snapshots,
+        "targets": list(grid.evaluate.targets),
+        "eval_episodes": grid.eval_episodes,
+        "eval_timesteps": grid.eval_timesteps,
+        "train_core_hours": round(train_h, 6),
+        "eval_core_hours": round(eval_h, 6),
+        "core_hours": round(train_h + eval_h, 6),
+        "train_rate_basis": rates.train_basis,
+        "eval_rate_basis": rates.eval_basis,
+        "train_steps_per_s": round(rates.train_steps_per_s),
+        "eval_steps_per_s": round(rates.eval_steps_per_s),
+    }
+    if json_output:
+        print_json(data)
+        return
+    console = out_console()
+    table = Table(title=f"{grid.name} (dry run: nothing was written)", show_header=False)
+    table.add_column(style="bold")
+    table.add_column()
+    table.add_row("source", grid.source)
+    table.add_row("runs", f"{len(grid.runs)} ({', '.join(f'{n} {a}' for a, n in sorted(by_algo.items()))})")
+    table.add_row("grid axes", ", ".join(data["axes"]) or "none")
+    table.add_row("training env steps", f"{grid.train_timesteps:,}")
+    table.add_row("snapshots", f"{grid.snapshots:,}")
+    table.add_row("targets", f"{len(grid.evaluate.targets)}: {', '.join(grid.evaluate.targets)}")
+    table.add_row(
+        "evaluation episodes",
+        f"{grid.eval_episodes:,} ({grid.evaluate.episodes} seeds x snapshots x targets)",
+    )
+    table.add_row("evaluation env steps", f"{grid.eval_timesteps:,}")
+    table.add_row("training", f"{train_h:,.2f} core-hours at {rates.train_steps_per_s:,.0f} steps/s")
+    table.add_row("evaluation", f"{eval_h:,.2f} core-hours at {rates.eval_steps_per_s:,.0f} steps/s")
+    table.add_row("total", f"{train_h + eval_h:,.2f} core-hours")
+    console.print(table)
+    console.print(f"training rate: {rates.train_basis}", style="dim")
+    console.print(f"evaluation rate: {rates.eval_basis}", style="dim")

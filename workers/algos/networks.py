@@ -1,0 +1,124 @@
+"""Policy and critic networks of Baselines ppo1's `MlpPolicy` (thesis §2.5, §3.5): tanh MLPs."""
+
+from __future__ import annotations
+
+import itertools
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+from torch.distributions import Normal
+
+
+def normc_(weight: torch.Tensor, std: float, generator: torch.Generator | None = None) -> None:
+    """ppo1's `normc_initializer`: Gaussian weights scaled so each output unit's incoming weights have
+    L2 norm `std` (rows of a torch `[out, in]` weight, columns of TensorFlow's `[in, out]`)."""
+    with torch.no_grad():
+        w = torch.randn(weight.shape, generator=generator, dtype=weight.dtype)
+        w *= std / w.square().sum(dim=1, keepdim=True).sqrt()
+        weight.copy_(w)
+
+
+def tanh_mlp(
+    in_dim: int,
+    hidden: Sequence[int],
+    out_dim: int,
+    out_std: float,
+    generator: torch.Generator | None = None,
+) -> nn.Sequential:
+    """Linear-tanh layers then a linear output; normc init (std 1 hidden, `out_std` output), zero biases."""
+    layers: list[nn.Module] = []
+    sizes = [in_dim, *hidden]
+    for n_in, n_out in itertools.pairwise(sizes):
+        layers += [nn.Linear(n_in, n_out), nn.Tanh()]
+    layers.append(nn.Linear(sizes[-1], out_dim))
+    linears = [m for m in layers if isinstance(m, nn.Linear)]
+    for i, linear in enumerate(linears):
+        normc_(linear.weight, out_std if i == len(linears) - 1 else 1.0, generator)
+        nn.init.zeros_(linear.bias)
+    return nn.Sequential(*layers)
+
+
+def batch_invariant_forward(mlp: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+    """`mlp(x)` computed so each row's result is bit-identical whatever else is in the batch.
+
+    A BLAS matmul may pick different kernels (and summation orders) for different batch sizes, so the
+    same observation can give actions that differ in the last bits; over a long MuJoCo episode that
+    changes the return. Evaluation uses this path so results do not depend on how seeds or snapshots
+    are batched. Shapes: x [B, in] -> [B, out].
+    """
+    for layer in mlp:
+        if isinstance(layer, nn.Linear):
+            x = (x.unsqueeze(-2) * layer.weight).sum(-1) + layer.bias
+        else:
+            x = layer(x)
+    return x
+
+
+class GaussianPolicy(nn.Module):
+    """Diagonal Gaussian policy: tanh-MLP mean, state-independent log-std vector (init 0).
+
+    Shapes: obs [B, obs_dim], actions [B, act_dim]; log-probs and entropies are summed over action
+    dimensions, [B].
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        act_dim: int,
+        hidden: Sequence[int] = (64, 64),
+        generator: torch.Generator | None = None,
+    ) -> None:
+        super().__init__()
+        self.obs_dim = obs_dim
+        self.act_dim = act_dim
+        self.hidden = tuple(hidden)
+        self.mean_net = tanh_mlp(obs_dim, self.hidden, act_dim, out_std=0.01, generator=generator)
+        self.log_std = nn.Parameter(torch.zeros(act_dim))
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """The mean action, [B, act_dim]."""
+        return self.mean_net(obs)
+
+    def distribution(self, obs: torch.Tensor) -> Normal:
+        return Normal(self.mean_net(obs), self.log_std.exp(), validate_args=False)
+
+    def log_prob(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        return self.distribution(obs).log_prob(actions).sum(-1)
+
+    def entropy(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.distribution(obs).entropy().sum(-1)
+
+    def evaluate_actions(self, obs: torch.Tensor, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(log-prob [B], entropy [B]) from one forward pass."""
+        dist = self.distribution(obs)
+        return dist.log_prob(actions).sum(-1), dist.entropy().sum(-1)
+
+    def sample(self, obs: torch.Tensor, noise: torch.Tensor | None = None) -> torch.Tensor:
+        """Actions mean + std * noise; `noise` [B, act_dim] standard normal (drawn here if None)."""
+        mean = self.mean_net(obs)
+        if noise is None:
+            noise = torch.randn_like(mean)
+        return mean + self.log_std.exp() * noise
+
+    def mean_action(self, obs: torch.Tensor, *, batch_invariant: bool = False) -> torch.Tensor:
+        """The deterministic action used at evaluation, [B, act_dim]."""
+        if batch_invariant:
+            return batch_invariant_forward(self.mean_net, obs)
+        return self.mean_net(obs)
+
+
+class Critic(nn.Module):
+    """State-value network V(s): tanh MLP with normc init (std 1 everywhere, as ppo1's `vpred`)."""
+
+    def __init__(
+        self, obs_dim: int, hidden: Sequence[int] = (64, 64), generator: torch.Generator | None = None
+    ) -> None:
+        super().__init__()
+        self.obs_dim = obs_dim
+        self.hidden = tuple(hidden)
+        self.value_net = tanh_mlp(obs_dim, self.hidden, 1, out_std=1.0, generator=generator)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        """V(obs), [B] for obs [B, obs_dim] (leading dims are kept: [..., obs_dim] -> [...])."""
+        return self.value_net(obs).squeeze(-1)

@@ -1,0 +1,57 @@
+"""Load Gymnasium's v5 MuJoCo models as `MjSpec`s, apply the edits shared by all bases, and run a
+Gymnasium env on a compiled spec.
+
+Compiling the spec directly (rather than round-tripping `spec.to_xml()` through a file) gives a model
+bit-identical to `MjModel.from_xml_path` on the unedited XML; the XML round trip does not (it
+reprints floats and re-derives inertias), and chaotic rollouts then diverge after a few hundred steps.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import gymnasium.envs.mujoco
+import mujoco
+import numpy as np
+
+ASSETS = Path(gymnasium.envs.mujoco.__file__).parent / "assets"
+FLOOR_GEOM = "floor"
+
+
+def asset_path(base: str) -> Path:
+    """Path of the v5 XML that Gymnasium ships for `base` ("hopper" -> assets/hopper.xml)."""
+    return ASSETS / f"{base}.xml"
+
+
+def load_spec(base: str) -> mujoco.MjSpec:
+    """A fresh, editable spec of the v5 model of `base`."""
+    return mujoco.MjSpec.from_file(str(asset_path(base)))
+
+
+def scale_gravity(spec: mujoco.MjSpec, scale: float) -> None:
+    """Multiply opt.gravity by `scale`."""
+    spec.option.gravity = np.asarray(spec.option.gravity, dtype=float) * scale
+
+
+def set_floor_friction(spec: mujoco.MjSpec, friction: float) -> None:
+    """Make the tangential friction of every contact with the floor equal `friction`.
+
+    MuJoCo combines two geoms' friction with a max when their priorities are equal, and takes the
+    higher-priority geom's contact parameters (condim, friction, solref, solimp) when they differ.
+    Raising the floor's priority makes its friction the contact's, whatever the robot geom has
+    (the v5 Hopper foot has 2). The floor's condim, solref and solimp equal what the same-priority
+    mix gives in both v5 models, so nothing but the tangential friction changes; self-contacts of
+    the robot keep their own friction.
+    """
+    floor = spec.geom(FLOOR_GEOM)
+    floor.priority = 1
+    torsion, rolling = floor.friction[1], floor.friction[2]
+    floor.friction = [friction, torsion, rolling]
+
+
+def compile_for_env(spec: mujoco.MjSpec, width: int, height: int) -> tuple[mujoco.MjModel, mujoco.MjData]:
+    """Compile `spec` the way `MujocoEnv._initialize_simulation` loads its XML."""
+    model = spec.compile()
+    model.vis.global_.offwidth = max(model.vis.global_.offwidth, width)
+    model.vis.global_.offheight = max(model.vis.global_.offheight, height)
+    return model, mujoco.MjData(model)

@@ -339,7 +339,7 @@ class Scheduler:
             if node is not None:
                 run.node = node
             for r in results:
-                phase = Role(getattr(r, "phase", "protagonist"))
+                phase = Role(r.phase)
                 s.execute(
                     delete(TrainMetric).where(
                         TrainMetric.run_id == run_id,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import itertools
 import json
@@ -123,7 +124,7 @@ EVALUATE_KEYS = {"episodes", "steps_per_seed", "deterministic", "targets", "grou
 
 
 @dataclass(frozen=True)
-class RunSpec:
+class RunSpec:  # not slotted: caches its TrainConfig
     key: str
     config: dict[str, Any]
 
@@ -141,11 +142,18 @@ class RunSpec:
 
     @property
     def total_iterations(self) -> int:
-        return math.ceil(self.config["total_timesteps"] / (self.config["num_envs"] * self.config["horizon"]))
+        """As the training job counts them (an RARL iteration is a protagonist and an adversary phase)."""
+        return self._train_config.iterations
 
     @property
     def total_timesteps(self) -> int:
-        return self.total_iterations * self.config["num_envs"] * self.config["horizon"]
+        return self._train_config.iteration_timesteps * self.total_iterations
+
+    @functools.cached_property
+    def _train_config(self):  # type: ignore[no-untyped-def]
+        from workers.train import TrainConfig
+
+        return TrainConfig.from_dict(self.config)
 
     @property
     def snapshots(self) -> int:

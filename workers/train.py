@@ -114,8 +114,13 @@ class TrainConfig:
         return json.dumps(dataclasses.asdict(self), sort_keys=True)
 
     @property
+    def iteration_timesteps(self) -> int:
+        """env steps one training iteration takes"""
+        return self.num_envs * self.horizon
+
+    @property
     def iterations(self) -> int:
-        return math.ceil(self.total_timesteps / (self.num_envs * self.horizon))
+        return math.ceil(self.total_timesteps / self.iteration_timesteps)
 
 
 @dataclass(frozen=True)
@@ -135,6 +140,8 @@ class IterationResult:
     timesteps: int
     metrics: dict[str, float]
     snapshots: tuple[SnapshotRecord, ...]
+    phase: str = PROTAGONIST
+    """whose update these metrics describe: one train_metrics row per (iteration, phase)"""
 
 
 def make_algorithm(config: TrainConfig) -> Algorithm:

@@ -172,6 +172,7 @@ class Scheduler:
         self._evals_done = 0
         self._evals_total = 0
         self._evals_expected = 0
+        self._evals_failed = 0
         self._owns_ray = False
 
     # --- set-up ---------------------------------------------------------------------------------
@@ -388,7 +389,7 @@ class Scheduler:
         return new_snaps
 
     def _on_training_failure(self, ray: Any, actor_cls: Any, job: TrainingJob, exc: Exception) -> None:
-        message = f"{type(exc).__name__}: {str(exc).strip().splitlines()[-1] if str(exc).strip() else ''}"
+        message = _one_line_error(exc)
         with self.db.session() as s:
             run = s.get(Run, job.run_id)
             assert run is not None
@@ -437,10 +438,11 @@ class Scheduler:
         try:
             results = ray.get(fut)
         except Exception as exc:
+            target = self.queue.names[job.target_env_id]
             self.display.message(
-                f"evaluation of snapshots {job.snapshot_ids} on {self.queue.names[job.target_env_id]} failed: "
-                f"{type(exc).__name__}: {str(exc).strip().splitlines()[-1] if str(exc).strip() else ''}"
+                f"evaluation of snapshots {job.snapshot_ids} on {target} failed: {_one_line_error(exc)}"
             )
+            self._evals_failed += len(job.snapshot_ids)
             return
         with self.db.session() as s:
             for res in results:
@@ -529,7 +531,11 @@ class Scheduler:
     def _final_status(self) -> ExperimentStatus:
         with self.db.session() as s:
             statuses = set(s.scalars(select(Run.status).where(Run.experiment_id == self.experiment_id)))
-        if RunStatus.FAILED in statuses:
+        if self._evals_failed:
+            self.display.message(
+                f"{self._evals_failed} evaluations failed (see above); `orch resume {self.name}` retries them"
+            )
+        if RunStatus.FAILED in statuses or self._evals_failed:
             return ExperimentStatus.FAILED
         if RunStatus.CANCELLED in statuses:
             return ExperimentStatus.CANCELLED
@@ -557,6 +563,12 @@ def _kill(ray: Any, actor: Any) -> None:
         ray.kill(actor, no_restart=True)
     except Exception:
         pass
+
+
+def _one_line_error(exc: BaseException) -> str:
+    """The last line of an error (Ray wraps the worker's traceback above it)."""
+    text = str(exc).strip()
+    return f"{type(exc).__name__}: {text.splitlines()[-1] if text else ''}"
 
 
 def _get_quietly(ray: Any, ref: Any) -> Any:

@@ -103,6 +103,26 @@ def test_submit_wait_trains_snapshots_evaluates_and_resubmit_adds_nothing(workdi
     assert "nothing new" in again.output
     assert counts(db_url) == n
 
+    # a snapshot whose bytes no longer match its sha256 is refused, and the experiment says so
+    with Database(db_url, create=False).session() as s:
+        snap_id, uri = s.execute(text("SELECT id, uri FROM snapshots ORDER BY id LIMIT 1")).one()
+        s.execute(
+            text(
+                "DELETE FROM episodes WHERE evaluation_id IN (SELECT id FROM evaluations WHERE snapshot_id = :i)"
+            ),
+            {"i": snap_id},
+        )
+        s.execute(text("DELETE FROM evaluations WHERE snapshot_id = :i"), {"i": snap_id})
+    path = Path(uri.removeprefix("file://"))
+    data = bytearray(path.read_bytes())
+    data[-1] ^= 0xFF
+    path.write_bytes(bytes(data))
+    resumed = runner.invoke(app, ["resume", "tiny", "--wait"])
+    assert resumed.exit_code == 1, resumed.output
+    assert "corrupt" in resumed.output
+    assert json.loads(runner.invoke(app, ["status", "tiny", "--json"]).output)["status"] == "failed"
+    assert counts(db_url)["evaluations"] == n["evaluations"] - 2
+
 
 def test_bad_grid_through_the_cli_exits_2_and_writes_nothing(workdir: Path) -> None:
     bad = workdir / "bad.yaml"

@@ -203,7 +203,7 @@ def status_command(
         runs = ", ".join(f"{n} {k}" for k, n in sorted(x.runs_by_status.items()))
         table.add_row(
             x.name,
-            x.status,
+            _status_text(x),
             f"{x.runs} ({runs})",
             f"{x.timesteps_done:,}/{x.total_timesteps:,}",
             str(x.snapshots),
@@ -230,6 +230,14 @@ def status_command(
         console.print(runs_table)
         if x.scheduler is not None and x.scheduler.log_path:
             console.print(f"scheduler log: {x.scheduler.log_path}")
+
+
+def _status_text(summary) -> str:  # type: ignore[no-untyped-def]
+    """A running experiment whose scheduler is gone is interrupted, whatever the row says."""
+    sched = summary.scheduler
+    if summary.status in ("running", "pending") and sched is not None and not sched.alive:
+        return f"interrupted (`orch resume {summary.name}`)"
+    return summary.status
 
 
 def _scheduler_text(sched) -> str:  # type: ignore[no-untyped-def]

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import typer
 
+from orchestrator.commands.envs import envs_command
 from orchestrator.commands.experiments import cancel_command, resume_command, status_command, submit_command
+from orchestrator.commands.report import report_command
 from orchestrator.commands.sql import sql_command
 
 app = typer.Typer(
@@ -19,13 +21,8 @@ app.command("status")(status_command)
 app.command("resume")(resume_command)
 app.command("cancel")(cancel_command)
 app.command("sql")(sql_command)
-
-try:
-    from orchestrator.commands.envs import envs_command
-except ImportError:  # pragma: no cover - the env suite ships with the package
-    envs_command = None
-if envs_command is not None:
-    app.command("envs")(envs_command)
+app.command("report")(report_command)
+app.command("envs")(envs_command)
 
 
 def main() -> None:

@@ -1,0 +1,174 @@
+"""Read models for reports: one experiment's runs, evaluations and training metrics as frozen records."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from db.models import Evaluation, ExperimentTarget, Role, Run, Snapshot, TargetEnv, TrainMetric
+from db.queries import experiment_summaries, get_experiment
+
+TRAIN_METRIC_COLUMNS = (
+    "train_return",
+    "train_length",
+    "policy_loss",
+    "value_loss",
+    "entropy",
+    "approx_kl",
+    "clip_fraction",
+    "clip",
+    "lr",
+    "steps_per_s",
+)
+
+
+@dataclass(frozen=True)
+class ResultRun:
+    id: int
+    seed: int
+    algorithm: str
+    status: str
+    config: dict[str, object]
+
+
+@dataclass(frozen=True)
+class EvaluationRow:
+    """One protagonist snapshot evaluated on one target (a row of `buffer_results`, plus its train return)."""
+
+    run_id: int
+    iteration: int
+    timesteps: int
+    target: str
+    episodes: int
+    mean_return: float
+    std_return: float
+    """population std over the episodes"""
+    train_return: float | None
+    """the snapshot's training return (mean return of the episodes its last rollout finished)"""
+
+
+@dataclass(frozen=True)
+class TrainRow:
+    """One `train_metrics` row: an iteration's update of one role."""
+
+    run_id: int
+    iteration: int
+    phase: str
+    timesteps: int
+    values: dict[str, float | None]
+    """the columns of TRAIN_METRIC_COLUMNS"""
+
+
+@dataclass(frozen=True)
+class ExperimentResults:
+    name: str
+    status: str
+    source: str
+    targets: tuple[str, ...]
+    groups: dict[str, tuple[str, ...]]
+    threshold: float | None
+    runs: tuple[ResultRun, ...]
+    evaluations: tuple[EvaluationRow, ...]
+    train: tuple[TrainRow, ...]
+    evaluations_done: int
+    evaluations_expected: int
+    episodes_per_evaluation: int | None = None
+
+
+def experiment_results(session: Session, name: str) -> ExperimentResults:
+    """Everything a report shows about experiment `name`. Raises NotFoundError if there is none."""
+    exp = get_experiment(session, name)
+    evaluate = json.loads(exp.evaluate_json)
+    summary = experiment_summaries(session, name)[0]
+    targets = tuple(
+        n
+        for (n,) in session.execute(
+            select(TargetEnv.name)
+            .join(ExperimentTarget, ExperimentTarget.target_env_id == TargetEnv.id)
+            .where(ExperimentTarget.experiment_id == exp.id)
+            .order_by(TargetEnv.id)
+        )
+    )
+    # the grid's order of targets reads better than insertion order across experiments
+    order = {t: i for i, t in enumerate(evaluate.get("targets", []))}
+    targets = tuple(sorted(targets, key=lambda t: (order.get(t, len(order)), t)))
+    runs = tuple(
+        ResultRun(
+            id=r.id,
+            seed=r.seed,
+            algorithm=r.algorithm,
+            status=r.status.value,
+            config=json.loads(r.config_json),
+        )
+        for r in session.scalars(select(Run).where(Run.experiment_id == exp.id).order_by(Run.id))
+    )
+    evaluations = tuple(
+        EvaluationRow(
+            run_id=int(run_id),
+            iteration=int(iteration),
+            timesteps=int(timesteps),
+            target=str(target),
+            episodes=int(episodes),
+            mean_return=float(mean),
+            std_return=float(std),
+            train_return=None if train_return is None else float(train_return),
+        )
+        for run_id, iteration, timesteps, train_return, target, episodes, mean, std in session.execute(
+            select(
+                Snapshot.run_id,
+                Snapshot.iteration,
+                Snapshot.timesteps,
+                Snapshot.train_return,
+                TargetEnv.name,
+                Evaluation.episodes,
+                Evaluation.mean_return,
+                Evaluation.std_return,
+            )
+            .join(Snapshot, Snapshot.id == Evaluation.snapshot_id)
+            .join(Run, Run.id == Snapshot.run_id)
+            .join(TargetEnv, TargetEnv.id == Evaluation.target_env_id)
+            .join(
+                ExperimentTarget,
+                (ExperimentTarget.experiment_id == exp.id)
+                & (ExperimentTarget.target_env_id == Evaluation.target_env_id),
+            )
+            .where(Run.experiment_id == exp.id, Snapshot.role == Role.PROTAGONIST)
+            .order_by(Snapshot.run_id, TargetEnv.name, Snapshot.iteration)
+        )
+    )
+    columns = [getattr(TrainMetric, c) for c in TRAIN_METRIC_COLUMNS]
+    train = tuple(
+        TrainRow(
+            run_id=int(row[0]),
+            iteration=int(row[1]),
+            phase=row[2].value if isinstance(row[2], Role) else str(row[2]),
+            timesteps=int(row[3]),
+            values=dict(zip(TRAIN_METRIC_COLUMNS, row[4:], strict=True)),
+        )
+        for row in session.execute(
+            select(
+                TrainMetric.run_id, TrainMetric.iteration, TrainMetric.phase, TrainMetric.timesteps, *columns
+            )
+            .join(Run, Run.id == TrainMetric.run_id)
+            .where(Run.experiment_id == exp.id)
+            .order_by(TrainMetric.run_id, TrainMetric.iteration)
+        )
+    )
+    threshold = evaluate.get("threshold")
+    return ExperimentResults(
+        name=exp.name,
+        status=exp.status.value,
+        source=exp.source,
+        targets=targets,
+        groups={g: tuple(m) for g, m in (evaluate.get("groups") or {}).items()},
+        threshold=None if threshold is None else float(threshold),
+        runs=runs,
+        evaluations=evaluations,
+        train=train,
+        evaluations_done=summary.evaluations_done,
+        evaluations_expected=summary.evaluations_expected,
+        episodes_per_evaluation=evaluate.get("episodes"),
+    )

@@ -303,9 +303,11 @@ def test_run_iterations_stops_at_the_end(store_url: str) -> None:
         assert trainer.run_iterations(1) == []
 
 
-def test_unimplemented_algorithms_raise(store_url: str) -> None:
-    with pytest.raises(NotImplementedError, match="rarl"):
-        Trainer(dataclasses.replace(TINY, algorithm="rarl"), store_url)
+def test_ppo_reports_one_protagonist_phase_per_iteration(store_url: str) -> None:
+    with Trainer(TINY, store_url) as trainer:
+        results = trainer.run_iterations(2)
+    assert [(r.iteration, r.phase) for r in results] == [(1, "protagonist"), (2, "protagonist")]
+    assert all(len(r.snapshots) == 1 for r in results)
 
 
 def state_of(trainer: Trainer) -> tuple[dict[str, torch.Tensor], dict[str, str]]:

@@ -10,20 +10,22 @@ import dataclasses
 import json
 import math
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import torch
 
 from db.store import SnapshotStore
-from workers.algos import Algorithm
+from workers.algos import Algorithm, PhaseMetrics
 from workers.snapshot import write_snapshot
 
 ALGORITHMS = ("ppo", "rarl", "sc-rarl", "acc-rarl")
-IMPLEMENTED_ALGORITHMS = ("ppo",)
+RARL_ALGORITHMS = ("rarl", "sc-rarl", "acc-rarl")
+IMPLEMENTED_ALGORITHMS = ALGORITHMS
 """what `make_algorithm` can build; grid validation refuses the others"""
 SCHEDULES = ("constant", "linear")
+CURRICULA = ("none", "last_t", "ps")
 PROTAGONIST = "protagonist"
 
 
@@ -74,11 +76,12 @@ class TrainConfig:
     adversary_max_force: float | None = None
     """bound on the adversary's force; None: the env's default"""
     curriculum: str = "none"
-    """adversary curriculum of the RARL family: none, or as the RARL implementation defines"""
+    """adversary of the protagonist's rollouts: none (the current one), last_t (uniform over the last
+    curriculum_last_t adversaries) or ps (PS-Curriculum); see docs/rarl.md"""
     curriculum_last_t: int = 10
     """T of the last-T-adversaries curriculum"""
     chi: float = 0.5
-    """chi of the PS-Curriculum: the adversary of iteration ~ Uniform(chi * v, v)"""
+    """chi of the PS-Curriculum: the adversary of iteration ~ Uniform(chi * v, v), v the newest one"""
 
     def __post_init__(self) -> None:
         if self.algorithm not in ALGORITHMS:
@@ -86,9 +89,28 @@ class TrainConfig:
         for name in ("clip_schedule", "lr_schedule"):
             if getattr(self, name) not in SCHEDULES:
                 raise ValueError(f"{name} must be one of {', '.join(SCHEDULES)}; got {getattr(self, name)!r}")
-        for name in ("num_envs", "horizon", "batch_size", "epochs", "total_timesteps", "snapshot_every"):
+        if self.curriculum not in CURRICULA:
+            raise ValueError(f"curriculum must be one of {', '.join(CURRICULA)}; got {self.curriculum!r}")
+        for name in (
+            "num_envs",
+            "horizon",
+            "batch_size",
+            "epochs",
+            "total_timesteps",
+            "snapshot_every",
+            "iterations_pro",
+            "iterations_adv",
+            "curriculum_last_t",
+        ):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1; got {getattr(self, name)}")
+        for name in ("entropy_coef", "adversary_entropy_coef", "vf_coef"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name} must be >= 0; got {getattr(self, name)}")
+        if not 0 < self.chi <= 1:
+            raise ValueError(f"chi must be in (0, 1]; got {self.chi}")
+        if self.adversary_max_force is not None and not self.adversary_max_force > 0:
+            raise ValueError(f"adversary_max_force must be positive or None; got {self.adversary_max_force}")
         for name in ("clip", "lr"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive; got {getattr(self, name)}")
@@ -114,9 +136,15 @@ class TrainConfig:
         return json.dumps(dataclasses.asdict(self), sort_keys=True)
 
     @property
+    def is_rarl(self) -> bool:
+        return self.algorithm in RARL_ALGORITHMS
+
+    @property
     def iteration_timesteps(self) -> int:
-        """env steps one training iteration takes"""
-        return self.num_envs * self.horizon
+        """env steps one training iteration takes: an RARL iteration is iterations_pro protagonist
+        rollouts and iterations_adv adversary rollouts"""
+        rollouts = self.iterations_pro + self.iterations_adv if self.is_rarl else 1
+        return self.num_envs * self.horizon * rollouts
 
     @property
     def iterations(self) -> int:
@@ -144,12 +172,19 @@ class IterationResult:
     """whose update these metrics describe: one train_metrics row per (iteration, phase)"""
 
 
-def make_algorithm(config: TrainConfig) -> Algorithm:
-    """The one place that maps `config.algorithm` to an implementation."""
+def make_algorithm(config: TrainConfig, store: SnapshotStore | None = None) -> Algorithm:
+    """The one place that maps `config.algorithm` to an implementation.
+
+    `store` is where RARL curricula keep their past adversaries (in memory when None).
+    """
     if config.algorithm == "ppo":
         from workers.algos.ppo import PPO
 
         return PPO(config)
+    if config.is_rarl:
+        from workers.algos.rarl import RARL
+
+        return RARL(config, store)
     raise NotImplementedError(f"algorithm {config.algorithm!r} is not implemented yet")
 
 
@@ -166,7 +201,7 @@ class Trainer:
         self.config = config
         self.store = SnapshotStore(store_url)
         self.total_iterations = config.iterations
-        self.algorithm = make_algorithm(config)
+        self.algorithm = make_algorithm(config, self.store)
         if resume_uri is not None:
             try:
                 self._resume(resume_uri)
@@ -196,30 +231,46 @@ class Trainer:
         return self.iteration >= self.total_iterations
 
     def run_iterations(self, n: int) -> list[IterationResult]:
-        """Run up to `n` more iterations (fewer if training ends first)."""
+        """Run up to `n` more iterations (fewer if training ends first).
+
+        Each iteration gives one result per phase, in order, all with the iteration's number; the
+        snapshots ride on its last phase's result. `steps_per_s` is the whole iteration's.
+        """
         results = []
         for _ in range(n):
             if self.done:
                 break
             timesteps_before = self.algorithm.timesteps
             started = time.perf_counter()
-            metrics = self.algorithm.iterate()
+            phases = self.algorithm.iterate()
             elapsed = time.perf_counter() - started
-            metrics["steps_per_s"] = (self.algorithm.timesteps - timesteps_before) / elapsed
-            snapshots = self._write_snapshots(metrics) if self._snapshot_due() else ()
-            results.append(IterationResult(self.iteration, self.algorithm.timesteps, metrics, snapshots))
+            steps_per_s = (self.algorithm.timesteps - timesteps_before) / elapsed
+            for phase in phases:
+                phase.metrics["steps_per_s"] = steps_per_s
+            snapshots = self._write_snapshots(phases) if self._snapshot_due() else ()
+            for i, phase in enumerate(phases):
+                results.append(
+                    IterationResult(
+                        self.iteration,
+                        phase.timesteps,
+                        phase.metrics,
+                        snapshots if i == len(phases) - 1 else (),
+                        phase=phase.phase,
+                    )
+                )
         return results
 
     def _snapshot_due(self) -> bool:
         return self.iteration % self.config.snapshot_every == 0 or self.done
 
-    def _write_snapshots(self, metrics: Mapping[str, float]) -> tuple[SnapshotRecord, ...]:
+    def _write_snapshots(self, phases: Sequence[PhaseMetrics]) -> tuple[SnapshotRecord, ...]:
+        """One snapshot per role; its train_return is the env return of the phase named after it."""
+        metrics_of = {phase.phase: phase.metrics for phase in phases}
         records = []
         for role in self.algorithm.roles:
             tensors, metadata = self.algorithm.state_tensors(role)
             stored = write_snapshot(self.store, tensors, metadata)
-            key = "train_return" if role == PROTAGONIST else f"{role}_train_return"
-            train_return = metrics.get(key, math.nan)
+            train_return = metrics_of.get(role, {}).get("train_return", math.nan)
             records.append(
                 SnapshotRecord(
                     role=role,

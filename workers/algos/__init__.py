@@ -2,25 +2,36 @@
 
 from __future__ import annotations
 
-from typing import Protocol
+from typing import NamedTuple, Protocol
 
 import torch
+
+
+class PhaseMetrics(NamedTuple):
+    """What one phase of a training iteration reports (one `train_metrics` row)."""
+
+    phase: str
+    """whose update it was: protagonist | adversary"""
+    timesteps: int
+    """env steps done when the phase ended"""
+    metrics: dict[str, float]
 
 
 class Algorithm(Protocol):
     """One training algorithm as `workers.train.Trainer` drives it.
 
-    `iterate()` runs one training iteration (collect, then update) and returns its metrics; the
-    iteration counter and the env-step counter advance inside it. `state_tensors(role)` is what a
-    snapshot of `role` stores: always what `workers.snapshot.load_policy` reads for that role's
-    policy, and for the first role (the protagonist) also everything `load_state` needs to resume.
+    `iterate()` runs one training iteration and returns the metrics of its phases in order: PPO has
+    one (protagonist), the RARL family two (protagonist, then adversary). The iteration counter and
+    the env-step counter advance inside it. `state_tensors(role)` is what a snapshot of `role`
+    stores: the protagonist's is what `workers.snapshot.load_policy` reads plus everything
+    `load_state` needs to resume; other roles store their policy under a `<role>.` prefix.
     """
 
     roles: tuple[str, ...]
     iteration: int
     timesteps: int
 
-    def iterate(self) -> dict[str, float]: ...
+    def iterate(self) -> list[PhaseMetrics]: ...
 
     def state_tensors(self, role: str) -> tuple[dict[str, torch.Tensor], dict[str, str]]: ...
 

@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, NamedTuple
 import numpy as np
 import torch
 
+from workers.algos import PhaseMetrics
 from workers.algos.gae import compute_gae
 from workers.algos.losses import entropy_bonus, policy_loss, value_loss
 from workers.algos.networks import Critic, GaussianPolicy
@@ -165,7 +166,7 @@ def make_ppo_batch(
 
 def ppo_update(
     policy: GaussianPolicy,
-    critic: Critic,
+    critic: Critic | None,
     optimizer: torch.optim.Optimizer,
     batch: PPOBatch,
     clip: float,
@@ -181,7 +182,8 @@ def ppo_update(
 
     A trailing partial minibatch is dropped (as ppo1's `Dataset`); a `minibatch_size` larger than the
     batch means the whole batch. Returns the means over all minibatch steps of `policy_loss`,
-    `value_loss`, `entropy`, `approx_kl`, `clip_fraction`.
+    `value_loss`, `entropy`, `approx_kl`, `clip_fraction`. With `critic=None` only the policy learns
+    (no value loss, no `value_loss` metric): SC-RARL's adversary phase.
     """
     n = batch.obs.shape[0]
     minibatch_size = min(minibatch_size, n)
@@ -192,12 +194,19 @@ def ppo_update(
     steps = 0
     for _ in range(epochs):
         order = torch.randperm(n, generator=generator)
+        # One gather per epoch; each minibatch is then a contiguous view of the shuffled copies.
+        obs_e, actions_e, logp_old_e, adv_e, returns_e = (
+            t[order] for t in (batch.obs, batch.actions, batch.logp_old, advantages, batch.returns)
+        )
         for start in range(0, n - minibatch_size + 1, minibatch_size):
-            idx = order[start : start + minibatch_size]
-            obs = batch.obs[idx]
-            logp, entropy = policy.evaluate_actions(obs, batch.actions[idx])
-            pg_loss, pg_metrics = policy_loss(logp, batch.logp_old[idx], advantages[idx], clip)
-            v_loss, v_metrics = value_loss(critic(obs), batch.returns[idx])
+            mb = slice(start, start + minibatch_size)
+            obs = obs_e[mb]
+            logp, entropy = policy.evaluate_actions(obs, actions_e[mb])
+            pg_loss, pg_metrics = policy_loss(logp, logp_old_e[mb], adv_e[mb], clip)
+            if critic is not None:
+                v_loss, v_metrics = value_loss(critic(obs), returns_e[mb])
+            else:
+                v_loss, v_metrics = torch.zeros(()), {}
             ent_loss, ent_metrics = entropy_bonus(entropy)
             loss = pg_loss + vf_coef * v_loss + entropy_coef * ent_loss
 
@@ -266,12 +275,13 @@ class PPO:
             lr=config.lr,
             betas=ADAM_BETAS,
             eps=ADAM_EPS,
+            foreach=True,  # bit-identical to the per-tensor loop on CPU, and faster
         )
         self.iteration = 0
         self.timesteps = 0
         self._envs_need_reset = True
 
-    def iterate(self) -> dict[str, float]:
+    def iterate(self) -> list[PhaseMetrics]:
         cfg = self.config
         if self._envs_need_reset:
             self.vec_env.reset(seed=cfg.seed + self.iteration * cfg.num_envs)
@@ -313,7 +323,7 @@ class PPO:
         updated = time.perf_counter()
         self.timesteps += cfg.horizon * cfg.num_envs
 
-        return {
+        metrics = {
             "train_return": _mean_or_nan(rollout.episode_returns),
             "train_length": _mean_or_nan(rollout.episode_lengths),
             "train_episodes": float(rollout.episode_returns.numel()),
@@ -324,6 +334,7 @@ class PPO:
             "rollout_s": collected - started,
             "update_s": updated - collected,
         }
+        return [PhaseMetrics("protagonist", self.timesteps, metrics)]
 
     def state_tensors(self, role: str = "protagonist") -> tuple[dict[str, torch.Tensor], dict[str, str]]:
         if role not in self.roles:

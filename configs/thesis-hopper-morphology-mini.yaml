@@ -1,0 +1,43 @@
+# The §5.3.1 comparison of thesis-hopper-morphology.yaml (same 38 runs, same targets) scaled down to
+# finish in under an hour on a 2-core machine. What it can and cannot show: docs/rarl.md.
+#   orch submit configs/thesis-hopper-morphology-mini.yaml --wait
+name: thesis-hopper-morphology-mini
+description: >-
+  §5.3.1 Hopper morphology at laptop scale: the grid of thesis-hopper-morphology with 4 envs x 512
+  steps and 164k env steps per run; a smoke test of the comparison, not a reproduction.
+source: hopper
+train:
+  algorithm: [ppo, rarl, sc-rarl, acc-rarl]
+  entropy_coef: [0.0, 0.001]          # protagonist's entropy bonus (thesis: 0.001 when used)
+  adversary_entropy_coef: [0.0, 0.001]  # adversary's (RARL family only; PPO runs ignore it)
+  curriculum: [none, last_t, ps]
+  curriculum_last_t: 5                # ~ the same share of training as T = 10 of 916
+  chi: 0.3                            # the PS-Curriculum the thesis plots (Fig. 5.14)
+  iterations_pro: 1                   # Fig. 3.7, as the original RARL code
+  iterations_adv: 1
+  adversary_max_force: null           # the env's default: 5 N on the foot (docs/envs.md)
+  seed: 0
+  clip: 0.3                           # §5.2: best on the Hopper source task
+  clip_schedule: constant
+  lr: 3.0e-4
+  lr_schedule: constant
+  num_envs: 4
+  horizon: 512
+  batch_size: 128                     # per env: 4 minibatches per epoch, as the full grid
+  epochs: 10
+  gamma: 0.99
+  lam: 0.95
+  # PPO: 80 iterations of 4 x 512 steps; RARL: 40 iterations of a protagonist and an adversary rollout
+  total_timesteps: 163_840
+  snapshot_every: 8                   # PPO 10 snapshots, RARL 5
+evaluate:
+  episodes: 4                         # seeds 0..3
+  steps_per_seed: 1000                # one Hopper time limit
+  deterministic: true
+  targets:
+    - {set: hopper-torso-mass}        # torso mass 1..8 (source: 3.67 in Hopper-v5)
+  groups:
+    easy: ["hopper?torso_mass=1", "hopper?torso_mass=2", "hopper?torso_mass=3", "hopper?torso_mass=4",
+           "hopper?torso_mass=5"]
+    heavy: ["hopper?torso_mass=6", "hopper?torso_mass=7", "hopper?torso_mass=8"]
+  threshold: 500                      # what 164k-step Hopper policies can reach

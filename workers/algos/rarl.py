@@ -1,0 +1,450 @@
+"""RARL, SC-RARL and ACC-RARL (thesis §3.1.3, Fig. 3.7) on PPO.
+
+One outer iteration: `iterations_pro` protagonist iterations on fresh rollouts with the adversary
+fixed, then `iterations_adv` adversary iterations on fresh rollouts with the protagonist fixed. In
+every rollout both policies sample their actions; the env's action is (protagonist, adversary)
+concatenated and the adversary's reward is -r. Each inner iteration is a PPO iteration of the
+learning side (`ppo.ppo_update`, the grid's hyperparameters; entropy_coef for the protagonist,
+adversary_entropy_coef for the adversary) with advantages from the critic structure (`critics.py`).
+
+Both policies read observations through one shared running normaliser, updated with every rollout of
+both phases. Each policy has its own Adam over its policy and its critic (SC-RARL's adversary: over its
+policy alone). A past adversary drawn by a curriculum acts through the normaliser it was stored with.
+
+Snapshot layout (see `workers/snapshot.py` for the protagonist's part, which `load_policy` reads):
+
+    protagonist   policy.*, obs_rms.*, critic.*, optimizer.*   protagonist policy, normaliser, critic, Adam
+                  adversary.policy.*, adversary.obs_rms.*      adversary policy (the same normaliser)
+                  adversary.critic.*, adversary.optimizer.*    adversary critic (not SC-RARL), Adam
+                  rng.*; metadata curriculum (JSON), adversary_max_force and PPO's keys
+    adversary     adversary.policy.*, adversary.obs_rms.*      what `load_adversary` reads
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import uuid
+from typing import TYPE_CHECKING, NamedTuple
+
+import numpy as np
+import torch
+
+from db.store import SnapshotStore
+from workers.algos import PhaseMetrics
+from workers.algos.critics import (
+    ADVERSARY,
+    PROTAGONIST,
+    CriticValues,
+    PhaseTargets,
+    critics_of,
+    critics_used,
+    phase_targets,
+)
+from workers.algos.curriculum import AdversaryCurriculum
+from workers.algos.networks import Critic, GaussianPolicy
+from workers.algos.normalizer import RunningMeanStd
+from workers.algos.ppo import (
+    ADAM_BETAS,
+    ADAM_EPS,
+    PPOBatch,
+    explained_variance,
+    ppo_update,
+    schedule_multiplier,
+)
+from workers.envs import make as make_env
+from workers.sampling import VecEnv
+from workers.snapshot import (
+    SnapshotFormatError,
+    load_module_tensors,
+    load_optimizer_state,
+    load_rng_state,
+    module_tensors,
+    optimizer_state,
+    policy_from_state,
+    policy_state,
+    rng_state,
+)
+
+if TYPE_CHECKING:
+    from workers.train import TrainConfig
+
+ADVERSARY_PREFIX = "adversary."
+SUMMED_METRICS = ("rollout_s", "update_s")
+
+
+class Actor(NamedTuple):
+    """A policy and the normaliser its observations go through."""
+
+    policy: GaussianPolicy
+    obs_rms: RunningMeanStd
+
+
+class JointRollout(NamedTuple):
+    """T = horizon steps in N envs with both policies acting; per-step tensors are [T, N, ...]."""
+
+    obs: torch.Tensor
+    """[T, N, obs_dim] float64 raw observations s_t"""
+    next_obs: torch.Tensor
+    """[T, N, obs_dim] float64 true next observations (the episode's last one where it ended)"""
+    protagonist_actions: torch.Tensor
+    """[T, N, pro_dim] float32 sampled protagonist actions, before the env clips them"""
+    adversary_actions: torch.Tensor
+    """[T, N, adv_dim] float32 sampled adversary actions, before the env clips them"""
+    rewards: torch.Tensor
+    """[T, N] float32 the env's reward r (the protagonist's; the adversary's is -r)"""
+    terminated: torch.Tensor
+    """[T, N] bool"""
+    dones: torch.Tensor
+    """[T, N] bool: terminated or truncated"""
+    episode_returns: torch.Tensor
+    """[E] float64 env returns of the episodes that finished in this rollout"""
+    episode_lengths: torch.Tensor
+    """[E] int64"""
+
+
+class PhaseIteration(NamedTuple):
+    """One inner iteration of a phase: its metrics and the episodes that finished in it."""
+
+    metrics: dict[str, float]
+    episode_returns: torch.Tensor
+    episode_lengths: torch.Tensor
+
+
+def collect_joint_rollout(
+    vec_env: VecEnv,
+    protagonist: Actor,
+    adversary: Actor,
+    horizon: int,
+    generator: torch.Generator | None = None,
+) -> JointRollout:
+    """Step `vec_env` (an adversary env, already reset) for `horizon` steps, both policies sampling."""
+    n, obs_dim = vec_env.num_envs, vec_env.obs_dim
+    pro_dim, adv_dim = protagonist.policy.act_dim, adversary.policy.act_dim
+    if pro_dim + adv_dim != vec_env.act_dim:
+        raise ValueError(f"policies act in {pro_dim} + {adv_dim} dims, the env takes {vec_env.act_dim}")
+    obs = torch.empty(horizon, n, obs_dim, dtype=torch.float64)
+    next_obs = torch.empty(horizon, n, obs_dim, dtype=torch.float64)
+    actions = torch.empty(horizon, n, pro_dim + adv_dim, dtype=torch.float32)
+    rewards = torch.empty(horizon, n, dtype=torch.float32)
+    terminated = torch.empty(horizon, n, dtype=torch.bool)
+    dones = torch.empty(horizon, n, dtype=torch.bool)
+    noise = torch.randn(horizon, n, pro_dim + adv_dim, generator=generator)
+    obs_np, next_obs_np, actions_np = obs.numpy(), next_obs.numpy(), actions.numpy()
+    rewards_np, terminated_np, dones_np = rewards.numpy(), terminated.numpy(), dones.numpy()
+    shared_rms = protagonist.obs_rms is adversary.obs_rms
+    finished_returns: list[float] = []
+    finished_lengths: list[int] = []
+
+    current = vec_env.last_obs
+    with torch.no_grad():
+        for t in range(horizon):
+            obs_np[t] = current
+            pro_in = _normalized(protagonist.obs_rms, current)
+            adv_in = pro_in if shared_rms else _normalized(adversary.obs_rms, current)
+            actions[t, :, :pro_dim] = protagonist.policy.sample(pro_in, noise[t, :, :pro_dim])
+            actions[t, :, pro_dim:] = adversary.policy.sample(adv_in, noise[t, :, pro_dim:])
+            step = vec_env.step(actions_np[t])
+            rewards_np[t] = step.rewards
+            terminated_np[t] = step.terminated
+            np.logical_or(step.terminated, step.truncated, out=dones_np[t])
+            next_obs_np[t] = step.final_obs
+            if dones_np[t].any():
+                finished_returns.extend(step.episode_returns[dones_np[t]].tolist())
+                finished_lengths.extend(step.episode_lengths[dones_np[t]].tolist())
+            current = step.obs
+
+    return JointRollout(
+        obs=obs,
+        next_obs=next_obs,
+        protagonist_actions=actions[:, :, :pro_dim].contiguous(),
+        adversary_actions=actions[:, :, pro_dim:].contiguous(),
+        rewards=rewards,
+        terminated=terminated,
+        dones=dones,
+        episode_returns=torch.tensor(finished_returns, dtype=torch.float64),
+        episode_lengths=torch.tensor(finished_lengths, dtype=torch.int64),
+    )
+
+
+def _normalized(obs_rms: RunningMeanStd, obs: np.ndarray) -> torch.Tensor:
+    return torch.from_numpy(obs_rms.normalize(obs).astype(np.float32))
+
+
+def critic_values(critic: Critic, obs_rms: RunningMeanStd, rollout: JointRollout) -> CriticValues:
+    """V(s_t) and V(s_{t+1}) of a rollout, [T, N] each."""
+    with torch.no_grad():
+        return CriticValues(
+            critic(_normalized(obs_rms, rollout.obs.numpy())),
+            critic(_normalized(obs_rms, rollout.next_obs.numpy())),
+        )
+
+
+def make_batch(
+    obs: torch.Tensor,
+    actions: torch.Tensor,
+    targets: PhaseTargets,
+    policy: GaussianPolicy,
+    obs_rms: RunningMeanStd,
+) -> PPOBatch:
+    """Flatten one side's samples ([T, N, ...] -> [T * N, ...]); as `ppo.make_ppo_batch`, observations
+    and `logp_old` use the normaliser as it is now (already updated with this rollout)."""
+    flat_obs = _normalized(obs_rms, obs.reshape(-1, obs.shape[-1]).numpy())
+    flat_actions = actions.reshape(-1, actions.shape[-1])
+    with torch.no_grad():
+        logp_old = policy.log_prob(flat_obs, flat_actions)
+    return PPOBatch(
+        flat_obs,
+        flat_actions,
+        logp_old,
+        targets.advantages.reshape(-1),
+        targets.value_targets.reshape(-1),
+    )
+
+
+def load_adversary(store: SnapshotStore, uri: str) -> tuple[GaussianPolicy, RunningMeanStd]:
+    """The adversary policy (eval mode) and normaliser of an adversary or protagonist RARL snapshot."""
+    tensors, metadata = store.get_tensors(uri)
+    return policy_from_state(tensors, metadata, prefix=ADVERSARY_PREFIX)
+
+
+def adversary_env_dims(config: TrainConfig) -> tuple[int, int, float]:
+    """(protagonist action dim, adversary action dim, force bound in use) of the config's source env."""
+    probe = make_env(config.source, adversary=True, adversary_max_force=config.adversary_max_force)
+    try:
+        return probe.protagonist_action_dim, probe.adversary_action_dim, probe.adversary_max_force
+    finally:
+        probe.close()
+
+
+def summarize_phase(iterations: list[PhaseIteration]) -> dict[str, float]:
+    """A phase's metrics: train_return/train_length over every episode that finished in the phase,
+    train_episodes and times summed, everything else the mean over the phase's inner iterations."""
+    returns = torch.cat([it.episode_returns for it in iterations])
+    lengths = torch.cat([it.episode_lengths for it in iterations])
+    keys = dict.fromkeys(k for it in iterations for k in it.metrics)
+    summary: dict[str, float] = {}
+    for key in keys:
+        values = [it.metrics[key] for it in iterations if key in it.metrics]
+        summary[key] = float(sum(values)) if key in SUMMED_METRICS else float(np.mean(values))
+    summary["train_return"] = float(returns.mean()) if returns.numel() else math.nan
+    summary["train_length"] = float(lengths.to(torch.float64).mean()) if lengths.numel() else math.nan
+    summary["train_episodes"] = float(returns.numel())
+    return summary
+
+
+class RARL:
+    """The `Algorithm` for `algorithm: rarl | sc-rarl | acc-rarl`.
+
+    Randomness as in PPO: one torch generator seeded with `config.seed` (network init in the order
+    protagonist policy, protagonist critic, adversary policy, adversary critic; action noise; shuffles)
+    and one numpy generator for the curriculum's draws; env i is seeded `config.seed + i`, and after
+    `load_state` reset with `config.seed + iteration * N + i`.
+
+    `store` keeps the curriculum's adversaries (one small object per iteration with last_t or ps); a
+    private in-memory store stands in when None.
+    """
+
+    roles: tuple[str, ...] = (PROTAGONIST, ADVERSARY)
+
+    def __init__(self, config: TrainConfig, store: SnapshotStore | None = None) -> None:
+        if not config.is_rarl:
+            raise ValueError(f"RARL runs rarl, sc-rarl or acc-rarl, not {config.algorithm!r}")
+        self.config = config
+        self.structure = config.algorithm
+        self.total_iterations = config.iterations
+        self.store = store if store is not None else SnapshotStore(f"memory://orch-rarl/{uuid.uuid4().hex}")
+        self.generator = torch.Generator().manual_seed(config.seed)
+        self.rng = np.random.default_rng(config.seed)
+        pro_dim, adv_dim, self.adversary_max_force = adversary_env_dims(config)
+        self.vec_env = VecEnv(
+            config.source,
+            config.num_envs,
+            seed=config.seed,
+            env_kwargs={"adversary": True, "adversary_max_force": config.adversary_max_force},
+        )
+        obs_dim = self.vec_env.obs_dim
+        self.protagonist = GaussianPolicy(obs_dim, pro_dim, generator=self.generator)
+        protagonist_critic = Critic(obs_dim, generator=self.generator)
+        self.adversary = GaussianPolicy(obs_dim, adv_dim, generator=self.generator)
+        self.critics: dict[str, Critic] = {PROTAGONIST: protagonist_critic}
+        if ADVERSARY in critics_of(self.structure):
+            self.critics[ADVERSARY] = Critic(obs_dim, generator=self.generator)
+        self.obs_rms = RunningMeanStd(obs_dim)
+        self.optimizers = {
+            role: torch.optim.Adam(
+                [
+                    *self._policy(role).parameters(),
+                    *(c.parameters() if (c := self.critics.get(role)) else ()),
+                ],
+                lr=config.lr,
+                betas=ADAM_BETAS,
+                eps=ADAM_EPS,
+                foreach=True,  # as PPO's
+            )
+            for role in self.roles
+        }
+        self.curriculum = AdversaryCurriculum(config.curriculum, config.curriculum_last_t, config.chi)
+        self.iteration = 0
+        self.timesteps = 0
+        self._envs_need_reset = True
+
+    def _policy(self, role: str) -> GaussianPolicy:
+        return self.protagonist if role == PROTAGONIST else self.adversary
+
+    # --- training -------------------------------------------------------------------------------
+    def _reset_envs_if_needed(self) -> None:
+        if self._envs_need_reset:
+            self.vec_env.reset(seed=self.config.seed + self.iteration * self.config.num_envs)
+            self._envs_need_reset = False
+
+    def iterate(self) -> list[PhaseMetrics]:
+        cfg = self.config
+        self._reset_envs_if_needed()
+        if self.curriculum.enabled and not self.curriculum.pool:
+            self._add_adversary_to_curriculum()  # the initial adversary, iteration 0
+        self.iteration += 1
+        lr = cfg.lr * schedule_multiplier(cfg.lr_schedule, self.iteration, self.total_iterations)
+        clip = cfg.clip * schedule_multiplier(cfg.clip_schedule, self.iteration, self.total_iterations)
+        for optimizer in self.optimizers.values():
+            for group in optimizer.param_groups:
+                group["lr"] = lr
+
+        protagonist = [self.phase_iteration(PROTAGONIST, clip) for _ in range(cfg.iterations_pro)]
+        protagonist_timesteps = self.timesteps
+        adversary = [self.phase_iteration(ADVERSARY, clip) for _ in range(cfg.iterations_adv)]
+        if self.curriculum.enabled:
+            self._add_adversary_to_curriculum()
+        schedule = {"clip": clip, "lr": lr}
+        return [
+            PhaseMetrics(PROTAGONIST, protagonist_timesteps, summarize_phase(protagonist) | schedule),
+            PhaseMetrics(ADVERSARY, self.timesteps, summarize_phase(adversary) | schedule),
+        ]
+
+    def phase_iteration(self, phase: str, clip: float) -> PhaseIteration:
+        """One inner iteration: a fresh rollout, then a PPO update of `phase`'s policy (and the critic
+        the structure trains in that phase); the other policy and critic are left as they are."""
+        cfg = self.config
+        self._reset_envs_if_needed()
+        adversary, adversary_iteration = (
+            self._protagonists_adversary()
+            if phase == PROTAGONIST
+            else (Actor(self.adversary, self.obs_rms), None)
+        )
+        learner = self._policy(phase)
+        started = time.perf_counter()
+        rollout = collect_joint_rollout(
+            self.vec_env, Actor(self.protagonist, self.obs_rms), adversary, cfg.horizon, self.generator
+        )
+        collected = time.perf_counter()
+        values = {
+            name: critic_values(self.critics[name], self.obs_rms, rollout)
+            for name in critics_used(self.structure, phase)
+        }
+        targets = phase_targets(
+            self.structure,
+            phase,
+            rollout.rewards,
+            values,
+            rollout.terminated,
+            rollout.dones,
+            cfg.gamma,
+            cfg.lam,
+        )
+        self.obs_rms.update(rollout.obs.reshape(-1, self.vec_env.obs_dim).numpy())
+        actions = rollout.protagonist_actions if phase == PROTAGONIST else rollout.adversary_actions
+        batch = make_batch(rollout.obs, actions, targets, learner, self.obs_rms)
+        metrics = ppo_update(
+            learner,
+            self.critics[targets.trained_critic] if targets.trained_critic else None,
+            self.optimizers[phase],
+            batch,
+            clip=clip,
+            epochs=cfg.epochs,
+            minibatch_size=cfg.batch_size * cfg.num_envs,
+            entropy_coef=cfg.entropy_coef if phase == PROTAGONIST else cfg.adversary_entropy_coef,
+            vf_coef=cfg.vf_coef,
+            generator=self.generator,
+        )
+        updated = time.perf_counter()
+        self.timesteps += cfg.horizon * cfg.num_envs
+        metrics |= {
+            "explained_variance": explained_variance(
+                targets.baseline.reshape(-1), targets.value_targets.reshape(-1)
+            ),
+            "rollout_s": collected - started,
+            "update_s": updated - collected,
+        }
+        if adversary_iteration is not None:
+            metrics["adversary_iteration"] = float(adversary_iteration)
+        return PhaseIteration(metrics, rollout.episode_returns, rollout.episode_lengths)
+
+    def _protagonists_adversary(self) -> tuple[Actor, int]:
+        """The adversary of a protagonist rollout and its iteration: the current one, or a draw."""
+        if not self.curriculum.enabled:
+            return Actor(self.adversary, self.obs_rms), self.iteration - 1
+        entry = self.curriculum.draw(self.rng)
+        return Actor(*load_adversary(self.store, entry.uri)), entry.iteration
+
+    def _add_adversary_to_curriculum(self) -> None:
+        stored = self.store.put_tensors(*self.state_tensors(ADVERSARY))
+        self.curriculum.add(self.iteration, stored.uri)
+
+    # --- snapshots ------------------------------------------------------------------------------
+    def _metadata(self, role: str) -> dict[str, str]:
+        return {
+            "algorithm": self.config.algorithm,
+            "role": role,
+            "iteration": str(self.iteration),
+            "timesteps": str(self.timesteps),
+            "adversary_max_force": repr(self.adversary_max_force),
+        }
+
+    def state_tensors(self, role: str = PROTAGONIST) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+        if role not in self.roles:
+            raise ValueError(f"RARL has no {role!r} policy")
+        adv_tensors, adv_metadata = policy_state(self.adversary, self.obs_rms, prefix=ADVERSARY_PREFIX)
+        if role == ADVERSARY:
+            return adv_tensors, adv_metadata | self._metadata(role)
+
+        tensors, metadata = policy_state(self.protagonist, self.obs_rms)
+        tensors |= module_tensors(self.critics[PROTAGONIST], "critic") | adv_tensors
+        metadata |= adv_metadata
+        if ADVERSARY in self.critics:
+            tensors |= module_tensors(self.critics[ADVERSARY], f"{ADVERSARY_PREFIX}critic")
+        for part_tensors, part_metadata in (
+            optimizer_state(self.optimizers[PROTAGONIST], "optimizer"),
+            optimizer_state(self.optimizers[ADVERSARY], f"{ADVERSARY_PREFIX}optimizer"),
+            rng_state(self.generator, self.rng),
+        ):
+            tensors |= part_tensors
+            metadata |= part_metadata
+        metadata |= self._metadata(role)
+        metadata |= {"config": self.config.to_json(), "curriculum": self.curriculum.to_json()}
+        return tensors, metadata
+
+    def load_state(self, tensors: dict[str, torch.Tensor], metadata: dict[str, str]) -> None:
+        try:
+            iteration, timesteps = int(metadata["iteration"]), int(metadata["timesteps"])
+            curriculum = AdversaryCurriculum.from_json(metadata["curriculum"])
+        except KeyError as exc:
+            raise SnapshotFormatError(f"snapshot has no {exc.args[0]}; it cannot be resumed") from exc
+        load_module_tensors(self.protagonist, tensors, "policy")
+        load_module_tensors(self.adversary, tensors, f"{ADVERSARY_PREFIX}policy")
+        load_module_tensors(self.critics[PROTAGONIST], tensors, "critic")
+        if ADVERSARY in self.critics:
+            load_module_tensors(self.critics[ADVERSARY], tensors, f"{ADVERSARY_PREFIX}critic")
+        try:
+            rms = {k: tensors[f"obs_rms.{k}"] for k in ("mean", "var", "count")}
+        except KeyError as exc:
+            raise SnapshotFormatError(f"snapshot has no {exc.args[0]}") from exc
+        self.obs_rms = RunningMeanStd.from_tensors(rms)
+        load_optimizer_state(self.optimizers[PROTAGONIST], tensors, metadata, "optimizer")
+        load_optimizer_state(self.optimizers[ADVERSARY], tensors, metadata, f"{ADVERSARY_PREFIX}optimizer")
+        load_rng_state(self.generator, self.rng, tensors, metadata)
+        self.curriculum = curriculum
+        self.iteration, self.timesteps = iteration, timesteps
+        self._envs_need_reset = True
+
+    def close(self) -> None:
+        self.vec_env.close()

@@ -6,12 +6,19 @@ import numpy as np
 import pytest
 import torch
 
-import workers.sampling
+import workers.evaluate
 from db.store import SnapshotStore
 from workers.algos.networks import GaussianPolicy
 from workers.algos.normalizer import RunningMeanStd
 from workers.envs import make
-from workers.evaluate import EpisodeResult, SnapshotToEvaluate, evaluate
+from workers.evaluate import (
+    EpisodeResult,
+    FastStreams,
+    GymStreams,
+    SnapshotToEvaluate,
+    evaluate,
+    make_streams,
+)
 from workers.snapshot import policy_state, write_snapshot
 
 
@@ -104,7 +111,7 @@ def test_episodes_end_at_the_time_limit_and_the_cut_one_is_dropped(
     store = SnapshotStore(store_url)
     policy, rms = GaussianPolicy(11, 3), RunningMeanStd(11)
     uri = write_snapshot(store, *policy_state(policy, rms)).uri
-    monkeypatch.setattr(workers.sampling, "make_env", short_hopper)
+    monkeypatch.setattr(workers.evaluate, "make_env", short_hopper)
 
     (result,) = evaluate(store_url, [SnapshotToEvaluate(1, uri)], "hopper", episodes=2, steps_per_seed=12)
 
@@ -147,3 +154,125 @@ def test_stochastic_evaluation_is_reproducible(store_url: str, snapshots: list[S
 def test_rejects_empty_budgets(store_url: str, snapshots: list[SnapshotToEvaluate]) -> None:
     with pytest.raises(ValueError, match="episodes"):
         evaluate(store_url, snapshots, "hopper", episodes=0, steps_per_seed=10)
+
+
+# --- batched evaluation: many snapshots and seeds stepped together ----------------------------------
+
+
+def write_policy(store_url: str, policy: GaussianPolicy, rms: RunningMeanStd) -> str:
+    return write_snapshot(SnapshotStore(store_url), *policy_state(policy, rms)).uri
+
+
+def scaled_policy(
+    seed: int, scale: float, obs_dim: int = 11, act_dim: int = 3, hidden: tuple[int, ...] = (64, 64)
+) -> tuple[GaussianPolicy, RunningMeanStd]:
+    policy = GaussianPolicy(obs_dim, act_dim, hidden, generator=torch.Generator().manual_seed(seed))
+    with torch.no_grad():
+        policy.mean_net[-1].weight.mul_(scale)
+        policy.log_std.fill_(-1.0 + 0.1 * seed)
+    rms = RunningMeanStd(obs_dim)
+    rms.update(np.random.default_rng(seed).normal(loc=0.1 * seed, scale=0.3 + 0.1 * seed, size=(64, obs_dim)))
+    return policy, rms
+
+
+def test_batched_equals_each_snapshot_and_each_seed_alone(store_url: str) -> None:
+    # different weights, normalisers and behaviours (falls fast .. stands long) in one batch
+    policies = [scaled_policy(seed, scale) for seed, scale in enumerate((100.0, 3.0, 30.0))]
+    snaps = [SnapshotToEvaluate(100 + i, write_policy(store_url, *p)) for i, p in enumerate(policies)]
+
+    batched = evaluate(store_url, snaps, "hopper?gravity_scale=1.5", episodes=4, steps_per_seed=300)
+
+    assert [r.snapshot_id for r in batched] == [100, 101, 102]
+    for snap, (policy, rms), result in zip(snaps, policies, batched, strict=True):
+        alone = evaluate(store_url, [snap], "hopper?gravity_scale=1.5", episodes=4, steps_per_seed=300)
+        assert alone == [result]
+        naive = naive_evaluation(policy, rms, lambda: make("hopper?gravity_scale=1.5"), 4, 300)
+        assert list(result.episodes) == naive
+    assert len({r.mean_return for r in batched}) == 3
+
+
+def test_stochastic_batched_equals_each_snapshot_alone(store_url: str) -> None:
+    snaps = [SnapshotToEvaluate(i, write_policy(store_url, *scaled_policy(i, 10.0))) for i in range(3)]
+    batched = evaluate(store_url, snaps, "hopper", 3, 150, deterministic=False)
+    for snap, result in zip(snaps, batched, strict=True):
+        assert evaluate(store_url, [snap], "hopper", 3, 150, deterministic=False) == [result]
+
+
+def test_snapshots_of_different_architectures_keep_their_order(store_url: str) -> None:
+    small = scaled_policy(0, 50.0, hidden=(32,))
+    big = scaled_policy(1, 50.0)
+    snaps = [
+        SnapshotToEvaluate(1, write_policy(store_url, *big)),
+        SnapshotToEvaluate(2, write_policy(store_url, *small)),
+        SnapshotToEvaluate(3, write_policy(store_url, *scaled_policy(2, 5.0))),
+    ]
+    batched = evaluate(store_url, snaps, "hopper", 2, 100)
+    assert [r.snapshot_id for r in batched] == [1, 2, 3]
+    assert batched == [evaluate(store_url, [s], "hopper", 2, 100)[0] for s in snaps]
+    assert list(batched[1].episodes) == naive_evaluation(*small, lambda: make("hopper"), 2, 100)
+
+
+def test_a_policy_for_another_env_is_refused(store_url: str) -> None:
+    snap = SnapshotToEvaluate(1, write_policy(store_url, *scaled_policy(0, 1.0, obs_dim=17, act_dim=6)))
+    with pytest.raises(ValueError, match="obs_dim=17"):
+        evaluate(store_url, [snap], "hopper", 2, 10)
+
+
+@pytest.mark.parametrize(
+    "target", ["hopper", "hopper?torso_mass=6", "hopper?gravity_scale=0.5", "hopper?friction=0.5"]
+)
+def test_fast_streams_step_exactly_as_gymnasium(target: str) -> None:
+    rng = np.random.default_rng(0)
+    fast = make_streams(target, 4)
+    reference = GymStreams([make(target) for _ in range(4)])
+    assert isinstance(fast, FastStreams)
+    seeds = [0, 1, 0, 1]  # the same seed in two streams, as for two snapshots
+    fast.reset(seeds)
+    reference.reset(seeds)
+    assert np.array_equal(fast.obs, reference.obs)
+    ends = 0
+    for _ in range(600):
+        actions = np.clip(rng.normal(scale=0.6, size=(4, 3)), -1.0, 1.0)
+        rewards, ended = fast.step(actions)
+        ref_rewards, ref_ended = reference.step(actions)
+        assert np.array_equal(fast.obs, reference.obs)
+        assert np.array_equal(rewards, ref_rewards)
+        assert np.array_equal(ended, ref_ended)
+        ends += int(ended.sum())
+    assert ends > 5
+
+
+def test_envs_the_fast_path_does_not_cover_step_in_gymnasium(monkeypatch: pytest.MonkeyPatch) -> None:
+    assert isinstance(make_streams("hopper?torso_mass=3", 1), FastStreams)
+    assert isinstance(make_streams("humanoid", 1), FastStreams)
+    monkeypatch.setattr(
+        workers.evaluate, "make_env", lambda name: gym.wrappers.ClipReward(make(name), -1.0, 1.0)
+    )
+    assert isinstance(make_streams("hopper", 1), GymStreams)
+
+
+def test_humanoid_batched_equals_naive(store_url: str) -> None:
+    policies = [scaled_policy(seed, 30.0, obs_dim=348, act_dim=17) for seed in range(2)]
+    snaps = [SnapshotToEvaluate(i, write_policy(store_url, *p)) for i, p in enumerate(policies)]
+    batched = evaluate(store_url, snaps, "humanoid?gravity_scale=1.5", episodes=2, steps_per_seed=40)
+    for (policy, rms), result in zip(policies, batched, strict=True):
+        naive = naive_evaluation(policy, rms, lambda: make("humanoid?gravity_scale=1.5"), 2, 40)
+        assert list(result.episodes) == naive
+        assert all(row.complete for row in result.episodes), "a pushed humanoid falls within 40 steps"
+
+
+def test_gymnasium_streams_give_the_same_evaluation(
+    store_url: str, snapshots: list[SnapshotToEvaluate], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    fast = evaluate(store_url, snapshots, "hopper?torso_mass=2", episodes=3, steps_per_seed=150)
+    monkeypatch.setattr(workers.evaluate, "fast_spec", lambda env: None)
+    assert evaluate(store_url, snapshots, "hopper?torso_mass=2", episodes=3, steps_per_seed=150) == fast
+
+
+def test_a_job_bigger_than_one_pass_gives_the_same_results(
+    store_url: str, snapshots: list[SnapshotToEvaluate], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    three = [*snapshots, SnapshotToEvaluate(12, write_policy(store_url, *scaled_policy(5, 20.0)))]
+    one_pass = evaluate(store_url, three, "hopper", episodes=3, steps_per_seed=80)
+    monkeypatch.setattr(workers.evaluate, "MAX_STREAMS", 4)  # one snapshot (3 streams) per pass
+    assert evaluate(store_url, three, "hopper", episodes=3, steps_per_seed=80) == one_pass

@@ -8,7 +8,8 @@ import sys
 import typer
 from rich.table import Table
 
-from orchestrator.commands.common import DbOption, out_console, print_json, settings_from, shows_errors
+from orchestrator.commands.common import DbOption, fail, out_console, print_json, settings_from, shows_errors
+from orchestrator.errors import EXIT_BAD_INPUT, EXIT_FAILURE
 
 
 @shows_errors
@@ -18,15 +19,22 @@ def sql_command(
     json_output: bool = typer.Option(False, "--json", help="Print a JSON list of rows."),
     db: str | None = DbOption,
 ) -> None:
-    """Run one read-only query; writes of any kind are refused."""
-    from db.readonly import run_readonly_query
+    """Run one read-only query; writes of any kind are refused (exit code 2) and change nothing."""
+    from db.readonly import QueryError, ReadOnlyViolation, run_readonly_query
 
+    if csv_output and json_output:
+        raise fail("--csv and --json exclude each other", code=EXIT_BAD_INPUT)
     settings = settings_from(db)
-    columns, rows = run_readonly_query(settings.db_url, query)
+    try:
+        columns, rows = run_readonly_query(settings.db_url, query)
+    except ReadOnlyViolation as exc:  # one line: the message says what is allowed
+        raise fail(str(exc), code=EXIT_BAD_INPUT) from None
+    except QueryError as exc:
+        raise fail(str(exc), code=EXIT_FAILURE) from None
     if json_output:
         print_json([dict(zip(columns, r, strict=True)) for r in rows])
     elif csv_output:
-        writer = csv.writer(sys.stdout)
+        writer = csv.writer(sys.stdout, lineterminator="\n")
         writer.writerow(columns)
         writer.writerows(rows)
     else:

@@ -1,0 +1,59 @@
+"""The fast path of `workers.sampling.VecEnv`: Hopper and Humanoid stepped in tight MuJoCo loops.
+
+`fast_spec(env)` says whether an env (as `workers.envs.make` builds it) is one the fast path
+reproduces exactly; `make_batch` builds the `EnvBatch` stepping a slice of such envs; `ParallelMap`
+steps several slices on threads. See `spec.py` for what is covered.
+"""
+
+from __future__ import annotations
+
+import os
+
+from workers.fastenv.batch import EnvBatch, SliceBuffers
+from workers.fastenv.pool import ParallelMap
+from workers.fastenv.spec import FastSpec, fast_spec
+
+THREADS_ENV_VAR = "ORCH_ENV_THREADS"
+"""number of threads stepping one VecEnv's envs (default: the CPUs this process may run on)"""
+
+
+def make_batch(spec: FastSpec, buffers: SliceBuffers) -> EnvBatch:
+    if spec.kind == "hopper":
+        from workers.fastenv.hopper import HopperBatch
+
+        return HopperBatch(spec, buffers)
+    if spec.kind == "humanoid":
+        from workers.fastenv.humanoid import HumanoidBatch
+
+        return HumanoidBatch(spec, buffers)
+    raise ValueError(f"no fast path for {spec.kind!r}")
+
+
+def default_threads(num_envs: int) -> int:
+    """`ORCH_ENV_THREADS` if set, else the CPUs available to this process; at most `num_envs`."""
+    value = os.environ.get(THREADS_ENV_VAR)
+    if value:
+        try:
+            threads = int(value)
+        except ValueError:
+            raise ValueError(f"{THREADS_ENV_VAR} must be a positive integer, got {value!r}") from None
+        if threads < 1:
+            raise ValueError(f"{THREADS_ENV_VAR} must be a positive integer, got {value!r}")
+    else:
+        try:
+            threads = len(os.sched_getaffinity(0))
+        except AttributeError:  # not Linux
+            threads = os.cpu_count() or 1
+    return max(1, min(threads, num_envs))
+
+
+__all__ = [
+    "THREADS_ENV_VAR",
+    "EnvBatch",
+    "FastSpec",
+    "ParallelMap",
+    "SliceBuffers",
+    "default_threads",
+    "fast_spec",
+    "make_batch",
+]

@@ -1,0 +1,81 @@
+"""Humanoid-v5 (`gymnasium.envs.mujoco.humanoid_v5.HumanoidEnv`) over a batch.
+
+Humanoid's physics costs several times Hopper's, so the per-env Python here is a small share; the
+reward is computed env by env with exactly the expressions of `HumanoidEnv` (including its
+`mass_center`), which keeps it bit-identical without reasoning about numpy reduction orders.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+from gymnasium.envs.mujoco.humanoid_v5 import mass_center
+
+from workers.fastenv.batch import EnvBatch, SliceBuffers
+from workers.fastenv.spec import FastSpec
+
+
+def _flat_view(a: np.ndarray) -> np.ndarray:
+    flat = a.reshape(-1)
+    assert np.shares_memory(flat, a), "MjData arrays are contiguous"
+    return flat
+
+
+class HumanoidBatch(EnvBatch):
+    def __init__(self, spec: FastSpec, buffers: SliceBuffers) -> None:
+        super().__init__(spec, buffers)
+        p = spec.params
+        self.forward_weight = p["forward_reward_weight"]
+        self.ctrl_weight = p["ctrl_cost_weight"]
+        self.contact_weight = p["contact_cost_weight"]
+        self.contact_range = p["contact_cost_range"]
+        self.healthy_weight = p["healthy_reward"]
+        self.terminate_when_unhealthy = bool(p["terminate_when_unhealthy"])
+        self.z_range = p["healthy_z_range"]
+        self.cfrc_ext = [d.cfrc_ext for d in self.datas]
+        # HumanoidEnv._get_obs with every include flag on and the x, y position excluded.
+        self.obs_parts = [
+            (
+                d.qpos[2:],
+                d.qvel,
+                _flat_view(d.cinert[1:]),
+                _flat_view(d.cvel[1:]),
+                d.qfrc_actuator[6:],
+                _flat_view(d.cfrc_ext[1:]),
+            )
+            for d in self.datas
+        ]
+        self.xy_before = [np.zeros(2) for _ in self.datas]
+
+    def _simulate(self) -> None:
+        model, nstep = self.model, self.frame_skip
+        step, rne = mujoco.mj_step, mujoco.mj_rnePostConstraint
+        for k, d in enumerate(self.datas):
+            self._set_controls(k)
+            step(model, d, nstep)
+            rne(model, d)
+
+    def _observe_step(self) -> None:
+        b = self.buffers
+        min_z, max_z = self.z_range
+        min_cost, max_cost = self.contact_range
+        for k, d in enumerate(self.datas):
+            xy_after = mass_center(self.model, d)
+            xy_velocity = (xy_after - self.xy_before[k]) / self.dt
+            x_velocity = xy_velocity[0]
+            self.xy_before[k] = xy_after
+            np.concatenate(self.obs_parts[k], out=b.final_obs[k])
+            is_healthy = min_z < self.qpos[k][2] < max_z
+            forward_reward = self.forward_weight * x_velocity
+            healthy_reward = is_healthy * self.healthy_weight
+            rewards = forward_reward + healthy_reward
+            ctrl_cost = self.ctrl_weight * np.sum(np.square(self.ctrl[k]))
+            contact_cost = self.contact_weight * np.sum(np.square(self.cfrc_ext[k]))
+            contact_cost = np.clip(contact_cost, min_cost, max_cost)
+            costs = ctrl_cost + contact_cost
+            b.rewards[k] = rewards - costs
+            b.terminated[k] = (not is_healthy) and self.terminate_when_unhealthy
+
+    def _after_reset(self, k: int) -> None:
+        self.xy_before[k] = mass_center(self.model, self.datas[k])
+        np.concatenate(self.obs_parts[k], out=self.buffers.obs[k])

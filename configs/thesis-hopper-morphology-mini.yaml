@@ -1,4 +1,4 @@
-# The §5.3.1 comparison of thesis-hopper-morphology.yaml (same 38 runs, same targets) scaled down to
+# The §5.3.1 comparison of thesis-hopper-morphology.yaml (same 22 runs, same targets) scaled down to
 # finish in under an hour on a 2-core machine. What it can and cannot show: docs/rarl.md.
 #   orch submit configs/thesis-hopper-morphology-mini.yaml --wait
 name: thesis-hopper-morphology-mini
@@ -7,12 +7,6 @@ description: >-
   steps and 164k env steps per run; a smoke test of the comparison, not a reproduction.
 source: hopper
 train:
-  algorithm: [ppo, rarl, sc-rarl, acc-rarl]
-  entropy_coef: [0.0, 0.001]          # protagonist's entropy bonus (thesis: 0.001 when used)
-  adversary_entropy_coef: [0.0, 0.001]  # adversary's (RARL family only; PPO runs ignore it)
-  curriculum: [none, last_t, ps]
-  curriculum_last_t: 5                # ~ the same share of training as T = 10 of 916
-  chi: 0.3                            # the PS-Curriculum the thesis plots (Fig. 5.14)
   iterations_pro: 1                   # Fig. 3.7, as the original RARL code
   iterations_adv: 1
   adversary_max_force: null           # the env's default: 5 N on the foot (docs/envs.md)
@@ -27,9 +21,16 @@ train:
   epochs: 10
   gamma: 0.99
   lam: 0.95
-  # PPO: 80 iterations of 4 x 512 steps; RARL: 40 iterations of a protagonist and an adversary rollout
+  # RARL: 40 iterations of a protagonist and an adversary rollout; PPO's variant: 40 of 4 x 512 steps
   total_timesteps: 163_840
-  snapshot_every: 8                   # PPO 10 snapshots, RARL 5
+  snapshot_every: 8                   # 5 snapshots per run
+variants:                             # the grid is the union of these sub-grids (22 runs)
+  - {algorithm: ppo, total_timesteps: 81_920}                             # 40 iterations, as RARL's
+  - {algorithm: [rarl, sc-rarl, acc-rarl]}                               # plain
+  - {algorithm: [rarl, sc-rarl, acc-rarl], entropy_coef: 0.001}          # entropy bonus: protagonist
+  - {algorithm: [rarl, sc-rarl, acc-rarl], adversary_entropy_coef: 0.001}  # entropy bonus: adversary
+  - {algorithm: [rarl, sc-rarl, acc-rarl], curriculum: last_t, curriculum_last_t: [5, 20]}
+  - {algorithm: [rarl, sc-rarl, acc-rarl], curriculum: ps, chi: [0.3, 0.5]}
 evaluate:
   episodes: 4                         # seeds 0..3
   steps_per_seed: 1000                # one Hopper time limit

@@ -2,25 +2,15 @@
 # masses 1..8. See docs/rarl.md for what each key means and how this grid relates to the thesis's.
 #   orch submit configs/thesis-hopper-morphology.yaml --dry-run
 #
-# A grid is a Cartesian product, so this is the factorial design
-#   critic structure (3) x protagonist entropy (2) x adversary entropy (2) x curriculum (3)  = 36 RARL runs
-#   + PPO with and without the protagonist entropy bonus                                     =  2 PPO runs
-# which contains five of the thesis's seven variants per critic structure (plain, entropy on the
-# protagonist, entropy on the adversary, last-T curriculum, PS-Curriculum chi = 0.3). For the other two
-# (PS-Curriculum chi = 0.5, a second T) submit a copy with `curriculum: [ps]` and `chi: 0.5` (or
-# `curriculum: [last_t]` and another `curriculum_last_t`) under another name.
+# The thesis's 22 runs: PPO, and for each critic structure (RARL, SC-RARL, ACC-RARL) seven variants:
+# plain, an entropy bonus (0.001) on the protagonist or on the adversary, last-T curricula (T = 10, 50;
+# the thesis does not give its T) and PS-Curricula (chi = 0.3, 0.5). `variants` makes that union.
 name: thesis-hopper-morphology
 description: >-
   §5.3.1 Hopper morphology: PPO vs RARL / SC-RARL / ACC-RARL with entropy bonuses and adversary
   curricula; snapshots every 10 iterations on torso masses 1-8.
 source: hopper
 train:
-  algorithm: [ppo, rarl, sc-rarl, acc-rarl]
-  entropy_coef: [0.0, 0.001]          # protagonist's entropy bonus (thesis: 0.001 when used)
-  adversary_entropy_coef: [0.0, 0.001]  # adversary's (RARL family only; PPO runs ignore it)
-  curriculum: [none, last_t, ps]
-  curriculum_last_t: 10
-  chi: 0.3                            # the PS-Curriculum the thesis plots (Fig. 5.14)
   iterations_pro: 1                   # Fig. 3.7, as the original RARL code
   iterations_adv: 1
   adversary_max_force: null           # the env's default: 5 N on the foot (docs/envs.md)
@@ -35,12 +25,17 @@ train:
   epochs: 10
   gamma: 0.99
   lam: 0.95
-  # The thesis's ~916 iterations for every method (1.875M protagonist steps per env x 16 envs).
-  # An RARL iteration is a protagonist and an adversary rollout (65,536 env steps), so 60M env steps
-  # give RARL 916 iterations; PPO gets 1,832, whose first 916 are exactly a 30M-step PPO run because
-  # the schedules are constant.
+  # An RARL iteration is a protagonist and an adversary rollout (65,536 env steps): 60M env steps give
+  # the thesis's ~916 iterations (1.875M protagonist steps per env x 16 envs). PPO's variant gets 30M.
   total_timesteps: 60_000_000
   snapshot_every: 10
+variants:                             # the grid is the union of these sub-grids (22 runs)
+  - {algorithm: ppo, total_timesteps: 30_000_000}                        # 916 iterations, as RARL's
+  - {algorithm: [rarl, sc-rarl, acc-rarl]}                               # plain
+  - {algorithm: [rarl, sc-rarl, acc-rarl], entropy_coef: 0.001}          # entropy bonus: protagonist
+  - {algorithm: [rarl, sc-rarl, acc-rarl], adversary_entropy_coef: 0.001}  # entropy bonus: adversary
+  - {algorithm: [rarl, sc-rarl, acc-rarl], curriculum: last_t, curriculum_last_t: [10, 50]}
+  - {algorithm: [rarl, sc-rarl, acc-rarl], curriculum: ps, chi: [0.3, 0.5]}
 evaluate:
   episodes: 32                        # seeds 0..31
   steps_per_seed: 2048

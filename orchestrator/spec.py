@@ -119,7 +119,7 @@ TRAIN_KEYS: dict[str, TrainKey] = {
     "chi": TrainKey(_number(0, 1, lo_open=True), 0.5, "χ of the PS-Curriculum"),
 }
 
-TOP_KEYS = {"name", "description", "source", "train", "evaluate"}
+TOP_KEYS = {"name", "description", "source", "train", "variants", "evaluate"}
 EVALUATE_KEYS = {"episodes", "steps_per_seed", "deterministic", "targets", "groups", "threshold", "batch"}
 
 
@@ -284,7 +284,7 @@ def parse_grid(
         raise SpecError(path, "description", "must be a string")
 
     source = _target_name(raw.get("source", "hopper"), path, "source")
-    runs = _expand_train(raw.get("train") or {}, source, path, available_algorithms)
+    runs = _expand_train(raw, source, path, available_algorithms)
     evaluate = _parse_evaluate(raw.get("evaluate"), source, path, base_dir)
     return GridSpec(
         path=path,
@@ -305,32 +305,68 @@ def _unknown(d: Mapping[str, Any], allowed: set[str] | Mapping[str, Any], path: 
 
 
 def _expand_train(
-    train: Any, source: str, path: str, available: tuple[str, ...] | None
+    raw: Mapping[str, Any], source: str, path: str, available: tuple[str, ...] | None
 ) -> tuple[RunSpec, ...]:
+    """The runs of the grid: the product of `train`'s axes, or the union of one product per variant."""
+    train = raw.get("train") or {}
     if not isinstance(train, dict):
         raise SpecError(path, "train", "must be a mapping of training keys")
-    _unknown(train, TRAIN_KEYS, path, "train.")
-    axes: dict[str, list[Any]] = {}
-    fixed: dict[str, Any] = {k: spec.default for k, spec in TRAIN_KEYS.items()}
+    shared = _train_values(train, path, "train")
+    variants = raw.get("variants")
+    if variants is None:
+        return tuple(_product(shared, {}, source, path, "train", available).values())
+    if not isinstance(variants, list) or not variants:
+        raise SpecError(path, "variants", "must be a non-empty list of mappings of training keys")
+    runs: dict[str, RunSpec] = {}
+    for i, variant in enumerate(variants):
+        where = f"variants[{i}]"
+        if not isinstance(variant, dict):
+            raise SpecError(path, where, "must be a mapping of training keys")
+        for key, spec in _product(
+            shared, _train_values(variant, path, where), source, path, where, available
+        ).items():
+            runs.setdefault(key, spec)
+    return tuple(runs.values())
+
+
+def _train_values(train: Mapping[str, Any], path: str, where: str) -> dict[str, list[Any] | Any]:
+    """Checked values: a list for an axis, a plain value otherwise."""
+    _unknown(train, TRAIN_KEYS, path, f"{where}.")
+    values: dict[str, list[Any] | Any] = {}
     for key, value in train.items():
         check = TRAIN_KEYS[key].check
         if isinstance(value, list):
             if not value:
-                raise SpecError(path, f"train.{key}", "empty axis: the grid would have no runs")
-            checked = [_check(check, v, path, f"train.{key}[{i}]") for i, v in enumerate(value)]
-            axes[key] = list(dict.fromkeys(checked))
+                raise SpecError(path, f"{where}.{key}", "empty axis: the grid would have no runs")
+            checked = [_check(check, v, path, f"{where}.{key}[{i}]") for i, v in enumerate(value)]
+            values[key] = list(dict.fromkeys(checked))
         elif isinstance(value, dict):
-            raise SpecError(path, f"train.{key}", "must be a value or a list of values, not a mapping")
+            raise SpecError(path, f"{where}.{key}", "must be a value or a list of values, not a mapping")
         else:
-            fixed[key] = _check(check, value, path, f"train.{key}")
+            values[key] = _check(check, value, path, f"{where}.{key}")
+    return values
 
-    algorithms = axes.get("algorithm", [fixed["algorithm"]])
+
+def _product(
+    shared: Mapping[str, Any],
+    variant: Mapping[str, Any],
+    source: str,
+    path: str,
+    where: str,
+    available: tuple[str, ...] | None,
+) -> dict[str, RunSpec]:
+    merged = {**shared, **variant}
+    axes = {k: v for k, v in merged.items() if isinstance(v, list)}
+    fixed: dict[str, Any] = {k: spec.default for k, spec in TRAIN_KEYS.items()}
+    fixed.update({k: v for k, v in merged.items() if not isinstance(v, list)})
+    key_of = {k: (where if k in variant else "train") for k in merged}
+
     if available is not None:
-        for a in algorithms:
+        for a in axes.get("algorithm", [fixed["algorithm"]]):
             if a not in available:
                 raise SpecError(
                     path,
-                    "train.algorithm",
+                    f"{key_of.get('algorithm', 'train')}.algorithm",
                     f"{a!r} is not available in this version",
                     hint=f"available: {', '.join(available)}",
                 )
@@ -347,12 +383,12 @@ def _expand_train(
         if config["batch_size"] > config["horizon"]:
             raise SpecError(
                 path,
-                "train.batch_size",
+                f"{key_of.get('batch_size', 'train')}.batch_size",
                 f"must be <= horizon ({config['batch_size']} > {config['horizon']})",
             )
         key = run_key(config)
         runs.setdefault(key, RunSpec(key=key, config=config))
-    return tuple(runs.values())
+    return runs
 
 
 def _check(check: Check, value: Any, path: str, key: str) -> Any:

@@ -22,22 +22,36 @@ def variants(spec: GridSpec) -> set[tuple[object, ...]]:
     return {tuple(r.config[k] for k in VARIANT_KEYS) for r in spec.runs}
 
 
-def test_full_grid_is_the_factorial_of_section_5_3_1() -> None:
+def test_full_grid_is_the_thesis_s_22_runs() -> None:
     spec = grid("thesis-hopper-morphology")
-    assert Counter(r.algorithm for r in spec.runs) == {"ppo": 2, "rarl": 12, "sc-rarl": 12, "acc-rarl": 12}
+    assert Counter(r.algorithm for r in spec.runs) == {"ppo": 1, "rarl": 7, "sc-rarl": 7, "acc-rarl": 7}
     assert spec.evaluate.targets == tuple(f"hopper?torso_mass={m}" for m in range(1, 9))
     assert (spec.evaluate.episodes, spec.evaluate.steps_per_seed) == (32, 2048)
     for run in spec.runs:
         config = TrainConfig.from_dict(run.config)
         assert (config.num_envs, config.horizon, config.snapshot_every) == (16, 2048, 10)
-        assert run.total_iterations == (1832 if run.algorithm == "ppo" else 916)
-    # the thesis's variants that a product can hold: plain, entropy on either side, both curricula
+        assert run.total_iterations == 916
     for structure in ("rarl", "sc-rarl", "acc-rarl"):
-        for variant in [(0.0, 0.0, "none"), (0.001, 0.0, "none"), (0.0, 0.001, "none")]:
-            assert (structure, *variant) in variants(spec)
-        assert (structure, 0.0, 0.0, "last_t") in variants(spec)
-        assert (structure, 0.0, 0.0, "ps") in variants(spec)
-    assert {r.config["chi"] for r in spec.runs if r.config["curriculum"] == "ps"} == {0.3}
+        seven = {
+            (
+                r.config["entropy_coef"],
+                r.config["adversary_entropy_coef"],
+                r.config["curriculum"],
+                r.config["curriculum_last_t"],
+                r.config["chi"],
+            )
+            for r in spec.runs
+            if r.algorithm == structure
+        }
+        assert seven == {
+            (0.0, 0.0, "none", 10, 0.5),
+            (0.001, 0.0, "none", 10, 0.5),
+            (0.0, 0.001, "none", 10, 0.5),
+            (0.0, 0.0, "last_t", 10, 0.5),
+            (0.0, 0.0, "last_t", 50, 0.5),
+            (0.0, 0.0, "ps", 10, 0.3),
+            (0.0, 0.0, "ps", 10, 0.5),
+        }
 
 
 def test_mini_grid_runs_the_same_comparison_smaller() -> None:
@@ -45,9 +59,9 @@ def test_mini_grid_runs_the_same_comparison_smaller() -> None:
     assert variants(mini) == variants(full)
     assert mini.evaluate.targets == full.evaluate.targets
     assert mini.evaluate.groups == full.evaluate.groups
-    assert mini.train_timesteps == 38 * 163_840
-    assert mini.snapshots == 2 * 10 + 36 * 5
-    assert mini.eval_timesteps == 6_400_000
+    assert mini.train_timesteps == 81_920 + 21 * 163_840  # PPO: 40 x 2048; RARL: 40 x (2 x 2048)
+    assert mini.snapshots == 22 * 5
+    assert mini.eval_timesteps == 22 * 5 * 8 * 4 * 1000
 
 
 @pytest.mark.parametrize("name", ["thesis-hopper-morphology", "thesis-hopper-morphology-mini"])

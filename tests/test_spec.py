@@ -191,3 +191,44 @@ def test_submit_refuses_algorithms_the_workers_cannot_build() -> None:
 
     for algorithm in _available_algorithms():
         make_algorithm(TrainConfig(algorithm=algorithm, num_envs=1, horizon=8, batch_size=8)).close()
+
+
+VARIANTS = GRID.replace("  clip: [0.01, 0.2]\n", "  clip: 0.2\n") + """
+variants:
+  - {algorithm: ppo}
+  - {algorithm: ppo, clip: [0.01, 0.025]}
+  - {algorithm: ppo, clip: 0.01, lr_schedule: linear}
+"""
+
+
+def test_variants_are_a_union_of_sub_grids_over_the_shared_keys() -> None:
+    grid = parse_grid(VARIANTS, "v.yaml")
+    combos = sorted((r.clip, r.config["lr_schedule"], r.seed) for r in grid.runs)
+    expected = sorted(
+        [(c, "constant", s) for c in (0.2, 0.01, 0.025) for s in (0, 1, 2)]
+        + [(0.01, "linear", s) for s in (0, 1, 2)]
+    )
+    assert combos == expected
+    assert all(r.config["num_envs"] == 2 for r in grid.runs)
+
+
+def test_variants_that_overlap_give_each_run_once() -> None:
+    text = VARIANTS + "  - {algorithm: ppo, clip: 0.2}\n"
+    assert len(parse_grid(text, "v.yaml").runs) == len(parse_grid(VARIANTS, "v.yaml").runs)
+
+
+@pytest.mark.parametrize(
+    ("tail", "key"),
+    [
+        ("variants: []\n", "variants"),
+        ("variants: {algorithm: ppo}\n", "variants"),
+        ("variants:\n  - clip\n", "variants[0]"),
+        ("variants:\n  - {clip: [0.1, -1]}\n", "variants[0].clip[1]"),
+        ("variants:\n  - {algorithm: ppo}\n  - {clipp: 0.1}\n", "variants[1].clipp"),
+        ("variants:\n  - {seed: []}\n", "variants[0].seed"),
+    ],
+)
+def test_bad_variants_name_the_variant_and_key(tail: str, key: str) -> None:
+    with pytest.raises(SpecError) as info:
+        parse_grid(GRID + tail, "v.yaml")
+    assert f"v.yaml: {key}:" in str(info.value)

@@ -7,18 +7,16 @@ population ones (ddof=0), as the evaluation's own `std_return` is.
 
 from __future__ import annotations
 
-import json
 import math
 import warnings
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import numpy as np
 import scipy.stats
 
 # Keys that only the RARL family uses: a PPO run carries their defaults, so they never label a PPO config.
-from orchestrator.spec import RARL_ONLY_KEYS
+from orchestrator.spec import configuration_key, configuration_labels  # noqa: F401 (re-exported)
 
 IQM_TRIM = 0.25
 """IQM: the mean of the middle 50%, i.e. trimmed by 25% at each end (scipy.stats.trim_mean, as rliable)"""
@@ -329,36 +327,3 @@ def rank_correlation(source: Sequence[float], target: Sequence[float]) -> Correl
         return Correlation(math.nan, math.nan, n)
     result = scipy.stats.spearmanr(x, y)
     return Correlation(float(result.statistic), float(result.pvalue), n)
-
-
-# ------------------------------------------------------------------------------ configurations
-
-
-def configuration_key(config: Mapping[str, Any]) -> str:
-    """A configuration is a run's resolved config without its seed: runs sharing it differ by seed."""
-    return json.dumps({k: v for k, v in config.items() if k != "seed"}, sort_keys=True, default=str)
-
-
-def configuration_labels(configs: Sequence[Mapping[str, Any]]) -> list[str]:
-    """Short labels: the algorithm, then every grid axis that varies between the configurations.
-
-    E.g. "ppo clip=0.01". Keys only the RARL family uses are left out of PPO labels.
-    """
-    keys = sorted({k for c in configs for k in c} - {"seed", "algorithm"})
-    varying = [k for k in keys if len({json.dumps(c.get(k), default=str) for c in configs}) > 1]
-    labels = []
-    for c in configs:
-        parts = [str(c.get("algorithm", "?"))]
-        for k in varying:
-            if c.get("algorithm") == "ppo" and k in RARL_ONLY_KEYS:
-                continue
-            v = c.get(k)
-            parts.append(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}")
-        labels.append(" ".join(parts))
-    # configs that differ only in keys left out above would share a label: number them
-    seen: dict[str, int] = {}
-    for i, label in enumerate(labels):
-        if labels.count(label) > 1:
-            seen[label] = seen.get(label, 0) + 1
-            labels[i] = f"{label} #{seen[label]}"
-    return labels

@@ -8,7 +8,7 @@ import itertools
 import json
 import math
 import re
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -498,3 +498,60 @@ def _expand_target(entry: Any, path: str, key: str, base_dir: Path | None) -> li
         return expand_target_entry(entry)
     except EnvParamError as exc:
         raise SpecError(path, key, str(exc)) from None
+
+
+def configuration_key(config: Mapping[str, Any]) -> str:
+    """A configuration is a run's resolved config without its seed: runs sharing it differ by seed."""
+    return json.dumps({k: v for k, v in config.items() if k != "seed"}, sort_keys=True, default=str)
+
+
+OFF_BY_DEFAULT = {"entropy_coef": 0.0, "adversary_entropy_coef": 0.0, "curriculum": "none"}
+"""values that mean "this feature is off": left out of labels"""
+
+
+def _relevant(key: str, config: Mapping[str, Any]) -> bool:
+    if config.get("algorithm") == "ppo" and key in RARL_ONLY_KEYS:
+        return False
+    if key == "chi":
+        return config.get("curriculum") == "ps"
+    if key == "curriculum_last_t":
+        return config.get("curriculum") == "last_t"
+    return OFF_BY_DEFAULT.get(key, object()) != config.get(key)
+
+
+def configuration_labels(configs: Sequence[Mapping[str, Any]]) -> list[str]:
+    """Short labels: the algorithm, then the grid axes that tell this configuration apart.
+
+    E.g. "ppo clip=0.01", "rarl chi=0.3 curriculum=ps". A key is left out of a configuration's label
+    where it does not apply (RARL keys for PPO, chi without the PS-Curriculum, ...), where it is off
+    (an entropy coefficient of 0, no curriculum), and where it only follows the algorithm (a budget
+    that differs between PPO and RARL but not within either).
+    """
+
+    def value(c: Mapping[str, Any], k: str) -> str:
+        return json.dumps(c.get(k), default=str)
+
+    keys = sorted({k for c in configs for k in c} - {"seed", "algorithm"})
+    varying = [k for k in keys if len({value(c, k) for c in configs}) > 1]
+    by_algorithm: dict[str, list[Mapping[str, Any]]] = {}
+    for c in configs:
+        by_algorithm.setdefault(str(c.get("algorithm")), []).append(c)
+    follows_algorithm = {
+        k for k in varying if all(len({value(c, k) for c in group}) == 1 for group in by_algorithm.values())
+    }
+    labels = []
+    for c in configs:
+        parts = [str(c.get("algorithm", "?"))]
+        for k in varying:
+            if k in follows_algorithm or not _relevant(k, c):
+                continue
+            v = c.get(k)
+            parts.append(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}")
+        labels.append(" ".join(parts))
+    # configs that differ only in keys left out above would share a label: number them
+    seen: dict[str, int] = {}
+    for i, label in enumerate(labels):
+        if labels.count(label) > 1:
+            seen[label] = seen.get(label, 0) + 1
+            labels[i] = f"{label} #{seen[label]}"
+    return labels

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -188,10 +189,28 @@ def test_configurations_ignore_the_seed_and_are_labelled_by_what_varies() -> Non
         {**base, "clip": 0.2},
         {**base, "algorithm": "rarl", "adversary_entropy_coef": 0.001},
     ]
-    # the RARL-only key varies, but only labels the RARL configuration
+    # clip varies within PPO, so it labels every configuration; the RARL-only key only follows the
+    # algorithm here (one RARL configuration), so it adds nothing
     assert an.configuration_labels(configs) == [
         "ppo clip=0.01",
         "ppo clip=0.2",
-        "rarl adversary_entropy_coef=0.001 clip=0.01",
+        "rarl clip=0.01",
     ]
     assert an.configuration_labels([base]) == ["ppo"]
+
+
+def test_labels_of_the_thesis_variants_name_what_is_switched_on() -> None:
+    from orchestrator.spec import load_grid
+
+    grid = load_grid(Path(__file__).parent.parent / "configs" / "thesis-hopper-morphology.yaml")
+    labels = an.configuration_labels([r.config for r in grid.runs])
+    assert len(set(labels)) == 22
+    for expected in (
+        "ppo",
+        "rarl",
+        "sc-rarl entropy_coef=0.001",
+        "acc-rarl adversary_entropy_coef=0.001",
+        "rarl curriculum=last_t curriculum_last_t=50",
+        "acc-rarl chi=0.3 curriculum=ps",
+    ):
+        assert expected in labels

@@ -197,15 +197,18 @@ def status_command(
         console.print("no experiments yet; start one with `orch submit GRID.yaml`")
         return
     table = Table(title=f"experiments in {settings.db_url}")
-    for col in ("experiment", "status", "runs", "train steps", "snapshots", "evaluations", "scheduler"):
-        table.add_column(col)
+    for col in ("experiment", "status", "runs done", "env steps", "snapshots", "evaluations", "scheduler"):
+        table.add_column(col, overflow="fold")
     for x in summaries:
-        runs = ", ".join(f"{n} {k}" for k, n in sorted(x.runs_by_status.items()))
+        active = {k: n for k, n in x.runs_by_status.items() if k != "finished"}
+        runs = f"{x.runs_by_status.get('finished', 0)}/{x.runs}"
+        if active:
+            runs += " (" + ", ".join(f"{n} {k}" for k, n in sorted(active.items())) + ")"
         table.add_row(
             x.name,
             _status_text(x),
-            f"{x.runs} ({runs})",
-            f"{x.timesteps_done:,}/{x.total_timesteps:,}",
+            runs,
+            f"{_si(x.timesteps_done)}/{_si(x.total_timesteps)}",
             str(x.snapshots),
             f"{x.evaluations_done}/{x.evaluations_expected}",
             _scheduler_text(x.scheduler),
@@ -213,14 +216,16 @@ def status_command(
     console.print(table)
     if experiment is not None:
         x = summaries[0]
+        from orchestrator.spec import configuration_labels
+
         runs_table = Table(title=f"runs of {x.name}")
-        for col in ("run", "algorithm", "clip", "seed", "status", "iterations", "attempts", "error"):
-            runs_table.add_column(col)
-        for r in x.run_details:
+        for col in ("run", "configuration", "seed", "status", "iterations", "attempts", "error"):
+            runs_table.add_column(col, overflow="fold")
+        labels = configuration_labels([r.config for r in x.run_details])
+        for r, label in zip(x.run_details, labels, strict=True):
             runs_table.add_row(
                 str(r.id),
-                r.algorithm,
-                f"{r.clip:g}",
+                label,
                 str(r.seed),
                 r.status,
                 f"{r.iterations_done}/{r.total_iterations}",
@@ -228,15 +233,29 @@ def status_command(
                 (r.error or "")[:80],
             )
         console.print(runs_table)
-        if x.scheduler is not None and x.scheduler.log_path:
-            console.print(f"scheduler log: {x.scheduler.log_path}")
+        if x.scheduler is not None:
+            sched = x.scheduler
+            console.print(
+                f"scheduler pid {sched.pid} on {sched.host}, last heartbeat {sched.heartbeat_age_s:.0f}s ago"
+                + (f"; log: {sched.log_path}" if sched.log_path else "")
+            )
+    interrupted = [x.name for x in summaries if _status_text(x) == "interrupted"]
+    for name in interrupted:
+        console.print(f"{name} was interrupted: `orch resume {name}` continues it")
+
+
+def _si(n: int) -> str:
+    for unit, size in (("G", 1e9), ("M", 1e6), ("k", 1e3)):
+        if n >= size:
+            return f"{n / size:.3g}{unit}"
+    return str(n)
 
 
 def _status_text(summary) -> str:  # type: ignore[no-untyped-def]
     """A running experiment whose scheduler is gone is interrupted, whatever the row says."""
     sched = summary.scheduler
     if summary.status in ("running", "pending") and sched is not None and not sched.alive:
-        return f"interrupted (`orch resume {summary.name}`)"
+        return "interrupted"
     return summary.status
 
 
@@ -244,7 +263,7 @@ def _scheduler_text(sched) -> str:  # type: ignore[no-untyped-def]
     if sched is None:
         return "never started"
     if sched.alive:
-        return f"alive (pid {sched.pid}, {sched.heartbeat_age_s:.0f}s ago)"
+        return f"alive (pid {sched.pid})"
     if sched.stopped_at is not None:
         return "stopped"
     return f"dead (no heartbeat for {sched.heartbeat_age_s:.0f}s)"

@@ -37,7 +37,7 @@ from db.models import (
 from db.queries import pending_evaluations
 from db.session import Database
 from orchestrator.settings import Settings
-from orchestrator.spec import EvaluateSpec
+from orchestrator.spec import EvaluateSpec, configuration_labels
 
 log = logging.getLogger("orch.scheduler")
 
@@ -169,6 +169,7 @@ class Scheduler:
         self.pending_runs: deque[int] = deque()
         self._last_beat = 0.0
         self._sched_id = 0
+        self.labels: dict[int, str] = {}
         self._evals_done = 0
         self._evals_total = 0
         self._evals_expected = 0
@@ -216,6 +217,9 @@ class Scheduler:
             s.add(proc)
             s.flush()
             self._sched_id = proc.id
+            runs = list(s.scalars(select(Run).where(Run.experiment_id == exp.id).order_by(Run.id)))
+            labels = configuration_labels([json.loads(r.config_json) for r in runs])
+            self.labels = {r.id: f"{label} seed={r.seed}" for r, label in zip(runs, labels, strict=True)}
             for sid, uri, tid, tname in pending_evaluations(s, exp.id):
                 self.queue.add(sid, uri, tid, tname)
         self._refresh_eval_counts()
@@ -296,7 +300,7 @@ class Scheduler:
             run.attempts += 1
             run.started_at = run.started_at or utcnow()
             config = json.loads(run.config_json)
-            label = f"{run.algorithm} clip={run.clip:g} seed={run.seed}"
+            label = self.labels.get(run_id, f"{run.algorithm} seed={run.seed}")
             total = run.total_iterations
             if resumed_at >= total:
                 run.status = RunStatus.FINISHED

@@ -106,6 +106,21 @@ class Run(Base):
     experiment: Mapped[Experiment] = relationship(back_populates="runs")
 
 
+TRAIN_METRIC_COLUMNS = (
+    "train_return",
+    "train_length",
+    "policy_loss",
+    "value_loss",
+    "entropy",
+    "approx_kl",
+    "clip_fraction",
+    "clip",
+    "lr",
+    "steps_per_s",
+)
+"""the metrics with a column of their own in train_metrics; the rest go to extra_json"""
+
+
 class TrainMetric(Base):
     """One row per training iteration (per phase for the RARL family)."""
 

@@ -8,21 +8,17 @@ from dataclasses import dataclass
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from db.models import Evaluation, ExperimentTarget, Role, Run, Snapshot, TargetEnv, TrainMetric
-from db.queries import experiment_summaries, get_experiment
-
-TRAIN_METRIC_COLUMNS = (
-    "train_return",
-    "train_length",
-    "policy_loss",
-    "value_loss",
-    "entropy",
-    "approx_kl",
-    "clip_fraction",
-    "clip",
-    "lr",
-    "steps_per_s",
+from db.models import (
+    TRAIN_METRIC_COLUMNS,
+    Evaluation,
+    ExperimentTarget,
+    Role,
+    Run,
+    Snapshot,
+    TargetEnv,
+    TrainMetric,
 )
+from db.queries import experiment_summaries, get_experiment
 
 
 @dataclass(frozen=True)

@@ -22,6 +22,7 @@ from typing import Any, Protocol
 from sqlalchemy import delete, select
 
 from db.models import (
+    TRAIN_METRIC_COLUMNS,
     Episode,
     Evaluation,
     Experiment,
@@ -43,18 +44,6 @@ log = logging.getLogger("orch.scheduler")
 
 HEARTBEAT_EVERY_S = 2.0
 MAX_ATTEMPTS = 3
-METRIC_COLUMNS = (
-    "train_return",
-    "train_length",
-    "policy_loss",
-    "value_loss",
-    "entropy",
-    "approx_kl",
-    "clip_fraction",
-    "clip",
-    "lr",
-    "steps_per_s",
-)
 
 
 class Display(Protocol):
@@ -352,8 +341,8 @@ class Scheduler:
                         TrainMetric.phase == phase,
                     )
                 )
-                known = {k: _finite(r.metrics.get(k)) for k in METRIC_COLUMNS}
-                extra = {k: v for k, v in r.metrics.items() if k not in METRIC_COLUMNS and k != "phase"}
+                known = {k: _finite(r.metrics.get(k)) for k in TRAIN_METRIC_COLUMNS}
+                extra = {k: v for k, v in r.metrics.items() if k not in TRAIN_METRIC_COLUMNS and k != "phase"}
                 s.add(
                     TrainMetric(
                         run_id=run_id,

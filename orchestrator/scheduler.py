@@ -115,7 +115,7 @@ class Queue:
         return target_id, items
 
 
-def _ray_remote_classes(train_cpus: float, eval_cpus: float) -> tuple[Any, Any]:
+def _ray_remote_classes(train_cpus: int, eval_cpus: int) -> tuple[Any, Any]:
     import ray
 
     from workers.evaluate import evaluate
@@ -128,7 +128,12 @@ def _ray_remote_classes(train_cpus: float, eval_cpus: float) -> tuple[Any, Any]:
         def pid(self) -> int:
             return os.getpid()
 
-    actor_cls = ray.remote(num_cpus=train_cpus, max_restarts=0)(TrainerActor)
+    # a training job steps its envs on as many threads as it has CPUs (workers.fastenv)
+    actor_cls = ray.remote(
+        num_cpus=train_cpus,
+        max_restarts=0,
+        runtime_env={"env_vars": {"ORCH_ENV_THREADS": str(train_cpus)}},
+    )(TrainerActor)
     eval_fn = ray.remote(num_cpus=eval_cpus, max_retries=2)(evaluate)
     return actor_cls, eval_fn
 
@@ -143,6 +148,7 @@ class Scheduler:
         display: Display | None = None,
         max_training_jobs: int | None = None,
         max_eval_jobs: int | None = None,
+        train_cpus: int = 1,
         log_path: str | None = None,
     ) -> None:
         self.db = db
@@ -151,6 +157,7 @@ class Scheduler:
         self.display: Display = display or LogDisplay()
         self.max_training_jobs = max_training_jobs
         self.max_eval_jobs = max_eval_jobs
+        self.train_cpus = train_cpus
         self.log_path = log_path
         self.training: dict[Any, TrainingJob] = {}
         self.evaluating: dict[Any, EvalJob] = {}
@@ -171,6 +178,8 @@ class Scheduler:
 
         if not ray.is_initialized():
             self._owns_ray = True
+            # Ray starts its workers at niceness 15; on a busy machine that starves the jobs
+            os.environ.setdefault("RAY_worker_niceness", "0")
             ray.init(
                 address=self.settings.ray_address,
                 include_dashboard=False,
@@ -222,9 +231,10 @@ class Scheduler:
         import ray
 
         cpus = self._start_ray()
-        actor_cls, eval_fn = _ray_remote_classes(1.0, 1.0)
+        actor_cls, eval_fn = _ray_remote_classes(self.train_cpus, 1)
         slots = max(1, int(cpus))
-        default_train = max(1, slots - 1) if self._targets() else slots
+        train_slots = max(1, slots // self.train_cpus)
+        default_train = max(1, train_slots - 1) if self._targets() and train_slots > 1 else train_slots
         max_train = self.max_training_jobs or default_train
         max_eval = self.max_eval_jobs or slots
         self.display.message(
@@ -237,12 +247,16 @@ class Scheduler:
                 if self._cancel_requested():
                     self._stop_all(ray, RunStatus.CANCELLED)
                     return self._finish(ExperimentStatus.CANCELLED)
-                # training fills its slots first (an actor holds its CPU for the whole run); evaluation
+                # training fills its slots first (an actor holds its CPUs for the whole run); evaluation
                 # takes the rest, with one extra job queued so no CPU waits on a round trip
-                busy = len(self.training) + len(self.evaluating)
-                while self.pending_runs and len(self.training) < max_train and busy < slots:
+                busy = len(self.training) * self.train_cpus + len(self.evaluating)
+                while (
+                    self.pending_runs
+                    and len(self.training) < max_train
+                    and (busy + self.train_cpus <= slots or not self.training)
+                ):
                     if self._start_run(actor_cls, self.pending_runs.popleft()):
-                        busy += 1
+                        busy += self.train_cpus
                 while len(self.evaluating) < max_eval and busy < slots + 1 and len(self.queue):
                     self._submit_eval(eval_fn)
                     busy += 1
@@ -589,7 +603,7 @@ def log_file_for(settings: Settings, experiment: str) -> Path:
     return settings.log_dir / f"{experiment}-{stamp}.log"
 
 
-def spawn_detached(settings: Settings, experiment: str) -> Path:
+def spawn_detached(settings: Settings, experiment: str, *, train_cpus: int = 1) -> Path:
     """Start a scheduler that outlives this terminal; its output goes to a log file."""
     import subprocess
 
@@ -599,7 +613,16 @@ def spawn_detached(settings: Settings, experiment: str) -> Path:
         env["RAY_ADDRESS"] = settings.ray_address
     with open(log_path, "ab") as out:
         subprocess.Popen(
-            [sys.executable, "-m", "orchestrator.scheduler", experiment, "--log-path", str(log_path)],
+            [
+                sys.executable,
+                "-m",
+                "orchestrator.scheduler",
+                experiment,
+                "--log-path",
+                str(log_path),
+                "--train-cpus",
+                str(train_cpus),
+            ],
             stdin=subprocess.DEVNULL,
             stdout=out,
             stderr=subprocess.STDOUT,
@@ -614,11 +637,14 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m orchestrator.scheduler")
     parser.add_argument("experiment")
     parser.add_argument("--log-path", default=None)
+    parser.add_argument("--train-cpus", type=int, default=1)
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s", stream=sys.stdout)
     settings = Settings.resolve()
     db = Database(settings.db_url)
-    status = Scheduler(db, settings, args.experiment, log_path=args.log_path).run()
+    status = Scheduler(
+        db, settings, args.experiment, log_path=args.log_path, train_cpus=args.train_cpus
+    ).run()
     return 0 if status == ExperimentStatus.FINISHED.value else 1
 
 

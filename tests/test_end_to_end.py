@@ -228,7 +228,7 @@ def _wait_for(predicate, timeout: float = 180.0):  # type: ignore[no-untyped-def
 
 def test_detached_scheduler_survives_its_terminal_and_resume_after_a_crash(workdir: Path) -> None:
     grid = write_grid(workdir, "detached", steps=2048)  # 16 iterations per run
-    out = _orch("submit", str(grid))
+    out = _orch("submit", str(grid), "--train-cpus", "2")
     assert "log:" in out.stdout
     first = _wait_for(lambda: (s := _status("detached"))["snapshots"] >= 2 and s)
     assert first["scheduler"]["alive"] is True

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Callable, Sequence
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -166,6 +167,18 @@ def test_close_stops_the_stepping_threads() -> None:
     assert len(_stepping_threads()) == before
 
 
+def test_an_unclosed_vec_env_stops_its_threads_when_collected() -> None:
+    import gc
+
+    before = len(_stepping_threads())
+    vec = VecEnv("hopper", 4, seed=0, threads=2)
+    vec.reset()
+    vec.step(np.zeros((4, 3)))
+    del vec
+    gc.collect()
+    assert len(_stepping_threads()) == before
+
+
 def test_an_error_in_a_helper_thread_reaches_the_caller() -> None:
     with VecEnv("hopper", 2, seed=0, threads=2) as vec:
         vec.reset()
@@ -180,3 +193,91 @@ def test_default_threads(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("ORCH_ENV_THREADS", "zero")
     with pytest.raises(ValueError, match="ORCH_ENV_THREADS"):
         default_threads(4)
+
+
+# --- the PPO update with policy and critic on two threads --------------------------------------------
+
+
+def _update(seed: int, *, threads: str, parallel: bool, monkeypatch: pytest.MonkeyPatch) -> tuple:
+    import torch
+
+    import workers.algos.ppo as ppo
+    from workers.algos.networks import Critic, GaussianPolicy
+
+    monkeypatch.setenv("ORCH_ENV_THREADS", threads)
+    calls: list[int] = []
+    real = ppo._parallel_epochs
+    monkeypatch.setattr(ppo, "_parallel_epochs", lambda *a: calls.append(1) or real(*a))
+    if not parallel:
+        monkeypatch.setattr(ppo, "_separate_adams", lambda *a: None)
+    g = torch.Generator().manual_seed(seed)
+    n = 256
+    batch = ppo.PPOBatch(
+        obs=torch.randn(n, 11, generator=g),
+        actions=torch.randn(n, 3, generator=g),
+        logp_old=torch.randn(n, generator=g) - 4.0,
+        advantages=torch.randn(n, generator=g),
+        returns=torch.randn(n, generator=g),
+    )
+    policy, critic = GaussianPolicy(11, 3, generator=g), Critic(11, generator=g)
+    params = [*policy.parameters(), *critic.parameters()]
+    optimizer = torch.optim.Adam(params, lr=3e-4, betas=ppo.ADAM_BETAS, eps=ppo.ADAM_EPS, foreach=True)
+    metrics = {}
+    for _ in range(2):  # the second call starts from moments the first left
+        metrics = ppo.ppo_update(
+            policy,
+            critic,
+            optimizer,
+            batch,
+            0.2,
+            3,
+            64,
+            0.01,
+            0.5,
+            generator=torch.Generator().manual_seed(1),
+        )
+    # state_dict() keys moments by parameter index: what a snapshot stores
+    saved = optimizer.state_dict()["state"]
+    state = [saved[i][key] for i in sorted(saved) for key in sorted(saved[i])]
+    return torch.cat([p.detach().flatten() for p in params]), metrics, state, len(calls)
+
+
+def test_parallel_update_is_bit_identical_to_the_joint_update(monkeypatch: pytest.MonkeyPatch) -> None:
+    import torch
+
+    params, metrics, state, calls = _update(0, threads="2", parallel=True, monkeypatch=monkeypatch)
+    assert calls == 2
+    with monkeypatch.context() as m:
+        joint_params, joint_metrics, joint_state, joint_calls = _update(
+            0, threads="2", parallel=False, monkeypatch=m
+        )
+    assert joint_calls == 0
+    assert torch.equal(params, joint_params)
+    assert metrics == joint_metrics and list(metrics) == list(joint_metrics)
+    assert all(torch.equal(a, b) for a, b in zip(state, joint_state, strict=True))
+
+
+def test_update_stays_on_one_thread_with_one_cpu(monkeypatch: pytest.MonkeyPatch) -> None:
+    *_, calls = _update(0, threads="1", parallel=True, monkeypatch=monkeypatch)
+    assert calls == 0
+
+
+def test_training_on_the_fast_path_gives_the_same_networks(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import functools
+
+    import torch
+
+    import workers.algos.ppo as ppo
+    from workers.train import TrainConfig, Trainer
+
+    config = TrainConfig(num_envs=2, horizon=64, batch_size=16, total_timesteps=3 * 128, snapshot_every=10)
+    weights = []
+    for fast in (True, False):
+        monkeypatch.setattr(ppo, "VecEnv", functools.partial(VecEnv, fast=fast))
+        with Trainer(config, f"file://{tmp_path}/{fast}") as trainer:
+            assert trainer.algorithm.vec_env.fast is fast
+            trainer.run_iterations(3)
+            weights.append(torch.cat([p.detach().flatten() for p in trainer.algorithm.policy.parameters()]))
+    assert torch.equal(weights[0], weights[1])

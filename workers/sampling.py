@@ -175,7 +175,10 @@ class VecEnv:
             raise RuntimeError("call VecEnv.reset() before stepping")
         if np.shape(actions) != self._actions.shape:
             raise ValueError(f"actions must be shaped {self._actions.shape}, got {np.shape(actions)}")
-        np.clip(actions, self.action_low, self.action_high, out=self._actions)
+        # np.clip's Python wrapper costs more than the clipping; maximum then minimum is the same op.
+        np.minimum(
+            np.maximum(actions, self.action_low, out=self._actions), self.action_high, out=self._actions
+        )
         if self._pool is not None:
             self._pool.run(self._step_batch)
             self._record_episodes()

@@ -21,6 +21,13 @@ from orchestrator.commands.common import (
 from orchestrator.errors import BadInputError
 from orchestrator.settings import Settings
 
+TrainCpusOption = typer.Option(
+    1,
+    "--train-cpus",
+    min=1,
+    help="CPUs per training job: its envs step on that many threads (evaluation jobs take 1 each).",
+)
+
 
 def _database(settings: Settings):  # type: ignore[no-untyped-def]
     from db.session import Database
@@ -40,6 +47,7 @@ def submit_command(
     wait: bool = typer.Option(False, "--wait", help="Run the scheduler here and show progress bars."),
     dry_run: bool = typer.Option(False, "--dry-run", help="Show what the grid expands to; change nothing."),
     json_output: bool = typer.Option(False, "--json", help="Print the outcome as JSON."),
+    train_cpus: int = TrainCpusOption,
     db: str | None = DbOption,
     store: str | None = StoreOption,
 ) -> None:
@@ -85,7 +93,7 @@ def submit_command(
         )
         _say_whats_next(database, settings, spec.name)
         return
-    _start_scheduler(database, settings, spec.name, wait=wait, quiet=json_output)
+    _start_scheduler(database, settings, spec.name, wait=wait, quiet=json_output, train_cpus=train_cpus)
 
 
 def _say_whats_next(database, settings: Settings, name: str) -> None:  # type: ignore[no-untyped-def]
@@ -132,7 +140,9 @@ def _pid_alive(pid: int) -> bool:
         return True
 
 
-def _start_scheduler(database, settings: Settings, name: str, *, wait: bool, quiet: bool = False) -> None:  # type: ignore[no-untyped-def]
+def _start_scheduler(  # type: ignore[no-untyped-def]
+    database, settings: Settings, name: str, *, wait: bool, quiet: bool = False, train_cpus: int = 1
+) -> None:
     live = _live_scheduler(database, name)
     if live is not None:
         raise BadInputError(
@@ -143,7 +153,7 @@ def _start_scheduler(database, settings: Settings, name: str, *, wait: bool, qui
     if not wait:
         from orchestrator.scheduler import spawn_detached
 
-        log_path = spawn_detached(settings, name)
+        log_path = spawn_detached(settings, name, train_cpus=train_cpus)
         if not quiet:
             console.print(f"scheduler started in the background; log: {log_path}")
             console.print(f"follow it with `orch status {name}`; results go to {settings.db_url}")
@@ -154,7 +164,7 @@ def _start_scheduler(database, settings: Settings, name: str, *, wait: bool, qui
 
     with RichDisplay(err_console() if quiet else console) as display:
         try:
-            status = Scheduler(database, settings, name, display=display).run()
+            status = Scheduler(database, settings, name, display=display, train_cpus=train_cpus).run()
         except KeyboardInterrupt:
             display.message(f"interrupted; `orch resume {name}` continues where it stopped")
             raise typer.Exit(130) from None
@@ -273,6 +283,7 @@ def _scheduler_text(sched) -> str:  # type: ignore[no-untyped-def]
 def resume_command(
     experiment: str = typer.Argument(..., help="The experiment to continue."),
     wait: bool = typer.Option(False, "--wait", help="Run the scheduler here and show progress bars."),
+    train_cpus: int = TrainCpusOption,
     db: str | None = DbOption,
     store: str | None = StoreOption,
 ) -> None:
@@ -300,7 +311,7 @@ def resume_command(
         console.print(f"experiment {experiment}: nothing left to do")
         return
     console.print(f"experiment {experiment}: {runs} runs to continue, {evals} evaluations to do")
-    _start_scheduler(database, settings, experiment, wait=wait)
+    _start_scheduler(database, settings, experiment, wait=wait, train_cpus=train_cpus)
 
 
 def _finished():  # type: ignore[no-untyped-def]

@@ -12,6 +12,7 @@ Unlike ppo1, a time-limit truncation bootstraps from V(final observation) (see `
 from __future__ import annotations
 
 import math
+import threading
 import time
 from typing import TYPE_CHECKING, NamedTuple
 
@@ -23,6 +24,7 @@ from workers.algos.gae import compute_gae
 from workers.algos.losses import entropy_bonus, policy_loss, value_loss
 from workers.algos.networks import Critic, GaussianPolicy
 from workers.algos.normalizer import RunningMeanStd
+from workers.fastenv import default_threads
 from workers.sampling import VecEnv
 from workers.snapshot import (
     SnapshotFormatError,
@@ -189,17 +191,46 @@ def ppo_update(
     minibatch_size = min(minibatch_size, n)
     advantages = batch.advantages
     advantages = (advantages - advantages.mean()) / (advantages.std(correction=0) + ADVANTAGE_EPS)
+    # Nothing else draws from `generator` during the update, so the shuffles can be drawn up front.
+    orders = [torch.randperm(n, generator=generator) for _ in range(epochs)]
+    minibatches = [slice(s, s + minibatch_size) for s in range(0, n - minibatch_size + 1, minibatch_size)]
+    halves = None if max_grad_norm is not None else _separate_adams(optimizer, policy, critic)
+    if halves is None:
+        totals = _joint_epochs(
+            policy, critic, optimizer, batch, advantages, orders, minibatches, clip, entropy_coef, vf_coef,
+            max_grad_norm,
+        )  # fmt: skip
+    else:
+        assert critic is not None
+        totals = _parallel_epochs(
+            policy, critic, halves, batch, advantages, orders, minibatches, clip, entropy_coef, vf_coef
+        )
+    steps = len(orders) * len(minibatches)
+    return {key: float(value) / steps for key, value in totals.items()}
+
+
+def _joint_epochs(
+    policy: GaussianPolicy,
+    critic: Critic | None,
+    optimizer: torch.optim.Optimizer,
+    batch: PPOBatch,
+    advantages: torch.Tensor,
+    orders: list[torch.Tensor],
+    minibatches: list[slice],
+    clip: float,
+    entropy_coef: float,
+    vf_coef: float,
+    max_grad_norm: float | None,
+) -> dict[str, torch.Tensor]:
+    """The update as one loss over policy and critic, one optimizer step per minibatch."""
     params = [p for group in optimizer.param_groups for p in group["params"]]
     totals: dict[str, torch.Tensor] = {}
-    steps = 0
-    for _ in range(epochs):
-        order = torch.randperm(n, generator=generator)
+    for order in orders:
         # One gather per epoch; each minibatch is then a contiguous view of the shuffled copies.
         obs_e, actions_e, logp_old_e, adv_e, returns_e = (
             t[order] for t in (batch.obs, batch.actions, batch.logp_old, advantages, batch.returns)
         )
-        for start in range(0, n - minibatch_size + 1, minibatch_size):
-            mb = slice(start, start + minibatch_size)
+        for mb in minibatches:
             obs = obs_e[mb]
             logp, entropy = policy.evaluate_actions(obs, actions_e[mb])
             pg_loss, pg_metrics = policy_loss(logp, logp_old_e[mb], adv_e[mb], clip)
@@ -218,8 +249,95 @@ def ppo_update(
 
             for key, value in (pg_metrics | v_metrics | ent_metrics).items():
                 totals[key] = totals.get(key, 0.0) + value
-            steps += 1
-    return {key: float(value) / steps for key, value in totals.items()}
+    return totals
+
+
+# --- the same update, policy and critic on two threads ------------------------------------------------
+#
+# Without gradient clipping the joint loss pg + vf * v + c * ent gives the policy the gradient of
+# pg + c * ent and the critic that of vf * v, and Adam is elementwise: so the policy's and the critic's
+# updates are independent given the shuffles, and run side by side (torch releases the GIL inside its
+# ops), each with its own Adam over its parameters and the shared optimizer's state and settings.
+# The results are bit-identical to `_joint_epochs` (tests/test_fastenv.py checks it).
+
+
+def _separate_adams(
+    optimizer: torch.optim.Optimizer, policy: GaussianPolicy, critic: Critic | None
+) -> tuple[torch.optim.Adam, torch.optim.Adam] | None:
+    """Adams over the policy's and the critic's parameters sharing `optimizer`'s state, or None where
+    `optimizer` is not one plain Adam over exactly those parameters."""
+    if critic is None or type(optimizer) is not torch.optim.Adam or len(optimizer.param_groups) != 1:
+        return None
+    if default_threads(2) < 2:  # one CPU (or ORCH_ENV_THREADS=1): a second thread would only cost
+        return None
+    group = optimizer.param_groups[0]
+    policy_params, critic_params = list(policy.parameters()), list(critic.parameters())
+    ours = [id(p) for p in policy_params + critic_params]
+    if sorted(ours) != sorted(id(p) for p in group["params"]) or len(set(ours)) != len(ours):
+        return None
+    halves = []
+    for params in (policy_params, critic_params):
+        half = torch.optim.Adam(params)
+        half.param_groups[0].update({k: v for k, v in group.items() if k != "params"})
+        half.state = optimizer.state  # the same per-parameter moments and steps, updated in place
+        halves.append(half)
+    return halves[0], halves[1]
+
+
+def _parallel_epochs(
+    policy: GaussianPolicy,
+    critic: Critic,
+    halves: tuple[torch.optim.Adam, torch.optim.Adam],
+    batch: PPOBatch,
+    advantages: torch.Tensor,
+    orders: list[torch.Tensor],
+    minibatches: list[slice],
+    clip: float,
+    entropy_coef: float,
+    vf_coef: float,
+) -> dict[str, torch.Tensor]:
+    policy_adam, critic_adam = halves
+    critic_totals: dict[str, torch.Tensor] = {}
+    failure: list[BaseException] = []
+
+    def critic_epochs() -> None:
+        try:
+            for order in orders:
+                obs_e, returns_e = batch.obs[order], batch.returns[order]
+                for mb in minibatches:
+                    v_loss, v_metrics = value_loss(critic(obs_e[mb]), returns_e[mb])
+                    critic_adam.zero_grad(set_to_none=True)
+                    (vf_coef * v_loss).backward()
+                    critic_adam.step()
+                    for key, value in v_metrics.items():
+                        critic_totals[key] = critic_totals.get(key, 0.0) + value
+        except BaseException as exc:
+            failure.append(exc)
+
+    helper = threading.Thread(target=critic_epochs, name="orch-critic-update", daemon=True)
+    helper.start()
+    policy_totals: dict[str, torch.Tensor] = {}
+    entropy_totals: dict[str, torch.Tensor] = {}
+    try:
+        for order in orders:
+            obs_e, actions_e, logp_old_e, adv_e = (
+                t[order] for t in (batch.obs, batch.actions, batch.logp_old, advantages)
+            )
+            for mb in minibatches:
+                logp, entropy = policy.evaluate_actions(obs_e[mb], actions_e[mb])
+                pg_loss, pg_metrics = policy_loss(logp, logp_old_e[mb], adv_e[mb], clip)
+                ent_loss, ent_metrics = entropy_bonus(entropy)
+                policy_adam.zero_grad(set_to_none=True)
+                (pg_loss + entropy_coef * ent_loss).backward()
+                policy_adam.step()
+                for totals, metrics in ((policy_totals, pg_metrics), (entropy_totals, ent_metrics)):
+                    for key, value in metrics.items():
+                        totals[key] = totals.get(key, 0.0) + value
+    finally:
+        helper.join()
+    if failure:
+        raise failure[0]
+    return policy_totals | critic_totals | entropy_totals
 
 
 def schedule_multiplier(schedule: str, iteration: int, total_iterations: int) -> float:

@@ -14,7 +14,9 @@ from workers.fastenv.pool import ParallelMap
 from workers.fastenv.spec import FastSpec, fast_spec
 
 THREADS_ENV_VAR = "ORCH_ENV_THREADS"
-"""number of threads stepping one VecEnv's envs (default: the CPUs this process may run on)"""
+"""Threads one job may use: those stepping a VecEnv's envs, and (at 2 or more) the PPO update's second
+thread. Default: the CPUs this process may run on, whatever Ray reserved for it; set it to 1 where a
+node runs as many jobs as it has CPUs."""
 
 
 def make_batch(spec: FastSpec, buffers: SliceBuffers) -> EnvBatch:

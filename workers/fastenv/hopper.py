@@ -58,7 +58,8 @@ class HopperBatch(EnvBatch):
 
     def _write_obs(self, out: np.ndarray, q: np.ndarray, v: np.ndarray) -> None:
         out[..., : self.npos] = q[..., self.skip :]
-        np.clip(v, -VELOCITY_CLIP, VELOCITY_CLIP, out=out[..., self.npos :])
+        velocity = out[..., self.npos :]  # np.clip(v, -10, 10) as maximum then minimum (the same op)
+        np.minimum(np.maximum(v, -VELOCITY_CLIP, out=velocity), VELOCITY_CLIP, out=velocity)
 
     def _observe_step(self) -> None:
         b, q, v = self.buffers, self.q, self.v

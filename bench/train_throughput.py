@@ -1,0 +1,580 @@
+"""Training throughput against the physical limit and against Stable-Baselines3 (DESIGN.md §4).
+
+    python bench/train_throughput.py            # the record: ~3-5 minutes on 2 cores
+    python bench/train_throughput.py --quick    # ~1 minute: checks the script, figures not for the record
+
+Hopper, the thesis PPO config (16 envs, horizon 2048, batch 64 per env, 10 epochs, tanh 2x64, clip
+0.2), all measured in one run on this machine:
+
+  (a) limit      raw `mujoco.mj_step(nstep=frame_skip)` of the Hopper model with random controls, on
+                 all cores (one process per core, the 16 envs split between them); an env is reset
+                 where Hopper would terminate, so the states are those of early training
+  (b) sb3        Stable-Baselines3 PPO, same config, DummyVecEnv and SubprocVecEnv (the faster counts)
+  (c) orch       `workers.train.Trainer` run directly
+  (d) scheduler  the same job through `orch submit --wait` on a fresh local Ray
+
+Steps/s are env steps over whole iterations (rollout and update) after `--warmup` iterations, timed
+over `--iterations`. For (d) the iteration boundaries are the moments the scheduler has written each
+iteration's row (the bench polls the database read-only), so scheduler round trips count too.
+The last line printed is one JSON object.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import multiprocessing
+import os
+import sqlite3
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench.common import ROOT, machine, table, write_json
+
+THESIS = dict(num_envs=16, horizon=2048, batch_size=64, epochs=10, clip=0.2, lr=3e-4, gamma=0.99, lam=0.95)
+TARGETS = {"ratio_vs_sb3": 1.5, "fraction_of_limit": 0.7, "scheduler_overhead": 0.10}
+GOALS = {"ratio_vs_sb3": 2.0, "fraction_of_limit": 0.85}
+
+
+def usable_cpus() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:
+        return os.cpu_count() or 1
+
+
+# --- (a) the physical limit ----------------------------------------------------------------------
+
+
+def _limit_worker(num_envs: int, steps: int, seed: int, barrier: Any, results: Any) -> None:
+    import mujoco
+    import numpy as np
+
+    from workers.envs import make
+
+    env = make("hopper").unwrapped
+    model, frame_skip = env.model, env.frame_skip
+    z_min = env._healthy_z_range[0]
+    angle_min, angle_max = env._healthy_angle_range
+    datas = [mujoco.MjData(model) for _ in range(num_envs)]
+    ctrls, qposs = [d.ctrl for d in datas], [d.qpos for d in datas]
+    controls = np.random.default_rng(seed).uniform(-1.0, 1.0, size=(steps, num_envs, model.nu))
+    step, reset, forward = mujoco.mj_step, mujoco.mj_resetData, mujoco.mj_forward
+    for d in datas:
+        forward(model, d)
+    barrier.wait()
+    started, cpu_started = time.perf_counter(), time.process_time()
+    for t in range(steps):
+        row = controls[t]
+        for k in range(num_envs):
+            d = datas[k]
+            ctrls[k][:] = row[k]
+            step(model, d, frame_skip)
+            q = qposs[k]
+            if not (q[1] > z_min and angle_min < q[2] < angle_max):
+                reset(model, d)
+                forward(model, d)
+    results.put((steps * num_envs, started, time.perf_counter(), time.process_time() - cpu_started))
+
+
+def measure_limit(num_envs: int, steps_per_env: int, processes: int) -> dict[str, Any]:
+    """Raw stepping of `num_envs` Hopper envs split over `processes` processes, started together."""
+    ctx = multiprocessing.get_context("spawn")
+    barrier, results = ctx.Barrier(processes), ctx.Queue()
+    shares = [num_envs // processes + (i < num_envs % processes) for i in range(processes)]
+    procs = [
+        ctx.Process(target=_limit_worker, args=(share, steps_per_env, i, barrier, results))
+        for i, share in enumerate(shares)
+    ]
+    for p in procs:
+        p.start()
+    outcomes = [results.get(timeout=600) for _ in procs]
+    for p in procs:
+        p.join()
+    steps = sum(o[0] for o in outcomes)
+    wall = max(o[2] for o in outcomes) - min(o[1] for o in outcomes)
+    cpu = sum(o[3] for o in outcomes)
+    return {"steps_per_s": steps / wall, "steps": steps, "wall_s": wall, "cpu_s": cpu, "processes": processes}
+
+
+# --- (c) orch directly, with a profile ---------------------------------------------------------------
+
+
+@contextlib.contextmanager
+def _timed(module: Any, name: str, totals: dict[str, float]) -> Iterator[None]:
+    """Replace `module.name` by a wrapper adding its run time to `totals[name]`."""
+    original = getattr(module, name)
+
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        started = time.perf_counter()
+        try:
+            return original(*args, **kwargs)
+        finally:
+            totals[name] = totals.get(name, 0.0) + time.perf_counter() - started
+
+    setattr(module, name, wrapper)
+    try:
+        yield
+    finally:
+        setattr(module, name, original)
+
+
+def _config(iterations: int, **overrides: Any) -> Any:
+    from workers.train import TrainConfig
+
+    params = {**THESIS, **overrides}
+    per_iteration = params["num_envs"] * params["horizon"]
+    return TrainConfig(seed=0, total_timesteps=iterations * per_iteration, snapshot_every=10_000, **params)
+
+
+def measure_orch(iterations: int, warmup: int, horizon: int) -> dict[str, Any]:
+    import workers.algos.ppo as ppo
+    from workers.train import Trainer
+
+    config = _config(warmup + iterations, horizon=horizon)
+    totals: dict[str, float] = {}
+    rows: list[dict[str, float]] = []
+    with (
+        tempfile.TemporaryDirectory(prefix="orch-bench-") as tmp,
+        Trainer(config, f"file://{tmp}") as trainer,
+    ):
+        vec_env = trainer.algorithm.vec_env
+        for _ in range(warmup):
+            trainer.run_iterations(1)
+        with contextlib.ExitStack() as stack:
+            stack.enter_context(_timed(vec_env, "step", totals))
+            for name in ("ppo_update", "compute_gae", "make_ppo_batch"):
+                stack.enter_context(_timed(ppo, name, totals))
+            started, cpu_started = time.perf_counter(), time.process_time()
+            for _ in range(iterations):
+                it_started = time.perf_counter()
+                (result,) = trainer.run_iterations(1)
+                rows.append({**result.metrics, "wall_s": time.perf_counter() - it_started})
+            wall, cpu = time.perf_counter() - started, time.process_time() - cpu_started
+        threads, fast = vec_env.threads, vec_env.fast
+    steps = iterations * config.iteration_timesteps
+    n = float(iterations)
+    rollout = sum(r["rollout_s"] for r in rows) / n
+    update_total = sum(r["update_s"] for r in rows) / n
+    profile = {
+        "iteration_s": wall / n,
+        "rollout_s": rollout,
+        "env_step_s": totals.get("step", 0.0) / n,
+        "policy_and_storage_s": rollout - totals.get("step", 0.0) / n,
+        "update_s": update_total,
+        "sgd_s": totals.get("ppo_update", 0.0) / n,
+        "gae_s": totals.get("compute_gae", 0.0) / n,
+        "batch_s": totals.get("make_ppo_batch", 0.0) / n,
+        "other_update_s": update_total
+        - sum(totals.get(k, 0.0) for k in ("ppo_update", "compute_gae", "make_ppo_batch")) / n,
+        "outside_iterate_s": wall / n - rollout - update_total,
+    }
+    return {
+        "steps_per_s": steps / wall,
+        "steps": steps,
+        "steps_per_iteration": config.iteration_timesteps,
+        "wall_s": wall,
+        "cpu_s": cpu,
+        "threads": threads,
+        "fast_path": fast,
+        "profile": profile,
+    }
+
+
+# --- (b) Stable-Baselines3 ---------------------------------------------------------------------------
+
+
+def _hopper() -> Any:
+    from workers.envs import make
+
+    return make("hopper")
+
+
+def measure_sb3(kind: str, iterations: int, warmup: int, horizon: int) -> dict[str, Any]:
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecNormalize
+
+    torch.set_num_threads(1)  # as orch's Trainer; more threads only oversubscribe 2 cores
+    n = THESIS["num_envs"]
+    vec_cls = DummyVecEnv if kind == "dummy" else SubprocVecEnv
+    venv = VecNormalize(vec_cls([_hopper] * n), norm_obs=True, norm_reward=False, clip_obs=5.0)
+    model = PPO(
+        "MlpPolicy",
+        venv,
+        learning_rate=THESIS["lr"],
+        n_steps=horizon,
+        batch_size=THESIS["batch_size"] * n,
+        n_epochs=THESIS["epochs"],
+        gamma=THESIS["gamma"],
+        gae_lambda=THESIS["lam"],
+        clip_range=THESIS["clip"],
+        ent_coef=0.0,
+        policy_kwargs=dict(net_arch=dict(pi=[64, 64], vf=[64, 64]), activation_fn=torch.nn.Tanh),
+        device="cpu",
+        seed=0,
+        verbose=0,
+    )
+    marks: list[tuple[str, float]] = []
+    cpu_marks: list[float] = []
+
+    class Marks(BaseCallback):
+        def _on_step(self) -> bool:
+            return True
+
+        def _on_rollout_start(self) -> None:
+            marks.append(("start", time.perf_counter()))
+            cpu_marks.append(time.process_time())
+
+        def _on_rollout_end(self) -> None:
+            marks.append(("end", time.perf_counter()))
+
+    per_iteration = n * horizon
+    model.learn(total_timesteps=(warmup + iterations) * per_iteration, callback=Marks())
+    finished, cpu_finished = time.perf_counter(), time.process_time()
+    venv.close()
+    starts = [t for k, t in marks if k == "start"]
+    ends = [t for k, t in marks if k == "end"]
+    wall = finished - starts[warmup]
+    rollout = sum(e - s for s, e in zip(starts[warmup:], ends[warmup:], strict=True)) / iterations
+    steps = iterations * per_iteration
+    return {
+        "steps_per_s": steps / wall,
+        "steps": steps,
+        "wall_s": wall,
+        # SubprocVecEnv steps in child processes, whose CPU time this process does not see
+        "cpu_s": cpu_finished - cpu_marks[warmup] if kind == "dummy" else None,
+        "profile": {
+            "iteration_s": wall / iterations,
+            "rollout_s": rollout,
+            "update_s": wall / iterations - rollout,
+        },
+    }
+
+
+# --- (d) through the scheduler -----------------------------------------------------------------------
+
+
+GRID = """\
+name: bench-throughput
+source: hopper
+train:
+  algorithm: ppo
+  seed: 0
+  clip: {clip}
+  lr: {lr}
+  num_envs: {num_envs}
+  horizon: {horizon}
+  batch_size: {batch_size}
+  epochs: {epochs}
+  gamma: {gamma}
+  lam: {lam}
+  total_timesteps: {total}
+  snapshot_every: 10000
+evaluate:
+  episodes: 1
+  steps_per_seed: 10
+  targets: [hopper]
+"""
+
+
+def measure_scheduler(
+    iterations: int, warmup: int, horizon: int, niceness: int | None, train_cpus: int
+) -> dict[str, Any]:
+    params = {**THESIS, "horizon": horizon}
+    per_iteration = params["num_envs"] * horizon
+    total = (warmup + iterations) * per_iteration
+    with tempfile.TemporaryDirectory(prefix="orch-bench-sched-") as tmp:
+        grid = Path(tmp) / "grid.yaml"
+        grid.write_text(GRID.format(total=total, **params))
+        db_path = Path(tmp) / "orch.db"
+        env = {
+            **os.environ,
+            "ORCH_DB_URL": f"sqlite:///{db_path}",
+            "ORCH_STORE_URL": f"file://{tmp}/store",
+            "PYTHONPATH": os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p),
+        }
+        env.pop("RAY_ADDRESS", None)
+        if niceness is not None:  # Ray starts its workers at niceness 15 unless told otherwise
+            env["RAY_worker_niceness"] = str(niceness)
+        log = Path(tmp) / "submit.log"
+        cmd = [
+            sys.executable,
+            "-c",
+            "from orchestrator.cli import main; main()",
+            "submit",
+            str(grid),
+            "--wait",
+            "--train-cpus",  # the same threads as the direct run
+            str(train_cpus),
+        ]
+        started = time.perf_counter()
+        seen: dict[int, float] = {}
+        with log.open("w") as out:
+            proc = subprocess.Popen(cmd, env=env, stdout=out, stderr=subprocess.STDOUT, cwd=tmp)
+            while proc.poll() is None:
+                _poll_iterations(db_path, seen)
+                time.sleep(0.02)
+        _poll_iterations(db_path, seen)
+        submit_wall = time.perf_counter() - started
+        if proc.returncode != 0 or len(seen) < warmup + iterations:
+            raise RuntimeError(f"orch submit failed (exit {proc.returncode}):\n{log.read_text()[-3000:]}")
+        in_actor, run_wall = _run_rows(db_path, warmup, per_iteration)
+    wall = seen[warmup + iterations] - seen[warmup]
+    steps = iterations * per_iteration
+    return {
+        "steps_per_s": steps / wall,
+        "steps": steps,
+        "wall_s": wall,
+        "in_actor_steps_per_s": in_actor,
+        "run_wall_s": run_wall,
+        "submit_wall_s": submit_wall,
+    }
+
+
+def _poll_iterations(db_path: Path, seen: dict[int, float]) -> None:
+    if not db_path.exists():
+        return
+    now = time.perf_counter()
+    try:
+        with contextlib.closing(sqlite3.connect(f"file:{db_path}?mode=ro", uri=True, timeout=0.1)) as db:
+            for (iteration,) in db.execute("SELECT iteration FROM train_metrics"):
+                seen.setdefault(int(iteration), now)
+    except sqlite3.Error:  # not created yet, or busy: try again next poll
+        pass
+
+
+def _run_rows(db_path: Path, warmup: int, per_iteration: int) -> tuple[float, float | None]:
+    """(steps/s measured inside the actor over the timed iterations, the run's started→finished wall)."""
+    from datetime import datetime
+
+    with contextlib.closing(sqlite3.connect(f"file:{db_path}?mode=ro", uri=True)) as db:
+        rates = [
+            r for (r,) in db.execute("SELECT steps_per_s FROM train_metrics WHERE iteration > ?", (warmup,))
+        ]
+        times = db.execute("SELECT started_at, finished_at FROM runs").fetchone()
+    in_actor = len(rates) * per_iteration / sum(per_iteration / r for r in rates)
+    run_wall = None
+    if times and times[0] and times[1]:
+        run_wall = (datetime.fromisoformat(times[1]) - datetime.fromisoformat(times[0])).total_seconds()
+    return in_actor, run_wall
+
+
+# --- memory ------------------------------------------------------------------------------------------
+
+
+def _memory_child(env_name: str, horizon: int) -> None:
+    import resource
+
+    from workers.train import Trainer
+
+    config = _config(1, horizon=horizon, source=env_name)
+    with tempfile.TemporaryDirectory(prefix="orch-bench-mem-") as tmp, Trainer(config, f"file://{tmp}") as t:
+        started = time.perf_counter()
+        t.run_iterations(1)
+        wall = time.perf_counter() - started
+        threads = t.algorithm.vec_env.threads
+    peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    print(
+        json.dumps(
+            {"env": env_name, "peak_rss_mib": peak_kib / 1024, "iteration_s": wall, "threads": threads}
+        )
+    )
+
+
+def measure_memory(env_name: str, horizon: int) -> dict[str, Any]:
+    """Peak RSS of a process running one iteration of a 16-env job (threads share it)."""
+    cmd = [
+        sys.executable,
+        str(Path(__file__).resolve()),
+        "--memory-child",
+        env_name,
+        "--horizon",
+        str(horizon),
+    ]
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True, cwd=ROOT).stdout
+    return json.loads(out.strip().splitlines()[-1])
+
+
+# --- main --------------------------------------------------------------------------------------------
+
+
+def _run(label: str, fn: Callable[[], dict[str, Any]]) -> dict[str, Any]:
+    print(f"[{time.strftime('%H:%M:%S')}] {label} ...", flush=True)
+    result = fn()
+    print(f"[{time.strftime('%H:%M:%S')}] {label}: {result['steps_per_s']:,.0f} steps/s", flush=True)
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--quick", action="store_true", help="horizon 512, 2 timed iterations, no SubprocVecEnv"
+    )
+    parser.add_argument("--iterations", type=int, default=3, help="timed iterations per measurement")
+    parser.add_argument("--warmup", type=int, default=1, help="untimed iterations before them")
+    parser.add_argument("--horizon", type=int, default=THESIS["horizon"])
+    parser.add_argument("--processes", type=int, default=usable_cpus(), help="processes of the limit")
+    parser.add_argument("--skip", nargs="*", default=[], choices=["sb3", "subproc", "scheduler", "memory"])
+    parser.add_argument(
+        "--ray-worker-niceness",
+        type=int,
+        default=None,
+        help="RAY_worker_niceness for (d); default: what `orch submit` sets (0)",
+    )
+    parser.add_argument("--json", type=Path, default=None, help="also write the results here")
+    parser.add_argument("--memory-child", help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    if args.memory_child:
+        _memory_child(args.memory_child, args.horizon)
+        return 0
+    if args.quick:
+        args.horizon, args.iterations = 512, 2
+        args.skip = sorted({*args.skip, "subproc", "memory"})
+    its, warm, horizon = args.iterations, args.warmup, args.horizon
+    steps_per_env = its * horizon
+    meta = {**machine(), "argv": sys.argv[1:], "quick": args.quick, "config": {**THESIS, "horizon": horizon}}
+    print(f"{meta['date']}  {meta['cpus']} CPUs ({meta['cpu']}), load {meta['loadavg_at_start']}", flush=True)
+
+    results: dict[str, dict[str, Any]] = {}
+    results["limit"] = _run("limit", lambda: measure_limit(THESIS["num_envs"], steps_per_env, args.processes))
+    results["orch"] = _run("orch direct", lambda: measure_orch(its, warm, horizon))
+    if "sb3" not in args.skip:
+        results["sb3_dummy"] = _run("sb3 DummyVecEnv", lambda: measure_sb3("dummy", its, warm, horizon))
+        if "subproc" not in args.skip:
+            results["sb3_subproc"] = _run(
+                "sb3 SubprocVecEnv", lambda: measure_sb3("subproc", its, warm, horizon)
+            )
+    if "scheduler" not in args.skip:
+        results["scheduler"] = _run(
+            "orch submit --wait",
+            lambda: measure_scheduler(
+                its, warm, horizon, args.ray_worker_niceness, results["orch"]["threads"]
+            ),
+        )
+    results["limit_again"] = _run(
+        "limit again", lambda: measure_limit(THESIS["num_envs"], steps_per_env, args.processes)
+    )
+    memory = []
+    if "memory" not in args.skip:
+        for env_name in ("hopper", "humanoid"):
+            print(f"[{time.strftime('%H:%M:%S')}] memory of a 16-env {env_name} job ...", flush=True)
+            memory.append(measure_memory(env_name, horizon))
+
+    summary = _summary(results, memory, meta)
+    _print_report(results, memory, summary)
+    if args.json is not None:
+        write_json(args.json, {"meta": meta, "results": results, "memory": memory, "summary": summary})
+    print(json.dumps(summary, sort_keys=True))
+    return 0
+
+
+def _summary(
+    results: dict[str, dict[str, Any]], memory: list[dict[str, Any]], meta: dict[str, Any]
+) -> dict[str, Any]:
+    limit = (results["limit"]["steps_per_s"] + results["limit_again"]["steps_per_s"]) / 2
+    orch = results["orch"]["steps_per_s"]
+    sb3 = max((results[k]["steps_per_s"] for k in ("sb3_dummy", "sb3_subproc") if k in results), default=None)
+    via = results.get("scheduler", {}).get("steps_per_s")
+    profile = results["orch"]["profile"]
+    # Were the rollout at the limit, the time spent not stepping would still cap the fraction at this.
+    rollout_at_limit = results["orch"]["steps_per_iteration"] / limit
+    not_stepping = profile["iteration_s"] - profile["rollout_s"]
+    summary = {
+        "limit_steps_per_s": limit,
+        "sb3_steps_per_s": sb3,
+        "orch_steps_per_s": orch,
+        "orch_via_scheduler_steps_per_s": via,
+        "ratio_vs_sb3": orch / sb3 if sb3 else None,
+        "fraction_of_limit": orch / limit,
+        "scheduler_overhead": 1.0 - via / orch if via else None,
+        "fraction_bound_by_update": rollout_at_limit / (rollout_at_limit + not_stepping),
+        "rollout_fraction_of_limit": rollout_at_limit / profile["rollout_s"],
+        # per CPU-second: steadier than wall time on a busy machine (diagnostic, not the targets)
+        "limit_steps_per_cpu_s": _per_cpu(results, "limit", "limit_again"),
+        "orch_steps_per_cpu_s": _per_cpu(results, "orch"),
+        "sb3_dummy_steps_per_cpu_s": _per_cpu(results, "sb3_dummy"),
+        "quick": meta["quick"],
+        "date": meta["date"],
+        "loadavg_at_start": meta["loadavg_at_start"],
+    }
+    for m in memory:
+        summary[f"peak_rss_mib_{m['env']}"] = m["peak_rss_mib"]
+    return summary
+
+
+def _per_cpu(results: dict[str, dict[str, Any]], *keys: str) -> float | None:
+    parts = [results[k] for k in keys if k in results and results[k].get("cpu_s")]
+    return sum(r["steps"] for r in parts) / sum(r["cpu_s"] for r in parts) if parts else None
+
+
+def _print_report(
+    results: dict[str, dict[str, Any]], memory: list[dict[str, Any]], summary: dict[str, Any]
+) -> None:
+    names = {
+        "limit": "limit: raw mj_step, all cores",
+        "limit_again": "limit, measured again at the end",
+        "sb3_dummy": "SB3 PPO, DummyVecEnv",
+        "sb3_subproc": "SB3 PPO, SubprocVecEnv",
+        "orch": "orch Trainer, direct",
+        "scheduler": "orch submit --wait (local Ray)",
+    }
+    limit = summary["limit_steps_per_s"]
+    rows = [
+        [
+            names[k],
+            r["steps_per_s"],
+            r["steps_per_s"] / limit,
+            r["wall_s"],
+            r["steps"] / r["cpu_s"] if r.get("cpu_s") else "-",
+        ]
+        for k, r in results.items()
+    ]
+    print()
+    print(table(["measurement", "env steps/s", "of limit", "timed s", "steps/CPU-s"], rows))
+    p = results["orch"]["profile"]
+    print()
+    print("orch, one iteration (mean of the timed ones):")
+    prof_rows = [
+        ["rollout", p["rollout_s"]],
+        ["  env stepping (VecEnv.step: physics on all threads, env logic, sync)", p["env_step_s"]],
+        ["  policy inference, noise, rollout storage", p["policy_and_storage_s"]],
+        ["after the rollout (no stepping)", p["update_s"]],
+        ["  PPO epochs (ppo_update)", p["sgd_s"]],
+        ["  GAE", p["gae_s"]],
+        ["  flatten + normalise + log-probs (make_ppo_batch)", p["batch_s"]],
+        ["  values, normaliser update", p["other_update_s"]],
+        ["outside iterate (snapshot, Trainer)", p["outside_iterate_s"]],
+        ["iteration", p["iteration_s"]],
+    ]
+    print(table(["part", "seconds"], [[a, f"{b:.3f}"] for a, b in prof_rows]))
+    print(
+        f"rollout at {summary['rollout_fraction_of_limit']:.0%} of the limit; with the rollout at the limit, "
+        f"the time without stepping caps the fraction at {summary['fraction_bound_by_update']:.0%}"
+    )
+    for m in memory:
+        print(f"peak RSS, 16-env {m['env']} job: {m['peak_rss_mib']:.0f} MiB ({m['threads']} threads)")
+    print()
+    checks = [
+        f"{key} {summary[key]:.3f} (target {'<=' if key == 'scheduler_overhead' else '>='} {target})"
+        for key, target in TARGETS.items()
+        if summary.get(key) is not None
+    ]
+    print("; ".join(checks))
+    if summary["quick"]:
+        print("--quick: a check of the script, not figures for BENCHMARKS.md")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -276,3 +276,13 @@ def test_a_job_bigger_than_one_pass_gives_the_same_results(
     one_pass = evaluate(store_url, three, "hopper", episodes=3, steps_per_seed=80)
     monkeypatch.setattr(workers.evaluate, "MAX_STREAMS", 4)  # one snapshot (3 streams) per pass
     assert evaluate(store_url, three, "hopper", episodes=3, steps_per_seed=80) == one_pass
+
+
+def test_the_callers_torch_threads_are_restored(store_url: str, snapshots: list[SnapshotToEvaluate]) -> None:
+    before = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        evaluate(store_url, snapshots[:1], "hopper", episodes=1, steps_per_seed=5)
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(before)

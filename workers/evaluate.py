@@ -83,19 +83,23 @@ def evaluate(
     """
     if episodes < 1 or steps_per_seed < 1:
         raise ValueError(f"episodes and steps_per_seed must be at least 1; got {episodes}, {steps_per_seed}")
-    torch.set_num_threads(1)  # one job per CPU; also keeps elementwise kernels unsplit (batch-invariant)
     store = SnapshotStore(store_url)
     loaded = [load_policy(store, s.uri) for s in snapshots]
     results: list[SnapshotEvaluation | None] = [None] * len(snapshots)
-    for indices in passes(architecture_groups([policy for policy, _ in loaded]), episodes):
-        stacked = StackedPolicies.stack([loaded[i] for i in indices])
-        streams = make_streams(target, len(indices) * episodes)
-        try:
-            rows = run_streams(streams, stacked, episodes, steps_per_seed, deterministic)
-        finally:
-            streams.close()
-        for i, snapshot_rows in zip(indices, rows, strict=True):
-            results[i] = summarise(snapshots[i].snapshot_id, target, snapshot_rows)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # one job per CPU; also keeps elementwise kernels unsplit (batch-invariant)
+    try:
+        for indices in passes(architecture_groups([policy for policy, _ in loaded]), episodes):
+            stacked = StackedPolicies.stack([loaded[i] for i in indices])
+            streams = make_streams(target, len(indices) * episodes)
+            try:
+                rows = run_streams(streams, stacked, episodes, steps_per_seed, deterministic)
+            finally:
+                streams.close()
+            for i, snapshot_rows in zip(indices, rows, strict=True):
+                results[i] = summarise(snapshots[i].snapshot_id, target, snapshot_rows)
+    finally:
+        torch.set_num_threads(threads)  # a caller that also trains keeps its threads
     return [r for r in results if r is not None]
 
 

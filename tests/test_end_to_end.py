@@ -245,6 +245,11 @@ def test_detached_scheduler_survives_its_terminal_and_resume_after_a_crash(workd
     assert final["evaluations_done"] == final["evaluations_expected"] == 64
     n = counts(os.environ["ORCH_DB_URL"])
     assert n["snapshots"] == 32 and n["evaluations"] == 64 and n["train_metrics"] == 32
+    with Database(os.environ["ORCH_DB_URL"], create=False).session() as s:
+        first_eval, last_snapshot = s.execute(
+            text("SELECT (SELECT min(created_at) FROM evaluations), (SELECT max(created_at) FROM snapshots)")
+        ).one()
+    assert first_eval < last_snapshot  # snapshots are evaluated while training goes on
 
 
 def test_cancel_stops_a_running_experiment(workdir: Path) -> None:

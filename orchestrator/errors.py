@@ -52,13 +52,15 @@ class ShownError:
 def describe_error(exc: BaseException) -> ShownError | None:
     """Map an exception to what the CLI prints; None for errors that are bugs (let them raise)."""
     from db.errors import DatabaseError
-    from db.readonly import ReadOnlyViolation
+    from db.readonly import QueryError, ReadOnlyViolation
     from db.store import CorruptObjectError, StoreError
 
     if isinstance(exc, OrchError):
         return ShownError(str(exc), exc.hint, exc.exit_code)
-    if isinstance(exc, ReadOnlyViolation):
-        return ShownError(str(exc), "orch sql runs one SELECT or WITH statement", EXIT_BAD_INPUT)
+    if isinstance(exc, ReadOnlyViolation):  # its message says what is allowed
+        return ShownError(str(exc), None, EXIT_BAD_INPUT)
+    if isinstance(exc, QueryError):
+        return ShownError(str(exc), None, EXIT_FAILURE)
     if isinstance(exc, CorruptObjectError):
         return ShownError(str(exc), "the object store was modified; re-run the snapshot's run", 1)
     if isinstance(exc, StoreError):

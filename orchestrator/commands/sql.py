@@ -9,7 +9,7 @@ import typer
 from rich.table import Table
 
 from orchestrator.commands.common import DbOption, fail, out_console, print_json, settings_from, shows_errors
-from orchestrator.errors import EXIT_BAD_INPUT, EXIT_FAILURE
+from orchestrator.errors import EXIT_BAD_INPUT
 
 
 @shows_errors
@@ -20,17 +20,12 @@ def sql_command(
     db: str | None = DbOption,
 ) -> None:
     """Run one read-only query; writes of any kind are refused (exit code 2) and change nothing."""
-    from db.readonly import QueryError, ReadOnlyViolation, run_readonly_query
+    from db.readonly import run_readonly_query
 
     if csv_output and json_output:
         raise fail("--csv and --json exclude each other", code=EXIT_BAD_INPUT)
     settings = settings_from(db)
-    try:
-        columns, rows = run_readonly_query(settings.db_url, query)
-    except ReadOnlyViolation as exc:  # one line: the message says what is allowed
-        raise fail(str(exc), code=EXIT_BAD_INPUT) from None
-    except QueryError as exc:
-        raise fail(str(exc), code=EXIT_FAILURE) from None
+    columns, rows = run_readonly_query(settings.db_url, query)
     if json_output:
         print_json([dict(zip(columns, r, strict=True)) for r in rows])
     elif csv_output:

@@ -24,6 +24,7 @@ from workers.algos.gae import compute_gae
 from workers.algos.losses import entropy_bonus, policy_loss, value_loss
 from workers.algos.networks import Critic, GaussianPolicy
 from workers.algos.normalizer import RunningMeanStd
+from workers.algos.rollout import RolloutStorage, normalized_tensor
 from workers.fastenv import default_threads
 from workers.sampling import VecEnv
 from workers.snapshot import (
@@ -84,10 +85,6 @@ class PPOBatch(NamedTuple):
     """[B] value targets."""
 
 
-def _normalized_tensor(obs_rms: RunningMeanStd, obs: np.ndarray) -> torch.Tensor:
-    return torch.from_numpy(obs_rms.normalize(obs).astype(np.float32))
-
-
 def collect_rollout(
     vec_env: VecEnv,
     policy: GaussianPolicy,
@@ -98,51 +95,36 @@ def collect_rollout(
 ) -> RolloutBatch:
     """Step `vec_env` (already reset) for `horizon` steps with actions sampled from `policy`."""
     n, obs_dim, act_dim = vec_env.num_envs, vec_env.obs_dim, vec_env.act_dim
-    obs = torch.empty(horizon, n, obs_dim, dtype=torch.float64)
-    next_obs = torch.empty(horizon, n, obs_dim, dtype=torch.float64)
-    actions = torch.empty(horizon, n, act_dim, dtype=torch.float32)
-    rewards = torch.empty(horizon, n, dtype=torch.float32)
-    terminated = torch.empty(horizon, n, dtype=torch.bool)
-    dones = torch.empty(horizon, n, dtype=torch.bool)
+    storage = RolloutStorage(horizon, n, obs_dim, act_dim)
     noise = torch.randn(horizon, n, act_dim, generator=generator)
-    # numpy views of the same memory, and reusable buffers, so the loop below allocates little.
-    obs_np, next_obs_np, actions_np = obs.numpy(), next_obs.numpy(), actions.numpy()
-    rewards_np, terminated_np, dones_np = rewards.numpy(), terminated.numpy(), dones.numpy()
+    # reusable buffers for the policy's input, so the loop below allocates little
     normalized64 = np.empty((n, obs_dim), dtype=np.float64)
     normalized32 = np.empty((n, obs_dim), dtype=np.float32)
     normalized = torch.from_numpy(normalized32)
-    finished_returns: list[float] = []
-    finished_lengths: list[int] = []
 
     current = vec_env.last_obs
     with torch.no_grad():
         for t in range(horizon):
-            obs_np[t] = current
+            storage.add_obs(t, current)
             obs_rms.normalize(current, out=normalized64)
             normalized32[:] = normalized64
-            actions[t] = policy.sample(normalized, noise[t])
-            step = vec_env.step(actions_np[t])
-            rewards_np[t] = step.rewards
-            terminated_np[t] = step.terminated
-            np.logical_or(step.terminated, step.truncated, out=dones_np[t])
-            next_obs_np[t] = step.final_obs
-            if dones_np[t].any():
-                finished_returns.extend(step.episode_returns[dones_np[t]].tolist())
-                finished_lengths.extend(step.episode_lengths[dones_np[t]].tolist())
+            storage.actions[t] = policy.sample(normalized, noise[t])
+            step = vec_env.step(storage.actions_np[t])
+            storage.add_step(t, step)
             current = step.obs
-        values = critic(_normalized_tensor(obs_rms, obs_np))
-        next_values = critic(_normalized_tensor(obs_rms, next_obs_np))
+        values = critic(normalized_tensor(obs_rms, storage.obs.numpy()))
+        next_values = critic(normalized_tensor(obs_rms, storage.next_obs.numpy()))
 
     return RolloutBatch(
-        obs=obs,
-        actions=actions,
-        rewards=rewards,
+        obs=storage.obs,
+        actions=storage.actions,
+        rewards=storage.rewards,
         values=values,
         next_values=next_values,
-        terminated=terminated,
-        dones=dones,
-        episode_returns=torch.tensor(finished_returns, dtype=torch.float64),
-        episode_lengths=torch.tensor(finished_lengths, dtype=torch.int64),
+        terminated=storage.terminated,
+        dones=storage.dones,
+        episode_returns=storage.episode_returns,
+        episode_lengths=storage.episode_lengths,
     )
 
 
@@ -159,7 +141,7 @@ def make_ppo_batch(
     the updated normaliser; calling this after `obs_rms.update` does the same.
     """
     horizon, n, obs_dim = rollout.obs.shape
-    obs = _normalized_tensor(obs_rms, rollout.obs.reshape(horizon * n, obs_dim).numpy())
+    obs = normalized_tensor(obs_rms, rollout.obs.reshape(horizon * n, obs_dim).numpy())
     actions = rollout.actions.reshape(horizon * n, -1)
     with torch.no_grad():
         logp_old = policy.log_prob(obs, actions)

@@ -52,6 +52,7 @@ from workers.algos.ppo import (
     ppo_update,
     schedule_multiplier,
 )
+from workers.algos.rollout import RolloutStorage, normalized_tensor
 from workers.envs import make as make_env
 from workers.sampling import VecEnv
 from workers.snapshot import (
@@ -123,60 +124,42 @@ def collect_joint_rollout(
     pro_dim, adv_dim = protagonist.policy.act_dim, adversary.policy.act_dim
     if pro_dim + adv_dim != vec_env.act_dim:
         raise ValueError(f"policies act in {pro_dim} + {adv_dim} dims, the env takes {vec_env.act_dim}")
-    obs = torch.empty(horizon, n, obs_dim, dtype=torch.float64)
-    next_obs = torch.empty(horizon, n, obs_dim, dtype=torch.float64)
-    actions = torch.empty(horizon, n, pro_dim + adv_dim, dtype=torch.float32)
-    rewards = torch.empty(horizon, n, dtype=torch.float32)
-    terminated = torch.empty(horizon, n, dtype=torch.bool)
-    dones = torch.empty(horizon, n, dtype=torch.bool)
+    storage = RolloutStorage(horizon, n, obs_dim, pro_dim + adv_dim)
+    actions = storage.actions
     noise = torch.randn(horizon, n, pro_dim + adv_dim, generator=generator)
-    obs_np, next_obs_np, actions_np = obs.numpy(), next_obs.numpy(), actions.numpy()
-    rewards_np, terminated_np, dones_np = rewards.numpy(), terminated.numpy(), dones.numpy()
     shared_rms = protagonist.obs_rms is adversary.obs_rms
-    finished_returns: list[float] = []
-    finished_lengths: list[int] = []
 
     current = vec_env.last_obs
     with torch.no_grad():
         for t in range(horizon):
-            obs_np[t] = current
-            pro_in = _normalized(protagonist.obs_rms, current)
-            adv_in = pro_in if shared_rms else _normalized(adversary.obs_rms, current)
+            storage.add_obs(t, current)
+            pro_in = normalized_tensor(protagonist.obs_rms, current)
+            adv_in = pro_in if shared_rms else normalized_tensor(adversary.obs_rms, current)
             actions[t, :, :pro_dim] = protagonist.policy.sample(pro_in, noise[t, :, :pro_dim])
             actions[t, :, pro_dim:] = adversary.policy.sample(adv_in, noise[t, :, pro_dim:])
-            step = vec_env.step(actions_np[t])
-            rewards_np[t] = step.rewards
-            terminated_np[t] = step.terminated
-            np.logical_or(step.terminated, step.truncated, out=dones_np[t])
-            next_obs_np[t] = step.final_obs
-            if dones_np[t].any():
-                finished_returns.extend(step.episode_returns[dones_np[t]].tolist())
-                finished_lengths.extend(step.episode_lengths[dones_np[t]].tolist())
+            step = vec_env.step(storage.actions_np[t])
+            storage.add_step(t, step)
             current = step.obs
 
     return JointRollout(
-        obs=obs,
-        next_obs=next_obs,
+        obs=storage.obs,
+        next_obs=storage.next_obs,
         protagonist_actions=actions[:, :, :pro_dim].contiguous(),
         adversary_actions=actions[:, :, pro_dim:].contiguous(),
-        rewards=rewards,
-        terminated=terminated,
-        dones=dones,
-        episode_returns=torch.tensor(finished_returns, dtype=torch.float64),
-        episode_lengths=torch.tensor(finished_lengths, dtype=torch.int64),
+        rewards=storage.rewards,
+        terminated=storage.terminated,
+        dones=storage.dones,
+        episode_returns=storage.episode_returns,
+        episode_lengths=storage.episode_lengths,
     )
-
-
-def _normalized(obs_rms: RunningMeanStd, obs: np.ndarray) -> torch.Tensor:
-    return torch.from_numpy(obs_rms.normalize(obs).astype(np.float32))
 
 
 def critic_values(critic: Critic, obs_rms: RunningMeanStd, rollout: JointRollout) -> CriticValues:
     """V(s_t) and V(s_{t+1}) of a rollout, [T, N] each."""
     with torch.no_grad():
         return CriticValues(
-            critic(_normalized(obs_rms, rollout.obs.numpy())),
-            critic(_normalized(obs_rms, rollout.next_obs.numpy())),
+            critic(normalized_tensor(obs_rms, rollout.obs.numpy())),
+            critic(normalized_tensor(obs_rms, rollout.next_obs.numpy())),
         )
 
 
@@ -189,7 +172,7 @@ def make_batch(
 ) -> PPOBatch:
     """Flatten one side's samples ([T, N, ...] -> [T * N, ...]); as `ppo.make_ppo_batch`, observations
     and `logp_old` use the normaliser as it is now (already updated with this rollout)."""
-    flat_obs = _normalized(obs_rms, obs.reshape(-1, obs.shape[-1]).numpy())
+    flat_obs = normalized_tensor(obs_rms, obs.reshape(-1, obs.shape[-1]).numpy())
     flat_actions = actions.reshape(-1, actions.shape[-1])
     with torch.no_grad():
         logp_old = policy.log_prob(flat_obs, flat_actions)

@@ -38,10 +38,6 @@ class BadInputError(OrchError):
     exit_code = EXIT_BAD_INPUT
 
 
-class NotFound(BadInputError):
-    pass
-
-
 @dataclass(frozen=True)
 class ShownError:
     message: str
@@ -51,7 +47,7 @@ class ShownError:
 
 def describe_error(exc: BaseException) -> ShownError | None:
     """Map an exception to what the CLI prints; None for errors that are bugs (let them raise)."""
-    from db.errors import DatabaseError
+    from db.errors import DatabaseError, NotFoundError
     from db.readonly import QueryError, ReadOnlyViolation
     from db.store import CorruptObjectError, StoreError
 
@@ -61,6 +57,8 @@ def describe_error(exc: BaseException) -> ShownError | None:
         return ShownError(str(exc), None, EXIT_BAD_INPUT)
     if isinstance(exc, QueryError):
         return ShownError(str(exc), None, EXIT_FAILURE)
+    if isinstance(exc, NotFoundError):
+        return ShownError(str(exc), "`orch status` lists experiments", EXIT_BAD_INPUT)
     if isinstance(exc, CorruptObjectError):
         return ShownError(str(exc), "the object store was modified; re-run the snapshot's run", 1)
     if isinstance(exc, StoreError):

@@ -7,7 +7,6 @@ from dataclasses import dataclass
 
 from sqlalchemy import select, update
 
-from db.errors import NotFoundError
 from db.models import (
     Experiment,
     ExperimentStatus,
@@ -16,9 +15,9 @@ from db.models import (
     RunStatus,
     TargetEnv,
 )
-from db.queries import get_experiment
+from db.queries import get_experiment, pending_evaluations
 from db.session import Database
-from orchestrator.errors import BadInputError, SpecError
+from orchestrator.errors import SpecError
 from orchestrator.spec import EvaluateSpec, GridSpec
 
 UNFINISHED = (RunStatus.PENDING, RunStatus.RUNNING, RunStatus.FAILED, RunStatus.CANCELLED)
@@ -132,23 +131,28 @@ def record_grid(db: Database, grid: GridSpec) -> SubmitOutcome:
         )
 
 
-def prepare_resume(db: Database, name: str) -> int:
-    """Put every unfinished run of the experiment back in the queue. Returns how many there are."""
+def prepare_resume(db: Database, name: str) -> tuple[int, int]:
+    """Put every unfinished run back in the queue; (runs to train, evaluations to do).
+
+    With nothing left to do the experiment is marked finished.
+    """
     with db.session() as s:
-        exp = _experiment(s, name)
+        exp = get_experiment(s, name)
         result = s.execute(
             update(Run)
             .where(Run.experiment_id == exp.id, Run.status.in_(UNFINISHED))
             .values(status=RunStatus.PENDING, attempts=0, error=None)
         )
-        exp.status = ExperimentStatus.PENDING
-        return int(result.rowcount or 0)
+        runs = int(result.rowcount or 0)
+        evaluations = len(pending_evaluations(s, exp.id))
+        exp.status = ExperimentStatus.PENDING if runs or evaluations else ExperimentStatus.FINISHED
+        return runs, evaluations
 
 
 def request_cancel(db: Database, name: str) -> int:
     """Mark the experiment cancelled; a running scheduler sees it and stops its jobs."""
     with db.session() as s:
-        exp = _experiment(s, name)
+        exp = get_experiment(s, name)
         exp.status = ExperimentStatus.CANCELLED
         result = s.execute(
             update(Run)
@@ -156,10 +160,3 @@ def request_cancel(db: Database, name: str) -> int:
             .values(status=RunStatus.CANCELLED)
         )
         return int(result.rowcount or 0)
-
-
-def _experiment(s, name: str) -> Experiment:  # type: ignore[no-untyped-def]
-    try:
-        return get_experiment(s, name)
-    except NotFoundError as exc:
-        raise BadInputError(str(exc), hint="`orch status` lists experiments") from None

@@ -265,10 +265,12 @@ def test_cancel_stops_a_running_experiment(workdir: Path) -> None:
     assert set(final["runs_by_status"]) <= {"cancelled", "finished"}
 
 
-def test_unknown_experiment_is_exit_2() -> None:
-    result = CliRunner().invoke(app, ["status", "no-such-experiment", "--db", "sqlite:///:memory:"])
-    assert result.exit_code == 2
-    assert "no experiment named" in result.output
+@pytest.mark.parametrize("command", ["status", "resume", "cancel", "report"])
+def test_unknown_experiment_is_exit_2(command: str, workdir: Path) -> None:
+    result = CliRunner().invoke(app, [command, "no-such-experiment"])
+    assert result.exit_code == 2, result.output
+    assert "no experiment named 'no-such-experiment'" in result.output
+    assert "orch status" in result.output  # the hint
 
 
 def _pid_alive(pid: int) -> bool:

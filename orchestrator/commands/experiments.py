@@ -126,6 +126,15 @@ def _live_scheduler(database, name: str):  # type: ignore[no-untyped-def]
     return sched
 
 
+def _refuse_if_running(database, name: str) -> None:  # type: ignore[no-untyped-def]
+    live = _live_scheduler(database, name)
+    if live is not None:
+        raise BadInputError(
+            f"experiment {name!r} already has a running scheduler (pid {live.pid} on {live.host})",
+            hint=f"`orch status {name}` shows its progress",
+        )
+
+
 def _pid_alive(pid: int) -> bool:
     try:
         os.kill(pid, 0)
@@ -143,12 +152,7 @@ def _pid_alive(pid: int) -> bool:
 def _start_scheduler(  # type: ignore[no-untyped-def]
     database, settings: Settings, name: str, *, wait: bool, quiet: bool = False, train_cpus: int = 1
 ) -> None:
-    live = _live_scheduler(database, name)
-    if live is not None:
-        raise BadInputError(
-            f"experiment {name!r} already has a running scheduler (pid {live.pid} on {live.host})",
-            hint=f"`orch status {name}` shows its progress",
-        )
+    _refuse_if_running(database, name)
     console = out_console()
     if not wait:
         from orchestrator.scheduler import spawn_detached
@@ -188,16 +192,12 @@ def status_command(
     db: str | None = DbOption,
 ) -> None:
     """Runs by state, progress, evaluations done/total, and whether the scheduler is alive."""
-    from db.errors import NotFoundError
     from db.queries import experiment_summaries
 
     settings = settings_from(db)
     database = _database(settings)
-    try:
-        with database.session() as s:
-            summaries = experiment_summaries(s, experiment, with_runs=experiment is not None)
-    except NotFoundError as exc:
-        raise BadInputError(str(exc), hint="`orch status` lists experiments") from None
+    with database.session() as s:
+        summaries = experiment_summaries(s, experiment, with_runs=experiment is not None)
     if json_output:
         data = [x.to_dict() for x in summaries]
         print_json(data[0] if experiment is not None else data)
@@ -288,45 +288,18 @@ def resume_command(
     store: str | None = StoreOption,
 ) -> None:
     """Continue unfinished work (after a crash, a reboot or a cancel)."""
-    from db.queries import pending_evaluations
     from orchestrator.experiments import prepare_resume
 
     settings = settings_from(db, store)
     database = _database(settings)
-    live = _live_scheduler_or_none(database, experiment)
-    if live is not None:
-        raise BadInputError(
-            f"experiment {experiment!r} already has a running scheduler (pid {live.pid} on {live.host})",
-            hint=f"`orch status {experiment}` shows its progress",
-        )
-    runs = prepare_resume(database, experiment)
-    from db.queries import get_experiment
-
-    with database.session() as s:
-        evals = len(pending_evaluations(s, get_experiment(s, experiment).id))
+    _refuse_if_running(database, experiment)
+    runs, evals = prepare_resume(database, experiment)
     console = out_console()
     if runs == 0 and evals == 0:
-        with database.session() as s:
-            get_experiment(s, experiment).status = _finished()
         console.print(f"experiment {experiment}: nothing left to do")
         return
     console.print(f"experiment {experiment}: {runs} runs to continue, {evals} evaluations to do")
     _start_scheduler(database, settings, experiment, wait=wait, train_cpus=train_cpus)
-
-
-def _finished():  # type: ignore[no-untyped-def]
-    from db.models import ExperimentStatus
-
-    return ExperimentStatus.FINISHED
-
-
-def _live_scheduler_or_none(database, name: str):  # type: ignore[no-untyped-def]
-    from db.errors import NotFoundError
-
-    try:
-        return _live_scheduler(database, name)
-    except NotFoundError as exc:
-        raise BadInputError(str(exc), hint="`orch status` lists experiments") from None
 
 
 @shows_errors

@@ -25,7 +25,6 @@ def report_command(
     db: str | None = DbOption,
 ) -> None:
     """Plots and tables of an experiment's results (Plotly, works offline)."""
-    from db.errors import NotFoundError
     from db.results import experiment_results
     from db.session import Database
     from orchestrator.report import build_report
@@ -35,8 +34,6 @@ def report_command(
     try:
         with database.session() as s:
             results = experiment_results(s, experiment)
-    except NotFoundError as exc:
-        raise BadInputError(str(exc), hint="`orch status` lists experiments") from None
     finally:
         database.dispose()
     page = build_report(results, threshold=threshold, reps=reps)

@@ -35,7 +35,7 @@ from db.models import (
     TrainMetric,
     utcnow,
 )
-from db.queries import pending_evaluations
+from db.queries import experiment_targets, pending_evaluations
 from db.session import Database
 from orchestrator.settings import Settings
 from orchestrator.spec import EvaluateSpec, configuration_labels
@@ -166,6 +166,7 @@ class Scheduler:
         self._last_beat = 0.0
         self._sched_id = 0
         self.labels: dict[int, str] = {}
+        self.targets: list[tuple[int, str]] = []
         self._evals_done = 0
         self._evals_total = 0
         self._evals_expected = 0
@@ -218,6 +219,7 @@ class Scheduler:
             runs = list(s.scalars(select(Run).where(Run.experiment_id == exp.id).order_by(Run.id)))
             labels = configuration_labels([json.loads(r.config_json) for r in runs])
             self.labels = {r.id: f"{label} seed={r.seed}" for r, label in zip(runs, labels, strict=True)}
+            self.targets = experiment_targets(s, exp.id)
             for sid, uri, tid, tname in pending_evaluations(s, exp.id):
                 self.queue.add(sid, uri, tid, tname)
         self._refresh_eval_counts()
@@ -234,7 +236,7 @@ class Scheduler:
         actor_cls, eval_fn = _ray_remote_classes(self.train_cpus, 1)
         slots = max(1, int(cpus))
         train_slots = max(1, slots // self.train_cpus)
-        default_train = max(1, train_slots - 1) if self._targets() and train_slots > 1 else train_slots
+        default_train = max(1, train_slots - 1) if self.targets and train_slots > 1 else train_slots
         max_train = self.max_training_jobs or default_train
         max_eval = self.max_eval_jobs or slots
         self.display.message(
@@ -327,9 +329,9 @@ class Scheduler:
         node = _get_quietly(ray, job.node_ref)
         new_snaps = self._record_iterations(job.run_id, results, node)
         for sid, uri in new_snaps:
-            for tid, tname in self._targets():
+            for tid, tname in self.targets:
                 self.queue.add(sid, uri, tid, tname)
-        self._evals_total += len(new_snaps) * len(self._targets())
+        self._evals_total += len(new_snaps) * len(self.targets)
         self.display.evaluations(self._evals_done, max(self._evals_total, self._evals_expected))
         last_iter = results[-1].iteration if results else 0
         if last_iter >= job.total_iterations or not results:
@@ -486,14 +488,6 @@ class Scheduler:
         self.display.evaluations(self._evals_done, max(self._evals_total, self._evals_expected))
 
     # --- bookkeeping ----------------------------------------------------------------------------
-    def _targets(self) -> list[tuple[int, str]]:
-        if not hasattr(self, "_target_cache"):
-            from db.queries import experiment_targets
-
-            with self.db.session() as s:
-                self._target_cache = experiment_targets(s, self.experiment_id)
-        return self._target_cache
-
     def _refresh_eval_counts(self) -> None:
         from db.queries import experiment_summaries
 

@@ -135,6 +135,17 @@ def _config(iterations: int, **overrides: Any) -> Any:
     return TrainConfig(seed=0, total_timesteps=iterations * per_iteration, snapshot_every=10_000, **params)
 
 
+def _children_cpu(vec_env: Any) -> float:
+    """CPU seconds the VecEnv's env processes have used so far (Linux /proc)."""
+    total = 0.0
+    ticks = os.sysconf("SC_CLK_TCK")
+    for pid in vec_env._runner.child_pids:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        total += (int(fields[11]) + int(fields[12])) / ticks  # utime, stime
+    return total
+
+
 def measure_orch(iterations: int, warmup: int, horizon: int) -> dict[str, Any]:
     import workers.algos.ppo as ppo
     from workers.train import Trainer
@@ -149,26 +160,35 @@ def measure_orch(iterations: int, warmup: int, horizon: int) -> dict[str, Any]:
         vec_env = trainer.algorithm.vec_env
         for _ in range(warmup):
             trainer.run_iterations(1)
+        processes: list[dict[str, float]] = [{} for _ in range(vec_env.processes)]
         with contextlib.ExitStack() as stack:
-            stack.enter_context(_timed(vec_env, "step", totals))
             for name in ("ppo_update", "compute_gae", "make_ppo_batch"):
                 stack.enter_context(_timed(ppo, name, totals))
             started, cpu_started = time.perf_counter(), time.process_time()
+            children_cpu_started = _children_cpu(vec_env)
             for _ in range(iterations):
                 it_started = time.perf_counter()
                 (result,) = trainer.run_iterations(1)
                 rows.append({**result.metrics, "wall_s": time.perf_counter() - it_started})
+                for sums, part in zip(processes, vec_env.collect_profile(), strict=True):
+                    for key, value in part.items():
+                        sums[key] = sums.get(key, 0.0) + value / iterations
             wall, cpu = time.perf_counter() - started, time.process_time() - cpu_started
-        threads, fast = vec_env.threads, vec_env.fast
+            cpu += _children_cpu(vec_env) - children_cpu_started
+        env_processes, fast = vec_env.processes, vec_env.fast
     steps = iterations * config.iteration_timesteps
     n = float(iterations)
     rollout = sum(r["rollout_s"] for r in rows) / n
     update_total = sum(r["update_s"] for r in rows) / n
+    busiest = max(processes, key=lambda p: sum(p.values()))
     profile = {
         "iteration_s": wall / n,
         "rollout_s": rollout,
-        "env_step_s": totals.get("step", 0.0) / n,
-        "policy_and_storage_s": rollout - totals.get("step", 0.0) / n,
+        "env_step_s": busiest["stepping_s"],
+        "sampling_s": busiest["sampling_s"],
+        "storing_s": busiest["storing_s"],
+        "rollout_other_s": rollout - sum(busiest.values()),
+        "env_processes": processes,
         "update_s": update_total,
         "sgd_s": totals.get("ppo_update", 0.0) / n,
         "gae_s": totals.get("compute_gae", 0.0) / n,
@@ -183,7 +203,7 @@ def measure_orch(iterations: int, warmup: int, horizon: int) -> dict[str, Any]:
         "steps_per_iteration": config.iteration_timesteps,
         "wall_s": wall,
         "cpu_s": cpu,
-        "threads": threads,
+        "processes": env_processes,
         "fast_path": fast,
         "profile": profile,
     }
@@ -382,17 +402,33 @@ def _memory_child(env_name: str, horizon: int) -> None:
         started = time.perf_counter()
         t.run_iterations(1)
         wall = time.perf_counter() - started
-        threads = t.algorithm.vec_env.threads
+        processes = t.algorithm.vec_env.processes
+        children = [_peak_rss_mib(pid) for pid in t.algorithm.vec_env._runner.child_pids]
     peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     print(
         json.dumps(
-            {"env": env_name, "peak_rss_mib": peak_kib / 1024, "iteration_s": wall, "threads": threads}
+            {
+                "env": env_name,
+                "peak_rss_mib": peak_kib / 1024,
+                "env_process_peak_rss_mib": children,
+                "iteration_s": wall,
+                "processes": processes,
+            }
         )
     )
 
 
+def _peak_rss_mib(pid: int) -> float:
+    """VmHWM of a live process: its peak resident set (pages it shares with others count in full)."""
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith("VmHWM:"):
+                return int(line.split()[1]) / 1024
+    return float("nan")
+
+
 def measure_memory(env_name: str, horizon: int) -> dict[str, Any]:
-    """Peak RSS of a process running one iteration of a 16-env job (threads share it)."""
+    """Peak RSS of the process running one iteration of a 16-env job, and of its env processes."""
     cmd = [
         sys.executable,
         str(Path(__file__).resolve()),
@@ -460,7 +496,7 @@ def main(argv: list[str] | None = None) -> int:
         results["scheduler"] = _run(
             "orch submit --wait",
             lambda: measure_scheduler(
-                its, warm, horizon, args.ray_worker_niceness, results["orch"]["threads"]
+                its, warm, horizon, args.ray_worker_niceness, results["orch"]["processes"]
             ),
         )
     results["limit_again"] = _run(
@@ -548,8 +584,10 @@ def _print_report(
     print("orch, one iteration (mean of the timed ones):")
     prof_rows = [
         ["rollout", p["rollout_s"]],
-        ["  env stepping (VecEnv.step: physics on all threads, env logic, sync)", p["env_step_s"]],
-        ["  policy inference, noise, rollout storage", p["policy_and_storage_s"]],
+        ["  env stepping: physics and env logic (busiest env process)", p["env_step_s"]],
+        ["  policy inference, in the env processes (busiest)", p["sampling_s"]],
+        ["  rollout storage, in the env processes (busiest)", p["storing_s"]],
+        ["  waiting for the other processes, copies, critic values", p["rollout_other_s"]],
         ["after the rollout (no stepping)", p["update_s"]],
         ["  PPO epochs (ppo_update)", p["sgd_s"]],
         ["  GAE", p["gae_s"]],
@@ -564,7 +602,11 @@ def _print_report(
         f"the time without stepping caps the fraction at {summary['fraction_bound_by_update']:.0%}"
     )
     for m in memory:
-        print(f"peak RSS, 16-env {m['env']} job: {m['peak_rss_mib']:.0f} MiB ({m['threads']} threads)")
+        children = ", ".join(f"{c:.0f}" for c in m["env_process_peak_rss_mib"]) or "none"
+        print(
+            f"peak RSS, 16-env {m['env']} job: {m['peak_rss_mib']:.0f} MiB; its env processes: {children} MiB"
+            f" ({m['processes']} processes)"
+        )
     print()
     checks = [
         f"{key} {summary[key]:.3f} (target {'<=' if key == 'scheduler_overhead' else '>='} {target})"

@@ -128,7 +128,7 @@ def _ray_remote_classes(train_cpus: int, eval_cpus: int) -> tuple[Any, Any]:
         def pid(self) -> int:
             return os.getpid()
 
-    # a training job steps its envs on as many threads as it has CPUs (workers.fastenv)
+    # a training job steps its envs in as many processes as it has CPUs (workers.envgroups)
     actor_cls = ray.remote(
         num_cpus=train_cpus,
         max_restarts=0,

@@ -108,7 +108,8 @@ def test_submit_wait_trains_snapshots_evaluates_and_resubmit_adds_nothing(workdi
         snap_id, uri = s.execute(text("SELECT id, uri FROM snapshots ORDER BY id LIMIT 1")).one()
         s.execute(
             text(
-                "DELETE FROM episodes WHERE evaluation_id IN (SELECT id FROM evaluations WHERE snapshot_id = :i)"
+                "DELETE FROM episodes WHERE evaluation_id IN"
+                " (SELECT id FROM evaluations WHERE snapshot_id = :i)"
             ),
             {"i": snap_id},
         )

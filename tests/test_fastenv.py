@@ -3,7 +3,11 @@ Gymnasium path of every target and adversary variant, through resets, terminatio
 
 from __future__ import annotations
 
-import threading
+import os
+import signal
+import subprocess
+import sys
+import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -11,10 +15,23 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
+import workers.envgroups
 import workers.sampling
+from workers.actors import NumpyActor
+from workers.algos.networks import GaussianPolicy
+from workers.algos.normalizer import RunningMeanStd
+from workers.algos.rollout import actor_params
+from workers.envgroups import EnvProcessError
 from workers.envs import make
 from workers.fastenv import default_threads, fast_spec
+from workers.fastenv.hopper import HopperBatch
 from workers.sampling import VecEnv
+
+
+@pytest.fixture
+def small_groups(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Groups of 1 env, so that even 2- or 3-env VecEnvs step in several processes."""
+    monkeypatch.setattr(workers.sampling, "GROUP_SIZE", 1)
 
 
 def random_actions(seed: int, steps: int, n: int, dim: int, scale: float = 0.8) -> np.ndarray:
@@ -51,17 +68,17 @@ def assert_matches_gymnasium(vec: VecEnv, references: Sequence[gym.Env], actions
     return events
 
 
-def test_hopper_equals_gymnasium_hopper_v5() -> None:
-    with VecEnv("hopper", 3, seed=7, threads=2) as vec:
-        assert vec.fast and vec.threads == 2
+def test_hopper_equals_gymnasium_hopper_v5(small_groups: None) -> None:
+    with VecEnv("hopper", 3, seed=7, processes=2) as vec:
+        assert vec.fast and vec.processes == 2
         refs = [gym.make("Hopper-v5") for _ in range(3)]
         events = assert_matches_gymnasium(vec, refs, random_actions(0, 400, 3, 3))
     assert events == {"terminated"}
 
 
-def test_humanoid_equals_gymnasium_humanoid_v5() -> None:
-    with VecEnv("humanoid", 2, seed=3, threads=2) as vec:
-        assert vec.fast
+def test_humanoid_equals_gymnasium_humanoid_v5(small_groups: None) -> None:
+    with VecEnv("humanoid", 2, seed=3, processes=2) as vec:
+        assert vec.fast and vec.processes == 2
         refs = [gym.make("Humanoid-v5") for _ in range(2)]
         events = assert_matches_gymnasium(vec, refs, random_actions(1, 120, 2, 17, scale=0.4))
     assert events == {"terminated"}
@@ -97,21 +114,23 @@ VARIANTS = [
 
 
 @pytest.mark.parametrize("name, kwargs", VARIANTS, ids=[f"{n}-{sorted(k)}" for n, k in VARIANTS])
-def test_target_and_adversary_variants_equal_their_gymnasium_envs(name: str, kwargs: dict) -> None:
+def test_target_and_adversary_variants_equal_their_gymnasium_envs(
+    small_groups: None, name: str, kwargs: dict
+) -> None:
     steps = 250 if name.startswith("hopper") else 80
-    with VecEnv(name, 2, seed=11, env_kwargs=kwargs, threads=2) as vec:
+    with VecEnv(name, 2, seed=11, env_kwargs=kwargs, processes=2) as vec:
         assert vec.fast
         refs = [make(name, **kwargs) for _ in range(2)]
         scale = 0.8 if name.startswith("hopper") else 0.4
         assert_matches_gymnasium(vec, refs, random_actions(3, steps, 2, vec.act_dim, scale))
 
 
-def test_results_do_not_depend_on_the_number_of_threads() -> None:
+def test_results_do_not_depend_on_the_number_of_processes(small_groups: None) -> None:
     actions = random_actions(4, 200, 5, 3)
     outcomes = []
-    for threads in (1, 2, 5):
-        with VecEnv("hopper", 5, seed=0, threads=threads) as vec:
-            assert vec.threads == threads
+    for processes in (1, 2, 5):
+        with VecEnv("hopper", 5, seed=0, processes=processes) as vec:
+            assert vec.processes == processes
             vec.reset()
             rows = [vec.step(a) for a in actions]
             outcomes.append([(r.obs.copy(), r.rewards.copy(), r.terminated.copy()) for r in rows[-3:]])
@@ -154,37 +173,235 @@ def test_hopper_without_position_exclusion_is_covered(monkeypatch: pytest.Monkey
         assert_matches_gymnasium(vec, [factory("x") for _ in range(2)], random_actions(5, 100, 2, 3))
 
 
-def _stepping_threads() -> list[threading.Thread]:
-    return [t for t in threading.enumerate() if t.name.startswith("orch-")]
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # a zombie (exited, not yet reaped) counts as gone
+    with open(f"/proc/{pid}/stat") as f:
+        return f.read().split(")")[-1].split()[0] != "Z"
 
 
-def test_close_stops_the_stepping_threads() -> None:
-    before = len(_stepping_threads())
-    vec = VecEnv("hopper", 4, seed=0, threads=3)
-    assert len(_stepping_threads()) == before + 2  # the caller's thread steps the first slice
+def _wait_gone(pids: Sequence[int], timeout: float = 10.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if not any(_alive(pid) for pid in pids):
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def test_close_stops_the_env_processes() -> None:
+    vec = VecEnv("hopper", 24, seed=0, processes=3)
+    pids = vec._runner.child_pids
+    assert vec.processes == 3 and len(pids) == 2  # this process steps the first share
+    assert all(_alive(pid) for pid in pids)
     vec.close()
     vec.close()  # idempotent
-    assert len(_stepping_threads()) == before
+    assert _wait_gone(pids)
 
 
-def test_an_unclosed_vec_env_stops_its_threads_when_collected() -> None:
+def test_an_unclosed_vec_env_stops_its_processes_when_collected() -> None:
     import gc
 
-    before = len(_stepping_threads())
-    vec = VecEnv("hopper", 4, seed=0, threads=2)
+    vec = VecEnv("hopper", 16, seed=0, processes=2)
+    pids = vec._runner.child_pids
     vec.reset()
-    vec.step(np.zeros((4, 3)))
+    vec.step(np.zeros((16, 3)))
     del vec
     gc.collect()
-    assert len(_stepping_threads()) == before
+    assert _wait_gone(pids)
 
 
-def test_an_error_in_a_helper_thread_reaches_the_caller() -> None:
-    with VecEnv("hopper", 2, seed=0, threads=2) as vec:
+def test_env_processes_exit_when_their_parent_is_killed() -> None:
+    script = (
+        "import sys, os, time; sys.path.insert(0, sys.argv[1]);"
+        "from workers.sampling import VecEnv;"
+        "v = VecEnv('hopper', 16, seed=0, processes=2); v.reset();"
+        "print(v._runner.child_pids[0], flush=True); time.sleep(60)"
+    )
+    root = str(Path(__file__).resolve().parents[1])
+    proc = subprocess.Popen([sys.executable, "-c", script, root], stdout=subprocess.PIPE, text=True)
+    try:
+        assert proc.stdout is not None
+        child = int(proc.stdout.readline())
+        assert _alive(child)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+        assert _wait_gone([child])
+    finally:
+        proc.kill()
+
+
+def test_an_error_in_an_env_process_reaches_the_caller(monkeypatch: pytest.MonkeyPatch) -> None:
+    parent = os.getpid()
+    real = HopperBatch._observe_step
+
+    def broken(self: HopperBatch) -> None:
+        if os.getpid() != parent:
+            raise ArithmeticError("broken in the env process")
+        real(self)
+
+    monkeypatch.setattr(HopperBatch, "_observe_step", broken)  # forked children inherit it
+    with VecEnv("hopper", 16, seed=0, processes=2) as vec:
         vec.reset()
-        vec._batches[1].q = None  # the helper's batch now fails inside step
-        with pytest.raises(TypeError):
-            vec.step(np.zeros((2, 3)))
+        with pytest.raises(EnvProcessError, match="ArithmeticError: broken in the env process"):
+            vec.step(np.zeros((16, 3)))
+
+
+def test_a_dead_env_process_is_a_clear_error() -> None:
+    with VecEnv("hopper", 16, seed=0, processes=2) as vec:
+        vec.reset()
+        os.kill(vec._runner.child_pids[0], signal.SIGKILL)
+        _wait_gone(vec._runner.child_pids)
+        with pytest.raises(EnvProcessError, match="died"):
+            vec.step(np.zeros((16, 3)))
+
+
+# --- collect: whole rollouts inside the env processes ---------------------------------------------
+
+
+def _policy(seed: int, obs_dim: int, act_dim: int) -> tuple[GaussianPolicy, RunningMeanStd]:
+    import torch
+
+    g = torch.Generator().manual_seed(seed)
+    policy = GaussianPolicy(obs_dim, act_dim, generator=g)
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.add_(torch.randn(p.shape, generator=g) * 0.3)  # actions well away from zero
+    rms = RunningMeanStd(obs_dim)
+    rms.mean = np.random.default_rng(seed).normal(size=obs_dim)
+    rms.var = np.random.default_rng(seed + 1).uniform(0.5, 2.0, size=obs_dim)
+    return policy, rms
+
+
+def _collect(name: str, n: int, horizon: int, processes: int, **kwargs: object) -> tuple:
+    import torch
+
+    with VecEnv(name, n, seed=5, processes=processes, horizon=horizon, **kwargs) as vec:  # type: ignore[arg-type]
+        policy, rms = _policy(0, vec.obs_dim, vec.act_dim)
+        noise = torch.randn(horizon, n, vec.act_dim, generator=torch.Generator().manual_seed(1))
+        vec.reset()
+        first = vec.collect([actor_params(policy, rms)], noise)
+        second = vec.collect([actor_params(policy, rms)], noise)  # goes on from where the first ended
+        return first, second, vec.processes
+
+
+def test_collect_does_not_depend_on_processes_or_on_the_path() -> None:
+    import torch
+
+    reference = _collect("hopper", 20, 300, processes=1)
+    assert reference[2] == 1
+    for kwargs in ({"processes": 3}, {"processes": 1, "fast": False}):
+        other = _collect("hopper", 20, 300, **kwargs)  # type: ignore[arg-type]
+        for ours, theirs in zip(reference[:2], other[:2], strict=True):
+            assert all(torch.equal(a, b) for a, b in zip(ours, theirs, strict=True)), kwargs
+    assert reference[0].episode_returns.numel() > 0  # episodes ended inside the rollout
+
+
+def test_collect_equals_stepping_with_the_same_actions() -> None:
+    import torch
+
+    horizon, n = 120, 10
+    with VecEnv("hopper", n, seed=5, processes=2, horizon=horizon) as vec:
+        policy, rms = _policy(0, vec.obs_dim, vec.act_dim)
+        noise = torch.randn(horizon, n, vec.act_dim, generator=torch.Generator().manual_seed(1))
+        vec.reset()
+        rollout = vec.collect([actor_params(policy, rms)], noise)
+    groups = [
+        slice(a, min(a + workers.sampling.GROUP_SIZE, n)) for a in range(0, n, workers.sampling.GROUP_SIZE)
+    ]
+    actors = [NumpyActor(actor_params(policy, rms), g.stop - g.start) for g in groups]
+    returns: list[float] = []
+    with VecEnv("hopper", n, seed=5, processes=1) as vec:
+        obs = vec.reset()
+        for t in range(horizon):
+            assert np.array_equal(rollout.obs[t].numpy(), obs), t
+            actions = np.empty((n, vec.act_dim), dtype=np.float32)
+            for g, actor in zip(groups, actors, strict=True):
+                actor.sample(obs[g], noise[t, g].numpy(), out=actions[g])
+            assert np.array_equal(rollout.actions[t].numpy(), actions), t
+            step = vec.step(actions.astype(np.float64))
+            assert np.array_equal(rollout.next_obs[t].numpy(), step.final_obs), t
+            assert np.array_equal(rollout.rewards[t].numpy(), step.rewards.astype(np.float32)), t
+            done = step.terminated | step.truncated
+            assert np.array_equal(rollout.dones[t].numpy(), done), t
+            returns += step.episode_returns[done].tolist()
+            obs = step.obs
+    assert rollout.episode_returns.tolist() == returns and returns
+
+
+def test_numpy_actor_is_the_policy() -> None:
+    import torch
+
+    policy, rms = _policy(3, 11, 3)
+    obs = np.random.default_rng(0).normal(size=(8, 11)) * 3
+    noise = torch.randn(8, 3, generator=torch.Generator().manual_seed(0))
+    out = np.empty((8, 3), dtype=np.float32)
+    NumpyActor(actor_params(policy, rms), 8).sample(obs, noise.numpy(), out=out)
+    normalized = torch.from_numpy(rms.normalize(obs).astype(np.float32))
+    with torch.no_grad():
+        expected = policy.sample(normalized, noise).numpy()
+    np.testing.assert_allclose(out, expected, rtol=1e-5, atol=1e-6)
+
+
+def test_collect_with_two_actors_fills_their_columns() -> None:
+    import torch
+
+    horizon, n = 50, 16
+    with VecEnv("hopper", n, seed=2, env_kwargs={"adversary": True}, horizon=horizon) as vec:
+        assert vec.act_dim == 5
+        pro, rms = _policy(0, vec.obs_dim, 3)
+        adv, _ = _policy(1, vec.obs_dim, 2)
+        noise = torch.zeros(horizon, n, 5)
+        vec.reset()
+        rollout = vec.collect([actor_params(pro, rms), actor_params(adv, rms, first_column=3)], noise)
+        normalized = torch.from_numpy(rms.normalize(rollout.obs[0].numpy()).astype(np.float32))
+        with torch.no_grad():
+            np.testing.assert_allclose(
+                rollout.actions[0, :, :3], pro.mean_action(normalized), rtol=1e-5, atol=1e-6
+            )
+            np.testing.assert_allclose(
+                rollout.actions[0, :, 3:], adv.mean_action(normalized), rtol=1e-5, atol=1e-6
+            )
+        with pytest.raises(ValueError, match="cover"):
+            vec.collect([actor_params(pro, rms)], noise)
+        with pytest.raises(ValueError, match="noise must be shaped"):
+            vec.collect([actor_params(pro, rms), actor_params(adv, rms, first_column=3)], noise[:10])
+    with VecEnv("hopper", 2, seed=0) as vec, pytest.raises(ValueError, match="without a horizon"):
+        vec.reset()
+        vec.collect([actor_params(pro, rms)], torch.zeros(1, 2, 3))
+
+
+def _where_and_sum(arrays: dict[str, np.ndarray], offset: float) -> tuple[int, float]:
+    return os.getpid(), float(arrays["learner.returns"].sum()) + offset
+
+
+def _fail(arrays: dict[str, np.ndarray]) -> None:
+    raise LookupError("failed beside the envs")
+
+
+def test_work_beside_the_envs_runs_in_an_env_process_on_the_shared_buffers() -> None:
+    with VecEnv("hopper", 16, seed=0, processes=2, horizon=4) as vec:
+        buffers = vec.learner_buffers()
+        assert buffers is not None
+        obs, returns = buffers
+        assert obs.shape == (64, 11) and returns.shape == (64,)
+        returns[:] = 0.5
+        vec.reset()
+        pending = vec.start_beside(_where_and_sum, 1.0)
+        with pytest.raises(RuntimeError, match="still running"):
+            vec.step(np.zeros((16, 3)))
+        pid, total = pending.result()
+        assert pid == vec._runner.child_pids[0] and total == 33.0
+        vec.step(np.zeros((16, 3)))  # the envs take commands again
+        with pytest.raises(EnvProcessError, match="LookupError: failed beside the envs"):
+            vec.start_beside(_fail).result()
+        vec.step(np.zeros((16, 3)))
+    with VecEnv("hopper", 16, seed=0, processes=1, horizon=4) as vec:
+        assert vec.learner_buffers() is None  # no env process to run it: the caller does the work
+        assert vec.start_beside(_where_and_sum, 2.0).result() == (os.getpid(), 2.0)
 
 
 def test_default_threads(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -193,73 +410,6 @@ def test_default_threads(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("ORCH_ENV_THREADS", "zero")
     with pytest.raises(ValueError, match="ORCH_ENV_THREADS"):
         default_threads(4)
-
-
-# --- the PPO update with policy and critic on two threads --------------------------------------------
-
-
-def _update(seed: int, *, threads: str, parallel: bool, monkeypatch: pytest.MonkeyPatch) -> tuple:
-    import torch
-
-    import workers.algos.ppo as ppo
-    from workers.algos.networks import Critic, GaussianPolicy
-
-    monkeypatch.setenv("ORCH_ENV_THREADS", threads)
-    calls: list[int] = []
-    real = ppo._parallel_epochs
-    monkeypatch.setattr(ppo, "_parallel_epochs", lambda *a: calls.append(1) or real(*a))
-    if not parallel:
-        monkeypatch.setattr(ppo, "_separate_adams", lambda *a: None)
-    g = torch.Generator().manual_seed(seed)
-    n = 256
-    batch = ppo.PPOBatch(
-        obs=torch.randn(n, 11, generator=g),
-        actions=torch.randn(n, 3, generator=g),
-        logp_old=torch.randn(n, generator=g) - 4.0,
-        advantages=torch.randn(n, generator=g),
-        returns=torch.randn(n, generator=g),
-    )
-    policy, critic = GaussianPolicy(11, 3, generator=g), Critic(11, generator=g)
-    params = [*policy.parameters(), *critic.parameters()]
-    optimizer = torch.optim.Adam(params, lr=3e-4, betas=ppo.ADAM_BETAS, eps=ppo.ADAM_EPS, foreach=True)
-    metrics = {}
-    for _ in range(2):  # the second call starts from moments the first left
-        metrics = ppo.ppo_update(
-            policy,
-            critic,
-            optimizer,
-            batch,
-            0.2,
-            3,
-            64,
-            0.01,
-            0.5,
-            generator=torch.Generator().manual_seed(1),
-        )
-    # state_dict() keys moments by parameter index: what a snapshot stores
-    saved = optimizer.state_dict()["state"]
-    state = [saved[i][key] for i in sorted(saved) for key in sorted(saved[i])]
-    return torch.cat([p.detach().flatten() for p in params]), metrics, state, len(calls)
-
-
-def test_parallel_update_is_bit_identical_to_the_joint_update(monkeypatch: pytest.MonkeyPatch) -> None:
-    import torch
-
-    params, metrics, state, calls = _update(0, threads="2", parallel=True, monkeypatch=monkeypatch)
-    assert calls == 2
-    with monkeypatch.context() as m:
-        joint_params, joint_metrics, joint_state, joint_calls = _update(
-            0, threads="2", parallel=False, monkeypatch=m
-        )
-    assert joint_calls == 0
-    assert torch.equal(params, joint_params)
-    assert metrics == joint_metrics and list(metrics) == list(joint_metrics)
-    assert all(torch.equal(a, b) for a, b in zip(state, joint_state, strict=True))
-
-
-def test_update_stays_on_one_thread_with_one_cpu(monkeypatch: pytest.MonkeyPatch) -> None:
-    *_, calls = _update(0, threads="1", parallel=True, monkeypatch=monkeypatch)
-    assert calls == 0
 
 
 def test_training_on_the_fast_path_gives_the_same_networks(

@@ -193,12 +193,15 @@ def test_submit_refuses_algorithms_the_workers_cannot_build() -> None:
         make_algorithm(TrainConfig(algorithm=algorithm, num_envs=1, horizon=8, batch_size=8)).close()
 
 
-VARIANTS = GRID.replace("  clip: [0.01, 0.2]\n", "  clip: 0.2\n") + """
+VARIANTS = (
+    GRID.replace("  clip: [0.01, 0.2]\n", "  clip: 0.2\n")
+    + """
 variants:
   - {algorithm: ppo}
   - {algorithm: ppo, clip: [0.01, 0.025]}
   - {algorithm: ppo, clip: 0.01, lr_schedule: linear}
 """
+)
 
 
 def test_variants_are_a_union_of_sub_grids_over_the_shared_keys() -> None:

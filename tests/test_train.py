@@ -170,7 +170,7 @@ def test_collect_rollout_shapes_and_bootstrap_values() -> None:
     from workers.algos.networks import Critic, GaussianPolicy
     from workers.algos.normalizer import RunningMeanStd
 
-    with VecEnv("hopper", 2, seed=0) as vec_env:
+    with VecEnv("hopper", 2, seed=0, horizon=50) as vec_env:
         vec_env.reset()
         policy, critic, rms = GaussianPolicy(11, 3), Critic(11), RunningMeanStd(11)
         rollout = collect_rollout(vec_env, policy, critic, rms, horizon=50)
@@ -233,7 +233,7 @@ def test_make_ppo_batch_flattens_time_major() -> None:
     from workers.algos.networks import Critic, GaussianPolicy
     from workers.algos.normalizer import RunningMeanStd
 
-    with VecEnv("hopper", 2, seed=0) as vec_env:
+    with VecEnv("hopper", 2, seed=0, horizon=8) as vec_env:
         vec_env.reset()
         policy, rms = GaussianPolicy(11, 3), RunningMeanStd(11)
         rollout = collect_rollout(vec_env, policy, Critic(11), rms, horizon=8)

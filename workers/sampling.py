@@ -1,27 +1,32 @@
 """Stepping N seeded environments together, with auto-reset and episode bookkeeping.
 
-The interface is small on purpose (`reset`, `step`, `close`, a few attributes) so that callers do not
-care how the envs are stepped. Two ways, same results to the last bit:
+The interface is small on purpose (`reset`, `step`, `collect`, `close`, a few attributes) so that
+callers do not care how the envs are stepped. Two ways, same results to the last bit:
 
 - the fast path (`workers.fastenv`), for every Hopper and Humanoid env `workers.envs.make` builds,
   adversary variant included: the envs' physics stepped in tight loops of MuJoCo calls over one
-  shared `MjModel` (the env's own, edited model), observations and rewards computed in numpy across
-  the envs, slices of envs stepped on parallel threads (`mj_step` releases the GIL);
+  shared `MjModel` (the env's own, edited model), observations and rewards computed in numpy;
 - otherwise, the Gymnasium envs themselves, one after the other.
+
+Either way the envs are stepped in fixed groups (`workers.envgroups`), spread over this process and
+forked env processes sharing the arrays; `collect` runs a whole rollout, policy inference included,
+inside those processes.
 """
 
 from __future__ import annotations
 
-import itertools
 import weakref
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any, NamedTuple
 
 import gymnasium as gym
 import numpy as np
+import torch
 
+from workers.actors import ActorParams
+from workers.envgroups import GROUP_SIZE, EnvGroup, GroupRunner, GymBatch, Pending, SharedArena
 from workers.envs import make as make_env
-from workers.fastenv import EnvBatch, ParallelMap, SliceBuffers, default_threads, fast_spec, make_batch
+from workers.fastenv import SliceBuffers, default_threads, fast_spec, make_batch
 
 
 class StepResult(NamedTuple):
@@ -47,6 +52,27 @@ class StepResult(NamedTuple):
     """[N] length of the episode that ended at this step; valid where terminated | truncated."""
 
 
+class Rollout(NamedTuple):
+    """`VecEnv.collect`'s result: T = horizon steps in N envs, tensors [T, N, ...] (copies, kept)."""
+
+    obs: torch.Tensor
+    """[T, N, obs_dim] float64 observations acted on, s_t"""
+    next_obs: torch.Tensor
+    """[T, N, obs_dim] float64 true next observations (the episode's last one where it ended)"""
+    actions: torch.Tensor
+    """[T, N, act_dim] float32 sampled actions, before the env clips them"""
+    rewards: torch.Tensor
+    """[T, N] float32"""
+    terminated: torch.Tensor
+    """[T, N] bool"""
+    dones: torch.Tensor
+    """[T, N] bool: terminated or truncated"""
+    episode_returns: torch.Tensor
+    """[E] float64 returns of the episodes that ended in the rollout, in (t, env) order"""
+    episode_lengths: torch.Tensor
+    """[E] int64 their lengths"""
+
+
 class VecEnv:
     """N envs made by `workers.envs.make(env_name, **env_kwargs)`; env i is seeded with `seed + i`.
 
@@ -55,8 +81,10 @@ class VecEnv:
     seed, so env i plays one reproducible stream of episodes after `reset(seed)`.
 
     `fast`: None (default) takes the fast path where it is exact, True insists on it (ValueError
-    otherwise), False steps the Gymnasium envs. `threads`: how many threads step the fast path's
-    envs (default `workers.fastenv.default_threads`: `ORCH_ENV_THREADS`, else the usable CPUs).
+    otherwise), False steps the Gymnasium envs. `processes`: how many processes step the envs, this
+    one included (default `workers.fastenv.default_threads`: `ORCH_ENV_THREADS`, else the usable
+    CPUs; at most one per group of `GROUP_SIZE` envs; 1 where fork is not available). `horizon`:
+    the length of the rollouts `collect` returns (None: no `collect`).
     """
 
     def __init__(
@@ -67,13 +95,17 @@ class VecEnv:
         env_kwargs: Mapping[str, Any] | None = None,
         *,
         fast: bool | None = None,
-        threads: int | None = None,
+        processes: int | None = None,
+        horizon: int | None = None,
     ) -> None:
         if num_envs < 1:
             raise ValueError(f"num_envs must be at least 1, got {num_envs}")
+        if horizon is not None and horizon < 1:
+            raise ValueError(f"horizon must be at least 1, got {horizon}")
         self.env_name = env_name
         self.num_envs = num_envs
         self.seed = seed
+        self.horizon = horizon
         kwargs = dict(env_kwargs or {})
         self.single_env = make_env(env_name, **kwargs)
         """one env of the kind stepped, for its spaces and attributes (the fast path never steps it)"""
@@ -88,142 +120,196 @@ class VecEnv:
         self.action_low = act_space.low.astype(np.float64)
         self.action_high = act_space.high.astype(np.float64)
 
-        n = num_envs
-        self._obs = np.zeros((n, self.obs_dim), dtype=np.float64)
-        self._final_obs = np.zeros((n, self.obs_dim), dtype=np.float64)
-        self._actions = np.zeros((n, self.act_dim), dtype=np.float64)
-        self._rewards = np.zeros(n, dtype=np.float64)
-        self._terminated = np.zeros(n, dtype=bool)
-        self._truncated = np.zeros(n, dtype=bool)
-        self._dones = np.zeros(n, dtype=bool)
-        self._running_returns = np.zeros(n, dtype=np.float64)
-        self._running_lengths = np.zeros(n, dtype=np.int64)
-        self._episode_returns = np.zeros(n, dtype=np.float64)
-        self._episode_lengths = np.zeros(n, dtype=np.int64)
-        self._result = StepResult(
-            obs=self._obs,
-            rewards=self._rewards,
-            terminated=self._terminated,
-            truncated=self._truncated,
-            final_obs=self._final_obs,
-            episode_returns=self._episode_returns,
-            episode_lengths=self._episode_lengths,
-        )
-        self._needs_reset = True
-
         spec = fast_spec(self.single_env) if fast is not False else None
         if fast and spec is None:
             raise ValueError(f"{env_name}: no exact fast path for this env (built with {kwargs})")
         self.fast = spec is not None
         """whether the fast path steps the envs"""
+
+        a = self._arrays = self._allocate(num_envs, horizon)
+        self._result = StepResult(
+            obs=a["obs"],
+            rewards=a["rewards"],
+            terminated=a["terminated"],
+            truncated=a["truncated"],
+            final_obs=a["final_obs"],
+            episode_returns=a["episode_returns"],
+            episode_lengths=a["episode_lengths"],
+        )
+        self._needs_reset = True
         self.envs: list[gym.Env] = []
         """the Gymnasium envs stepped one by one (empty on the fast path)"""
-        self._batches: list[EnvBatch] = []
-        self._slices: list[slice] = []
-        self._pool: ParallelMap[int] | None = None
-        if spec is None:
-            self.envs = [self.single_env, *(make_env(env_name, **kwargs) for _ in range(n - 1))]
-            return
-        count = default_threads(n) if threads is None else max(1, min(int(threads), n))
-        bounds = np.linspace(0, n, count + 1).round().astype(int)
-        for a, b in itertools.pairwise(bounds):
-            self._slices.append(slice(int(a), int(b)))
+        groups = []
+        for start in range(0, num_envs, GROUP_SIZE):
+            rows = slice(start, min(start + GROUP_SIZE, num_envs))
             buffers = SliceBuffers(
-                actions=self._actions[a:b],
-                obs=self._obs[a:b],
-                final_obs=self._final_obs[a:b],
-                rewards=self._rewards[a:b],
-                terminated=self._terminated[a:b],
-                truncated=self._truncated[a:b],
+                actions=a["actions"][rows],
+                obs=a["obs"][rows],
+                final_obs=a["final_obs"][rows],
+                rewards=a["rewards"][rows],
+                terminated=a["terminated"][rows],
+                truncated=a["truncated"][rows],
             )
-            self._batches.append(make_batch(spec, buffers))
-        self._pool = ParallelMap(range(count), name=f"orch-{env_name.partition('?')[0]}")
-        # Helper threads hold only slice indices, so an unclosed VecEnv can still be collected.
-        self._finalizer = weakref.finalize(self, self._pool.close)
+            if spec is not None:
+                stepper: Any = make_batch(spec, buffers)
+            else:
+                envs = [
+                    self.single_env if i == 0 else make_env(env_name, **kwargs)
+                    for i in range(rows.start, rows.stop)
+                ]
+                self.envs += envs
+                stepper = GymBatch(envs, buffers)
+            groups.append(EnvGroup(len(groups), rows, stepper, a, self.action_low, self.action_high))
+        wanted = default_threads(num_envs) if processes is None else max(1, int(processes))
+        # Gymnasium envs may hold what does not survive a fork (renderers, sockets): one process.
+        self._runner = GroupRunner(
+            groups, wanted if spec is not None else 1, name=f"orch-{env_name.partition('?')[0]}"
+        )
+        self._finalizer = weakref.finalize(self, self._runner.close)
+
+    def _allocate(self, n: int, horizon: int | None) -> dict[str, np.ndarray]:
+        arena = SharedArena()
+        od, ad = self.obs_dim, self.act_dim
+        for name, shape, dtype in (
+            ("step_actions", (n, ad), np.float64),
+            ("actions", (n, ad), np.float64),
+            ("obs", (n, od), np.float64),
+            ("final_obs", (n, od), np.float64),
+            ("rewards", (n,), np.float64),
+            ("terminated", (n,), np.bool_),
+            ("truncated", (n,), np.bool_),
+            ("dones", (n,), np.bool_),
+            ("running_returns", (n,), np.float64),
+            ("running_lengths", (n,), np.int64),
+            ("episode_returns", (n,), np.float64),
+            ("episode_lengths", (n,), np.int64),
+            ("collect_seconds", (-(-n // GROUP_SIZE), 3), np.float64),
+        ):
+            arena.reserve(name, shape, dtype)
+        if horizon is not None:
+            t = horizon
+            for name, shape, dtype in (
+                ("rollout.obs", (t, n, od), np.float64),
+                ("rollout.next_obs", (t, n, od), np.float64),
+                ("rollout.actions", (t, n, ad), np.float32),
+                ("rollout.noise", (t, n, ad), np.float32),
+                ("rollout.rewards", (t, n), np.float32),
+                ("rollout.terminated", (t, n), np.bool_),
+                ("rollout.dones", (t, n), np.bool_),
+                ("rollout.episode_returns", (t, n), np.float64),
+                ("rollout.episode_lengths", (t, n), np.int64),
+                ("learner.obs", (t * n, od), np.float32),
+                ("learner.returns", (t * n,), np.float32),
+            ):
+                arena.reserve(name, shape, dtype)
+        self._arena = arena  # keeps the mapping alive as long as the VecEnv
+        return arena.allocate()
 
     @property
-    def threads(self) -> int:
-        """threads stepping the envs (1 on the Gymnasium path)"""
-        return len(self._batches) or 1
+    def processes(self) -> int:
+        """processes stepping the envs, this one included"""
+        return self._runner.processes
 
     @property
     def last_obs(self) -> np.ndarray:
         """[N, obs_dim] the observations to act on now (the VecEnv's buffer; copy to keep)."""
         if self._needs_reset:
             raise RuntimeError("call VecEnv.reset() before stepping")
-        return self._obs
+        return self._arrays["obs"]
 
     def reset(self, seed: int | None = None) -> np.ndarray:
         """Reset env i with seed `seed + i` (`seed` defaults to the constructor's); returns [N, obs_dim]."""
         base = self.seed if seed is None else seed
-        if self._pool is not None:
-            seeds = [base + i for i in range(self.num_envs)]
-            batches, slices = self._batches, self._slices
-            self._pool.run(lambda j: batches[j].reset(seeds[slices[j]]))
-        else:
-            for i, env in enumerate(self.envs):
-                obs, _ = env.reset(seed=base + i)
-                self._obs[i] = obs
-        self._running_returns[:] = 0.0
-        self._running_lengths[:] = 0
+        self._runner.run("reset", [base + i for i in range(self.num_envs)])
         self._needs_reset = False
-        return self._obs
+        return self._arrays["obs"]
 
     def step(self, actions: np.ndarray) -> StepResult:
         """Step every env with its row of `actions` [N, act_dim]; auto-reset envs whose episode ended."""
         if self._needs_reset:
             raise RuntimeError("call VecEnv.reset() before stepping")
-        if np.shape(actions) != self._actions.shape:
-            raise ValueError(f"actions must be shaped {self._actions.shape}, got {np.shape(actions)}")
-        # np.clip's Python wrapper costs more than the clipping; maximum then minimum is the same op.
-        np.minimum(
-            np.maximum(actions, self.action_low, out=self._actions), self.action_high, out=self._actions
-        )
-        if self._pool is not None:
-            self._pool.run(self._step_batch)
-            self._record_episodes()
-        else:
-            self._step_gym()
+        target = self._arrays["step_actions"]
+        if np.shape(actions) != target.shape:
+            raise ValueError(f"actions must be shaped {target.shape}, got {np.shape(actions)}")
+        target[:] = actions
+        self._runner.run("step")
         return self._result
 
-    def _step_batch(self, j: int) -> None:
-        self._batches[j].step()
+    def collect(self, actors: Sequence[ActorParams], noise: torch.Tensor) -> Rollout:
+        """`horizon` steps of every env, acting with `actors` (each fills its columns of the action).
 
-    def _record_episodes(self) -> None:
-        self._running_returns += self._rewards
-        self._running_lengths += 1
-        np.logical_or(self._terminated, self._truncated, out=self._dones)
-        if self._dones.any():
-            done = self._dones
-            self._episode_returns[done] = self._running_returns[done]
-            self._episode_lengths[done] = self._running_lengths[done]
-            self._running_returns[done] = 0.0
-            self._running_lengths[done] = 0
+        Env i's action at step t is each actor's `mean(normalise(obs)) + std * noise[t, i]`, computed
+        in the env processes; the same as calling `step` with those actions, to the bit. Shapes:
+        `noise` [T, N, act_dim] standard normal.
+        """
+        if self._needs_reset:
+            raise RuntimeError("call VecEnv.reset() before collecting")
+        if self.horizon is None:
+            raise ValueError("this VecEnv was built without a horizon; pass horizon= to collect")
+        a = self._arrays
+        if tuple(noise.shape) != a["rollout.noise"].shape:
+            raise ValueError(f"noise must be shaped {a['rollout.noise'].shape}, got {tuple(noise.shape)}")
+        spans = [(p.first_column, p.first_column + p.act_dim) for p in actors]
+        cover = np.zeros(self.act_dim, dtype=int)
+        for first, end in spans:
+            if first < 0 or end > self.act_dim:
+                cover[:] = -1
+                break
+            cover[first:end] += 1
+        if not (cover == 1).all():
+            raise ValueError(
+                f"the actors' columns {spans} must cover the {self.act_dim} action dims once each"
+            )
+        a["rollout.noise"][:] = noise.numpy()
+        self._runner.run("collect", list(actors))
+        dones = a["rollout.dones"]
+        return Rollout(
+            obs=torch.from_numpy(a["rollout.obs"].copy()),
+            next_obs=torch.from_numpy(a["rollout.next_obs"].copy()),
+            actions=torch.from_numpy(a["rollout.actions"].copy()),
+            rewards=torch.from_numpy(a["rollout.rewards"].copy()),
+            terminated=torch.from_numpy(a["rollout.terminated"].copy()),
+            dones=torch.from_numpy(dones.copy()),
+            episode_returns=torch.from_numpy(a["rollout.episode_returns"][dones]),
+            episode_lengths=torch.from_numpy(a["rollout.episode_lengths"][dones]),
+        )
 
-    def _step_gym(self) -> None:
-        for i, env in enumerate(self.envs):
-            obs, reward, terminated, truncated, _ = env.step(self._actions[i])
-            self._final_obs[i] = obs
-            self._rewards[i] = reward
-            self._terminated[i] = terminated
-            self._truncated[i] = truncated
-            self._running_returns[i] += reward
-            self._running_lengths[i] += 1
-            if terminated or truncated:
-                self._episode_returns[i] = self._running_returns[i]
-                self._episode_lengths[i] = self._running_lengths[i]
-                self._running_returns[i] = 0.0
-                self._running_lengths[i] = 0
-                obs, _ = env.reset()
-            self._obs[i] = obs
+    def learner_buffers(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """[T * N, obs_dim] and [T * N] float32 arrays the env processes share, for a learner's
+        batch (normalised observations, value targets) that work beside the envs reads as
+        `arrays["learner.obs"]`, `arrays["learner.returns"]`; None where no env process would run it
+        or the VecEnv has no horizon."""
+        if self._runner.processes < 2 or self.horizon is None:
+            return None
+        return self._arrays["learner.obs"], self._arrays["learner.returns"]
+
+    def start_beside(self, fn: Callable[..., Any], *args: Any) -> Pending:
+        """Run `fn(arrays, *args)` in an env process while this process goes on (the envs are idle
+        meanwhile: a learner's update does not step them); `.result()` waits for its return value.
+        Inline, at once, where there is no env process."""
+        return self._runner.start_beside(fn, args)
+
+    def collect_profile(self) -> list[dict[str, float]]:
+        """Where each process's time went in the last `collect`: seconds stepping envs (physics and
+        env logic), sampling actions, and storing the rollout; this process first."""
+        seconds = self._arrays["collect_seconds"]
+        return [
+            dict(
+                zip(
+                    ("stepping_s", "sampling_s", "storing_s"),
+                    seconds[share].sum(axis=0).tolist(),
+                    strict=True,
+                )
+            )
+            for share in self._runner.shares
+        ]
 
     def running_episode(self, i: int) -> tuple[float, int]:
         """(return so far, steps so far) of env i's unfinished episode."""
-        return float(self._running_returns[i]), int(self._running_lengths[i])
+        return float(self._arrays["running_returns"][i]), int(self._arrays["running_lengths"][i])
 
     def close(self) -> None:
-        if self._pool is not None:
-            self._finalizer()
+        self._finalizer()
         self.single_env.close()
         for env in self.envs[1:]:
             env.close()

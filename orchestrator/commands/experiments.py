@@ -25,7 +25,7 @@ TrainCpusOption = typer.Option(
     1,
     "--train-cpus",
     min=1,
-    help="CPUs per training job: its envs step on that many threads (evaluation jobs take 1 each).",
+    help="CPUs per training job: its envs step in that many processes (evaluation jobs take 1 each).",
 )
 
 

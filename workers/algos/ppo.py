@@ -12,19 +12,18 @@ Unlike ppo1, a time-limit truncation bootstraps from V(final observation) (see `
 from __future__ import annotations
 
 import math
-import threading
 import time
 from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 import torch
 
-from workers.algos import PhaseMetrics
+from workers.algos import PhaseMetrics, fused_update
 from workers.algos.gae import compute_gae
 from workers.algos.losses import entropy_bonus, policy_loss, value_loss
 from workers.algos.networks import Critic, GaussianPolicy
 from workers.algos.normalizer import RunningMeanStd
-from workers.algos.rollout import RolloutStorage, normalized_tensor
+from workers.algos.rollout import actor_params, normalized_tensor
 from workers.fastenv import default_threads
 from workers.sampling import VecEnv
 from workers.snapshot import (
@@ -93,38 +92,26 @@ def collect_rollout(
     horizon: int,
     generator: torch.Generator | None = None,
 ) -> RolloutBatch:
-    """Step `vec_env` (already reset) for `horizon` steps with actions sampled from `policy`."""
-    n, obs_dim, act_dim = vec_env.num_envs, vec_env.obs_dim, vec_env.act_dim
-    storage = RolloutStorage(horizon, n, obs_dim, act_dim)
-    noise = torch.randn(horizon, n, act_dim, generator=generator)
-    # reusable buffers for the policy's input, so the loop below allocates little
-    normalized64 = np.empty((n, obs_dim), dtype=np.float64)
-    normalized32 = np.empty((n, obs_dim), dtype=np.float32)
-    normalized = torch.from_numpy(normalized32)
-
-    current = vec_env.last_obs
+    """Step `vec_env` (already reset, built with this `horizon`) with actions sampled from `policy`:
+    a_t = mean(s_t) + std * noise_t, the noise drawn here, the stepping in the env processes."""
+    if vec_env.horizon != horizon:
+        raise ValueError(f"the VecEnv collects {vec_env.horizon} steps, not {horizon}")
+    noise = torch.randn(horizon, vec_env.num_envs, vec_env.act_dim, generator=generator)
+    rollout = vec_env.collect([actor_params(policy, obs_rms)], noise)
     with torch.no_grad():
-        for t in range(horizon):
-            storage.add_obs(t, current)
-            obs_rms.normalize(current, out=normalized64)
-            normalized32[:] = normalized64
-            storage.actions[t] = policy.sample(normalized, noise[t])
-            step = vec_env.step(storage.actions_np[t])
-            storage.add_step(t, step)
-            current = step.obs
-        values = critic(normalized_tensor(obs_rms, storage.obs.numpy()))
-        next_values = critic(normalized_tensor(obs_rms, storage.next_obs.numpy()))
+        values = critic(normalized_tensor(obs_rms, rollout.obs.numpy()))
+        next_values = critic(normalized_tensor(obs_rms, rollout.next_obs.numpy()))
 
     return RolloutBatch(
-        obs=storage.obs,
-        actions=storage.actions,
-        rewards=storage.rewards,
+        obs=rollout.obs,
+        actions=rollout.actions,
+        rewards=rollout.rewards,
         values=values,
         next_values=next_values,
-        terminated=storage.terminated,
-        dones=storage.dones,
-        episode_returns=storage.episode_returns,
-        episode_lengths=storage.episode_lengths,
+        terminated=rollout.terminated,
+        dones=rollout.dones,
+        episode_returns=rollout.episode_returns,
+        episode_lengths=rollout.episode_lengths,
     )
 
 
@@ -168,6 +155,10 @@ def ppo_update(
     batch means the whole batch. Returns the means over all minibatch steps of `policy_loss`,
     `value_loss`, `entropy`, `approx_kl`, `clip_fraction`. With `critic=None` only the policy learns
     (no value loss, no `value_loss` metric): SC-RARL's adversary phase.
+
+    Where `fused_update.supports` it (one plain Adam over exactly these networks' parameters, the
+    standard networks, no gradient clipping), the steps are the hand-written ones of
+    `fused_update.fused_epochs` (`bench/update_speed.py` times both); otherwise autograd's, `_joint_epochs`.
     """
     n = batch.obs.shape[0]
     minibatch_size = min(minibatch_size, n)
@@ -176,17 +167,13 @@ def ppo_update(
     # Nothing else draws from `generator` during the update, so the shuffles can be drawn up front.
     orders = [torch.randperm(n, generator=generator) for _ in range(epochs)]
     minibatches = [slice(s, s + minibatch_size) for s in range(0, n - minibatch_size + 1, minibatch_size)]
-    halves = None if max_grad_norm is not None else _separate_adams(optimizer, policy, critic)
-    if halves is None:
-        totals = _joint_epochs(
-            policy, critic, optimizer, batch, advantages, orders, minibatches, clip, entropy_coef, vf_coef,
-            max_grad_norm,
-        )  # fmt: skip
+    args = (batch, advantages, orders, minibatches, clip, entropy_coef, vf_coef)
+    if max_grad_norm is None and fused_update.supports(policy, critic, optimizer, batch):
+        # the critic's steps on a second thread where there is a second CPU (ORCH_ENV_THREADS=1: not)
+        threads = default_threads(2)
+        totals = fused_update.fused_epochs(policy, critic, optimizer, *args, threads=threads)
     else:
-        assert critic is not None
-        totals = _parallel_epochs(
-            policy, critic, halves, batch, advantages, orders, minibatches, clip, entropy_coef, vf_coef
-        )
+        totals = _joint_epochs(policy, critic, optimizer, *args, max_grad_norm)
     steps = len(orders) * len(minibatches)
     return {key: float(value) / steps for key, value in totals.items()}
 
@@ -204,7 +191,11 @@ def _joint_epochs(
     vf_coef: float,
     max_grad_norm: float | None,
 ) -> dict[str, torch.Tensor]:
-    """The update as one loss over policy and critic, one optimizer step per minibatch."""
+    """The update as one loss over policy and critic, one optimizer step per minibatch, by autograd.
+
+    The reference the hand-written `fused_update.fused_epochs` is tested against, and the path for
+    what that does not cover (another optimizer or network, gradient clipping). Returns the metrics'
+    sums over the minibatch steps."""
     params = [p for group in optimizer.param_groups for p in group["params"]]
     totals: dict[str, torch.Tensor] = {}
     for order in orders:
@@ -232,94 +223,6 @@ def _joint_epochs(
             for key, value in (pg_metrics | v_metrics | ent_metrics).items():
                 totals[key] = totals.get(key, 0.0) + value
     return totals
-
-
-# --- the same update, policy and critic on two threads ------------------------------------------------
-#
-# Without gradient clipping the joint loss pg + vf * v + c * ent gives the policy the gradient of
-# pg + c * ent and the critic that of vf * v, and Adam is elementwise: so the policy's and the critic's
-# updates are independent given the shuffles, and run side by side (torch releases the GIL inside its
-# ops), each with its own Adam over its parameters and the shared optimizer's state and settings.
-# The results are bit-identical to `_joint_epochs` (tests/test_fastenv.py checks it).
-
-
-def _separate_adams(
-    optimizer: torch.optim.Optimizer, policy: GaussianPolicy, critic: Critic | None
-) -> tuple[torch.optim.Adam, torch.optim.Adam] | None:
-    """Adams over the policy's and the critic's parameters sharing `optimizer`'s state, or None where
-    `optimizer` is not one plain Adam over exactly those parameters."""
-    if critic is None or type(optimizer) is not torch.optim.Adam or len(optimizer.param_groups) != 1:
-        return None
-    if default_threads(2) < 2:  # one CPU (or ORCH_ENV_THREADS=1): a second thread would only cost
-        return None
-    group = optimizer.param_groups[0]
-    policy_params, critic_params = list(policy.parameters()), list(critic.parameters())
-    ours = [id(p) for p in policy_params + critic_params]
-    if sorted(ours) != sorted(id(p) for p in group["params"]) or len(set(ours)) != len(ours):
-        return None
-    halves = []
-    for params in (policy_params, critic_params):
-        half = torch.optim.Adam(params)
-        half.param_groups[0].update({k: v for k, v in group.items() if k != "params"})
-        half.state = optimizer.state  # the same per-parameter moments and steps, updated in place
-        halves.append(half)
-    return halves[0], halves[1]
-
-
-def _parallel_epochs(
-    policy: GaussianPolicy,
-    critic: Critic,
-    halves: tuple[torch.optim.Adam, torch.optim.Adam],
-    batch: PPOBatch,
-    advantages: torch.Tensor,
-    orders: list[torch.Tensor],
-    minibatches: list[slice],
-    clip: float,
-    entropy_coef: float,
-    vf_coef: float,
-) -> dict[str, torch.Tensor]:
-    policy_adam, critic_adam = halves
-    critic_totals: dict[str, torch.Tensor] = {}
-    failure: list[BaseException] = []
-
-    def critic_epochs() -> None:
-        try:
-            for order in orders:
-                obs_e, returns_e = batch.obs[order], batch.returns[order]
-                for mb in minibatches:
-                    v_loss, v_metrics = value_loss(critic(obs_e[mb]), returns_e[mb])
-                    critic_adam.zero_grad(set_to_none=True)
-                    (vf_coef * v_loss).backward()
-                    critic_adam.step()
-                    for key, value in v_metrics.items():
-                        critic_totals[key] = critic_totals.get(key, 0.0) + value
-        except BaseException as exc:
-            failure.append(exc)
-
-    helper = threading.Thread(target=critic_epochs, name="orch-critic-update", daemon=True)
-    helper.start()
-    policy_totals: dict[str, torch.Tensor] = {}
-    entropy_totals: dict[str, torch.Tensor] = {}
-    try:
-        for order in orders:
-            obs_e, actions_e, logp_old_e, adv_e = (
-                t[order] for t in (batch.obs, batch.actions, batch.logp_old, advantages)
-            )
-            for mb in minibatches:
-                logp, entropy = policy.evaluate_actions(obs_e[mb], actions_e[mb])
-                pg_loss, pg_metrics = policy_loss(logp, logp_old_e[mb], adv_e[mb], clip)
-                ent_loss, ent_metrics = entropy_bonus(entropy)
-                policy_adam.zero_grad(set_to_none=True)
-                (pg_loss + entropy_coef * ent_loss).backward()
-                policy_adam.step()
-                for totals, metrics in ((policy_totals, pg_metrics), (entropy_totals, ent_metrics)):
-                    for key, value in metrics.items():
-                        totals[key] = totals.get(key, 0.0) + value
-    finally:
-        helper.join()
-    if failure:
-        raise failure[0]
-    return policy_totals | critic_totals | entropy_totals
 
 
 def schedule_multiplier(schedule: str, iteration: int, total_iterations: int) -> float:
@@ -365,7 +268,7 @@ class PPO:
         # PPO draws nothing from numpy; the generator is saved and restored for algorithms built on
         # this one (e.g. RARL curricula) so that they resume exactly too.
         self.rng = np.random.default_rng(config.seed)
-        self.vec_env = VecEnv(config.source, config.num_envs, seed=config.seed)
+        self.vec_env = VecEnv(config.source, config.num_envs, seed=config.seed, horizon=config.horizon)
         obs_dim, act_dim = self.vec_env.obs_dim, self.vec_env.act_dim
         self.policy = GaussianPolicy(obs_dim, act_dim, generator=self.generator)
         self.critic = Critic(obs_dim, generator=self.generator)

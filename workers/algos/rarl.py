@@ -52,7 +52,7 @@ from workers.algos.ppo import (
     ppo_update,
     schedule_multiplier,
 )
-from workers.algos.rollout import RolloutStorage, normalized_tensor
+from workers.algos.rollout import actor_params, normalized_tensor
 from workers.envs import make as make_env
 from workers.sampling import VecEnv
 from workers.snapshot import (
@@ -119,38 +119,29 @@ def collect_joint_rollout(
     horizon: int,
     generator: torch.Generator | None = None,
 ) -> JointRollout:
-    """Step `vec_env` (an adversary env, already reset) for `horizon` steps, both policies sampling."""
-    n, obs_dim = vec_env.num_envs, vec_env.obs_dim
+    """Step `vec_env` (an adversary env, already reset, built with this `horizon`) with both policies
+    sampling: the protagonist fills the first action columns, the adversary the rest."""
     pro_dim, adv_dim = protagonist.policy.act_dim, adversary.policy.act_dim
     if pro_dim + adv_dim != vec_env.act_dim:
         raise ValueError(f"policies act in {pro_dim} + {adv_dim} dims, the env takes {vec_env.act_dim}")
-    storage = RolloutStorage(horizon, n, obs_dim, pro_dim + adv_dim)
-    actions = storage.actions
-    noise = torch.randn(horizon, n, pro_dim + adv_dim, generator=generator)
-    shared_rms = protagonist.obs_rms is adversary.obs_rms
-
-    current = vec_env.last_obs
-    with torch.no_grad():
-        for t in range(horizon):
-            storage.add_obs(t, current)
-            pro_in = normalized_tensor(protagonist.obs_rms, current)
-            adv_in = pro_in if shared_rms else normalized_tensor(adversary.obs_rms, current)
-            actions[t, :, :pro_dim] = protagonist.policy.sample(pro_in, noise[t, :, :pro_dim])
-            actions[t, :, pro_dim:] = adversary.policy.sample(adv_in, noise[t, :, pro_dim:])
-            step = vec_env.step(storage.actions_np[t])
-            storage.add_step(t, step)
-            current = step.obs
-
+    if vec_env.horizon != horizon:
+        raise ValueError(f"the VecEnv collects {vec_env.horizon} steps, not {horizon}")
+    noise = torch.randn(horizon, vec_env.num_envs, pro_dim + adv_dim, generator=generator)
+    actors = [
+        actor_params(protagonist.policy, protagonist.obs_rms),
+        actor_params(adversary.policy, adversary.obs_rms, first_column=pro_dim),
+    ]
+    rollout = vec_env.collect(actors, noise)
     return JointRollout(
-        obs=storage.obs,
-        next_obs=storage.next_obs,
-        protagonist_actions=actions[:, :, :pro_dim].contiguous(),
-        adversary_actions=actions[:, :, pro_dim:].contiguous(),
-        rewards=storage.rewards,
-        terminated=storage.terminated,
-        dones=storage.dones,
-        episode_returns=storage.episode_returns,
-        episode_lengths=storage.episode_lengths,
+        obs=rollout.obs,
+        next_obs=rollout.next_obs,
+        protagonist_actions=rollout.actions[:, :, :pro_dim].contiguous(),
+        adversary_actions=rollout.actions[:, :, pro_dim:].contiguous(),
+        rewards=rollout.rewards,
+        terminated=rollout.terminated,
+        dones=rollout.dones,
+        episode_returns=rollout.episode_returns,
+        episode_lengths=rollout.episode_lengths,
     )
 
 
@@ -245,6 +236,7 @@ class RARL:
             config.num_envs,
             seed=config.seed,
             env_kwargs={"adversary": True, "adversary_max_force": config.adversary_max_force},
+            horizon=config.horizon,
         )
         obs_dim = self.vec_env.obs_dim
         self.protagonist = GaussianPolicy(obs_dim, pro_dim, generator=self.generator)

@@ -1,8 +1,8 @@
 """The fast path of `workers.sampling.VecEnv`: Hopper and Humanoid stepped in tight MuJoCo loops.
 
 `fast_spec(env)` says whether an env (as `workers.envs.make` builds it) is one the fast path
-reproduces exactly; `make_batch` builds the `EnvBatch` stepping a slice of such envs; `ParallelMap`
-steps several slices on threads. See `spec.py` for what is covered.
+reproduces exactly; `make_batch` builds the `EnvBatch` stepping a slice of such envs (which
+`workers.envgroups` spreads over env processes). See `spec.py` for what is covered.
 """
 
 from __future__ import annotations
@@ -10,12 +10,11 @@ from __future__ import annotations
 import os
 
 from workers.fastenv.batch import EnvBatch, SliceBuffers
-from workers.fastenv.pool import ParallelMap
 from workers.fastenv.spec import FastSpec, fast_spec
 
 THREADS_ENV_VAR = "ORCH_ENV_THREADS"
-"""Threads one job may use: those stepping a VecEnv's envs, and (at 2 or more) the PPO update's second
-thread. Default: the CPUs this process may run on, whatever Ray reserved for it; set it to 1 where a
+"""CPUs one job may use: the processes stepping a VecEnv's envs, and (at 2 or more) the PPO update's
+second thread. Default: the CPUs this process may run on, whatever Ray reserved for it; set it to 1 where a
 node runs as many jobs as it has CPUs."""
 
 
@@ -53,7 +52,6 @@ __all__ = [
     "THREADS_ENV_VAR",
     "EnvBatch",
     "FastSpec",
-    "ParallelMap",
     "SliceBuffers",
     "default_threads",
     "fast_spec",

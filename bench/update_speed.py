@@ -1,0 +1,132 @@
+"""Speed of the PPO update: autograd reference against the hand-written (fused) step.
+
+    python bench/update_speed.py              # ~15 s on 2 cores
+    python bench/update_speed.py --repeats 3  # quicker
+
+The thesis config on Hopper's shapes: GaussianPolicy(11, 3) and Critic(11), tanh 2x64, one Adam over
+both as `PPO.__init__` builds it, a random batch of B = 32768 samples (actions drawn from the policy,
+so ratios start at 1), 10 epochs of minibatch 1024 (320 steps), clip 0.2, entropy_coef 0, vf_coef 1.
+Every variant runs on torch with one intra-op thread and starts from the same networks and Adam
+state; the variants alternate within each repeat, and each figure is seconds per `ppo_update` call
+(min and median over the repeats, after one warm-up call each).
+
+  autograd      `ppo._joint_epochs`: the fallback path (and what ran before with one CPU)
+  fused         `fused_update.fused_epochs` on one thread: `ppo_update` with ORCH_ENV_THREADS=1
+  fused_2thr    the same with the critic's steps on a helper thread: `ppo_update` with 2 CPUs
+
+The last line printed is one JSON object; `max_param_diff` is the largest absolute difference of any
+parameter after one update from the same start, fused against autograd, and
+`two_threads_bit_identical` whether fused_2thr gave the same parameters as fused to the bit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import os
+import statistics
+import sys
+import time
+from pathlib import Path
+from unittest import mock
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import torch
+
+from bench.common import machine, table
+from workers.algos import fused_update, ppo
+from workers.algos.networks import Critic, GaussianPolicy
+from workers.fastenv import THREADS_ENV_VAR
+
+N, OBS, ACT, EPOCHS, MINIBATCH = 32768, 11, 3, 10, 1024
+CLIP, ENTROPY_COEF, VF_COEF = 0.2, 0.0, 1.0
+
+
+def setup(seed: int):
+    g = torch.Generator().manual_seed(seed)
+    policy, critic = GaussianPolicy(OBS, ACT, generator=g), Critic(OBS, generator=g)
+    optimizer = torch.optim.Adam(
+        [*policy.parameters(), *critic.parameters()],
+        lr=3e-4,
+        betas=ppo.ADAM_BETAS,
+        eps=ppo.ADAM_EPS,
+        foreach=True,
+    )
+    obs = torch.randn(N, OBS, generator=g)
+    with torch.no_grad():
+        actions = policy.sample(obs, torch.randn(N, ACT, generator=g))
+        logp_old = policy.log_prob(obs, actions)
+    batch = ppo.PPOBatch(obs, actions, logp_old, torch.randn(N, generator=g), torch.randn(N, generator=g))
+    return policy, critic, optimizer, batch
+
+
+def run(variant: str, start, seed: int) -> tuple[float, list[torch.Tensor]]:
+    policy, critic, optimizer, batch = copy.deepcopy(start)
+    generator = torch.Generator().manual_seed(seed)
+    args = (policy, critic, optimizer, batch, CLIP, EPOCHS, MINIBATCH, ENTROPY_COEF, VF_COEF)
+    fused = mock.patch.object(fused_update, "supports", fused_update.supports)
+    patches = {
+        "autograd": mock.patch.object(fused_update, "supports", lambda *a: False),
+        "fused": fused,
+        "fused_2thr": fused,
+    }
+    threads = "2" if variant == "fused_2thr" else "1"
+    with patches[variant], mock.patch.dict(os.environ, {THREADS_ENV_VAR: threads}):
+        started = time.perf_counter()
+        ppo.ppo_update(*args, generator=generator)
+        elapsed = time.perf_counter() - started
+    return elapsed, [p.detach().clone() for p in (*policy.parameters(), *critic.parameters())]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--repeats", type=int, default=7)
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    start = setup(0)
+    variants = ("autograd", "fused", "fused_2thr")
+    for variant in variants:  # warm-up
+        run(variant, start, 1)
+    times: dict[str, list[float]] = {v: [] for v in variants}
+    for r in range(args.repeats):
+        for variant in variants:
+            times[variant].append(run(variant, start, 1 + r)[0])
+    _, reference = run("autograd", start, 1)
+    _, fused = run("fused", start, 1)
+    _, fused_2thr = run("fused_2thr", start, 1)
+    max_diff = max(float((a - b).abs().max()) for a, b in zip(reference, fused, strict=True))
+    bit_identical = all(torch.equal(a, b) for a, b in zip(fused, fused_2thr, strict=True))
+
+    summary = {
+        v: {"min_s": round(min(t), 4), "median_s": round(statistics.median(t), 4)} for v, t in times.items()
+    }
+    base = summary["autograd"]["median_s"]
+    rows = [[v, s["min_s"], s["median_s"], f"{base / s['median_s']:.2f}x"] for v, s in summary.items()]
+    print(table(["variant", "min s", "median s", "speed-up (median)"], rows))
+    result = {
+        "bench": "update_speed",
+        "machine": machine(),
+        "config": {
+            "batch": N,
+            "epochs": EPOCHS,
+            "minibatch": MINIBATCH,
+            "obs_dim": OBS,
+            "act_dim": ACT,
+            "hidden": [64, 64],
+            "torch_threads": 1,
+            "repeats": args.repeats,
+        },
+        "seconds_per_update": summary,
+        "speedup_vs_autograd": {v: round(base / summary[v]["median_s"], 2) for v in ("fused", "fused_2thr")},
+        "max_param_diff": max_diff,
+        "two_threads_bit_identical": bit_identical,
+    }
+    print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()

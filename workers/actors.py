@@ -1,0 +1,71 @@
+"""Policies as the collect loop runs them: numpy, no torch, one small batch of envs at a time.
+
+The collect loop (`workers.envgroups`) runs in forked env processes, so it takes a policy as plain
+arrays (`ActorParams`, picklable, a few KiB) and computes its actions with numpy into preallocated
+buffers: a GaussianPolicy's sample `mean(normalise(obs)) + std * noise`, the normalisation exactly as
+`RunningMeanStd.normalize` does it, the tanh MLP in float32 like the torch module.
+
+Batch invariance: BLAS may compute one row of a matmul differently depending on how many rows the
+call has, so actions are always computed in the same fixed groups of envs (`workers.envgroups`), and
+a rollout does not depend on how many processes step it.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+
+class ActorParams(NamedTuple):
+    """A Gaussian tanh-MLP policy, its observation normaliser, and the action columns it fills."""
+
+    weights: tuple[np.ndarray, ...]
+    """per linear layer, float32 [in, out] (the torch weight transposed), C-contiguous"""
+    biases: tuple[np.ndarray, ...]
+    """per linear layer, float32 [out]"""
+    std: np.ndarray
+    """float32 [act_dim]: exp(log_std)"""
+    obs_mean: np.ndarray
+    """float64 [obs_dim]"""
+    obs_scale: np.ndarray
+    """float64 [obs_dim]: sqrt(var + eps), the normaliser's divisor"""
+    obs_clip: float
+    first_column: int
+    """the actor's actions are columns first_column : first_column + act_dim of the env's action"""
+
+    @property
+    def act_dim(self) -> int:
+        return int(self.std.shape[0])
+
+
+class NumpyActor:
+    """`ActorParams` with the scratch buffers for batches of `rows` observations."""
+
+    def __init__(self, params: ActorParams, rows: int) -> None:
+        self.params = params
+        self.columns = slice(params.first_column, params.first_column + params.act_dim)
+        obs_dim = params.obs_mean.shape[0]
+        self._x64 = np.empty((rows, obs_dim), dtype=np.float64)
+        self._x32 = np.empty((rows, obs_dim), dtype=np.float32)
+        self._hidden = [np.empty((rows, w.shape[1]), dtype=np.float32) for w in params.weights[:-1]]
+        self._scaled_noise = np.empty((rows, params.act_dim), dtype=np.float32)
+
+    def sample(self, obs: np.ndarray, noise: np.ndarray, out: np.ndarray) -> None:
+        """out = mean(normalise(obs)) + std * noise. Shapes: obs [K, obs_dim] float64, noise and out
+        [K, act_dim] float32, K = the `rows` this actor was built for."""
+        p, x64 = self.params, self._x64
+        np.subtract(obs, p.obs_mean, out=x64)
+        np.divide(x64, p.obs_scale, out=x64)
+        np.clip(x64, -p.obs_clip, p.obs_clip, out=x64)
+        x: np.ndarray = self._x32
+        x[:] = x64
+        for w, b, h in zip(p.weights[:-1], p.biases[:-1], self._hidden, strict=True):
+            np.matmul(x, w, out=h)
+            np.add(h, b, out=h)
+            np.tanh(h, out=h)
+            x = h
+        np.matmul(x, p.weights[-1], out=out)
+        np.add(out, p.biases[-1], out=out)
+        np.multiply(noise, p.std, out=self._scaled_noise)
+        np.add(out, self._scaled_noise, out=out)

@@ -265,7 +265,7 @@ def test_two_threads_are_bit_identical_to_one(critic: bool, monkeypatch: pytest.
             metrics = ppo.ppo_update(
                 policy, value, optimizer, batch, 0.2, 3, 128, 0.01, 0.5, generator=generator
             )
-        assert seen == [{"threads": threads}]
+        assert seen == [{"threads": threads, "beside": None}]
         state = optimizer.state_dict()["state"]
         moments = [state[i][key] for i in sorted(state) for key in state[i]]
         outcomes.append((params_of(policy, value), moments, metrics))
@@ -273,6 +273,81 @@ def test_two_threads_are_bit_identical_to_one(critic: bool, monkeypatch: pytest.
     assert all(torch.equal(a, b) for a, b in zip(params, params_2, strict=True))
     assert all(torch.equal(a, b) for a, b in zip(state, state_2, strict=True))
     assert metrics == metrics_2 and list(metrics) == list(metrics_2)
+
+
+class SpyBeside:
+    """A VecEnv as `beside`, recording where each job ran."""
+
+    def __init__(self, vec) -> None:
+        self.vec = vec
+        self.ran_in: list[int] = []
+
+    def learner_buffers(self):
+        return self.vec.learner_buffers()
+
+    def start_beside(self, fn, *args):
+        import os
+
+        pending = self.vec.start_beside(fn, *args)
+        outer = self
+
+        class Recorded:
+            def result(self):
+                value = pending.result()
+                outer.ran_in.append(
+                    os.getpid() if not outer.vec._runner.child_pids else outer.vec._runner.child_pids[0]
+                )
+                return value
+
+        return Recorded()
+
+
+@pytest.mark.parametrize("with_state", [False, True])
+def test_the_critic_in_an_env_process_is_bit_identical(
+    with_state: bool, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The critic's steps in the VecEnv's env process, its batch through the shared learner buffers:
+    the same parameters, Adam state and metrics as on this process's thread."""
+    from workers.sampling import VecEnv
+
+    monkeypatch.setenv("ORCH_ENV_THREADS", "1")
+    horizon, n = 40, 16  # B = 640
+    outcomes = []
+    with VecEnv("hopper", n, seed=0, processes=2, horizon=horizon) as vec:
+        for beside in (None, SpyBeside(vec)):
+            policy, value, optimizer = learner(4)
+            batch = batch_for(policy, horizon * n, 6)
+            calls = 2 if with_state else 1  # the second starts from moments the first left
+            for k in range(calls):
+                metrics = ppo.ppo_update(
+                    policy, value, optimizer, batch, 0.2, 3, 128, 0.01, 0.5,
+                    generator=torch.Generator().manual_seed(k), beside=beside,
+                )  # fmt: skip
+            if beside is not None:
+                assert beside.ran_in == [vec._runner.child_pids[0]] * calls
+            state = optimizer.state_dict()["state"]
+            moments = [state[i][key] for i in sorted(state) for key in state[i]]
+            outcomes.append((params_of(policy, value), moments, metrics))
+    (params, state, metrics), (params_2, state_2, metrics_2) = outcomes
+    assert all(torch.equal(a, b) for a, b in zip(params, params_2, strict=True))
+    assert all(torch.equal(a, b) for a, b in zip(state, state_2, strict=True))
+    assert metrics == metrics_2 and list(metrics) == list(metrics_2)
+
+
+def test_a_critic_failing_in_the_env_process_reaches_the_caller(monkeypatch: pytest.MonkeyPatch) -> None:
+    from workers.envgroups import EnvProcessError
+    from workers.sampling import VecEnv
+
+    def broken(*args: object) -> None:
+        raise RuntimeError("critic step failed")
+
+    monkeypatch.setattr(fused_update.CriticStep, "step", broken)  # the env process inherits it at the fork
+    with VecEnv("hopper", 16, seed=0, processes=2, horizon=8) as vec:
+        policy, value, optimizer = learner(9)
+        batch = batch_for(policy, 128, 2)
+        with pytest.raises(EnvProcessError, match="critic step failed"):
+            ppo.ppo_update(policy, value, optimizer, batch, 0.2, 1, 64, 0.0, 1.0, beside=vec)
+        vec.reset()  # the envs take commands again
 
 
 def test_an_error_on_the_helper_thread_reaches_the_caller(monkeypatch: pytest.MonkeyPatch) -> None:

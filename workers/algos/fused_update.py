@@ -32,9 +32,10 @@ from __future__ import annotations
 import itertools
 import math
 import threading
-from collections.abc import Sequence
-from typing import TYPE_CHECKING
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Any, NamedTuple, Protocol
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -463,7 +464,8 @@ class ShuffledBatch:
         fields: Sequence[str],
         minibatches: Sequence[slice],
     ) -> None:
-        (n, obs_dim), act_dim = batch.obs.shape, batch.actions.shape[1]
+        n, obs_dim = batch.obs.shape
+        act_dim = batch.actions.shape[1] if "actions" in fields else 0
         sources = {"logp_old": batch.logp_old, "advantages": advantages, "returns": batch.returns}
         copies: dict[str, torch.Tensor] = {}
         self._gathers: list[tuple[torch.Tensor, int, torch.Tensor]] = []  # source, dim, into
@@ -503,18 +505,28 @@ def fused_epochs(
     vf_coef: float,
     *,
     threads: int = 1,
+    beside: Beside | None = None,
 ) -> dict[str, float]:
     """The update of `ppo._joint_epochs` for a case `supports` accepts; returns the sums over the
     minibatch steps of the per-step metrics. `advantages` [B] are already standardised; each order
     is a permutation of range(B), each minibatch a slice of it of one common length m.
 
-    With a critic and `threads` >= 2 the critic's steps run on a helper thread, with their own
-    workspace and shuffled copies; the results are the same to the bit either way.
+    With a critic, its steps run beside the policy's: in an env process of `beside` (the VecEnv the
+    rollout came from, whose envs are idle during the update) where it has one, else on a helper
+    thread if `threads` >= 2. Each way has its own workspace and shuffled copies, and the results are
+    the same to the bit whichever runs.
     """
     steps = len(orders) * len(minibatches)
     if steps == 0:
         return {}
     rows = minibatches[0].stop - minibatches[0].start
+    if critic is not None and beside is not None:
+        buffers = beside.learner_buffers()
+        if buffers is not None and buffers[0].shape == tuple(batch.obs.shape):
+            return _epochs_with_critic_beside(
+                policy, critic, optimizer, batch, advantages, orders, minibatches, clip, entropy_coef,
+                vf_coef, beside, buffers,
+            )  # fmt: skip
     parallel = critic is not None and threads >= 2
     # Inference mode spares each op autograd's bookkeeping (~6%); what it creates is internal, and
     # the write-back into the parameters and the optimizer state happens outside it.
@@ -550,14 +562,7 @@ def fused_epochs(
         try:
             torch.set_num_threads(num_threads)  # a new thread starts with torch's default
             with torch.inference_mode():  # thread-local
-                critic_shuffled = ShuffledBatch(batch, advantages, ["obs", "returns"], minibatches)
-                i = 0
-                for order in orders:
-                    critic_shuffled.gather(order)
-                    for obs, returns in critic_shuffled.views:
-                        critic_step.step(obs, returns, i)
-                        flats[1].step()
-                        i += 1
+                _critic_epochs(critic_step, flats[1], batch, orders, minibatches)
         except BaseException as exc:
             failure.append(exc)
 
@@ -585,5 +590,186 @@ def fused_epochs(
     for flat in flats:
         flat.write_back(optimizer)
     # the reference's order: policy_loss's metrics, then value_loss's, then entropy_bonus's
+    order = ("policy_loss", "approx_kl", "clip_fraction", "value_loss", "entropy")
+    return {key: totals[key] for key in order if key in totals}
+
+
+# --- the critic's steps in an env process ------------------------------------------------------------
+#
+# Thread-level parallelism buys little here: a step is many small ops, and the two threads queue for
+# the GIL. The VecEnv's env processes sit idle during the update and share memory with this one, so
+# the critic's steps go there: its batch through the VecEnv's learner buffers, its parameters, Adam
+# moments and the shuffles pickled (a few KiB, and the orders), the same ops as on a thread.
+
+
+class Beside(Protocol):
+    """Where work can run beside this process: `workers.sampling.VecEnv`."""
+
+    def learner_buffers(self) -> tuple[np.ndarray, np.ndarray] | None: ...
+
+    def start_beside(self, fn: Callable[..., Any], *args: Any) -> Any: ...
+
+
+class CriticJob(NamedTuple):
+    """What an env process needs to run a critic's fused steps (all numpy, picklable)."""
+
+    obs_dim: int
+    hidden: tuple[int, ...]
+    params: list[np.ndarray]
+    """the critic's parameters in `parameters()` order"""
+    state: list[tuple[float, np.ndarray, np.ndarray]] | None
+    """(step, exp_avg, exp_avg_sq) per parameter; None before the first Adam step"""
+    adam: dict[str, Any]
+    """lr, betas, eps"""
+    rows: int
+    """the batch's B; its observations and targets are the learner buffers' first B rows"""
+    orders: list[np.ndarray]
+    minibatch_size: int
+    minibatches: int
+    vf_coef: float
+
+
+class CriticResult(NamedTuple):
+    params: list[np.ndarray]
+    state: list[tuple[float, np.ndarray, np.ndarray]]
+    totals: dict[str, float]
+
+
+def critic_job(
+    critic: Critic,
+    optimizer: torch.optim.Adam,
+    orders: Sequence[torch.Tensor],
+    minibatches: Sequence[slice],
+    vf_coef: float,
+) -> CriticJob:
+    params = list(critic.parameters())
+    states = [optimizer.state.get(p) for p in params]
+    group = optimizer.param_groups[0]
+    return CriticJob(
+        obs_dim=critic.obs_dim,
+        hidden=tuple(critic.hidden),
+        params=[p.detach().numpy().copy() for p in params],
+        state=None
+        if not states[0]
+        else [
+            (float(st["step"]), st["exp_avg"].numpy().copy(), st["exp_avg_sq"].numpy().copy())
+            for st in states
+        ],
+        adam={"lr": group["lr"], "betas": tuple(group["betas"]), "eps": group["eps"]},
+        rows=int(orders[0].numel()),
+        orders=[o.numpy() for o in orders],
+        minibatch_size=minibatches[0].stop - minibatches[0].start,
+        minibatches=len(minibatches),
+        vf_coef=vf_coef,
+    )
+
+
+def run_critic_job(arrays: dict[str, np.ndarray], job: CriticJob) -> CriticResult:
+    """In an env process: the critic's steps of `fused_epochs` on the learner buffers."""
+    torch.set_num_threads(1)
+    critic = Critic(job.obs_dim, job.hidden)
+    params = list(critic.parameters())
+    optimizer = torch.optim.Adam(params, **job.adam)
+    with torch.no_grad():
+        for p, value in zip(params, job.params, strict=True):
+            p.copy_(torch.from_numpy(value))
+    if job.state is not None:
+        for p, (step, exp_avg, exp_avg_sq) in zip(params, job.state, strict=True):
+            optimizer.state[p] = {
+                "step": torch.tensor(step, dtype=torch.float32),
+                "exp_avg": torch.from_numpy(exp_avg),
+                "exp_avg_sq": torch.from_numpy(exp_avg_sq),
+            }
+    obs = torch.from_numpy(arrays["learner.obs"][: job.rows])
+    returns = torch.from_numpy(arrays["learner.returns"][: job.rows])
+    batch = _critic_batch(obs, returns)
+    m = job.minibatch_size
+    minibatches = [slice(k * m, (k + 1) * m) for k in range(job.minibatches)]
+    orders = [torch.from_numpy(o) for o in job.orders]
+    steps = len(orders) * len(minibatches)
+    with torch.inference_mode():
+        flat = FlatAdam(params, optimizer, steps, packed=[critic.value_net[0]])
+        step = CriticStep(critic, flat, Workspace(), m, steps, job.vf_coef)
+        _critic_epochs(step, flat, batch, orders, minibatches)
+        totals = step.totals()
+    flat.write_back(optimizer)
+    return CriticResult(
+        params=[p.detach().numpy() for p in params],
+        state=[
+            (
+                float(optimizer.state[p]["step"]),
+                optimizer.state[p]["exp_avg"].numpy(),
+                optimizer.state[p]["exp_avg_sq"].numpy(),
+            )
+            for p in params
+        ],
+        totals=totals,
+    )
+
+
+def _critic_batch(obs: torch.Tensor, returns: torch.Tensor) -> PPOBatch:
+    from workers.algos.ppo import PPOBatch
+
+    unused = torch.empty(0)  # the critic's steps read only observations and targets
+    return PPOBatch(obs=obs, actions=unused, logp_old=unused, advantages=unused, returns=returns)
+
+
+def _critic_epochs(
+    step: CriticStep,
+    flat: FlatAdam,
+    batch: PPOBatch,
+    orders: Sequence[torch.Tensor],
+    minibatches: Sequence[slice],
+) -> None:
+    shuffled = ShuffledBatch(batch, batch.advantages, ["obs", "returns"], minibatches)
+    i = 0
+    for order in orders:
+        shuffled.gather(order)
+        for obs, returns in shuffled.views:
+            step.step(obs, returns, i)
+            flat.step()
+            i += 1
+
+
+def _epochs_with_critic_beside(
+    policy: GaussianPolicy,
+    critic: Critic,
+    optimizer: torch.optim.Adam,
+    batch: PPOBatch,
+    advantages: torch.Tensor,
+    orders: Sequence[torch.Tensor],
+    minibatches: Sequence[slice],
+    clip: float,
+    entropy_coef: float,
+    vf_coef: float,
+    beside: Beside,
+    buffers: tuple[np.ndarray, np.ndarray],
+) -> dict[str, float]:
+    n = batch.obs.shape[0]
+    obs_buffer, returns_buffer = buffers
+    np.copyto(obs_buffer[:n], batch.obs.numpy())
+    np.copyto(returns_buffer[:n], batch.returns.numpy())
+    pending = beside.start_beside(run_critic_job, critic_job(critic, optimizer, orders, minibatches, vf_coef))
+    try:
+        totals = fused_epochs(
+            policy, None, optimizer, batch, advantages, orders, minibatches, clip, entropy_coef, 0.0
+        )
+    finally:
+        result: CriticResult = pending.result()
+    with torch.no_grad():
+        for p, value, (step, exp_avg, exp_avg_sq) in zip(
+            critic.parameters(), result.params, result.state, strict=True
+        ):
+            p.copy_(torch.from_numpy(value))
+            state = optimizer.state[p]
+            if state:
+                state["step"].fill_(step)
+                state["exp_avg"].copy_(torch.from_numpy(exp_avg))
+                state["exp_avg_sq"].copy_(torch.from_numpy(exp_avg_sq))
+            else:  # as torch's Adam initialises a parameter's state
+                state["step"] = torch.tensor(step, dtype=torch.float32)
+                state["exp_avg"] = torch.from_numpy(exp_avg.copy())
+                state["exp_avg_sq"] = torch.from_numpy(exp_avg_sq.copy())
+    totals |= result.totals
     order = ("policy_loss", "approx_kl", "clip_fraction", "value_loss", "entropy")
     return {key: totals[key] for key in order if key in totals}

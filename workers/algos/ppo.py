@@ -148,6 +148,7 @@ def ppo_update(
     *,
     max_grad_norm: float | None = None,
     generator: torch.Generator | None = None,
+    beside: fused_update.Beside | None = None,
 ) -> dict[str, float]:
     """`epochs` passes over `batch`, each a fresh shuffle cut into minibatches of `minibatch_size`.
 
@@ -159,6 +160,7 @@ def ppo_update(
     Where `fused_update.supports` it (one plain Adam over exactly these networks' parameters, the
     standard networks, no gradient clipping), the steps are the hand-written ones of
     `fused_update.fused_epochs` (`bench/update_speed.py` times both); otherwise autograd's, `_joint_epochs`.
+    `beside`: the VecEnv of the rollout, whose idle env processes may take the critic's steps.
     """
     n = batch.obs.shape[0]
     minibatch_size = min(minibatch_size, n)
@@ -171,7 +173,7 @@ def ppo_update(
     if max_grad_norm is None and fused_update.supports(policy, critic, optimizer, batch):
         # the critic's steps on a second thread where there is a second CPU (ORCH_ENV_THREADS=1: not)
         threads = default_threads(2)
-        totals = fused_update.fused_epochs(policy, critic, optimizer, *args, threads=threads)
+        totals = fused_update.fused_epochs(policy, critic, optimizer, *args, threads=threads, beside=beside)
     else:
         totals = _joint_epochs(policy, critic, optimizer, *args, max_grad_norm)
     steps = len(orders) * len(minibatches)
@@ -322,6 +324,7 @@ class PPO:
             entropy_coef=cfg.entropy_coef,
             vf_coef=cfg.vf_coef,
             generator=self.generator,
+            beside=self.vec_env,
         )
         updated = time.perf_counter()
         self.timesteps += cfg.horizon * cfg.num_envs

@@ -340,6 +340,7 @@ class RARL:
             entropy_coef=cfg.entropy_coef if phase == PROTAGONIST else cfg.adversary_entropy_coef,
             vf_coef=cfg.vf_coef,
             generator=self.generator,
+            beside=self.vec_env,
         )
         updated = time.perf_counter()
         self.timesteps += cfg.horizon * cfg.num_envs

@@ -57,7 +57,8 @@ class NumpyActor:
         p, x64 = self.params, self._x64
         np.subtract(obs, p.obs_mean, out=x64)
         np.divide(x64, p.obs_scale, out=x64)
-        np.clip(x64, -p.obs_clip, p.obs_clip, out=x64)
+        # np.clip as maximum then minimum (the same op; np.clip's Python wrapper costs more than it)
+        np.minimum(np.maximum(x64, -p.obs_clip, out=x64), p.obs_clip, out=x64)
         x: np.ndarray = self._x32
         x[:] = x64
         for w, b, h in zip(p.weights[:-1], p.biases[:-1], self._hidden, strict=True):

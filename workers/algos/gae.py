@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 
@@ -44,9 +45,15 @@ def compute_gae(
     not_done = 1.0 - dones.to(values.dtype)
     deltas = rewards.to(values.dtype) + gamma * not_terminated * next_values - values
 
+    discounts = gamma * lam * not_done
+    # The recursion in numpy on [N] rows, two ops a step into preallocated rows: a torch op costs
+    # several times a numpy one at this size. Each op is one IEEE multiply or add, so the floats are
+    # those of the torch expression deltas[t] + (gamma * lam * not_done[t]) * A_{t+1}.
     advantages = torch.empty_like(values)
-    next_advantage = torch.zeros_like(values[0])
+    adv, delta, discount = advantages.numpy(), deltas.numpy(), discounts.numpy()
+    carried = np.zeros(shape[1:], dtype=adv.dtype)
     for t in reversed(range(shape[0])):
-        next_advantage = deltas[t] + gamma * lam * not_done[t] * next_advantage
-        advantages[t] = next_advantage
+        np.multiply(discount[t], carried, out=carried)
+        np.add(delta[t], carried, out=adv[t])
+        carried[...] = adv[t]
     return advantages, advantages + values

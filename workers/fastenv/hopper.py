@@ -25,36 +25,51 @@ class HopperBatch(EnvBatch):
         k, nq, nv = self.num_envs, self.model.nq, self.model.nv
         self.skip = 1 if p["exclude_current_positions_from_observation"] else 0
         self.npos = nq - self.skip
-        self.q = np.zeros((k, nq), dtype=np.float64)
-        self.v = np.zeros((k, nv), dtype=np.float64)
+        # [qpos, qvel] of each env, filled by one mj_getState call per env
+        self.qv = np.zeros((k, nq + nv), dtype=np.float64)
+        self.q, self.v = self.qv[:, :nq], self.qv[:, nq:]
+        self.state_spec = int(mujoco.mjtState.mjSTATE_QPOS | mujoco.mjtState.mjSTATE_QVEL)
         self.x_before = np.zeros(k, dtype=np.float64)
         self.forward_weight = p["forward_reward_weight"]
         self.ctrl_weight = p["ctrl_cost_weight"]
         self.healthy_weight = p["healthy_reward"]
         self.terminate_when_unhealthy = bool(p["terminate_when_unhealthy"])
-        self.state_range = p["healthy_state_range"]
-        self.z_range = p["healthy_z_range"]
-        self.angle_range = p["healthy_angle_range"]
+        # HopperEnv.is_healthy: lo < qpos[2:], qvel < hi; z_lo < qpos[1] < z_hi; a_lo < qpos[2] < a_hi.
+        # As one bounds test over [qpos[1:], qvel], qpos[2]'s two ranges merged (strict bounds: exact).
+        lo, hi = p["healthy_state_range"]
+        (z_lo, z_hi), (a_lo, a_hi) = p["healthy_z_range"], p["healthy_angle_range"]
+        self.health_low = np.full(nq - 1 + nv, lo, dtype=np.float64)
+        self.health_high = np.full(nq - 1 + nv, hi, dtype=np.float64)
+        self.health_low[:2] = z_lo, max(lo, a_lo)
+        self.health_high[:2] = z_hi, min(hi, a_hi)
+        self.checked = self.qv[:, 1:]
+        self._above = np.zeros((k, nq - 1 + nv), dtype=bool)
+        self._below = np.zeros((k, nq - 1 + nv), dtype=bool)
+        self.healthy = np.zeros(k, dtype=bool)
 
     def _simulate(self) -> None:
         np.copyto(self.x_before, self.q[:, 0])
-        model, nstep, step = self.model, self.frame_skip, mujoco.mj_step
-        q, v, qpos, qvel, ctrl = self.q, self.v, self.qpos, self.qvel, self.ctrl
+        model, nstep, step, get_state, spec = (
+            self.model,
+            self.frame_skip,
+            mujoco.mj_step,
+            mujoco.mj_getState,
+            self.state_spec,
+        )
+        qv, ctrl = self.qv, self.ctrl
         actions = self.protagonist_actions
         if self.spec.adversary is None:
             for k, d in enumerate(self.datas):
                 ctrl[k][:] = actions[k]
                 step(model, d, nstep)
-                q[k] = qpos[k]
-                v[k] = qvel[k]
+                get_state(model, d, qv[k], spec)
         else:
             forces, rows = self.forces, self.force_rows
             for k, d in enumerate(self.datas):
                 ctrl[k][:] = actions[k]
                 rows[k][:] = forces[k]
                 step(model, d, nstep)
-                q[k] = qpos[k]
-                v[k] = qvel[k]
+                get_state(model, d, qv[k], spec)
 
     def _write_obs(self, out: np.ndarray, q: np.ndarray, v: np.ndarray) -> None:
         out[..., : self.npos] = q[..., self.skip :]
@@ -65,14 +80,11 @@ class HopperBatch(EnvBatch):
         b, q, v = self.buffers, self.q, self.v
         x_velocity = (q[:, 0] - self.x_before) / self.dt
         self._write_obs(b.final_obs, q, v)
-        # HopperEnv.is_healthy: z, angle = qpos[1:3]; state = state_vector()[2:]
-        lo, hi = self.state_range
-        state_q = q[:, 2:]
-        healthy = np.logical_and(lo < state_q, state_q < hi).all(axis=1)
-        healthy &= np.logical_and(lo < v, v < hi).all(axis=1)
-        z, angle = q[:, 1], q[:, 2]
-        healthy &= (self.z_range[0] < z) & (z < self.z_range[1])
-        healthy &= (self.angle_range[0] < angle) & (angle < self.angle_range[1])
+        healthy = self.healthy
+        np.less(self.health_low, self.checked, out=self._above)
+        np.less(self.checked, self.health_high, out=self._below)
+        np.logical_and(self._above, self._below, out=self._above)
+        np.all(self._above, axis=1, out=healthy)
         forward_reward = self.forward_weight * x_velocity
         healthy_reward = healthy * self.healthy_weight
         ctrl_cost = self.ctrl_weight * np.sum(np.square(self.protagonist_actions), axis=1)
@@ -83,6 +95,5 @@ class HopperBatch(EnvBatch):
             b.terminated[:] = False
 
     def _after_reset(self, k: int) -> None:
-        self.q[k] = self.qpos[k]
-        self.v[k] = self.qvel[k]
+        mujoco.mj_getState(self.model, self.datas[k], self.qv[k], self.state_spec)
         self._write_obs(self.buffers.obs[k], self.q[k], self.v[k])

@@ -349,6 +349,7 @@ def measure_scheduler(
         if proc.returncode != 0 or len(seen) < warmup + iterations:
             raise RuntimeError(f"orch submit failed (exit {proc.returncode}):\n{log.read_text()[-3000:]}")
         in_actor, run_wall = _run_rows(db_path, warmup, per_iteration)
+    settled = _wait_for_ray_to_exit()
     wall = seen[warmup + iterations] - seen[warmup]
     steps = iterations * per_iteration
     return {
@@ -358,7 +359,34 @@ def measure_scheduler(
         "in_actor_steps_per_s": in_actor,
         "run_wall_s": run_wall,
         "submit_wall_s": submit_wall,
+        "ray_exit_wait_s": settled,
     }
+
+
+RAY_PROCESSES = ("raylet", "gcs_server", "default_worker.py", "ray::", "dashboard", "log_monitor")
+
+
+def _wait_for_ray_to_exit(timeout: float = 90.0) -> float:
+    """Wait until the local Ray that `orch submit` started has gone (its processes exit after the
+    CLI does, and would otherwise eat into the limit measured next); returns the seconds waited."""
+    started = time.perf_counter()
+    while time.perf_counter() - started < timeout:
+        if not any(name in cmdline for cmdline in _cmdlines() for name in RAY_PROCESSES):
+            break
+        time.sleep(0.5)
+    time.sleep(1.0)
+    return time.perf_counter() - started
+
+
+def _cmdlines() -> list[str]:
+    lines = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                lines.append((entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace"))
+            except OSError:  # exited meanwhile
+                pass
+    return lines
 
 
 def _poll_iterations(db_path: Path, seen: dict[int, float]) -> None:

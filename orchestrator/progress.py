@@ -26,6 +26,8 @@ class RichDisplay:
             TimeRemainingColumn(),
             console=console,
             transient=False,
+            # redrawing costs CPU the training jobs on this machine would use; bars move per iteration
+            refresh_per_second=2,
         )
         self._runs: dict[int, TaskID] = {}
         self._evals: TaskID | None = None

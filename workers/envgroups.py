@@ -86,7 +86,9 @@ class Stepper(Protocol):
 
     def reset(self, seeds: Sequence[int | None]) -> None: ...
 
-    def step(self) -> None: ...
+    def step(self) -> bool:
+        """Step the envs; whether any episode ended."""
+        ...
 
 
 class GymBatch:
@@ -100,8 +102,9 @@ class GymBatch:
         for i, (env, seed) in enumerate(zip(self.envs, seeds, strict=True)):
             self.buffers.obs[i], _ = env.reset(seed=seed)
 
-    def step(self) -> None:
+    def step(self) -> bool:
         b = self.buffers
+        ended = False
         for i, env in enumerate(self.envs):
             obs, reward, terminated, truncated, _ = env.step(b.actions[i])
             b.final_obs[i] = obs
@@ -110,7 +113,9 @@ class GymBatch:
             b.truncated[i] = truncated
             if terminated or truncated:
                 obs, _ = env.reset()
+                ended = True
             b.obs[i] = obs
+        return ended
 
     def close(self) -> None:
         for env in self.envs:
@@ -151,11 +156,11 @@ class EnvGroup:
         """Clip `actions` [K, act_dim] to the action space, step, keep the episodes' returns."""
         # np.clip's Python wrapper costs more than the clipping; maximum then minimum is the same op.
         np.minimum(np.maximum(actions, self.action_low, out=self.actions), self.action_high, out=self.actions)
-        self.stepper.step()
+        ended = self.stepper.step()
         self.running_returns += self.rewards
         self.running_lengths += 1
         np.logical_or(self.terminated, self.truncated, out=self.dones)
-        if self.dones.any():
+        if ended:
             done = self.dones
             self.episode_returns[done] = self.running_returns[done]
             self.episode_lengths[done] = self.running_lengths[done]

@@ -53,6 +53,8 @@ class EnvBatch:
         self.qvel = [d.qvel for d in self.datas]
         self.rngs: list[np.random.Generator | None] = [None] * k
         self.elapsed = np.zeros(k, dtype=np.int64)
+        self.done = np.zeros(k, dtype=bool)
+        """terminated | truncated of the last step"""
         adversary = spec.adversary
         self.protagonist_dim = adversary.protagonist_dim if adversary else spec.act_dim
         self.protagonist_actions = buffers.actions[:, : self.protagonist_dim]
@@ -86,8 +88,9 @@ class EnvBatch:
 
     # --- step ----------------------------------------------------------------------------------------
 
-    def step(self) -> None:
-        """Step every env with its row of `buffers.actions`; auto-reset those whose episode ended."""
+    def step(self) -> bool:
+        """Step every env with its row of `buffers.actions`; auto-reset those whose episode ended.
+        Returns whether any episode ended (then `done` says which)."""
         b = self.buffers
         if self.spec.adversary is not None:
             adversary = self.spec.adversary
@@ -101,8 +104,12 @@ class EnvBatch:
         else:
             b.truncated[:] = False
         b.obs[:] = b.final_obs
-        for k in np.flatnonzero(b.terminated | b.truncated):
+        done = np.logical_or(b.terminated, b.truncated, out=self.done)
+        if not done.any():
+            return False
+        for k in np.flatnonzero(done):
             self._reset_env(int(k))
+        return True
 
     def _set_controls(self, k: int) -> None:
         self.ctrl[k][:] = self.protagonist_actions[k]

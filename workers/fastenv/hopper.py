@@ -46,6 +46,17 @@ class HopperBatch(EnvBatch):
         self._above = np.zeros((k, nq - 1 + nv), dtype=bool)
         self._below = np.zeros((k, nq - 1 + nv), dtype=bool)
         self.healthy = np.zeros(k, dtype=bool)
+        self._x_velocity, self._forward, self._healthy_reward, self._squares, self._ctrl_cost = (
+            np.zeros(k),
+            np.zeros(k),
+            np.zeros(k),
+            np.zeros((k, self.protagonist_dim)),
+            np.zeros(k),
+        )
+        self.x_now = self.q[:, 0]
+        self.positions, self.velocities = self.q[:, self.skip :], self.v
+        # per env: its MjData, ctrl, action row and state row (views made once)
+        self._per_env = list(zip(self.datas, self.ctrl, self.protagonist_actions, self.qv, strict=True))
 
     def _simulate(self) -> None:
         np.copyto(self.x_before, self.q[:, 0])
@@ -56,20 +67,19 @@ class HopperBatch(EnvBatch):
             mujoco.mj_getState,
             self.state_spec,
         )
-        qv, ctrl = self.qv, self.ctrl
-        actions = self.protagonist_actions
         if self.spec.adversary is None:
-            for k, d in enumerate(self.datas):
-                ctrl[k][:] = actions[k]
+            for d, ctrl, action, state in self._per_env:
+                ctrl[:] = action
                 step(model, d, nstep)
-                get_state(model, d, qv[k], spec)
+                get_state(model, d, state, spec)
         else:
-            forces, rows = self.forces, self.force_rows
-            for k, d in enumerate(self.datas):
-                ctrl[k][:] = actions[k]
-                rows[k][:] = forces[k]
+            for (d, ctrl, action, state), force_row, force in zip(
+                self._per_env, self.force_rows, self.forces, strict=True
+            ):
+                ctrl[:] = action
+                force_row[:] = force
                 step(model, d, nstep)
-                get_state(model, d, qv[k], spec)
+                get_state(model, d, state, spec)
 
     def _write_obs(self, out: np.ndarray, q: np.ndarray, v: np.ndarray) -> None:
         out[..., : self.npos] = q[..., self.skip :]
@@ -77,18 +87,25 @@ class HopperBatch(EnvBatch):
         np.minimum(np.maximum(v, -VELOCITY_CLIP, out=velocity), VELOCITY_CLIP, out=velocity)
 
     def _observe_step(self) -> None:
-        b, q, v = self.buffers, self.q, self.v
-        x_velocity = (q[:, 0] - self.x_before) / self.dt
-        self._write_obs(b.final_obs, q, v)
+        # HopperEnv.step's arithmetic, op for op, into preallocated arrays
+        b = self.buffers
+        x_velocity = np.subtract(self.x_now, self.x_before, out=self._x_velocity)
+        np.divide(x_velocity, self.dt, out=x_velocity)
+        final = b.final_obs
+        final[:, : self.npos] = self.positions
+        velocity = final[:, self.npos :]  # np.clip(v, -10, 10) as maximum then minimum (the same op)
+        np.minimum(np.maximum(self.velocities, -VELOCITY_CLIP, out=velocity), VELOCITY_CLIP, out=velocity)
         healthy = self.healthy
         np.less(self.health_low, self.checked, out=self._above)
         np.less(self.checked, self.health_high, out=self._below)
         np.logical_and(self._above, self._below, out=self._above)
         np.all(self._above, axis=1, out=healthy)
-        forward_reward = self.forward_weight * x_velocity
-        healthy_reward = healthy * self.healthy_weight
-        ctrl_cost = self.ctrl_weight * np.sum(np.square(self.protagonist_actions), axis=1)
-        np.subtract(forward_reward + healthy_reward, ctrl_cost, out=b.rewards)
+        forward_reward = np.multiply(self.forward_weight, x_velocity, out=self._forward)
+        healthy_reward = np.multiply(healthy, self.healthy_weight, out=self._healthy_reward)
+        squares = np.square(self.protagonist_actions, out=self._squares)
+        ctrl_cost = np.add.reduce(squares, axis=1, out=self._ctrl_cost)  # np.sum's own reduction
+        np.multiply(self.ctrl_weight, ctrl_cost, out=ctrl_cost)
+        np.subtract(np.add(forward_reward, healthy_reward, out=forward_reward), ctrl_cost, out=b.rewards)
         if self.terminate_when_unhealthy:
             np.logical_not(healthy, out=b.terminated)
         else:

@@ -266,10 +266,19 @@ def test_two_threads_are_bit_identical_to_one(critic: bool, monkeypatch: pytest.
                 policy, value, optimizer, batch, 0.2, 3, 128, 0.01, 0.5, generator=generator
             )
         assert seen == [{"threads": threads, "beside": None}]
-        state = optimizer.state_dict()["state"]
-        moments = [state[i][key] for i in sorted(state) for key in state[i]]
-        outcomes.append((params_of(policy, value), moments, metrics))
-    (params, state, metrics), (params_2, state_2, metrics_2) = outcomes
+        outcomes.append(outcome(policy, value, optimizer, metrics))
+    assert_bit_identical(*outcomes)
+
+
+def outcome(policy, value, optimizer, metrics) -> tuple:
+    """Parameters, Adam moments (as a snapshot stores them: by parameter index) and metrics."""
+    state = optimizer.state_dict()["state"]
+    moments = [state[i][key] for i in sorted(state) for key in state[i]]
+    return params_of(policy, value), moments, metrics
+
+
+def assert_bit_identical(first: tuple, second: tuple) -> None:
+    (params, state, metrics), (params_2, state_2, metrics_2) = first, second
     assert all(torch.equal(a, b) for a, b in zip(params, params_2, strict=True))
     assert all(torch.equal(a, b) for a, b in zip(state, state_2, strict=True))
     assert metrics == metrics_2 and list(metrics) == list(metrics_2)
@@ -325,13 +334,8 @@ def test_the_critic_in_an_env_process_is_bit_identical(
                 )  # fmt: skip
             if beside is not None:
                 assert beside.ran_in == [vec._runner.child_pids[0]] * calls
-            state = optimizer.state_dict()["state"]
-            moments = [state[i][key] for i in sorted(state) for key in state[i]]
-            outcomes.append((params_of(policy, value), moments, metrics))
-    (params, state, metrics), (params_2, state_2, metrics_2) = outcomes
-    assert all(torch.equal(a, b) for a, b in zip(params, params_2, strict=True))
-    assert all(torch.equal(a, b) for a, b in zip(state, state_2, strict=True))
-    assert metrics == metrics_2 and list(metrics) == list(metrics_2)
+            outcomes.append(outcome(policy, value, optimizer, metrics))
+    assert_bit_identical(*outcomes)
 
 
 def test_a_critic_failing_in_the_env_process_reaches_the_caller(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -117,10 +117,6 @@ class GymBatch:
             b.obs[i] = obs
         return ended
 
-    def close(self) -> None:
-        for env in self.envs:
-            env.close()
-
 
 @dataclass
 class EnvGroup:
@@ -214,10 +210,8 @@ def run_command(groups: Sequence[EnvGroup], command: str, payload: Any) -> Any:
         for group in groups:
             group.reset(payload[group.rows])
     elif command == "step":
-        actions = groups[0].arrays["step_actions"] if groups else None
         for group in groups:
-            assert actions is not None
-            group.step(actions[group.rows])
+            group.step(group.arrays["step_actions"][group.rows])
     elif command == "collect":
         for group in groups:  # each group whole, so its envs' MuJoCo data stays in cache
             group.collect(payload, group.arrays["rollout.obs"].shape[0])

@@ -27,6 +27,7 @@ import signal
 import sys
 import time
 import traceback
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
@@ -270,7 +271,14 @@ class GroupRunner:
             process = ctx.Process(
                 target=_env_process, args=(theirs, ours, share, parent_pid), name=f"{name}-{i}", daemon=True
             )
-            process.start()
+            with warnings.catch_warnings():
+                # Python >= 3.12 warns on fork in a multi-threaded process (a Ray worker always is).
+                # An env process runs only numpy, MuJoCo, this module's loop and single-threaded
+                # torch (the critic's steps): nothing that waits on the parent's other threads.
+                warnings.filterwarnings(
+                    "ignore", message=r".*multi-threaded.*fork", category=DeprecationWarning
+                )
+                process.start()
             theirs.close()
             self._children.append((process, ours))
         # The children own their groups now; this process must not step them.

@@ -6,7 +6,7 @@ or one `GymBatch` (Gymnasium envs one after the other) writing into rows of the 
 groups never depend on the number of processes, and every computation is per group, so results are
 bit-identical whether one process steps all groups or several share them.
 
-A rollout (`collect_groups`) runs whole in each process, policy inference included: the processes
+A rollout (`EnvGroup.collect`) runs whole in each process, policy inference included: the processes
 meet twice per rollout, not once per step. Per step they would meet 2048 times an iteration, and each
 meeting costs as much as stepping a few envs.
 
@@ -112,6 +112,7 @@ class GymBatch:
             b.rewards[i] = reward
             b.terminated[i] = terminated
             b.truncated[i] = truncated
+            b.dones[i] = terminated or truncated
             if terminated or truncated:
                 obs, _ = env.reset()
                 ended = True
@@ -134,11 +135,9 @@ class EnvGroup:
     def __post_init__(self) -> None:
         r, a = self.rows, self.arrays
         self.actions, self.obs, self.final_obs = a["actions"][r], a["obs"][r], a["final_obs"][r]
-        self.rewards, self.terminated, self.truncated = a["rewards"][r], a["terminated"][r], a["truncated"][r]
-        self.dones = a["dones"][r]
+        self.rewards, self.terminated, self.dones = a["rewards"][r], a["terminated"][r], a["dones"][r]
         self.running_returns, self.running_lengths = a["running_returns"][r], a["running_lengths"][r]
         self.episode_returns, self.episode_lengths = a["episode_returns"][r], a["episode_lengths"][r]
-        self._actors: list[NumpyActor] = []
 
     @property
     def size(self) -> int:
@@ -156,8 +155,7 @@ class EnvGroup:
         ended = self.stepper.step()
         self.running_returns += self.rewards
         self.running_lengths += 1
-        np.logical_or(self.terminated, self.truncated, out=self.dones)
-        if ended:
+        if ended:  # the stepper wrote which envs' episodes ended into `dones`
             done = self.dones
             self.episode_returns[done] = self.running_returns[done]
             self.episode_lengths[done] = self.running_lengths[done]
@@ -177,7 +175,6 @@ class EnvGroup:
         terminated_t, dones_t = a["rollout.terminated"][:, r], a["rollout.dones"][:, r]
         returns_t, lengths_t = a["rollout.episode_returns"][:, r], a["rollout.episode_lengths"][:, r]
         numpy_actors = [NumpyActor(p, self.size) for p in actors]
-        pieces = [(actor, actor.columns) for actor in numpy_actors]
         clock = time.perf_counter
         sampling = stepping = 0.0
         started = clock()
@@ -185,8 +182,8 @@ class EnvGroup:
             obs_t[t] = self.obs
             actions = actions_t[t]
             before_sampling = clock()
-            for actor, columns in pieces:
-                actor.sample(self.obs, noise_t[t, :, columns], out=actions[:, columns])
+            for actor in numpy_actors:
+                actor.sample(self.obs, noise_t[t, :, actor.columns], out=actions[:, actor.columns])
             before_stepping = clock()
             self.step(actions)
             after_stepping = clock()
@@ -281,8 +278,6 @@ class GroupRunner:
                 process.start()
             theirs.close()
             self._children.append((process, ours))
-        # The children own their groups now; this process must not step them.
-        del shares
 
     def run(self, command: str, payload: Any = None) -> None:
         if self._closed:

@@ -292,6 +292,7 @@ class FastStreams:
                 rewards=self._rewards,
                 terminated=self._terminated,
                 truncated=self._truncated,
+                dones=self._ended,
             ),
         )
 
@@ -301,7 +302,6 @@ class FastStreams:
     def step(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         np.copyto(self._actions, actions)
         self.batch.step()
-        np.logical_or(self._terminated, self._truncated, out=self._ended)
         return self._rewards, self._ended
 
     def close(self) -> None:

@@ -34,6 +34,8 @@ class SliceBuffers(NamedTuple):
     """[K] bool (written)"""
     truncated: np.ndarray
     """[K] bool (written)"""
+    dones: np.ndarray
+    """[K] bool: terminated | truncated (written)"""
 
 
 class EnvBatch:
@@ -53,8 +55,6 @@ class EnvBatch:
         self.qvel = [d.qvel for d in self.datas]
         self.rngs: list[np.random.Generator | None] = [None] * k
         self.elapsed = np.zeros(k, dtype=np.int64)
-        self.done = np.zeros(k, dtype=bool)
-        """terminated | truncated of the last step"""
         adversary = spec.adversary
         self.protagonist_dim = adversary.protagonist_dim if adversary else spec.act_dim
         self.protagonist_actions = buffers.actions[:, : self.protagonist_dim]
@@ -90,7 +90,7 @@ class EnvBatch:
 
     def step(self) -> bool:
         """Step every env with its row of `buffers.actions`; auto-reset those whose episode ended.
-        Returns whether any episode ended (then `done` says which)."""
+        Returns whether any episode ended (then `buffers.dones` says which)."""
         b = self.buffers
         if self.spec.adversary is not None:
             adversary = self.spec.adversary
@@ -104,7 +104,7 @@ class EnvBatch:
         else:
             b.truncated[:] = False
         b.obs[:] = b.final_obs
-        done = np.logical_or(b.terminated, b.truncated, out=self.done)
+        done = np.logical_or(b.terminated, b.truncated, out=b.dones)
         if not done.any():
             return False
         for k in np.flatnonzero(done):

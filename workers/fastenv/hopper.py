@@ -54,7 +54,6 @@ class HopperBatch(EnvBatch):
             np.zeros(k),
         )
         self.x_now = self.q[:, 0]
-        self.positions, self.velocities = self.q[:, self.skip :], self.v
         # per env: its MjData, ctrl, action row and state row (views made once)
         self._per_env = list(zip(self.datas, self.ctrl, self.protagonist_actions, self.qv, strict=True))
 
@@ -91,10 +90,7 @@ class HopperBatch(EnvBatch):
         b = self.buffers
         x_velocity = np.subtract(self.x_now, self.x_before, out=self._x_velocity)
         np.divide(x_velocity, self.dt, out=x_velocity)
-        final = b.final_obs
-        final[:, : self.npos] = self.positions
-        velocity = final[:, self.npos :]  # np.clip(v, -10, 10) as maximum then minimum (the same op)
-        np.minimum(np.maximum(self.velocities, -VELOCITY_CLIP, out=velocity), VELOCITY_CLIP, out=velocity)
+        self._write_obs(b.final_obs, self.q, self.v)
         healthy = self.healthy
         np.less(self.health_low, self.checked, out=self._above)
         np.less(self.checked, self.health_high, out=self._below)

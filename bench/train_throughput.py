@@ -139,7 +139,7 @@ def _children_cpu(vec_env: Any) -> float:
     """CPU seconds the VecEnv's env processes have used so far (Linux /proc)."""
     total = 0.0
     ticks = os.sysconf("SC_CLK_TCK")
-    for pid in vec_env._runner.child_pids:
+    for pid in vec_env.env_pids:
         with open(f"/proc/{pid}/stat") as f:
             fields = f.read().rsplit(")", 1)[1].split()
         total += (int(fields[11]) + int(fields[12])) / ticks  # utime, stime
@@ -431,7 +431,7 @@ def _memory_child(env_name: str, horizon: int) -> None:
         t.run_iterations(1)
         wall = time.perf_counter() - started
         processes = t.algorithm.vec_env.processes
-        children = [_peak_rss_mib(pid) for pid in t.algorithm.vec_env._runner.child_pids]
+        children = [_peak_rss_mib(pid) for pid in t.algorithm.vec_env.env_pids]
     peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     print(
         json.dumps(

@@ -194,7 +194,7 @@ def _wait_gone(pids: Sequence[int], timeout: float = 10.0) -> bool:
 
 def test_close_stops_the_env_processes() -> None:
     vec = VecEnv("hopper", 24, seed=0, processes=3)
-    pids = vec._runner.child_pids
+    pids = vec.env_pids
     assert vec.processes == 3 and len(pids) == 2  # this process steps the first share
     assert all(_alive(pid) for pid in pids)
     vec.close()
@@ -206,7 +206,7 @@ def test_an_unclosed_vec_env_stops_its_processes_when_collected() -> None:
     import gc
 
     vec = VecEnv("hopper", 16, seed=0, processes=2)
-    pids = vec._runner.child_pids
+    pids = vec.env_pids
     vec.reset()
     vec.step(np.zeros((16, 3)))
     del vec
@@ -219,7 +219,7 @@ def test_env_processes_exit_when_their_parent_is_killed() -> None:
         "import sys, os, time; sys.path.insert(0, sys.argv[1]);"
         "from workers.sampling import VecEnv;"
         "v = VecEnv('hopper', 16, seed=0, processes=2); v.reset();"
-        "print(v._runner.child_pids[0], flush=True); time.sleep(60)"
+        "print(v.env_pids[0], flush=True); time.sleep(60)"
     )
     root = str(Path(__file__).resolve().parents[1])
     proc = subprocess.Popen([sys.executable, "-c", script, root], stdout=subprocess.PIPE, text=True)
@@ -253,8 +253,8 @@ def test_an_error_in_an_env_process_reaches_the_caller(monkeypatch: pytest.Monke
 def test_a_dead_env_process_is_a_clear_error() -> None:
     with VecEnv("hopper", 16, seed=0, processes=2) as vec:
         vec.reset()
-        os.kill(vec._runner.child_pids[0], signal.SIGKILL)
-        _wait_gone(vec._runner.child_pids)
+        os.kill(vec.env_pids[0], signal.SIGKILL)
+        _wait_gone(vec.env_pids)
         with pytest.raises(EnvProcessError, match="died"):
             vec.step(np.zeros((16, 3)))
 
@@ -394,7 +394,7 @@ def test_work_beside_the_envs_runs_in_an_env_process_on_the_shared_buffers() -> 
         with pytest.raises(RuntimeError, match="still running"):
             vec.step(np.zeros((16, 3)))
         pid, total = pending.result()
-        assert pid == vec._runner.child_pids[0] and total == 33.0
+        assert pid == vec.env_pids[0] and total == 33.0
         vec.step(np.zeros((16, 3)))  # the envs take commands again
         with pytest.raises(EnvProcessError, match="LookupError: failed beside the envs"):
             vec.start_beside(_fail).result()

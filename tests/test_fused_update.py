@@ -303,9 +303,7 @@ class SpyBeside:
         class Recorded:
             def result(self):
                 value = pending.result()
-                outer.ran_in.append(
-                    os.getpid() if not outer.vec._runner.child_pids else outer.vec._runner.child_pids[0]
-                )
+                outer.ran_in.append(os.getpid() if not outer.vec.env_pids else outer.vec.env_pids[0])
                 return value
 
         return Recorded()
@@ -333,7 +331,7 @@ def test_the_critic_in_an_env_process_is_bit_identical(
                     generator=torch.Generator().manual_seed(k), beside=beside,
                 )  # fmt: skip
             if beside is not None:
-                assert beside.ran_in == [vec._runner.child_pids[0]] * calls
+                assert beside.ran_in == [vec.env_pids[0]] * calls
             outcomes.append(outcome(policy, value, optimizer, metrics))
     assert_bit_identical(*outcomes)
 

@@ -149,6 +149,7 @@ class VecEnv:
                 rewards=a["rewards"][rows],
                 terminated=a["terminated"][rows],
                 truncated=a["truncated"][rows],
+                dones=a["dones"][rows],
             )
             if spec is not None:
                 stepper: Any = make_batch(spec, buffers)
@@ -211,6 +212,11 @@ class VecEnv:
         return self._runner.processes
 
     @property
+    def env_pids(self) -> list[int]:
+        """pids of the env processes this VecEnv forked (empty where this process steps them all)"""
+        return self._runner.child_pids
+
+    @property
     def last_obs(self) -> np.ndarray:
         """[N, obs_dim] the observations to act on now (the VecEnv's buffer; copy to keep)."""
         if self._needs_reset:
@@ -250,13 +256,7 @@ class VecEnv:
         if tuple(noise.shape) != a["rollout.noise"].shape:
             raise ValueError(f"noise must be shaped {a['rollout.noise'].shape}, got {tuple(noise.shape)}")
         spans = [(p.first_column, p.first_column + p.act_dim) for p in actors]
-        cover = np.zeros(self.act_dim, dtype=int)
-        for first, end in spans:
-            if first < 0 or end > self.act_dim:
-                cover[:] = -1
-                break
-            cover[first:end] += 1
-        if not (cover == 1).all():
+        if sorted(c for first, end in spans for c in range(first, end)) != list(range(self.act_dim)):
             raise ValueError(
                 f"the actors' columns {spans} must cover the {self.act_dim} action dims once each"
             )

@@ -201,19 +201,34 @@ class FlatAdam:
         self.value.addcdiv_(self.exp_avg, denom, value=step_size)
 
     def write_back(self, optimizer: torch.optim.Adam) -> None:
-        with torch.no_grad():
-            for p in self.params:
-                p.copy_(self.view(self.value, p))
-                state = optimizer.state[p]
-                if state:
-                    state["step"].fill_(self.steps)
-                    state["exp_avg"].copy_(self.view(self.exp_avg, p))
-                    state["exp_avg_sq"].copy_(self.view(self.exp_avg_sq, p))
-                else:  # as torch's Adam initialises a parameter's state
-                    state["step"] = torch.tensor(self.steps, dtype=torch.float32)
-                    for key, buffer in (("exp_avg", self.exp_avg), ("exp_avg_sq", self.exp_avg_sq)):
-                        moment = torch.zeros_like(p, memory_format=torch.preserve_format)
-                        state[key] = moment.copy_(self.view(buffer, p))
+        for p in self.params:
+            store_adam(
+                optimizer, p, self.view(self.value, p), self.steps,
+                self.view(self.exp_avg, p), self.view(self.exp_avg_sq, p),
+            )  # fmt: skip
+
+
+def store_adam(
+    optimizer: torch.optim.Adam,
+    p: nn.Parameter,
+    value: torch.Tensor,
+    steps: float,
+    exp_avg: torch.Tensor,
+    exp_avg_sq: torch.Tensor,
+) -> None:
+    """Parameter p's value and its Adam state, into p and the very tensors of `optimizer.state[p]`
+    (created as torch's Adam creates them where p has none yet)."""
+    with torch.no_grad():
+        p.copy_(value)
+        state = optimizer.state[p]
+        if state:
+            state["step"].fill_(steps)
+            state["exp_avg"].copy_(exp_avg)
+            state["exp_avg_sq"].copy_(exp_avg_sq)
+        else:
+            state["step"] = torch.tensor(steps, dtype=torch.float32)
+            for key, moment in (("exp_avg", exp_avg), ("exp_avg_sq", exp_avg_sq)):
+                state[key] = torch.zeros_like(p, memory_format=torch.preserve_format).copy_(moment)
 
 
 class Workspace:
@@ -589,7 +604,11 @@ def fused_epochs(
 
     for flat in flats:
         flat.write_back(optimizer)
-    # the reference's order: policy_loss's metrics, then value_loss's, then entropy_bonus's
+    return _in_metric_order(totals)
+
+
+def _in_metric_order(totals: dict[str, float]) -> dict[str, float]:
+    """The reference's order: policy_loss's metrics, then value_loss's, then entropy_bonus's."""
     order = ("policy_loss", "approx_kl", "clip_fraction", "value_loss", "entropy")
     return {key: totals[key] for key in order if key in totals}
 
@@ -670,16 +689,20 @@ def run_critic_job(arrays: dict[str, np.ndarray], job: CriticJob) -> CriticResul
     critic = Critic(job.obs_dim, job.hidden)
     params = list(critic.parameters())
     optimizer = torch.optim.Adam(params, **job.adam)
-    with torch.no_grad():
-        for p, value in zip(params, job.params, strict=True):
-            p.copy_(torch.from_numpy(value))
-    if job.state is not None:
-        for p, (step, exp_avg, exp_avg_sq) in zip(params, job.state, strict=True):
-            optimizer.state[p] = {
-                "step": torch.tensor(step, dtype=torch.float32),
-                "exp_avg": torch.from_numpy(exp_avg),
-                "exp_avg_sq": torch.from_numpy(exp_avg_sq),
-            }
+    for k, (p, value) in enumerate(zip(params, job.params, strict=True)):
+        if job.state is None:
+            with torch.no_grad():
+                p.copy_(torch.from_numpy(value))
+        else:
+            step, exp_avg, exp_avg_sq = job.state[k]
+            store_adam(
+                optimizer,
+                p,
+                torch.from_numpy(value),
+                step,
+                torch.from_numpy(exp_avg),
+                torch.from_numpy(exp_avg_sq),
+            )
     obs = torch.from_numpy(arrays["learner.obs"][: job.rows])
     returns = torch.from_numpy(arrays["learner.returns"][: job.rows])
     batch = _critic_batch(obs, returns)
@@ -756,20 +779,15 @@ def _epochs_with_critic_beside(
         )
     finally:
         result: CriticResult = pending.result()
-    with torch.no_grad():
-        for p, value, (step, exp_avg, exp_avg_sq) in zip(
-            critic.parameters(), result.params, result.state, strict=True
-        ):
-            p.copy_(torch.from_numpy(value))
-            state = optimizer.state[p]
-            if state:
-                state["step"].fill_(step)
-                state["exp_avg"].copy_(torch.from_numpy(exp_avg))
-                state["exp_avg_sq"].copy_(torch.from_numpy(exp_avg_sq))
-            else:  # as torch's Adam initialises a parameter's state
-                state["step"] = torch.tensor(step, dtype=torch.float32)
-                state["exp_avg"] = torch.from_numpy(exp_avg.copy())
-                state["exp_avg_sq"] = torch.from_numpy(exp_avg_sq.copy())
-    totals |= result.totals
-    order = ("policy_loss", "approx_kl", "clip_fraction", "value_loss", "entropy")
-    return {key: totals[key] for key in order if key in totals}
+    for p, value, (step, exp_avg, exp_avg_sq) in zip(
+        critic.parameters(), result.params, result.state, strict=True
+    ):
+        store_adam(
+            optimizer,
+            p,
+            torch.from_numpy(value),
+            step,
+            torch.from_numpy(exp_avg),
+            torch.from_numpy(exp_avg_sq),
+        )
+    return _in_metric_order(totals | result.totals)

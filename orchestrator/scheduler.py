@@ -80,8 +80,11 @@ class TrainingJob:
     run_id: int
     actor: Any
     future: Any
+    """the actor's call whose result is awaited: one iteration"""
     total_iterations: int
     node_ref: Any = None
+    ahead: Any = None
+    """the next iteration's call, already queued on the actor behind `future` (None at the last)"""
 
 
 @dataclass
@@ -316,7 +319,10 @@ class Scheduler:
 
         actor = actor_cls.remote(TrainConfig.from_dict(config), self.settings.store_url, resume_uri)
         future = actor.run_iterations.remote(1)
-        self.training[future] = TrainingJob(run_id, actor, future, total, node_ref=actor.node.remote())
+        # an actor runs its calls in order: ask for the node before queueing the second iteration
+        node_ref = actor.node.remote()
+        ahead = actor.run_iterations.remote(1) if resumed_at + 2 <= total else None
+        self.training[future] = TrainingJob(run_id, actor, future, total, node_ref=node_ref, ahead=ahead)
         self.display.run_started(run_id, label, resumed_at, total)
         return True
 
@@ -326,6 +332,16 @@ class Scheduler:
         except Exception as exc:  # a crashed worker or a bug in the job: retry from the last snapshot
             self._on_training_failure(ray, actor_cls, job, exc)
             return
+        last_iter = results[-1].iteration if results else 0
+        finished = last_iter >= job.total_iterations or not results
+        if not finished:
+            # The actor is already running the call queued behind this one; queue the call after it
+            # before the writes below, so that the actor never waits on this process.
+            current = job.ahead if job.ahead is not None else job.actor.run_iterations.remote(1)
+            ahead = job.actor.run_iterations.remote(1) if last_iter + 2 <= job.total_iterations else None
+            self.training[current] = TrainingJob(
+                job.run_id, job.actor, current, job.total_iterations, ahead=ahead
+            )
         node = _get_quietly(ray, job.node_ref)
         new_snaps = self._record_iterations(job.run_id, results, node)
         for sid, uri in new_snaps:
@@ -333,12 +349,8 @@ class Scheduler:
                 self.queue.add(sid, uri, tid, tname)
         self._evals_total += len(new_snaps) * len(self.targets)
         self.display.evaluations(self._evals_done, max(self._evals_total, self._evals_expected))
-        last_iter = results[-1].iteration if results else 0
-        if last_iter >= job.total_iterations or not results:
+        if finished:
             self._end_run(ray, job, RunStatus.FINISHED)
-        else:
-            future = job.actor.run_iterations.remote(1)
-            self.training[future] = TrainingJob(job.run_id, job.actor, future, job.total_iterations)
         self.display.run_progress(job.run_id, last_iter)
 
     def _record_iterations(self, run_id: int, results: list[Any], node: str | None) -> list[tuple[int, str]]:

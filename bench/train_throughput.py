@@ -10,12 +10,17 @@ Hopper, the thesis PPO config (16 envs, horizon 2048, batch 64 per env, 10 epoch
                  all cores (one process per core, the 16 envs split between them); an env is reset
                  where Hopper would terminate, so the states are those of early training
   (b) sb3        Stable-Baselines3 PPO, same config, DummyVecEnv and SubprocVecEnv (the faster counts)
-  (c) orch       `workers.train.Trainer` run directly
+  (c) orch       `workers.train.Trainer` run directly, twice: before and after (d)
   (d) scheduler  the same job through `orch submit --wait` on a fresh local Ray
 
 Steps/s are env steps over whole iterations (rollout and update) after `--warmup` iterations, timed
 over `--iterations`. For (d) the iteration boundaries are the moments the scheduler has written each
 iteration's row (the bench polls the database read-only), so scheduler round trips count too.
+
+A shared VM's speed drifts by ±10% within seconds, as much as the margins measured. So the limit is
+measured in bursts of one rollout's worth of steps just before each timed iteration of (c) and after
+the last (its processes wait, idle, in between), and `fraction_of_limit` compares (c) with the bursts
+around it; `scheduler_overhead` compares (d) with the mean of the (c) runs before and after it.
 The last line printed is one JSON object.
 """
 
@@ -54,7 +59,8 @@ def usable_cpus() -> int:
 # --- (a) the physical limit ----------------------------------------------------------------------
 
 
-def _limit_worker(num_envs: int, steps: int, seed: int, barrier: Any, results: Any) -> None:
+def _limit_worker(num_envs: int, seed: int, barrier: Any, commands: Any, results: Any) -> None:
+    """Step `num_envs` Hopper physics states for as many steps as each command says, until None."""
     import mujoco
     import numpy as np
 
@@ -66,43 +72,90 @@ def _limit_worker(num_envs: int, steps: int, seed: int, barrier: Any, results: A
     angle_min, angle_max = env._healthy_angle_range
     datas = [mujoco.MjData(model) for _ in range(num_envs)]
     ctrls, qposs = [d.ctrl for d in datas], [d.qpos for d in datas]
-    controls = np.random.default_rng(seed).uniform(-1.0, 1.0, size=(steps, num_envs, model.nu))
+    rng = np.random.default_rng(seed)
     step, reset, forward = mujoco.mj_step, mujoco.mj_resetData, mujoco.mj_forward
     for d in datas:
         forward(model, d)
-    barrier.wait()
-    started, cpu_started = time.perf_counter(), time.process_time()
-    for t in range(steps):
-        row = controls[t]
-        for k in range(num_envs):
-            d = datas[k]
-            ctrls[k][:] = row[k]
-            step(model, d, frame_skip)
-            q = qposs[k]
-            if not (q[1] > z_min and angle_min < q[2] < angle_max):
-                reset(model, d)
-                forward(model, d)
-    results.put((steps * num_envs, started, time.perf_counter(), time.process_time() - cpu_started))
+    while (steps := commands.get()) is not None:
+        controls = rng.uniform(-1.0, 1.0, size=(steps, num_envs, model.nu))
+        barrier.wait()
+        started, cpu_started = time.perf_counter(), time.process_time()
+        for t in range(steps):
+            row = controls[t]
+            for k in range(num_envs):
+                d = datas[k]
+                ctrls[k][:] = row[k]
+                step(model, d, frame_skip)
+                q = qposs[k]
+                if not (q[1] > z_min and angle_min < q[2] < angle_max):
+                    reset(model, d)
+                    forward(model, d)
+        results.put((steps * num_envs, started, time.perf_counter(), time.process_time() - cpu_started))
 
 
-def measure_limit(num_envs: int, steps_per_env: int, processes: int) -> dict[str, Any]:
-    """Raw stepping of `num_envs` Hopper envs split over `processes` processes, started together."""
-    ctx = multiprocessing.get_context("spawn")
-    barrier, results = ctx.Barrier(processes), ctx.Queue()
-    shares = [num_envs // processes + (i < num_envs % processes) for i in range(processes)]
-    procs = [
-        ctx.Process(target=_limit_worker, args=(share, steps_per_env, i, barrier, results))
-        for i, share in enumerate(shares)
-    ]
-    for p in procs:
-        p.start()
-    outcomes = [results.get(timeout=600) for _ in procs]
-    for p in procs:
-        p.join()
-    steps = sum(o[0] for o in outcomes)
-    wall = max(o[2] for o in outcomes) - min(o[1] for o in outcomes)
-    cpu = sum(o[3] for o in outcomes)
-    return {"steps_per_s": steps / wall, "steps": steps, "wall_s": wall, "cpu_s": cpu, "processes": processes}
+class LimitWorkers:
+    """Raw stepping of `num_envs` Hopper envs split over `processes` processes, in bursts on command.
+
+    The processes stay up between bursts (idle, blocked on their queues), so the limit can be measured
+    in short bursts between the iterations of another measurement: both then see the same machine,
+    which on a shared VM drifts by ±10% within seconds. `total()` sums every burst so far.
+    """
+
+    def __init__(self, num_envs: int, processes: int) -> None:
+        ctx = multiprocessing.get_context("spawn")
+        barrier, self._results = ctx.Barrier(processes), ctx.Queue()
+        shares = [num_envs // processes + (i < num_envs % processes) for i in range(processes)]
+        self._commands = [ctx.Queue() for _ in shares]
+        self._procs = [
+            ctx.Process(target=_limit_worker, args=(share, i, barrier, queue, self._results), daemon=True)
+            for i, (share, queue) in enumerate(zip(shares, self._commands, strict=True))
+        ]
+        for p in self._procs:
+            p.start()
+        self.processes = processes
+        self.bursts: list[dict[str, float]] = []
+        self.burst(64, record=False)  # imports, model compilation, first steps: not measured
+
+    def burst(self, steps_per_env: int, record: bool = True) -> dict[str, float]:
+        """Every process steps its envs `steps_per_env` times, all started together."""
+        for queue in self._commands:
+            queue.put(steps_per_env)
+        outcomes = [self._results.get(timeout=600) for _ in self._procs]
+        burst = {
+            "steps": sum(o[0] for o in outcomes),
+            "wall_s": max(o[2] for o in outcomes) - min(o[1] for o in outcomes),
+            "cpu_s": sum(o[3] for o in outcomes),
+        }
+        if record:
+            self.bursts.append(burst)
+        return burst
+
+    def total(self, bursts: list[dict[str, float]] | None = None) -> dict[str, Any]:
+        bursts = self.bursts if bursts is None else bursts
+        steps = sum(b["steps"] for b in bursts)
+        wall = sum(b["wall_s"] for b in bursts)
+        return {
+            "steps_per_s": steps / wall,
+            "steps": steps,
+            "wall_s": wall,
+            "cpu_s": sum(b["cpu_s"] for b in bursts),
+            "bursts": len(bursts),
+            "processes": self.processes,
+        }
+
+    def close(self) -> None:
+        for queue in self._commands:
+            queue.put(None)
+        for p in self._procs:
+            p.join(timeout=30)
+            if p.is_alive():
+                p.kill()
+
+    def __enter__(self) -> LimitWorkers:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
 
 
 # --- (c) orch directly, with a profile ---------------------------------------------------------------
@@ -146,7 +199,10 @@ def _children_cpu(vec_env: Any) -> float:
     return total
 
 
-def measure_orch(iterations: int, warmup: int, horizon: int) -> dict[str, Any]:
+def measure_orch(
+    iterations: int, warmup: int, horizon: int, between: Callable[[], object] | None = None
+) -> dict[str, Any]:
+    """The Trainer's timed iterations; `between()` runs before each and after the last, untimed."""
     import workers.algos.ppo as ppo
     from workers.train import Trainer
 
@@ -161,21 +217,26 @@ def measure_orch(iterations: int, warmup: int, horizon: int) -> dict[str, Any]:
         for _ in range(warmup):
             trainer.run_iterations(1)
         processes: list[dict[str, float]] = [{} for _ in range(vec_env.processes)]
+        wall = cpu = 0.0
         with contextlib.ExitStack() as stack:
             for name in ("ppo_update", "compute_gae", "make_ppo_batch"):
                 stack.enter_context(_timed(ppo, name, totals))
-            started, cpu_started = time.perf_counter(), time.process_time()
-            children_cpu_started = _children_cpu(vec_env)
             for _ in range(iterations):
-                it_started = time.perf_counter()
+                if between is not None:
+                    between()
+                started, cpu_started = time.perf_counter(), time.process_time()
+                children_cpu_started = _children_cpu(vec_env)
                 (result,) = trainer.run_iterations(1)
-                rows.append({**result.metrics, "wall_s": time.perf_counter() - it_started})
+                it_wall = time.perf_counter() - started
+                wall += it_wall
+                cpu += time.process_time() - cpu_started + _children_cpu(vec_env) - children_cpu_started
+                rows.append({**result.metrics, "wall_s": it_wall})
                 for sums, part in zip(processes, vec_env.collect_profile(), strict=True):
                     for key, value in part.items():
                         sums[key] = sums.get(key, 0.0) + value / iterations
-            wall, cpu = time.perf_counter() - started, time.process_time() - cpu_started
-            cpu += _children_cpu(vec_env) - children_cpu_started
-        env_processes, fast = vec_env.processes, vec_env.fast
+            if between is not None:
+                between()
+    env_processes, fast = vec_env.processes, vec_env.fast
     steps = iterations * config.iteration_timesteps
     n = float(iterations)
     rollout = sum(r["rollout_s"] for r in rows) / n
@@ -343,12 +404,13 @@ def measure_scheduler(
             proc = subprocess.Popen(cmd, env=env, stdout=out, stderr=subprocess.STDOUT, cwd=tmp)
             while proc.poll() is None:
                 _poll_iterations(db_path, seen)
-                time.sleep(0.02)
+                # each poll opens the database: at 50 Hz that took ~3% of a core from the job measured
+                time.sleep(0.1)
         _poll_iterations(db_path, seen)
         submit_wall = time.perf_counter() - started
         if proc.returncode != 0 or len(seen) < warmup + iterations:
             raise RuntimeError(f"orch submit failed (exit {proc.returncode}):\n{log.read_text()[-3000:]}")
-        in_actor, run_wall = _run_rows(db_path, warmup, per_iteration)
+        in_actor, in_actor_profile, run_wall = _run_rows(db_path, warmup, per_iteration)
     settled = _wait_for_ray_to_exit()
     wall = seen[warmup + iterations] - seen[warmup]
     steps = iterations * per_iteration
@@ -357,9 +419,11 @@ def measure_scheduler(
         "steps": steps,
         "wall_s": wall,
         "in_actor_steps_per_s": in_actor,
+        "in_actor_profile": in_actor_profile,
         "run_wall_s": run_wall,
         "submit_wall_s": submit_wall,
         "ray_exit_wait_s": settled,
+        "iteration_rows_s": {i: round(t - started, 3) for i, t in sorted(seen.items())},
     }
 
 
@@ -401,20 +465,23 @@ def _poll_iterations(db_path: Path, seen: dict[int, float]) -> None:
         pass
 
 
-def _run_rows(db_path: Path, warmup: int, per_iteration: int) -> tuple[float, float | None]:
-    """(steps/s measured inside the actor over the timed iterations, the run's started→finished wall)."""
+def _run_rows(db_path: Path, warmup: int, per_iteration: int) -> tuple[float, dict[str, float], float | None]:
+    """(steps/s measured inside the actor over the timed iterations, the mean of its rollout_s and
+    update_s there, the run's started→finished wall)."""
     from datetime import datetime
 
     with contextlib.closing(sqlite3.connect(f"file:{db_path}?mode=ro", uri=True)) as db:
-        rates = [
-            r for (r,) in db.execute("SELECT steps_per_s FROM train_metrics WHERE iteration > ?", (warmup,))
-        ]
+        rows = db.execute(
+            "SELECT steps_per_s, extra_json FROM train_metrics WHERE iteration > ?", (warmup,)
+        ).fetchall()
         times = db.execute("SELECT started_at, finished_at FROM runs").fetchone()
-    in_actor = len(rates) * per_iteration / sum(per_iteration / r for r in rates)
+    in_actor = len(rows) * per_iteration / sum(per_iteration / r for r, _ in rows)
+    extras = [json.loads(e or "{}") for _, e in rows]
+    profile = {k: sum(e.get(k, 0.0) for e in extras) / len(extras) for k in ("rollout_s", "update_s")}
     run_wall = None
     if times and times[0] and times[1]:
         run_wall = (datetime.fromisoformat(times[1]) - datetime.fromisoformat(times[0])).total_seconds()
-    return in_actor, run_wall
+    return in_actor, profile, run_wall
 
 
 # --- memory ------------------------------------------------------------------------------------------
@@ -486,7 +553,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--quick", action="store_true", help="horizon 512, 2 timed iterations, no SubprocVecEnv"
     )
-    parser.add_argument("--iterations", type=int, default=3, help="timed iterations per measurement")
+    parser.add_argument("--iterations", type=int, default=5, help="timed iterations per measurement")
     parser.add_argument("--warmup", type=int, default=1, help="untimed iterations before them")
     parser.add_argument("--horizon", type=int, default=THESIS["horizon"])
     parser.add_argument("--processes", type=int, default=usable_cpus(), help="processes of the limit")
@@ -507,29 +574,40 @@ def main(argv: list[str] | None = None) -> int:
         args.horizon, args.iterations = 512, 2
         args.skip = sorted({*args.skip, "subproc", "memory"})
     its, warm, horizon = args.iterations, args.warmup, args.horizon
-    steps_per_env = its * horizon
     meta = {**machine(), "argv": sys.argv[1:], "quick": args.quick, "config": {**THESIS, "horizon": horizon}}
     print(f"{meta['date']}  {meta['cpus']} CPUs ({meta['cpu']}), load {meta['loadavg_at_start']}", flush=True)
 
     results: dict[str, dict[str, Any]] = {}
-    results["limit"] = _run("limit", lambda: measure_limit(THESIS["num_envs"], steps_per_env, args.processes))
-    results["orch"] = _run("orch direct", lambda: measure_orch(its, warm, horizon))
+    with LimitWorkers(THESIS["num_envs"], args.processes) as limit:
+        # The limit is measured in bursts of one rollout's steps, before each timed iteration of the
+        # direct runs and after the last, so that it sees the machine as they did. The scheduler's
+        # run sits between the two direct runs, which its overhead is taken against.
+        def limit_burst() -> None:
+            limit.burst(horizon)
+
+        results["orch"] = _run(
+            "orch direct, limit between iterations", lambda: measure_orch(its, warm, horizon, limit_burst)
+        )
+        first_bursts = list(limit.bursts)
+        if "scheduler" not in args.skip:
+            results["scheduler"] = _run(
+                "orch submit --wait",
+                lambda: measure_scheduler(
+                    its, warm, horizon, args.ray_worker_niceness, results["orch"]["processes"]
+                ),
+            )
+        results["orch_again"] = _run(
+            "orch direct again, limit between iterations",
+            lambda: measure_orch(its, warm, horizon, limit_burst),
+        )
+        results["limit"] = limit.total(first_bursts)
+        results["limit_again"] = limit.total(limit.bursts[len(first_bursts) :])
     if "sb3" not in args.skip:
         results["sb3_dummy"] = _run("sb3 DummyVecEnv", lambda: measure_sb3("dummy", its, warm, horizon))
         if "subproc" not in args.skip:
             results["sb3_subproc"] = _run(
                 "sb3 SubprocVecEnv", lambda: measure_sb3("subproc", its, warm, horizon)
             )
-    if "scheduler" not in args.skip:
-        results["scheduler"] = _run(
-            "orch submit --wait",
-            lambda: measure_scheduler(
-                its, warm, horizon, args.ray_worker_niceness, results["orch"]["processes"]
-            ),
-        )
-    results["limit_again"] = _run(
-        "limit again", lambda: measure_limit(THESIS["num_envs"], steps_per_env, args.processes)
-    )
     memory = []
     if "memory" not in args.skip:
         for env_name in ("hopper", "humanoid"):
@@ -547,8 +625,8 @@ def main(argv: list[str] | None = None) -> int:
 def _summary(
     results: dict[str, dict[str, Any]], memory: list[dict[str, Any]], meta: dict[str, Any]
 ) -> dict[str, Any]:
-    limit = (results["limit"]["steps_per_s"] + results["limit_again"]["steps_per_s"]) / 2
-    orch = results["orch"]["steps_per_s"]
+    limit = _combined(results, "limit", "limit_again")
+    orch = _combined(results, "orch", "orch_again")
     sb3 = max((results[k]["steps_per_s"] for k in ("sb3_dummy", "sb3_subproc") if k in results), default=None)
     via = results.get("scheduler", {}).get("steps_per_s")
     profile = results["orch"]["profile"]
@@ -567,7 +645,7 @@ def _summary(
         "rollout_fraction_of_limit": rollout_at_limit / profile["rollout_s"],
         # per CPU-second: steadier than wall time on a busy machine (diagnostic, not the targets)
         "limit_steps_per_cpu_s": _per_cpu(results, "limit", "limit_again"),
-        "orch_steps_per_cpu_s": _per_cpu(results, "orch"),
+        "orch_steps_per_cpu_s": _per_cpu(results, "orch", "orch_again"),
         "sb3_dummy_steps_per_cpu_s": _per_cpu(results, "sb3_dummy"),
         "quick": meta["quick"],
         "date": meta["date"],
@@ -576,6 +654,12 @@ def _summary(
     for m in memory:
         summary[f"peak_rss_mib_{m['env']}"] = m["peak_rss_mib"]
     return summary
+
+
+def _combined(results: dict[str, dict[str, Any]], *keys: str) -> float:
+    """Steps/s over the measurements `keys` together: their steps over their timed seconds."""
+    parts = [results[k] for k in keys]
+    return sum(r["steps"] for r in parts) / sum(r["wall_s"] for r in parts)
 
 
 def _per_cpu(results: dict[str, dict[str, Any]], *keys: str) -> float | None:
@@ -587,11 +671,12 @@ def _print_report(
     results: dict[str, dict[str, Any]], memory: list[dict[str, Any]], summary: dict[str, Any]
 ) -> None:
     names = {
-        "limit": "limit: raw mj_step, all cores",
-        "limit_again": "limit, measured again at the end",
+        "limit": "limit: raw mj_step, all cores, between run 1's iterations",
+        "limit_again": "limit, between run 2's iterations",
         "sb3_dummy": "SB3 PPO, DummyVecEnv",
         "sb3_subproc": "SB3 PPO, SubprocVecEnv",
-        "orch": "orch Trainer, direct",
+        "orch": "orch Trainer, direct (run 1)",
+        "orch_again": "orch Trainer, direct (run 2, after the scheduler's)",
         "scheduler": "orch submit --wait (local Ray)",
     }
     limit = summary["limit_steps_per_s"]

@@ -10,8 +10,9 @@ Hopper, the thesis PPO config (16 envs, horizon 2048, batch 64 per env, 10 epoch
                  all cores (one process per core, the 16 envs split between them); an env is reset
                  where Hopper would terminate, so the states are those of early training
   (b) sb3        Stable-Baselines3 PPO, same config, DummyVecEnv and SubprocVecEnv (the faster counts)
-  (c) orch       `workers.train.Trainer` run directly, twice: before and after (d)
-  (d) scheduler  the same job through `orch submit --wait` on a fresh local Ray
+  (c) orch       `workers.train.Trainer` run directly, `--scheduler-runs` + 1 times
+  (d) scheduler  the same job through `orch submit --wait` on a fresh local Ray, `--scheduler-runs`
+                 times (default 2), each between two direct runs
 
 Steps/s are env steps over whole iterations (rollout and update) after `--warmup` iterations, timed
 over `--iterations`. For (d) the iteration boundaries are the moments the scheduler has written each
@@ -20,7 +21,7 @@ iteration's row (the bench polls the database read-only), so scheduler round tri
 A shared VM's speed drifts by ±10% within seconds, as much as the margins measured. So the limit is
 measured in bursts of one rollout's worth of steps just before each timed iteration of (c) and after
 the last (its processes wait, idle, in between), and `fraction_of_limit` compares (c) with the bursts
-around it; `scheduler_overhead` compares (d) with the mean of the (c) runs before and after it.
+around them; `scheduler_overhead` compares the (d) runs with the (c) runs they alternate with.
 The last line printed is one JSON object.
 """
 
@@ -564,6 +565,12 @@ def main(argv: list[str] | None = None) -> int:
         default=None,
         help="RAY_worker_niceness for (d); default: what `orch submit` sets (0)",
     )
+    parser.add_argument(
+        "--scheduler-runs",
+        type=int,
+        default=2,
+        help="scheduler runs, each between two direct runs (direct runs: one more)",
+    )
     parser.add_argument("--json", type=Path, default=None, help="also write the results here")
     parser.add_argument("--memory-child", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
@@ -578,30 +585,27 @@ def main(argv: list[str] | None = None) -> int:
     print(f"{meta['date']}  {meta['cpus']} CPUs ({meta['cpu']}), load {meta['loadavg_at_start']}", flush=True)
 
     results: dict[str, dict[str, Any]] = {}
+    scheduler_runs = 0 if "scheduler" in args.skip else args.scheduler_runs
     with LimitWorkers(THESIS["num_envs"], args.processes) as limit:
-        # The limit is measured in bursts of one rollout's steps, before each timed iteration of the
-        # direct runs and after the last, so that it sees the machine as they did. The scheduler's
-        # run sits between the two direct runs, which its overhead is taken against.
+        # Direct runs and scheduler runs alternate, direct first and last; the limit is measured in
+        # bursts of one rollout's steps before each timed iteration of a direct run and after its last.
         def limit_burst() -> None:
             limit.burst(horizon)
 
-        results["orch"] = _run(
-            "orch direct, limit between iterations", lambda: measure_orch(its, warm, horizon, limit_burst)
-        )
-        first_bursts = list(limit.bursts)
-        if "scheduler" not in args.skip:
-            results["scheduler"] = _run(
-                "orch submit --wait",
-                lambda: measure_scheduler(
-                    its, warm, horizon, args.ray_worker_niceness, results["orch"]["processes"]
-                ),
+        for k in range(1, scheduler_runs + 2):
+            first = len(limit.bursts)
+            results[f"orch_{k}"] = _run(
+                f"orch direct ({k}), limit between iterations",
+                lambda: measure_orch(its, warm, horizon, limit_burst),
             )
-        results["orch_again"] = _run(
-            "orch direct again, limit between iterations",
-            lambda: measure_orch(its, warm, horizon, limit_burst),
-        )
-        results["limit"] = limit.total(first_bursts)
-        results["limit_again"] = limit.total(limit.bursts[len(first_bursts) :])
+            results[f"limit_{k}"] = limit.total(limit.bursts[first:])
+            if k <= scheduler_runs:
+                results[f"scheduler_{k}"] = _run(
+                    f"orch submit --wait ({k})",
+                    lambda: measure_scheduler(
+                        its, warm, horizon, args.ray_worker_niceness, results["orch_1"]["processes"]
+                    ),
+                )
     if "sb3" not in args.skip:
         results["sb3_dummy"] = _run("sb3 DummyVecEnv", lambda: measure_sb3("dummy", its, warm, horizon))
         if "subproc" not in args.skip:
@@ -625,13 +629,14 @@ def main(argv: list[str] | None = None) -> int:
 def _summary(
     results: dict[str, dict[str, Any]], memory: list[dict[str, Any]], meta: dict[str, Any]
 ) -> dict[str, Any]:
-    limit = _combined(results, "limit", "limit_again")
-    orch = _combined(results, "orch", "orch_again")
+    limit = _combined(results, *_runs(results, "limit"))
+    orch = _combined(results, *_runs(results, "orch"))
     sb3 = max((results[k]["steps_per_s"] for k in ("sb3_dummy", "sb3_subproc") if k in results), default=None)
-    via = results.get("scheduler", {}).get("steps_per_s")
-    profile = results["orch"]["profile"]
+    schedulers = _runs(results, "scheduler")
+    via = _combined(results, *schedulers) if schedulers else None
+    profile = results["orch_1"]["profile"]
     # Were the rollout at the limit, the time spent not stepping would still cap the fraction at this.
-    rollout_at_limit = results["orch"]["steps_per_iteration"] / limit
+    rollout_at_limit = results["orch_1"]["steps_per_iteration"] / limit
     not_stepping = profile["iteration_s"] - profile["rollout_s"]
     summary = {
         "limit_steps_per_s": limit,
@@ -644,8 +649,8 @@ def _summary(
         "fraction_bound_by_update": rollout_at_limit / (rollout_at_limit + not_stepping),
         "rollout_fraction_of_limit": rollout_at_limit / profile["rollout_s"],
         # per CPU-second: steadier than wall time on a busy machine (diagnostic, not the targets)
-        "limit_steps_per_cpu_s": _per_cpu(results, "limit", "limit_again"),
-        "orch_steps_per_cpu_s": _per_cpu(results, "orch", "orch_again"),
+        "limit_steps_per_cpu_s": _per_cpu(results, *_runs(results, "limit")),
+        "orch_steps_per_cpu_s": _per_cpu(results, *_runs(results, "orch")),
         "sb3_dummy_steps_per_cpu_s": _per_cpu(results, "sb3_dummy"),
         "quick": meta["quick"],
         "date": meta["date"],
@@ -654,6 +659,11 @@ def _summary(
     for m in memory:
         summary[f"peak_rss_mib_{m['env']}"] = m["peak_rss_mib"]
     return summary
+
+
+def _runs(results: dict[str, dict[str, Any]], kind: str) -> list[str]:
+    """The keys of the runs of one kind ("orch_1", "orch_2", ...), in order."""
+    return [k for k in results if k.rpartition("_")[0] == kind and k.rpartition("_")[2].isdigit()]
 
 
 def _combined(results: dict[str, dict[str, Any]], *keys: str) -> float:
@@ -671,18 +681,20 @@ def _print_report(
     results: dict[str, dict[str, Any]], memory: list[dict[str, Any]], summary: dict[str, Any]
 ) -> None:
     names = {
-        "limit": "limit: raw mj_step, all cores, between run 1's iterations",
-        "limit_again": "limit, between run 2's iterations",
-        "sb3_dummy": "SB3 PPO, DummyVecEnv",
-        "sb3_subproc": "SB3 PPO, SubprocVecEnv",
-        "orch": "orch Trainer, direct (run 1)",
-        "orch_again": "orch Trainer, direct (run 2, after the scheduler's)",
-        "scheduler": "orch submit --wait (local Ray)",
+        "limit": "limit: raw mj_step, all cores, between direct run {}'s iterations",
+        "orch": "orch Trainer, direct run {}",
+        "scheduler": "orch submit --wait (local Ray), run {}",
+        "sb3": "SB3 PPO, {}VecEnv",
     }
+
+    def name(key: str) -> str:
+        kind, _, suffix = key.rpartition("_")
+        return names[kind].format(suffix.capitalize())
+
     limit = summary["limit_steps_per_s"]
     rows = [
         [
-            names[k],
+            name(k),
             r["steps_per_s"],
             r["steps_per_s"] / limit,
             r["wall_s"],
@@ -692,9 +704,9 @@ def _print_report(
     ]
     print()
     print(table(["measurement", "env steps/s", "of limit", "timed s", "steps/CPU-s"], rows))
-    p = results["orch"]["profile"]
+    p = results["orch_1"]["profile"]
     print()
-    print("orch, one iteration (mean of the timed ones):")
+    print("orch, direct run 1, one iteration (mean of the timed ones):")
     prof_rows = [
         ["rollout", p["rollout_s"]],
         ["  env stepping: physics and env logic (busiest env process)", p["env_step_s"]],

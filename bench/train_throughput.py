@@ -32,6 +32,7 @@ import contextlib
 import json
 import multiprocessing
 import os
+import queue
 import sqlite3
 import subprocess
 import sys
@@ -108,20 +109,24 @@ class LimitWorkers:
         shares = [num_envs // processes + (i < num_envs % processes) for i in range(processes)]
         self._commands = [ctx.Queue() for _ in shares]
         self._procs = [
-            ctx.Process(target=_limit_worker, args=(share, i, barrier, queue, self._results), daemon=True)
-            for i, (share, queue) in enumerate(zip(shares, self._commands, strict=True))
+            ctx.Process(target=_limit_worker, args=(share, i, barrier, commands, self._results), daemon=True)
+            for i, (share, commands) in enumerate(zip(shares, self._commands, strict=True))
         ]
         for p in self._procs:
             p.start()
         self.processes = processes
         self.bursts: list[dict[str, float]] = []
-        self.burst(64, record=False)  # imports, model compilation, first steps: not measured
+        try:
+            self.burst(64, record=False)  # imports, model compilation, first steps: not measured
+        except BaseException:
+            self.close()
+            raise
 
     def burst(self, steps_per_env: int, record: bool = True) -> dict[str, float]:
         """Every process steps its envs `steps_per_env` times, all started together."""
-        for queue in self._commands:
-            queue.put(steps_per_env)
-        outcomes = [self._results.get(timeout=600) for _ in self._procs]
+        for commands in self._commands:
+            commands.put(steps_per_env)
+        outcomes = [self._result() for _ in self._procs]
         burst = {
             "steps": sum(o[0] for o in outcomes),
             "wall_s": max(o[2] for o in outcomes) - min(o[1] for o in outcomes),
@@ -130,6 +135,15 @@ class LimitWorkers:
         if record:
             self.bursts.append(burst)
         return burst
+
+    def _result(self) -> tuple[int, float, float, float]:
+        while True:
+            try:
+                return self._results.get(timeout=1.0)
+            except queue.Empty:
+                dead = [p for p in self._procs if not p.is_alive()]
+                if dead:
+                    raise RuntimeError(f"a limit process exited with code {dead[0].exitcode}") from None
 
     def total(self, bursts: list[dict[str, float]] | None = None) -> dict[str, Any]:
         bursts = self.bursts if bursts is None else bursts
@@ -145,10 +159,12 @@ class LimitWorkers:
         }
 
     def close(self) -> None:
-        for queue in self._commands:
-            queue.put(None)
+        for commands in self._commands:
+            commands.put(None)
+        # one that died leaves the others waiting at the barrier: no point waiting for them then
+        wait = 30.0 if all(p.is_alive() for p in self._procs) else 1.0
         for p in self._procs:
-            p.join(timeout=30)
+            p.join(timeout=wait)
             if p.is_alive():
                 p.kill()
 

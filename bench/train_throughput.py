@@ -253,7 +253,7 @@ def measure_orch(
                         sums[key] = sums.get(key, 0.0) + value / iterations
             if between is not None:
                 between()
-    env_processes, fast = vec_env.processes, vec_env.fast
+        env_processes, fast = vec_env.processes, vec_env.fast
     steps = iterations * config.iteration_timesteps
     n = float(iterations)
     rollout = sum(r["rollout_s"] for r in rows) / n

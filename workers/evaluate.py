@@ -29,7 +29,7 @@ from torch import nn
 
 from db.store import SnapshotStore
 from workers.algos.networks import GaussianPolicy
-from workers.algos.normalizer import OBS_CLIP, VAR_EPSILON, RunningMeanStd
+from workers.algos.normalizer import OBS_CLIP, RunningMeanStd
 from workers.envs import make as make_env
 from workers.fastenv import FastSpec, SliceBuffers, fast_spec, make_batch
 from workers.snapshot import load_policy
@@ -135,7 +135,7 @@ class StackedPolicies:
     obs_mean: np.ndarray
     """[S, 1, obs_dim] float64"""
     obs_scale: np.ndarray
-    """[S, 1, obs_dim] float64: sqrt(var + VAR_EPSILON)"""
+    """[S, 1, obs_dim] float64: each normaliser's `scale`, sqrt(var + VAR_EPSILON)"""
     action_std: torch.Tensor
     """[S, 1, act_dim] exp(log_std)"""
     _buffers: dict[int, torch.Tensor] = field(default_factory=dict, compare=False, repr=False)
@@ -158,7 +158,7 @@ class StackedPolicies:
         return cls(
             layers=tuple(layers),
             obs_mean=np.stack([r.mean for r in rms])[:, None, :],
-            obs_scale=np.stack([np.sqrt(r.var + VAR_EPSILON) for r in rms])[:, None, :],
+            obs_scale=np.stack([r.scale for r in rms])[:, None, :],
             action_std=torch.stack([p.log_std.detach().exp() for p, _ in policies]).unsqueeze(1),
         )
 

@@ -30,6 +30,11 @@ class RunningMeanStd:
     def shape(self) -> tuple[int, ...]:
         return self.mean.shape
 
+    @property
+    def scale(self) -> np.ndarray:
+        """sqrt(var + VAR_EPSILON): what `normalize` divides by (a new array)."""
+        return np.sqrt(self.var + VAR_EPSILON)
+
     def update(self, batch: np.ndarray) -> None:
         """Merge a batch of observations, shaped [B, *shape]."""
         batch = np.asarray(batch, dtype=np.float64).reshape(-1, *self.shape)
@@ -48,7 +53,7 @@ class RunningMeanStd:
     def normalize(self, obs: np.ndarray, clip: float = OBS_CLIP, out: np.ndarray | None = None) -> np.ndarray:
         """clip((obs - mean) / sqrt(var + 1e-8), ±clip) for obs [..., *shape]; into `out` if given."""
         result = np.subtract(obs, self.mean, out=out)
-        result /= np.sqrt(self.var + VAR_EPSILON)
+        result /= self.scale
         return np.clip(result, -clip, clip, out=result)
 
     def state_tensors(self) -> dict[str, torch.Tensor]:

@@ -7,7 +7,7 @@ import torch
 
 from workers.actors import ActorParams
 from workers.algos.networks import GaussianPolicy
-from workers.algos.normalizer import OBS_CLIP, VAR_EPSILON, RunningMeanStd
+from workers.algos.normalizer import OBS_CLIP, RunningMeanStd
 
 
 def normalized_tensor(obs_rms: RunningMeanStd, obs: np.ndarray) -> torch.Tensor:
@@ -27,7 +27,7 @@ def actor_params(policy: GaussianPolicy, obs_rms: RunningMeanStd, first_column: 
             biases=tuple(m.bias.detach().numpy().astype(np.float32, copy=True) for m in linears),
             std=policy.log_std.detach().exp().numpy().astype(np.float32, copy=True),
             obs_mean=obs_rms.mean.astype(np.float64, copy=True),
-            obs_scale=np.sqrt(obs_rms.var + VAR_EPSILON),
+            obs_scale=obs_rms.scale,
             obs_clip=OBS_CLIP,
             first_column=first_column,
         )

@@ -12,6 +12,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 import pytest
 
@@ -171,6 +172,33 @@ def test_hopper_without_position_exclusion_is_covered(monkeypatch: pytest.Monkey
     with VecEnv("x", 2, seed=1) as vec:
         assert vec.fast and vec.obs_dim == 12
         assert_matches_gymnasium(vec, [factory("x") for _ in range(2)], random_actions(5, 100, 2, 3))
+
+
+def test_a_hopper_auto_reset_leaves_gymnasiums_integration_state() -> None:
+    # HopperBatch resets by setting mj_resetData's state and skips mj_forward; the whole integration
+    # state (warm start, time, controls, applied forces included) must still be Gymnasium's.
+    spec = int(mujoco.mjtState.mjSTATE_INTEGRATION)
+    with VecEnv("hopper?torso_mass=2", 1, seed=5, env_kwargs={"adversary": True}, processes=1) as vec:
+        batch = vec._runner._own[0].stepper
+        assert isinstance(batch, HopperBatch)
+        ref = make("hopper?torso_mass=2", adversary=True)
+        vec.reset()
+        ref.reset(seed=5)
+        raw = ref.unwrapped
+        resets = 0
+        for action in random_actions(6, 300, 1, vec.act_dim, scale=1.5):
+            step = vec.step(action)
+            _, _, terminated, truncated, _ = ref.step(np.clip(action[0], -1.0, 1.0))
+            if terminated or truncated:
+                ref.reset()
+                resets += 1
+            ours = np.empty(mujoco.mj_stateSize(batch.model, spec))
+            theirs = np.empty_like(ours)
+            mujoco.mj_getState(batch.model, batch.datas[0], ours, spec)
+            mujoco.mj_getState(raw.model, raw.data, theirs, spec)
+            np.testing.assert_array_equal(ours, theirs)
+            assert (bool(step.terminated[0]), bool(step.truncated[0])) == (terminated, truncated)
+    assert resets >= 3
 
 
 def _alive(pid: int) -> bool:

@@ -50,6 +50,9 @@ class NumpyActor:
         self._x32 = np.empty((rows, obs_dim), dtype=np.float32)
         self._hidden = [np.empty((rows, w.shape[1]), dtype=np.float32) for w in params.weights[:-1]]
         self._scaled_noise = np.empty((rows, params.act_dim), dtype=np.float32)
+        # the clip bounds as 0-d arrays: numpy converts a Python float on every call otherwise
+        self._clip_low = np.asarray(-params.obs_clip, dtype=np.float64)
+        self._clip_high = np.asarray(params.obs_clip, dtype=np.float64)
 
     def sample(self, obs: np.ndarray, noise: np.ndarray, out: np.ndarray) -> None:
         """out = mean(normalise(obs)) + std * noise. Shapes: obs [K, obs_dim] float64, noise and out
@@ -58,7 +61,7 @@ class NumpyActor:
         np.subtract(obs, p.obs_mean, out=x64)
         np.divide(x64, p.obs_scale, out=x64)
         # np.clip as maximum then minimum (the same op; np.clip's Python wrapper costs more than it)
-        np.minimum(np.maximum(x64, -p.obs_clip, out=x64), p.obs_clip, out=x64)
+        np.minimum(np.maximum(x64, self._clip_low, out=x64), self._clip_high, out=x64)
         x: np.ndarray = self._x32
         x[:] = x64
         for w, b, h in zip(p.weights[:-1], p.biases[:-1], self._hidden, strict=True):

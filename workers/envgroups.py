@@ -43,6 +43,8 @@ GROUP_SIZE = 8
 """Envs per group: policy inference runs on batches of this many envs (see `workers.actors`)."""
 ORPHAN_CHECK_S = 1.0
 """How often an idle env process checks that the process that forked it is still alive."""
+_ONE = np.ones((), dtype=np.int64)
+"""1 as a 0-d array: as an operand it saves numpy converting a Python int on every step"""
 
 
 # --- shared memory ---------------------------------------------------------------------------------
@@ -154,7 +156,7 @@ class EnvGroup:
         np.minimum(np.maximum(actions, self.action_low, out=self.actions), self.action_high, out=self.actions)
         ended = self.stepper.step()
         self.running_returns += self.rewards
-        self.running_lengths += 1
+        np.add(self.running_lengths, _ONE, out=self.running_lengths)
         if ended:  # the stepper wrote which envs' episodes ended into `dones`
             done = self.dones
             self.episode_returns[done] = self.running_returns[done]

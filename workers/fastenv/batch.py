@@ -41,6 +41,14 @@ class SliceBuffers(NamedTuple):
 class EnvBatch:
     """K copies of the env described by `spec`; env k's rows of `buffers` are its own."""
 
+    observation_is_state = False
+    """Whether the task's observation reads only qpos and qvel. Then a reset sets `mj_resetData`'s
+    integration state (the signature Gymnasium's own reset check compares) instead of calling it, and
+    skips `MujocoEnv.set_state`'s `mj_forward`: the next `mj_step` recomputes every derived quantity
+    from that state, so the steps that follow are the same, without clearing the data's ~0.5 MB of
+    derived arrays. Otherwise the observation after a reset reads derived arrays as those two calls
+    leave them, and a reset makes both."""
+
     def __init__(self, spec: FastSpec, buffers: SliceBuffers) -> None:
         self.spec = spec
         self.model = spec.model
@@ -54,7 +62,15 @@ class EnvBatch:
         self.qpos = [d.qpos for d in self.datas]
         self.qvel = [d.qvel for d in self.datas]
         self.rngs: list[np.random.Generator | None] = [None] * k
+        self.integration_spec = int(mujoco.mjtState.mjSTATE_INTEGRATION)
+        scratch = mujoco.MjData(self.model)
+        mujoco.mj_resetData(self.model, scratch)
+        self.reset_state = np.empty(mujoco.mj_stateSize(self.model, self.integration_spec))
+        mujoco.mj_getState(self.model, scratch, self.reset_state, self.integration_spec)
         self.elapsed = np.zeros(k, dtype=np.int64)
+        # 0-d arrays as operands: numpy converts a Python number on every call
+        self.one = np.ones((), dtype=np.int64)
+        self.max_steps = None if spec.max_episode_steps is None else np.asarray(spec.max_episode_steps)
         adversary = spec.adversary
         self.protagonist_dim = adversary.protagonist_dim if adversary else spec.act_dim
         self.protagonist_actions = buffers.actions[:, : self.protagonist_dim]
@@ -76,13 +92,16 @@ class EnvBatch:
         """`MujocoEnv.reset` without a seed (and TimeLimit's), then the env's observation into obs[k]."""
         spec, rng, d = self.spec, self.rngs[k], self.datas[k]
         assert rng is not None
-        mujoco.mj_resetData(self.model, d)  # also clears xfrc_applied, as AdversaryWrapper.reset does
+        # mj_resetData (or its state) also clears xfrc_applied, as AdversaryWrapper.reset does
+        if self.observation_is_state:
+            mujoco.mj_setState(self.model, d, self.reset_state, self.integration_spec)
+        else:
+            mujoco.mj_resetData(self.model, d)
         low, high = -spec.reset_noise_scale, spec.reset_noise_scale
-        qpos = spec.init_qpos + rng.uniform(low=low, high=high, size=self.model.nq)
-        qvel = spec.init_qvel + rng.uniform(low=low, high=high, size=self.model.nv)
-        self.qpos[k][:] = qpos
-        self.qvel[k][:] = qvel
-        mujoco.mj_forward(self.model, d)
+        np.add(spec.init_qpos, rng.uniform(low=low, high=high, size=self.model.nq), out=self.qpos[k])
+        np.add(spec.init_qvel, rng.uniform(low=low, high=high, size=self.model.nv), out=self.qvel[k])
+        if not self.observation_is_state:
+            mujoco.mj_forward(self.model, d)
         self.elapsed[k] = 0
         self._after_reset(k)
 
@@ -98,16 +117,16 @@ class EnvBatch:
             self.forces[:, self.adversary_axes] = clipped * adversary.max_force
         self._simulate()
         self._observe_step()
-        self.elapsed += 1
-        if self.spec.max_episode_steps is not None:
-            np.greater_equal(self.elapsed, self.spec.max_episode_steps, out=b.truncated)
+        np.add(self.elapsed, self.one, out=self.elapsed)
+        if self.max_steps is not None:
+            np.greater_equal(self.elapsed, self.max_steps, out=b.truncated)
         else:
             b.truncated[:] = False
         b.obs[:] = b.final_obs
         done = np.logical_or(b.terminated, b.truncated, out=b.dones)
         if not done.any():
             return False
-        for k in np.flatnonzero(done):
+        for k in done.nonzero()[0]:
             self._reset_env(int(k))
         return True
 

@@ -3,7 +3,8 @@
 Everything after the physics is elementwise numpy over the batch's [K, ...] copies of qpos and qvel,
 with the operations of `HopperEnv.step` in the same order, so each env's floats are bit-identical to
 Gymnasium's. `mj_rnePostConstraint`, which Gymnasium calls after every step, is skipped: it only fills
-cacc/cfrc_int/cfrc_ext, which neither Hopper's observation nor the next step reads.
+cacc/cfrc_int/cfrc_ext, which neither Hopper's observation nor the next step reads. For the same
+reason a reset sets the reset state instead of clearing the whole data (`EnvBatch.observation_is_state`).
 """
 
 from __future__ import annotations
@@ -19,6 +20,8 @@ VELOCITY_CLIP = 10
 
 
 class HopperBatch(EnvBatch):
+    observation_is_state = True
+
     def __init__(self, spec: FastSpec, buffers: SliceBuffers) -> None:
         super().__init__(spec, buffers)
         p = spec.params
@@ -30,9 +33,14 @@ class HopperBatch(EnvBatch):
         self.q, self.v = self.qv[:, :nq], self.qv[:, nq:]
         self.state_spec = int(mujoco.mjtState.mjSTATE_QPOS | mujoco.mjtState.mjSTATE_QVEL)
         self.x_before = np.zeros(k, dtype=np.float64)
-        self.forward_weight = p["forward_reward_weight"]
-        self.ctrl_weight = p["ctrl_cost_weight"]
-        self.healthy_weight = p["healthy_reward"]
+        # Scalars as 0-d float64 arrays: the same operands to numpy, without converting a Python float
+        # on every call.
+        self.forward_weight = np.asarray(p["forward_reward_weight"], dtype=np.float64)
+        self.ctrl_weight = np.asarray(p["ctrl_cost_weight"], dtype=np.float64)
+        self.healthy_weight = np.asarray(p["healthy_reward"], dtype=np.float64)
+        self.dt_array = np.asarray(self.dt, dtype=np.float64)
+        self.velocity_low = np.asarray(-VELOCITY_CLIP, dtype=np.float64)
+        self.velocity_high = np.asarray(VELOCITY_CLIP, dtype=np.float64)
         self.terminate_when_unhealthy = bool(p["terminate_when_unhealthy"])
         # HopperEnv.is_healthy: lo < qpos[2:], qvel < hi; z_lo < qpos[1] < z_hi; a_lo < qpos[2] < a_hi.
         # As one bounds test over [qpos[1:], qvel], qpos[2]'s two ranges merged (strict bounds: exact).
@@ -83,19 +91,19 @@ class HopperBatch(EnvBatch):
     def _write_obs(self, out: np.ndarray, q: np.ndarray, v: np.ndarray) -> None:
         out[..., : self.npos] = q[..., self.skip :]
         velocity = out[..., self.npos :]  # np.clip(v, -10, 10) as maximum then minimum (the same op)
-        np.minimum(np.maximum(v, -VELOCITY_CLIP, out=velocity), VELOCITY_CLIP, out=velocity)
+        np.minimum(np.maximum(v, self.velocity_low, out=velocity), self.velocity_high, out=velocity)
 
     def _observe_step(self) -> None:
         # HopperEnv.step's arithmetic, op for op, into preallocated arrays
         b = self.buffers
         x_velocity = np.subtract(self.x_now, self.x_before, out=self._x_velocity)
-        np.divide(x_velocity, self.dt, out=x_velocity)
+        np.divide(x_velocity, self.dt_array, out=x_velocity)
         self._write_obs(b.final_obs, self.q, self.v)
         healthy = self.healthy
         np.less(self.health_low, self.checked, out=self._above)
         np.less(self.checked, self.health_high, out=self._below)
         np.logical_and(self._above, self._below, out=self._above)
-        np.all(self._above, axis=1, out=healthy)
+        np.logical_and.reduce(self._above, axis=1, out=healthy)  # np.all without its Python wrapper
         forward_reward = np.multiply(self.forward_weight, x_velocity, out=self._forward)
         healthy_reward = np.multiply(healthy, self.healthy_weight, out=self._healthy_reward)
         squares = np.square(self.protagonist_actions, out=self._squares)

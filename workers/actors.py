@@ -57,6 +57,16 @@ class NumpyActor:
     def sample(self, obs: np.ndarray, noise: np.ndarray, out: np.ndarray) -> None:
         """out = mean(normalise(obs)) + std * noise. Shapes: obs [K, obs_dim] float64, noise and out
         [K, act_dim] float32, K = the `rows` this actor was built for."""
+        self.mean(obs, out)
+        np.add(out, self.scale_noise(noise, self._scaled_noise), out=out)
+
+    def scale_noise(self, noise: np.ndarray, out: np.ndarray) -> np.ndarray:
+        """std * noise into `out` (any leading shape, act_dim last): `sample`'s term, which a collect
+        loop computes for its whole rollout at once, then adds to `mean` step by step."""
+        return np.multiply(noise, self.params.std, out=out)
+
+    def mean(self, obs: np.ndarray, out: np.ndarray) -> None:
+        """out = mean(normalise(obs)); obs [K, obs_dim] float64, out [K, act_dim] float32."""
         p, x64 = self.params, self._x64
         np.subtract(obs, p.obs_mean, out=x64)
         np.divide(x64, p.obs_scale, out=x64)
@@ -71,5 +81,3 @@ class NumpyActor:
             x = h
         np.matmul(x, p.weights[-1], out=out)
         np.add(out, p.biases[-1], out=out)
-        np.multiply(noise, p.std, out=self._scaled_noise)
-        np.add(out, self._scaled_noise, out=out)

@@ -150,8 +150,9 @@ class EnvGroup:
         self.running_returns[:] = 0.0
         self.running_lengths[:] = 0
 
-    def step(self, actions: np.ndarray) -> None:
-        """Clip `actions` [K, act_dim] to the action space, step, keep the episodes' returns."""
+    def step(self, actions: np.ndarray) -> bool:
+        """Clip `actions` [K, act_dim] to the action space, step, keep the episodes' returns.
+        Returns whether an episode ended (`episode_returns` / `episode_lengths` changed)."""
         # np.clip's Python wrapper costs more than the clipping; maximum then minimum is the same op.
         np.minimum(np.maximum(actions, self.action_low, out=self.actions), self.action_high, out=self.actions)
         ended = self.stepper.step()
@@ -163,6 +164,7 @@ class EnvGroup:
             self.episode_lengths[done] = self.running_lengths[done]
             self.running_returns[done] = 0.0
             self.running_lengths[done] = 0
+        return ended
 
     def collect(self, actors: Sequence[ActorParams], horizon: int) -> None:
         """`horizon` steps with actions sampled from `actors` and the rollout's noise, into the
@@ -176,18 +178,26 @@ class EnvGroup:
         noise_t, rewards_t = a["rollout.noise"][:, r], a["rollout.rewards"][:, r]
         terminated_t, dones_t = a["rollout.terminated"][:, r], a["rollout.dones"][:, r]
         returns_t, lengths_t = a["rollout.episode_returns"][:, r], a["rollout.episode_lengths"][:, r]
-        numpy_actors = [NumpyActor(p, self.size) for p in actors]
+        # per actor: its columns of the rollout's actions, and std * noise for the whole rollout
+        # (each step's action is then mean + that row: `NumpyActor.sample`'s ops, to the bit)
+        numpy_actors = []
+        for p in actors:
+            actor = NumpyActor(p, self.size)
+            noise = noise_t[:, :, actor.columns]
+            scaled = actor.scale_noise(noise, np.empty(noise.shape, dtype=noise.dtype))
+            numpy_actors.append((actor, actions_t[:, :, actor.columns], scaled))
         clock = time.perf_counter
         sampling = stepping = 0.0
         started = clock()
         for t in range(horizon):
             obs_t[t] = self.obs
-            actions = actions_t[t]
             before_sampling = clock()
-            for actor in numpy_actors:
-                actor.sample(self.obs, noise_t[t, :, actor.columns], out=actions[:, actor.columns])
+            for actor, actions, scaled in numpy_actors:
+                out = actions[t]
+                actor.mean(self.obs, out)
+                np.add(out, scaled[t], out=out)
             before_stepping = clock()
-            self.step(actions)
+            ended = self.step(actions_t[t])
             after_stepping = clock()
             sampling += before_stepping - before_sampling
             stepping += after_stepping - before_stepping
@@ -195,8 +205,9 @@ class EnvGroup:
             terminated_t[t] = self.terminated
             dones_t[t] = self.dones
             next_obs_t[t] = self.final_obs
-            returns_t[t] = self.episode_returns
-            lengths_t[t] = self.episode_lengths
+            if ended:  # only the rows of ended episodes are read
+                returns_t[t] = self.episode_returns
+                lengths_t[t] = self.episode_lengths
         a["collect_seconds"][self.index] = (stepping, sampling, clock() - started - stepping - sampling)
 
 

@@ -316,13 +316,18 @@ def _collect(name: str, n: int, horizon: int, processes: int, **kwargs: object) 
         return first, second, vec.processes
 
 
-def test_collect_does_not_depend_on_processes_or_on_the_path() -> None:
+@pytest.mark.parametrize(
+    "name, env_kwargs",
+    [("hopper", {}), ("hopper?torso_mass=2", {"adversary": True})],
+    ids=["plain", "adversary"],
+)
+def test_collect_does_not_depend_on_processes_or_on_the_path(name: str, env_kwargs: dict) -> None:
     import torch
 
-    reference = _collect("hopper", 20, 300, processes=1)
+    reference = _collect(name, 20, 300, processes=1, env_kwargs=env_kwargs)
     assert reference[2] == 1
     for kwargs in ({"processes": 3}, {"processes": 1, "fast": False}):
-        other = _collect("hopper", 20, 300, **kwargs)  # type: ignore[arg-type]
+        other = _collect(name, 20, 300, env_kwargs=env_kwargs, **kwargs)  # type: ignore[arg-type]
         for ours, theirs in zip(reference[:2], other[:2], strict=True):
             assert all(torch.equal(a, b) for a, b in zip(ours, theirs, strict=True)), kwargs
     assert reference[0].episode_returns.numel() > 0  # episodes ended inside the rollout
@@ -358,6 +363,32 @@ def test_collect_equals_stepping_with_the_same_actions() -> None:
             returns += step.episode_returns[done].tolist()
             obs = step.obs
     assert rollout.episode_returns.tolist() == returns and returns
+
+
+def test_a_failed_collect_leaves_steps_computing_their_rewards(monkeypatch: pytest.MonkeyPatch) -> None:
+    import torch
+
+    with VecEnv("hopper", 2, seed=0, processes=1, horizon=30) as vec:
+        policy, rms = _policy(0, vec.obs_dim, vec.act_dim)
+        vec.reset()
+        calls = {"n": 0}
+        simulate = HopperBatch._simulate
+
+        def fail_on_the_tenth(self: HopperBatch) -> None:
+            calls["n"] += 1
+            if calls["n"] == 10:
+                raise FloatingPointError("mid-rollout")
+            simulate(self)
+
+        monkeypatch.setattr(HopperBatch, "_simulate", fail_on_the_tenth)
+        with pytest.raises(FloatingPointError):
+            vec.collect([actor_params(policy, rms)], torch.zeros(30, 2, 3))
+        monkeypatch.setattr(HopperBatch, "_simulate", simulate)
+        vec._arrays["rewards"][:] = np.nan
+        step = vec.step(np.zeros((2, 3)))
+        assert np.isfinite(step.rewards).all()  # the step computed its reward; nothing was recorded
+        rollout = vec.collect([actor_params(policy, rms)], torch.zeros(30, 2, 3))
+        assert torch.isfinite(rollout.rewards).all()
 
 
 def test_numpy_actor_is_the_policy() -> None:

@@ -89,6 +89,11 @@ class Stepper(Protocol):
 
     def reset(self, seeds: Sequence[int | None]) -> None: ...
 
+    defers_rewards: bool
+    """Whether it has `begin_rollout(horizon)`, after which `step` leaves `rewards` unwritten, and
+    `end_rollout(clipped_actions [T, K, act_dim], out [T, K])`, which writes the rollout's rewards
+    (`discard_rollout()` instead, where the rollout failed)."""
+
     def step(self) -> bool:
         """Step the envs; whether any episode ended."""
         ...
@@ -96,6 +101,8 @@ class Stepper(Protocol):
 
 class GymBatch:
     """Gymnasium envs stepped one after the other, with `EnvBatch`'s interface and auto-reset."""
+
+    defers_rewards = False
 
     def __init__(self, envs: Sequence[gym.Env], buffers: SliceBuffers) -> None:
         self.envs = list(envs)
@@ -153,31 +160,34 @@ class EnvGroup:
     def step(self, actions: np.ndarray) -> bool:
         """Clip `actions` [K, act_dim] to the action space, step, keep the episodes' returns.
         Returns whether an episode ended (`episode_returns` / `episode_lengths` changed)."""
-        # np.clip's Python wrapper costs more than the clipping; maximum then minimum is the same op.
-        np.minimum(np.maximum(actions, self.action_low, out=self.actions), self.action_high, out=self.actions)
+        self._clip(actions, self.actions)
         ended = self.stepper.step()
-        self.running_returns += self.rewards
+        self._keep_returns(self.rewards, self.dones if ended else None)
+        return ended
+
+    def _clip(self, actions: np.ndarray, out: np.ndarray) -> None:
+        # np.clip's Python wrapper costs more than the clipping; maximum then minimum is the same op.
+        np.minimum(np.maximum(actions, self.action_low, out=out), self.action_high, out=out)
+
+    def _keep_returns(self, rewards: np.ndarray, done: np.ndarray | None) -> None:
+        """A step's rewards [K] into the running episodes; `done` [K]: which ended there (None: none)."""
+        self.running_returns += rewards
         np.add(self.running_lengths, _ONE, out=self.running_lengths)
-        if ended:  # the stepper wrote which envs' episodes ended into `dones`
-            done = self.dones
+        if done is not None:
             self.episode_returns[done] = self.running_returns[done]
             self.episode_lengths[done] = self.running_lengths[done]
             self.running_returns[done] = 0.0
             self.running_lengths[done] = 0
-        return ended
 
     def collect(self, actors: Sequence[ActorParams], horizon: int) -> None:
         """`horizon` steps with actions sampled from `actors` and the rollout's noise, into the
-        rollout arrays (`rollout.*`, [T, N, ...])."""
+        rollout arrays (`rollout.*`, [T, N, ...]).
+
+        Where the stepper `defers_rewards`, the loop only steps and stores what the next step needs;
+        the rewards and the episodes' returns and lengths are computed after it, from the stored
+        rollout, with the same ops in the same order as `step` would have made them."""
         a, r = self.arrays, self.rows
-        obs_t, next_obs_t, actions_t = (
-            a["rollout.obs"][:, r],
-            a["rollout.next_obs"][:, r],
-            a["rollout.actions"][:, r],
-        )
-        noise_t, rewards_t = a["rollout.noise"][:, r], a["rollout.rewards"][:, r]
-        terminated_t, dones_t = a["rollout.terminated"][:, r], a["rollout.dones"][:, r]
-        returns_t, lengths_t = a["rollout.episode_returns"][:, r], a["rollout.episode_lengths"][:, r]
+        noise_t, actions_t = a["rollout.noise"][:, r], a["rollout.actions"][:, r]
         # per actor: its columns of the rollout's actions, and std * noise for the whole rollout
         # (each step's action is then mean + that row: `NumpyActor.sample`'s ops, to the bit)
         numpy_actors = []
@@ -186,6 +196,28 @@ class EnvGroup:
             noise = noise_t[:, :, actor.columns]
             scaled = actor.scale_noise(noise, np.empty(noise.shape, dtype=noise.dtype))
             numpy_actors.append((actor, actions_t[:, :, actor.columns], scaled))
+        stepper, deferred = self.stepper, self.stepper.defers_rewards
+        if deferred:
+            stepper.begin_rollout(horizon)  # type: ignore[attr-defined]
+        try:
+            self._collect_steps(horizon, numpy_actors, deferred)
+        except BaseException:
+            if deferred:
+                stepper.discard_rollout()  # type: ignore[attr-defined]
+            raise
+
+    def _collect_steps(self, horizon: int, numpy_actors: list[tuple[Any, ...]], deferred: bool) -> None:
+        a, r, stepper = self.arrays, self.rows, self.stepper
+        obs_t, next_obs_t, actions_t = (
+            a["rollout.obs"][:, r],
+            a["rollout.next_obs"][:, r],
+            a["rollout.actions"][:, r],
+        )
+        rewards_t, terminated_t, dones_t = (
+            a["rollout.rewards"][:, r],
+            a["rollout.terminated"][:, r],
+            a["rollout.dones"][:, r],
+        )
         clock = time.perf_counter
         sampling = stepping = 0.0
         started = clock()
@@ -197,18 +229,39 @@ class EnvGroup:
                 actor.mean(self.obs, out)
                 np.add(out, scaled[t], out=out)
             before_stepping = clock()
-            ended = self.step(actions_t[t])
+            if deferred:
+                self._clip(actions_t[t], self.actions)
+                ended = stepper.step()
+            else:
+                ended = self.step(actions_t[t])
             after_stepping = clock()
             sampling += before_stepping - before_sampling
             stepping += after_stepping - before_stepping
-            rewards_t[t] = self.rewards
             terminated_t[t] = self.terminated
             dones_t[t] = self.dones
             next_obs_t[t] = self.final_obs
-            if ended:  # only the rows of ended episodes are read
-                returns_t[t] = self.episode_returns
-                lengths_t[t] = self.episode_lengths
+            if not deferred:
+                rewards_t[t] = self.rewards
+                if ended:  # only the rows of ended episodes are read
+                    self._store_episodes(t)
+        if deferred:
+            clipped = np.empty((horizon, self.size, self.actions.shape[1]))
+            self._clip(actions_t, clipped)
+            rewards = np.empty((horizon, self.size))
+            stepper.end_rollout(clipped, rewards)  # type: ignore[attr-defined]
+            rewards_t[:] = rewards
+            self.rewards[:] = rewards[-1]  # as the last step would have left it
+            for t, ended in enumerate(np.logical_or.reduce(dones_t, axis=1).tolist()):
+                self._keep_returns(rewards[t], dones_t[t] if ended else None)
+                if ended:
+                    self._store_episodes(t)
         a["collect_seconds"][self.index] = (stepping, sampling, clock() - started - stepping - sampling)
+
+    def _store_episodes(self, t: int) -> None:
+        """The episodes that ended at step t, into the rollout's row t."""
+        a, r = self.arrays, self.rows
+        a["rollout.episode_returns"][t, r] = self.episode_returns
+        a["rollout.episode_lengths"][t, r] = self.episode_lengths
 
 
 def run_command(groups: Sequence[EnvGroup], command: str, payload: Any) -> Any:

@@ -49,6 +49,9 @@ class EnvBatch:
     derived arrays. Otherwise the observation after a reset reads derived arrays as those two calls
     leave them, and a reset makes both."""
 
+    defers_rewards = False
+    """Whether `begin_rollout` / `end_rollout` exist: a rollout's rewards computed at its end."""
+
     def __init__(self, spec: FastSpec, buffers: SliceBuffers) -> None:
         self.spec = spec
         self.model = spec.model

@@ -67,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     generator = torch.Generator().manual_seed(0)
     rows: list[tuple[float, float, float]] = []
     with VecEnv("hopper", ENVS, seed=0, processes=1, horizon=args.horizon) as vec:
-        batch = vec._runner._own[0].stepper  # the one group, stepped in this process
+        (batch,) = vec.local_steppers  # the one group, stepped in this process
         policy = GaussianPolicy(vec.obs_dim, vec.act_dim, generator=generator)
         actors = [actor_params(policy, RunningMeanStd(vec.obs_dim))]
         vec.reset(seed=0)

@@ -179,7 +179,7 @@ def test_a_hopper_auto_reset_leaves_gymnasiums_integration_state() -> None:
     # state (warm start, time, controls, applied forces included) must still be Gymnasium's.
     spec = int(mujoco.mjtState.mjSTATE_INTEGRATION)
     with VecEnv("hopper?torso_mass=2", 1, seed=5, env_kwargs={"adversary": True}, processes=1) as vec:
-        batch = vec._runner._own[0].stepper
+        (batch,) = vec.local_steppers
         assert isinstance(batch, HopperBatch)
         ref = make("hopper?torso_mass=2", adversary=True)
         vec.reset()
@@ -371,6 +371,7 @@ def test_a_failed_collect_leaves_steps_computing_their_rewards(monkeypatch: pyte
     with VecEnv("hopper", 2, seed=0, processes=1, horizon=30) as vec:
         policy, rms = _policy(0, vec.obs_dim, vec.act_dim)
         vec.reset()
+        rewards = vec.step(np.zeros((2, 3))).rewards  # the VecEnv's own buffer, which steps write
         calls = {"n": 0}
         simulate = HopperBatch._simulate
 
@@ -384,8 +385,9 @@ def test_a_failed_collect_leaves_steps_computing_their_rewards(monkeypatch: pyte
         with pytest.raises(FloatingPointError):
             vec.collect([actor_params(policy, rms)], torch.zeros(30, 2, 3))
         monkeypatch.setattr(HopperBatch, "_simulate", simulate)
-        vec._arrays["rewards"][:] = np.nan
+        rewards[:] = np.nan
         step = vec.step(np.zeros((2, 3)))
+        assert step.rewards is rewards
         assert np.isfinite(step.rewards).all()  # the step computed its reward; nothing was recorded
         rollout = vec.collect([actor_params(policy, rms)], torch.zeros(30, 2, 3))
         assert torch.isfinite(rollout.rewards).all()

@@ -31,7 +31,7 @@ import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
-from typing import Any, Protocol
+from typing import Any, Protocol, cast
 
 import gymnasium as gym
 import numpy as np
@@ -90,12 +90,26 @@ class Stepper(Protocol):
     def reset(self, seeds: Sequence[int | None]) -> None: ...
 
     defers_rewards: bool
-    """Whether it has `begin_rollout(horizon)`, after which `step` leaves `rewards` unwritten, and
-    `end_rollout(clipped_actions [T, K, act_dim], out [T, K])`, which writes the rollout's rewards
-    (`discard_rollout()` instead, where the rollout failed)."""
+    """Whether it is a `DeferredRewards` stepper too."""
 
     def step(self) -> bool:
         """Step the envs; whether any episode ended."""
+        ...
+
+
+class DeferredRewards(Stepper, Protocol):
+    """A stepper that can compute a rollout's rewards at its end (`defers_rewards` True)."""
+
+    def begin_rollout(self, horizon: int) -> None:
+        """The next `horizon` steps leave `rewards` unwritten."""
+        ...
+
+    def end_rollout(self, actions: np.ndarray, out: np.ndarray) -> None:
+        """Their rewards into `out` [T, K], from the clipped `actions` [T, K, act_dim] the envs got."""
+        ...
+
+    def discard_rollout(self) -> None:
+        """Forget a rollout that did not finish."""
         ...
 
 
@@ -196,18 +210,26 @@ class EnvGroup:
             noise = noise_t[:, :, actor.columns]
             scaled = actor.scale_noise(noise, np.empty(noise.shape, dtype=noise.dtype))
             numpy_actors.append((actor, actions_t[:, :, actor.columns], scaled))
-        stepper, deferred = self.stepper, self.stepper.defers_rewards
-        if deferred:
-            stepper.begin_rollout(horizon)  # type: ignore[attr-defined]
-        try:
-            self._collect_steps(horizon, numpy_actors, deferred)
-        except BaseException:
-            if deferred:
-                stepper.discard_rollout()  # type: ignore[attr-defined]
-            raise
+        started = time.perf_counter()
+        deferring = cast(DeferredRewards, self.stepper) if self.stepper.defers_rewards else None
+        if deferring is None:
+            stepping, sampling = self._collect_steps(horizon, numpy_actors, None)
+        else:
+            deferring.begin_rollout(horizon)
+            try:
+                stepping, sampling = self._collect_steps(horizon, numpy_actors, deferring)
+            except BaseException:
+                deferring.discard_rollout()
+                raise
+            self._rewards_after_rollout(horizon, deferring)
+        storing = time.perf_counter() - started - stepping - sampling
+        a["collect_seconds"][self.index] = (stepping, sampling, storing)
 
-    def _collect_steps(self, horizon: int, numpy_actors: list[tuple[Any, ...]], deferred: bool) -> None:
-        a, r, stepper = self.arrays, self.rows, self.stepper
+    def _collect_steps(
+        self, horizon: int, numpy_actors: list[tuple[Any, ...]], deferring: DeferredRewards | None
+    ) -> tuple[float, float]:
+        """The step loop; returns the seconds spent stepping and sampling."""
+        a, r = self.arrays, self.rows
         obs_t, next_obs_t, actions_t = (
             a["rollout.obs"][:, r],
             a["rollout.next_obs"][:, r],
@@ -220,7 +242,6 @@ class EnvGroup:
         )
         clock = time.perf_counter
         sampling = stepping = 0.0
-        started = clock()
         for t in range(horizon):
             obs_t[t] = self.obs
             before_sampling = clock()
@@ -229,9 +250,9 @@ class EnvGroup:
                 actor.mean(self.obs, out)
                 np.add(out, scaled[t], out=out)
             before_stepping = clock()
-            if deferred:
+            if deferring is not None:
                 self._clip(actions_t[t], self.actions)
-                ended = stepper.step()
+                ended = deferring.step()
             else:
                 ended = self.step(actions_t[t])
             after_stepping = clock()
@@ -240,22 +261,27 @@ class EnvGroup:
             terminated_t[t] = self.terminated
             dones_t[t] = self.dones
             next_obs_t[t] = self.final_obs
-            if not deferred:
+            if deferring is None:
                 rewards_t[t] = self.rewards
                 if ended:  # only the rows of ended episodes are read
                     self._store_episodes(t)
-        if deferred:
-            clipped = np.empty((horizon, self.size, self.actions.shape[1]))
-            self._clip(actions_t, clipped)
-            rewards = np.empty((horizon, self.size))
-            stepper.end_rollout(clipped, rewards)  # type: ignore[attr-defined]
-            rewards_t[:] = rewards
-            self.rewards[:] = rewards[-1]  # as the last step would have left it
-            for t, ended in enumerate(np.logical_or.reduce(dones_t, axis=1).tolist()):
-                self._keep_returns(rewards[t], dones_t[t] if ended else None)
-                if ended:
-                    self._store_episodes(t)
-        a["collect_seconds"][self.index] = (stepping, sampling, clock() - started - stepping - sampling)
+        return stepping, sampling
+
+    def _rewards_after_rollout(self, horizon: int, deferring: DeferredRewards) -> None:
+        """The rollout's rewards from the stepper, then the episodes' returns and lengths step by step,
+        as `step` keeps them."""
+        a, r = self.arrays, self.rows
+        actions_t, dones_t = a["rollout.actions"][:, r], a["rollout.dones"][:, r]
+        clipped = np.empty((horizon, self.size, self.actions.shape[1]))
+        self._clip(actions_t, clipped)
+        rewards = np.empty((horizon, self.size))
+        deferring.end_rollout(clipped, rewards)
+        a["rollout.rewards"][:, r] = rewards
+        self.rewards[:] = rewards[-1]  # as the last step would have left it
+        for t, ended in enumerate(np.logical_or.reduce(dones_t, axis=1).tolist()):
+            self._keep_returns(rewards[t], dones_t[t] if ended else None)
+            if ended:
+                self._store_episodes(t)
 
     def _store_episodes(self, t: int) -> None:
         """The episodes that ended at step t, into the rollout's row t."""
@@ -321,7 +347,8 @@ class GroupRunner:
         self.processes = processes
         self.shares = [[g.index for g in share] for share in shares]
         """the groups each process steps, this process's first"""
-        self._own = shares[0]
+        self.own_groups: tuple[EnvGroup, ...] = tuple(shares[0])
+        """the groups this process steps itself"""
         self._children: list[tuple[multiprocessing.process.BaseProcess, Connection]] = []
         self._closed = False
         self._beside_pending = False
@@ -359,7 +386,7 @@ class GroupRunner:
                 pass
         error: BaseException | None = None
         try:
-            run_command(self._own, command, payload)
+            run_command(self.own_groups, command, payload)
         except BaseException as exc:
             error = exc
         failures = [self._death(p) for p, _ in self._children if all(p is not q for q, _ in sent)]
@@ -384,7 +411,7 @@ class GroupRunner:
         if self._beside_pending:
             raise RuntimeError("work beside the envs is already running")
         if not self._children:
-            return Pending(self, None, fn(self._own[0].arrays, *args))
+            return Pending(self, None, fn(self.own_groups[0].arrays, *args))
         process, conn = self._children[0]
         try:
             conn.send(("beside", (fn, args)))

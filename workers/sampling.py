@@ -217,6 +217,12 @@ class VecEnv:
         return self._runner.child_pids
 
     @property
+    def local_steppers(self) -> list[Any]:
+        """The steppers (`EnvBatch` on the fast path) of the groups this process steps itself, all of
+        them with `processes=1`: their MuJoCo data, for inspection."""
+        return [group.stepper for group in self._runner.own_groups]
+
+    @property
     def last_obs(self) -> np.ndarray:
         """[N, obs_dim] the observations to act on now (the VecEnv's buffer; copy to keep)."""
         if self._needs_reset:

@@ -1,7 +1,7 @@
 """The scheduler keeps a training actor's next call queued, so the actor never waits on the scheduler.
 
-Ray is replaced by fakes that run an actor's calls in the order they were made (as Ray does for an
-actor's calls from one caller), so the tests see exactly which calls were queued when.
+The backend is replaced by a fake that runs an actor's calls in the order they were made (as Ray does
+for an actor's calls from one caller), so the tests see exactly which calls were queued when.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from sqlalchemy import text
 
 from db.session import Database
 from orchestrator.experiments import record_grid
-from orchestrator.scheduler import Scheduler
+from orchestrator.scheduler import Future, Scheduler
 from orchestrator.settings import Settings
 from orchestrator.spec import load_grid
 from workers.train import IterationResult
@@ -51,11 +51,6 @@ class FakeRef:
         return [IterationResult(iteration, iteration * 128, {"train_return": float(iteration)}, ())]
 
 
-class FakeMethod:
-    def __init__(self, remote: Any) -> None:
-        self.remote = remote
-
-
 class FakeActor:
     def __init__(self, resumed_at: int, dies_at: int | None) -> None:
         self.resumed_at, self.dies_at = resumed_at, dies_at
@@ -63,37 +58,35 @@ class FakeActor:
         self.log: list[str] = []
         """every call made to the actor, in order"""
         self.killed = False
-        self.run_iterations = FakeMethod(self._run_iterations)
-        self.node = FakeMethod(self._node)
-
-    def _run_iterations(self, n: int) -> FakeRef:
-        assert n == 1
-        ref = FakeRef(self, len(self.calls))
-        self.calls.append(ref)
-        self.log.append("run_iterations")
-        return ref
-
-    def _node(self) -> str:
-        self.log.append("node")
-        return "node-a"
 
 
-class FakeActorClass:
+class FakeBackend:
+    """The backend's training half: an actor's calls are recorded in the order they are made."""
+
     def __init__(self, dies_at: list[int | None]) -> None:
         self.dies_at = dies_at
         self.actors: list[FakeActor] = []
 
-    def remote(self, config: Any, store_url: str, resume_uri: str | None) -> FakeActor:
+    def start_trainer(self, config: Any, store_url: str, resume_uri: str | None) -> FakeActor:
         actor = FakeActor(0, self.dies_at[len(self.actors)])
         self.actors.append(actor)
         return actor
 
+    def run_iteration(self, actor: FakeActor) -> Future[list[IterationResult]]:
+        ref = FakeRef(actor, len(actor.calls))
+        actor.calls.append(ref)
+        actor.log.append("run_iterations")
+        return Future(ref)
 
-class FakeRay:
-    def get(self, ref: Any, timeout: float | None = None) -> Any:
+    def node_of(self, actor: FakeActor) -> Future[str]:
+        actor.log.append("node")
+        return Future("node-a")
+
+    def result(self, future: Future[Any], timeout: float | None = None) -> Any:
+        ref = future.ref
         return ref.result() if isinstance(ref, FakeRef) else ref
 
-    def kill(self, actor: FakeActor, no_restart: bool = True) -> None:
+    def kill(self, actor: FakeActor) -> None:
         actor.killed = True
 
 
@@ -114,28 +107,29 @@ def scheduler(workdir: Path) -> Scheduler:
     db.dispose()
 
 
-def drive(sched: Scheduler, actor_cls: FakeActorClass) -> list[tuple[int, int, int]]:
+def drive(sched: Scheduler, actor_cls: FakeBackend) -> list[tuple[int, int, int]]:
     """Start the run and hand every result back as Ray would; returns, per recorded result,
     (actor, iteration, calls made to that actor by then)."""
     recorded: list[tuple[int, int, int]] = []
-    record = sched._record_iterations
+    record = sched.recorder.record_iterations
 
     def spy(run_id: int, results: list[IterationResult], node: str | None) -> Any:
         actor = actor_cls.actors[-1]
         recorded.append((len(actor_cls.actors) - 1, results[-1].iteration, len(actor.calls)))
         return record(run_id, results, node)
 
-    sched._record_iterations = spy  # type: ignore[method-assign]
-    assert sched._start_run(actor_cls, sched.pending_runs.popleft())
+    sched.recorder.record_iterations = spy  # type: ignore[method-assign]
+    sched.backend = actor_cls  # type: ignore[assignment]
+    assert sched._start_run(sched.pending_runs.popleft())
     while sched.training:
         future, job = next(iter(sched.training.items()))
         del sched.training[future]
-        sched._on_training_result(FakeRay(), actor_cls, job, future)
+        sched._on_training_result(job)
     return recorded
 
 
 def test_next_iteration_is_queued_before_a_result_is_written(scheduler: Scheduler) -> None:
-    actors = FakeActorClass(dies_at=[None])
+    actors = FakeBackend(dies_at=[None])
     recorded = drive(scheduler, actors)
     # when iteration k is written, the calls for k+1 and k+2 are on the actor already (none past the end)
     assert recorded == [(0, 1, 3), (0, 2, 4), (0, 3, 4), (0, 4, 4)]
@@ -151,7 +145,7 @@ def test_next_iteration_is_queued_before_a_result_is_written(scheduler: Schedule
 
 
 def test_a_dead_actor_s_queued_call_is_dropped_and_the_run_restarts(scheduler: Scheduler) -> None:
-    actors = FakeActorClass(dies_at=[1, None])  # the first actor dies in its second iteration
+    actors = FakeBackend(dies_at=[1, None])  # the first actor dies in its second iteration
     recorded = drive(scheduler, actors)
     # no snapshot was written, so the new actor starts over; nothing of the dead one's third call
     assert recorded == [(0, 1, 3), (1, 1, 3), (1, 2, 4), (1, 3, 4), (1, 4, 4)]

@@ -1,0 +1,190 @@
+"""A backend that runs every job in this process, for tests: no Ray, the same event loop.
+
+Calls run lazily, when the scheduler waits for them, an actor's in the order they were queued (as Ray runs
+an actor's calls from one caller), so a test sees exactly which calls were queued when. By default the
+real `Trainer` and `evaluate` run; `trainer_factory` and `evaluate_fn` swap in scripted fakes.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Protocol, TypeVar
+
+from orchestrator.scheduler.backend import Future, TrainerHandle
+
+if TYPE_CHECKING:  # annotations only: the workers' modules import torch
+    from workers.evaluate import SnapshotEvaluation, SnapshotToEvaluate
+    from workers.train import IterationResult, TrainConfig
+
+T = TypeVar("T")
+
+NODE = "in-process"
+
+
+class TrainerLike(Protocol):
+    def run_iterations(self, n: int) -> list[IterationResult]: ...
+
+
+TrainerFactory = Callable[["TrainConfig", str, "str | None"], TrainerLike]
+EvaluateFn = Callable[..., "list[SnapshotEvaluation]"]
+
+
+class _Call:
+    """One queued call: run at most once; its value or its error kept."""
+
+    def __init__(self, fn: Callable[[], object], actor: InProcessTrainer | None) -> None:
+        self.fn, self.actor = fn, actor
+        self.done = False
+        self.value: object = None
+        self.error: BaseException | None = None
+
+    def run(self) -> None:
+        if self.done:
+            return
+        if self.actor is not None and self.actor.killed:
+            self.error = RuntimeError("the actor was killed")
+        else:
+            try:
+                self.value = self.fn()
+            except Exception as exc:
+                self.error = exc
+        self.done = True
+
+
+@dataclass(eq=False)
+class InProcessTrainer:
+    """A training actor: its trainer (built at its first call, as an actor's constructor runs first)."""
+
+    make: Callable[[], TrainerLike]
+    trainer: TrainerLike | None = None
+    queue: deque[_Call] = field(default_factory=deque)
+    killed: bool = False
+    calls: list[str] = field(default_factory=list)
+    """the name of every call queued on the actor, in order"""
+
+    def run_until(self, call: _Call) -> None:
+        while not call.done and self.queue:
+            self.queue.popleft().run()
+        call.run()
+
+
+class InProcessBackend:
+    def __init__(
+        self,
+        *,
+        cpus: float = 2.0,
+        trainer_factory: TrainerFactory | None = None,
+        evaluate_fn: EvaluateFn | None = None,
+    ) -> None:
+        self.cpus = cpus
+        self.trainer_factory = trainer_factory
+        self.evaluate_fn = evaluate_fn
+        self.trainers: list[InProcessTrainer] = []
+        self.cancelled: list[Future[object]] = []
+
+    def start(self) -> float:
+        return self.cpus
+
+    def shutdown(self) -> None:
+        for actor in self.trainers:
+            self.kill(actor)
+
+    def start_trainer(self, config: TrainConfig, store_url: str, resume_uri: str | None) -> TrainerHandle:
+        factory = self.trainer_factory
+        if factory is None:
+            from workers.train import Trainer
+
+            factory = Trainer
+        actor = InProcessTrainer(make=lambda: factory(config, store_url, resume_uri))
+        self.trainers.append(actor)
+        return actor
+
+    def _queue(self, actor: InProcessTrainer, name: str, fn: Callable[[], object]) -> _Call:
+        call = _Call(fn, actor)
+        actor.queue.append(call)
+        actor.calls.append(name)
+        return call
+
+    def run_iteration(self, trainer: TrainerHandle) -> Future[list[IterationResult]]:
+        actor = _actor(trainer)
+
+        def iterate() -> list[IterationResult]:
+            if actor.trainer is None:
+                actor.trainer = actor.make()
+            return actor.trainer.run_iterations(1)
+
+        return Future(self._queue(actor, "run_iterations", iterate))
+
+    def node_of(self, trainer: TrainerHandle) -> Future[str]:
+        return Future(self._queue(_actor(trainer), "node", lambda: NODE))
+
+    def submit_evaluation(
+        self,
+        store_url: str,
+        snapshots: Sequence[SnapshotToEvaluate],
+        target: str,
+        episodes: int,
+        steps_per_seed: int,
+        deterministic: bool,
+    ) -> Future[list[SnapshotEvaluation]]:
+        fn = self.evaluate_fn
+        if fn is None:
+            from workers.evaluate import evaluate
+
+            fn = evaluate
+        chosen = fn
+        items = list(snapshots)
+        return Future(
+            _Call(lambda: chosen(store_url, items, target, episodes, steps_per_seed, deterministic), None)
+        )
+
+    def wait(self, futures: Sequence[Future[object]], timeout: float) -> list[Future[object]]:
+        """The first of `futures` that can run next (an actor's call runs after those queued before it)."""
+        for future in futures:
+            call = _call(future)
+            if call.actor is None or call.done or (call.actor.queue and call.actor.queue[0] is call):
+                self._run(call)
+                return [future]
+        if futures:  # every call waits behind another: run the first's predecessors
+            self._run(_call(futures[0]))
+            return [futures[0]]
+        return []
+
+    def _run(self, call: _Call) -> None:
+        if call.actor is not None:
+            call.actor.run_until(call)
+        else:
+            call.run()
+
+    def result(self, future: Future[T], timeout: float | None = None) -> T:
+        call = _call(future)
+        self._run(call)
+        if call.error is not None:
+            raise call.error
+        return call.value  # type: ignore[return-value]
+
+    def kill(self, trainer: TrainerHandle) -> None:
+        actor = _actor(trainer)
+        actor.killed = True
+        close = getattr(actor.trainer, "close", None)
+        if close is not None:
+            close()
+        actor.trainer = None
+
+    def cancel(self, future: Future[object]) -> None:
+        self.cancelled.append(future)
+
+    def node(self) -> str:
+        return NODE
+
+
+def _actor(trainer: TrainerHandle) -> InProcessTrainer:
+    assert isinstance(trainer, InProcessTrainer), "a handle from another backend"
+    return trainer
+
+
+def _call(future: Future[object]) -> _Call:
+    assert isinstance(future.ref, _Call), "a future from another backend"
+    return future.ref

@@ -1,0 +1,330 @@
+"""The results recorder: the only code of the scheduler that writes the database.
+
+Every write is one transaction through `Recorder._write`: metrics and snapshots of an iteration, an
+evaluation batch with its episodes, a run's status, the heartbeat. What the event loop needs from the
+database comes back as frozen records.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+from sqlalchemy import delete, select
+from sqlalchemy.orm import Session
+
+from db.models import (
+    TRAIN_METRIC_COLUMNS,
+    Episode,
+    Evaluation,
+    Experiment,
+    ExperimentStatus,
+    Role,
+    Run,
+    RunStatus,
+    SchedulerProcess,
+    Snapshot,
+    TrainMetric,
+    utcnow,
+)
+from db.queries import experiment_summaries, experiment_targets, pending_evaluations
+from db.session import Database
+from orchestrator.spec import EvaluateSpec, configuration_labels
+
+if TYPE_CHECKING:  # annotations only: the workers' modules import torch
+    from workers.evaluate import SnapshotEvaluation
+    from workers.train import IterationResult
+
+
+@dataclass(frozen=True)
+class LoadedExperiment:
+    """What a scheduler starts from."""
+
+    experiment_id: int
+    evaluate: EvaluateSpec
+    cancelled: bool
+    pending_runs: tuple[int, ...]
+    labels: dict[int, str]
+    targets: tuple[tuple[int, str], ...]
+    """(target_env_id, name) of the experiment's own targets"""
+    pending_evaluations: tuple[tuple[int, str, int, str], ...]
+    """(snapshot_id, uri, target_env_id, target_name) not yet evaluated"""
+
+
+@dataclass(frozen=True)
+class RunStart:
+    """A run about to be (re)started from its last protagonist snapshot."""
+
+    run_id: int
+    config: dict[str, object]
+    resume_uri: str | None
+    resumed_at: int
+    total_iterations: int
+    fallback_label: str
+
+
+@dataclass(frozen=True)
+class EvalCounts:
+    done: int
+    expected: int
+
+
+class Recorder:
+    def __init__(self, db: Database, experiment: str, *, log_path: str | None = None) -> None:
+        self.db = db
+        self.name = experiment
+        self.log_path = log_path
+        self.experiment_id = 0
+        self._sched_id = 0
+
+    @contextmanager
+    def _write(self) -> Iterator[Session]:
+        """One write transaction."""
+        with self.db.session() as s:
+            yield s
+
+    # --- the experiment -------------------------------------------------------------------------
+    def load(self) -> LoadedExperiment:
+        """Mark the experiment running, its unfinished runs pending, and register this scheduler."""
+        with self._write() as s:
+            exp = s.scalar(select(Experiment).where(Experiment.name == self.name))
+            if exp is None:
+                raise RuntimeError(f"no experiment named {self.name!r}")
+            self.experiment_id = exp.id
+            evaluate = EvaluateSpec.from_json(exp.evaluate_json)
+            if exp.status == ExperimentStatus.CANCELLED:
+                return LoadedExperiment(exp.id, evaluate, True, (), {}, (), ())
+            exp.status = ExperimentStatus.RUNNING
+            # runs left "running" by a scheduler that died are ours to restart
+            pending = []
+            for run in s.scalars(
+                select(Run)
+                .where(Run.experiment_id == exp.id, Run.status.in_((RunStatus.PENDING, RunStatus.RUNNING)))
+                .order_by(Run.id)
+            ):
+                run.status = RunStatus.PENDING
+                pending.append(run.id)
+            proc = SchedulerProcess(
+                experiment_id=exp.id, host=socket.gethostname(), pid=os.getpid(), log_path=self.log_path
+            )
+            s.add(proc)
+            s.flush()
+            self._sched_id = proc.id
+            labels = self._labels(s)
+            targets = tuple(experiment_targets(s, exp.id))
+            evaluations = tuple(pending_evaluations(s, exp.id))
+        return LoadedExperiment(exp.id, evaluate, False, tuple(pending), labels, targets, evaluations)
+
+    def _labels(self, s: Session) -> dict[int, str]:
+        runs = list(s.scalars(select(Run).where(Run.experiment_id == self.experiment_id).order_by(Run.id)))
+        labels = configuration_labels([json.loads(r.config_json) for r in runs])
+        return {r.id: f"{label} seed={r.seed}" for r, label in zip(runs, labels, strict=True)}
+
+    def eval_counts(self) -> EvalCounts:
+        with self.db.session() as s:
+            summary = experiment_summaries(s, self.name)[0]
+        return EvalCounts(summary.evaluations_done, summary.evaluations_expected)
+
+    def cancel_requested(self) -> bool:
+        with self.db.session() as s:
+            status = s.scalar(select(Experiment.status).where(Experiment.id == self.experiment_id))
+        return status == ExperimentStatus.CANCELLED
+
+    def heartbeat(self) -> None:
+        with self._write() as s:
+            proc = s.get(SchedulerProcess, self._sched_id)
+            if proc is not None:
+                proc.heartbeat_at = utcnow()
+
+    def run_statuses(self) -> set[RunStatus]:
+        with self.db.session() as s:
+            return set(s.scalars(select(Run.status).where(Run.experiment_id == self.experiment_id)))
+
+    def finish(self, status: ExperimentStatus) -> None:
+        with self._write() as s:
+            exp = s.get(Experiment, self.experiment_id)
+            assert exp is not None
+            exp.status = status
+        self.mark_stopped()
+
+    def mark_stopped(self) -> None:
+        with self._write() as s:
+            proc = s.get(SchedulerProcess, self._sched_id)
+            if proc is not None:
+                proc.stopped_at = utcnow()
+                proc.heartbeat_at = utcnow()
+
+    # --- runs -----------------------------------------------------------------------------------
+    def start_run(self, run_id: int) -> RunStart | RunStatus:
+        """Mark the run running from its last protagonist snapshot; its status instead if nothing is to
+        be trained (cancelled, or finished: it is marked so)."""
+        with self._write() as s:
+            run = s.get(Run, run_id)
+            assert run is not None
+            if run.status == RunStatus.CANCELLED:
+                return RunStatus.CANCELLED
+            last = s.scalar(
+                select(Snapshot)
+                .where(Snapshot.run_id == run_id, Snapshot.role == Role.PROTAGONIST)
+                .order_by(Snapshot.iteration.desc())
+                .limit(1)
+            )
+            resumed_at = last.iteration if last is not None else 0
+            # iterations after the snapshot are trained again; their old metrics go
+            s.execute(
+                delete(TrainMetric).where(TrainMetric.run_id == run_id, TrainMetric.iteration > resumed_at)
+            )
+            run.iterations_done = resumed_at
+            run.timesteps_done = last.timesteps if last is not None else 0
+            run.status = RunStatus.RUNNING
+            run.attempts += 1
+            run.started_at = run.started_at or utcnow()
+            if resumed_at >= run.total_iterations:
+                run.status = RunStatus.FINISHED
+                run.finished_at = utcnow()
+                return RunStatus.FINISHED
+            return RunStart(
+                run_id=run_id,
+                config=json.loads(run.config_json),
+                resume_uri=last.uri if last is not None else None,
+                resumed_at=resumed_at,
+                total_iterations=run.total_iterations,
+                fallback_label=f"{run.algorithm} seed={run.seed}",
+            )
+
+    def record_iterations(
+        self, run_id: int, results: Sequence[IterationResult], node: str | None
+    ) -> list[tuple[int, str]]:
+        """Write the iterations' metrics and snapshots; the new protagonist snapshots (id, uri)."""
+        new_snaps: list[tuple[int, str]] = []
+        with self._write() as s:
+            run = s.get(Run, run_id)
+            assert run is not None
+            if node is not None:
+                run.node = node
+            for r in results:
+                phase = Role(r.phase)
+                s.execute(
+                    delete(TrainMetric).where(
+                        TrainMetric.run_id == run_id,
+                        TrainMetric.iteration == r.iteration,
+                        TrainMetric.phase == phase,
+                    )
+                )
+                known = {k: _finite(r.metrics.get(k)) for k in TRAIN_METRIC_COLUMNS}
+                extra = {k: v for k, v in r.metrics.items() if k not in TRAIN_METRIC_COLUMNS and k != "phase"}
+                s.add(
+                    TrainMetric(
+                        run_id=run_id,
+                        iteration=r.iteration,
+                        phase=phase,
+                        timesteps=r.timesteps,
+                        extra_json=json.dumps({k: _finite(v) for k, v in extra.items()}) if extra else None,
+                        **known,
+                    )
+                )
+                for snap in r.snapshots:
+                    exists = s.scalar(
+                        select(Snapshot.id).where(
+                            Snapshot.run_id == run_id,
+                            Snapshot.role == Role(snap.role),
+                            Snapshot.iteration == snap.iteration,
+                        )
+                    )
+                    if exists is not None:
+                        continue
+                    row = Snapshot(
+                        run_id=run_id,
+                        role=Role(snap.role),
+                        iteration=snap.iteration,
+                        timesteps=snap.timesteps,
+                        train_return=_finite(snap.train_return),
+                        uri=snap.uri,
+                        sha256=snap.sha256,
+                        bytes=snap.bytes,
+                    )
+                    s.add(row)
+                    s.flush()
+                    if row.role == Role.PROTAGONIST:
+                        new_snaps.append((row.id, row.uri))
+                run.iterations_done = max(run.iterations_done, r.iteration)
+                run.timesteps_done = max(run.timesteps_done, r.timesteps)
+        return new_snaps
+
+    def record_failure(self, run_id: int, message: str) -> int:
+        """Keep the run's error; the attempts it has had."""
+        with self._write() as s:
+            run = s.get(Run, run_id)
+            assert run is not None
+            run.error = message[:2000]
+            return run.attempts
+
+    def end_run(self, run_id: int, status: RunStatus) -> None:
+        with self._write() as s:
+            run = s.get(Run, run_id)
+            assert run is not None
+            if status == RunStatus.FINISHED:
+                run.error = None
+            run.status = status
+            run.finished_at = utcnow()
+
+    def stop_runs(self, run_ids: Sequence[int], status: RunStatus) -> None:
+        """Mark unfinished runs among `run_ids` with `status` (their jobs were stopped)."""
+        for run_id in run_ids:
+            with self._write() as s:
+                run = s.get(Run, run_id)
+                if run is not None and run.status != RunStatus.FINISHED:
+                    run.status = status
+
+    # --- evaluations ----------------------------------------------------------------------------
+    def record_evaluations(self, target_env_id: int, results: Sequence[SnapshotEvaluation]) -> int:
+        """Write a batch's evaluations and their episodes; how many were new."""
+        written = 0
+        with self._write() as s:
+            for res in results:
+                exists = s.scalar(
+                    select(Evaluation.id).where(
+                        Evaluation.snapshot_id == res.snapshot_id,
+                        Evaluation.target_env_id == target_env_id,
+                    )
+                )
+                if exists is not None:
+                    continue
+                ev = Evaluation(
+                    snapshot_id=res.snapshot_id,
+                    target_env_id=target_env_id,
+                    episodes=len(res.episodes),
+                    mean_return=float(res.mean_return),
+                    std_return=float(res.std_return),
+                    mean_length=float(res.mean_length),
+                )
+                s.add(ev)
+                s.flush()
+                s.add_all(
+                    Episode(
+                        evaluation_id=ev.id,
+                        seed=e.seed,
+                        episode=e.episode,
+                        return_=float(e.return_),
+                        length=int(e.length),
+                        complete=bool(e.complete),
+                    )
+                    for e in res.episodes
+                )
+                written += 1
+        return written
+
+
+def _finite(value: object) -> float | None:
+    if value is None:
+        return None
+    try:
+        x = float(value)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        return None
+    return x if x == x and x not in (float("inf"), float("-inf")) else None

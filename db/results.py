@@ -28,6 +28,8 @@ class ResultRun:
     algorithm: str
     status: str
     config: dict[str, object]
+    experiment: str = ""
+    """the experiment's name"""
 
 
 @dataclass(frozen=True)
@@ -98,6 +100,7 @@ def experiment_results(session: Session, name: str) -> ExperimentResults:
             algorithm=r.algorithm,
             status=r.status.value,
             config=json.loads(r.config_json),
+            experiment=exp.name,
         )
         for r in session.scalars(select(Run).where(Run.experiment_id == exp.id).order_by(Run.id))
     )

@@ -1,4 +1,4 @@
-"""`orch report`: an experiment's results as one self-contained HTML page."""
+"""`orch report`: experiments' results as one self-contained HTML page."""
 
 from __future__ import annotations
 
@@ -6,13 +6,31 @@ from pathlib import Path
 
 import typer
 
-from orchestrator.commands.common import DbOption, out_console, settings_from, shows_errors
+from orchestrator.commands.common import DbOption, StoreOption, out_console, settings_from, shows_errors
 from orchestrator.errors import BadInputError
+
+X_HELP = (
+    "x-axis of learning curves and buffer plots: iteration, steps (env steps) or time (training wall time)."
+)
+
+
+def _iterations(text: str | None) -> tuple[int, ...]:
+    if not text:
+        return ()
+    try:
+        return tuple(int(part) for part in text.split(",") if part.strip())
+    except ValueError:
+        raise BadInputError(
+            f"--iterations takes whole numbers separated by commas, got {text!r}",
+            hint="e.g. --iterations 150,170",
+        ) from None
 
 
 @shows_errors
 def report_command(
-    experiment: str = typer.Argument(..., help="The experiment to report on."),
+    experiments: list[str] = typer.Argument(
+        ..., help="The experiment(s) to report on; several share one page, labelled by experiment."
+    ),
     output: Path | None = typer.Option(
         None, "-o", "--output", help="HTML file to write (default: EXPERIMENT-report.html)."
     ),
@@ -22,24 +40,59 @@ def report_command(
         help="Return threshold for threshold areas (default: the grid's evaluate.threshold).",
     ),
     reps: int = typer.Option(10_000, "--bootstrap-reps", min=100, help="Bootstrap resamples per interval."),
+    x: str = typer.Option("iteration", "--x", help=X_HELP),
+    config: str | None = typer.Option(
+        None, "--config", help="Chosen-iterations table (Table 5.3): the configuration, by its label."
+    ),
+    iterations: str | None = typer.Option(
+        None, "--iterations", help="Chosen-iterations table: snapshot iterations, e.g. 150,170."
+    ),
+    validation: str | None = typer.Option(
+        None,
+        "--validation",
+        help="Chosen-iterations table: add the best iteration on this target (default: the source env).",
+    ),
+    best_on: str | None = typer.Option(
+        None, "--best-on", help="Best-iterations table (Table 5.5) on this target."
+    ),
+    top: int = typer.Option(3, "--top", min=1, help="Best-iterations table: iterations per configuration."),
+    videos: bool = typer.Option(
+        False, "--videos", help="Embed a short clip of the best snapshot on each target (slow)."
+    ),
     db: str | None = DbOption,
+    store: str | None = StoreOption,
 ) -> None:
-    """Plots and tables of an experiment's results (Plotly, works offline)."""
+    """Plots and tables of experiments' results (Plotly, works offline)."""
     from db.results import experiment_results
     from db.session import Database
-    from orchestrator.report import build_report
+    from orchestrator.report import X_AXES, TableOptions, build_report, combine
 
-    settings = settings_from(db)
+    if x not in X_AXES:
+        raise BadInputError(f"unknown --x {x!r}", hint=f"use one of: {', '.join(X_AXES)}")
+    options = TableOptions(
+        config=config, iterations=_iterations(iterations), validation=validation, best_on=best_on, top=top
+    )
+    settings = settings_from(db, store)
     database = Database(settings.db_url)
     try:
         with database.session() as s:
-            results = experiment_results(s, experiment)
+            results = combine([experiment_results(s, name) for name in experiments])
     finally:
         database.dispose()
-    page = build_report(results, threshold=threshold, reps=reps)
-    path = output or Path(f"{experiment}-report.html")
+    sections, extras = None, None
+    if videos:
+        from orchestrator.report import DEFAULT_SECTIONS, add_section
+        from orchestrator.report.videos import VIDEO_SECTION, best_snapshot_videos
+
+        sections = add_section(DEFAULT_SECTIONS, VIDEO_SECTION, before="transfer")
+        extras = {"videos": best_snapshot_videos(results, settings.store_url)}
+    kwargs = {"sections": sections} if sections is not None else {}
+    page = build_report(
+        results, threshold=threshold, reps=reps, x=x, table_options=options, extras=extras, **kwargs
+    )
+    path = output or Path(f"{'+'.join(experiments)}-report.html")
     try:
         path.write_text(page, encoding="utf-8")
     except OSError as exc:
         raise BadInputError(f"cannot write {path}: {exc.strerror or exc}") from None
-    out_console().print(f"report on [bold]{experiment}[/] written to {path} ({len(page) / 1e6:.1f} MB)")
+    out_console().print(f"report on [bold]{results.name}[/] written to {path} ({len(page) / 1e6:.1f} MB)")

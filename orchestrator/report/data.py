@@ -170,9 +170,14 @@ def prepare(
         experiment_of.setdefault(key, r.experiment)
         config_of[r.id] = key
     keys = list(by_key)
-    labels = an.configuration_labels([first_config[k] for k in keys])
-    if several:
-        labels = [f"{experiment_of[k]}: {label}" for k, label in zip(keys, labels, strict=True)]
+    if several:  # the experiment as one more axis, then in front: "EXP: ppo clip=0.01"
+        labels = an.configuration_labels([{**first_config[k], "experiment": experiment_of[k]} for k in keys])
+        labels = [
+            f"{experiment_of[k]}: {label.replace(f' experiment={experiment_of[k]}', '')}"
+            for k, label in zip(keys, labels, strict=True)
+        ]
+    else:
+        labels = an.configuration_labels([first_config[k] for k in keys])
     palette = qualitative.Plotly if len(keys) <= 10 else qualitative.Dark24 + qualitative.Light24
     configs = [
         Configuration(

@@ -8,6 +8,7 @@ from dataclasses import dataclass
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
+from db.errors import NotFoundError
 from db.models import (
     TRAIN_METRIC_COLUMNS,
     Evaluation,
@@ -170,4 +171,61 @@ def experiment_results(session: Session, name: str) -> ExperimentResults:
         evaluations_done=summary.evaluations_done,
         evaluations_expected=summary.evaluations_expected,
         episodes_per_evaluation=evaluate.get("episodes"),
+    )
+
+
+@dataclass(frozen=True)
+class SnapshotRef:
+    """Where one snapshot is: its run, iteration and object-store URI."""
+
+    experiment: str
+    run_id: int
+    run_key: str
+    seed: int
+    role: str
+    iteration: int
+    timesteps: int
+    uri: str
+
+
+def find_snapshot(
+    session: Session,
+    experiment: str,
+    run: str,
+    iteration: int | None = None,
+    role: Role = Role.PROTAGONIST,
+) -> SnapshotRef:
+    """The snapshot of `run` (a run id or key) in `experiment` at `iteration` (None: its last one).
+
+    Raises NotFoundError, naming what exists, when there is no such run or snapshot.
+    """
+    exp = get_experiment(session, experiment)
+    runs = session.scalars(select(Run).where(Run.experiment_id == exp.id).order_by(Run.id)).all()
+    match = [r for r in runs if r.key == run or str(r.id) == run]
+    if not match:
+        shown = ", ".join(f"{r.id} ({r.key})" for r in runs[:8]) + (" ..." if len(runs) > 8 else "")
+        raise NotFoundError(f"experiment {experiment!r} has no run {run!r}; its runs: {shown or 'none'}")
+    r = match[0]
+    snapshots = session.scalars(
+        select(Snapshot).where(Snapshot.run_id == r.id, Snapshot.role == role).order_by(Snapshot.iteration)
+    ).all()
+    if not snapshots:
+        raise NotFoundError(f"run {r.key!r} has no {role.value} snapshot yet")
+    if iteration is None:
+        snap = snapshots[-1]
+    else:
+        found = [s for s in snapshots if s.iteration == iteration]
+        if not found:
+            its = ", ".join(str(s.iteration) for s in snapshots)
+            raise NotFoundError(f"run {r.key!r} has no snapshot at iteration {iteration}; it has {its}")
+        snap = found[0]
+    return SnapshotRef(
+        experiment=exp.name,
+        run_id=r.id,
+        run_key=r.key,
+        seed=r.seed,
+        role=role.value,
+        iteration=snap.iteration,
+        timesteps=snap.timesteps,
+        uri=snap.uri,
     )

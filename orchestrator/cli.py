@@ -6,6 +6,7 @@ import typer
 
 from orchestrator.commands.envs import envs_command
 from orchestrator.commands.experiments import cancel_command, resume_command, status_command, submit_command
+from orchestrator.commands.render import render_command
 from orchestrator.commands.report import report_command
 from orchestrator.commands.sql import sql_command
 
@@ -22,6 +23,7 @@ app.command("resume")(resume_command)
 app.command("cancel")(cancel_command)
 app.command("sql")(sql_command)
 app.command("report")(report_command)
+app.command("render")(render_command)
 app.command("envs")(envs_command)
 
 

@@ -1,5 +1,8 @@
-# The §5.3.1 comparison of thesis-hopper-morphology.yaml (same 22 runs, same targets) scaled down to
-# finish in under an hour on a 2-core machine. What it can and cannot show: docs/rarl.md.
+# The §5.3.1 comparison of thesis-hopper-morphology.yaml (same 22 runs, same targets, same groups, the
+# same equal-budget reading) scaled down to about 20 minutes on a 2-core machine: the layout of
+# Figs. 5.4-5.14 and Table 5.3, not their numbers. It CAN show that every variant runs end to end and
+# how the report reads; it CANNOT show which method transfers best (5 snapshots of 40 RARL
+# iterations, 4 episodes, one seed: policies that barely hop). More: docs/rarl.md, docs/thesis.md.
 #   orch submit configs/thesis-hopper-morphology-mini.yaml --wait
 name: thesis-hopper-morphology-mini
 description: >-
@@ -21,11 +24,11 @@ train:
   epochs: 10
   gamma: 0.99
   lam: 0.95
-  # RARL: 40 iterations of a protagonist and an adversary rollout; PPO's variant: 40 of 4 x 512 steps
+  # equal budgets: RARL 40 iterations of a protagonist and an adversary rollout, PPO 80 of 4 x 512 steps
   total_timesteps: 163_840
-  snapshot_every: 8                   # 5 snapshots per run
+  snapshot_every: 8                   # 5 snapshots per RARL run, 10 for PPO
 variants:                             # the grid is the union of these sub-grids (22 runs)
-  - {algorithm: ppo, total_timesteps: 81_920}                             # 40 iterations, as RARL's
+  - {algorithm: ppo}                                                      # 80 iterations
   - {algorithm: [rarl, sc-rarl, acc-rarl]}                               # plain
   - {algorithm: [rarl, sc-rarl, acc-rarl], entropy_coef: 0.001}          # entropy bonus: protagonist
   - {algorithm: [rarl, sc-rarl, acc-rarl], adversary_entropy_coef: 0.001}  # entropy bonus: adversary
@@ -37,8 +40,9 @@ evaluate:
   deterministic: true
   targets:
     - {set: hopper-torso-mass}        # torso mass 1..8 (source: 3.67 in Hopper-v5)
-  groups:
-    easy: ["hopper?torso_mass=1", "hopper?torso_mass=2", "hopper?torso_mass=3", "hopper?torso_mass=4",
-           "hopper?torso_mass=5"]
-    heavy: ["hopper?torso_mass=6", "hopper?torso_mass=7", "hopper?torso_mass=8"]
+  groups:                             # as the thesis groups them: lighter or heavier than the source
+    lighter: ["hopper?torso_mass=1", "hopper?torso_mass=2", "hopper?torso_mass=3"]
+    heavier: ["hopper?torso_mass=4", "hopper?torso_mass=5", "hopper?torso_mass=6", "hopper?torso_mass=7",
+              "hopper?torso_mass=8"]
+    hardest: ["hopper?torso_mass=6", "hopper?torso_mass=7", "hopper?torso_mass=8"]
   threshold: 500                      # what 164k-step Hopper policies can reach

@@ -1,6 +1,9 @@
 # Thesis §5.3.1: PPO and the RARL family on Hopper, every 10th-iteration snapshot evaluated on torso
-# masses 1..8. See docs/rarl.md for what each key means and how this grid relates to the thesis's.
+# masses 1..8: Figs. 5.4-5.14 (buffer plots), Table 5.3 (chosen iterations x every target), and the
+# policy buffer §5.5.1 reuses (thesis-hopper-gravity). docs/thesis.md: costs and how our envs differ;
+# docs/rarl.md: what each key means.
 #   orch submit configs/thesis-hopper-morphology.yaml --dry-run
+#   orch report thesis-hopper-morphology --config "acc-rarl" --iterations 150,170    # Table 5.3
 #
 # The thesis's 22 runs: PPO, and for each critic structure (RARL, SC-RARL, ACC-RARL) seven variants:
 # plain, an entropy bonus (0.001) on the protagonist or on the adversary, last-T curricula (T = 10, 50;
@@ -25,12 +28,15 @@ train:
   epochs: 10
   gamma: 0.99
   lam: 0.95
-  # An RARL iteration is a protagonist and an adversary rollout (65,536 env steps): 60M env steps give
-  # the thesis's ~916 iterations (1.875M protagonist steps per env x 16 envs). PPO's variant gets 30M.
-  total_timesteps: 60_000_000
+  # Equal budgets, the thesis's "over a total of 30 million timesteps" (1.875M steps per env x 16 envs)
+  # for every run: PPO 916 iterations of 32,768 steps, RARL 458 of a protagonist and an adversary
+  # rollout (65,536 steps). The equal-iterations reading (RARL 916 iterations too, as its buffer plots
+  # reach ~900) is this grid with total_timesteps: 60_000_000 here and the PPO variant's
+  # total_timesteps: 30_000_000 kept: docs/thesis.md.
+  total_timesteps: 30_000_000
   snapshot_every: 10
 variants:                             # the grid is the union of these sub-grids (22 runs)
-  - {algorithm: ppo, total_timesteps: 30_000_000}                        # 916 iterations, as RARL's
+  - {algorithm: ppo}                                                     # 916 iterations
   - {algorithm: [rarl, sc-rarl, acc-rarl]}                               # plain
   - {algorithm: [rarl, sc-rarl, acc-rarl], entropy_coef: 0.001}          # entropy bonus: protagonist
   - {algorithm: [rarl, sc-rarl, acc-rarl], adversary_entropy_coef: 0.001}  # entropy bonus: adversary
@@ -42,8 +48,9 @@ evaluate:
   deterministic: true
   targets:
     - {set: hopper-torso-mass}        # torso mass 1..8 (source: 3.67 in Hopper-v5)
-  groups:
-    easy: ["hopper?torso_mass=1", "hopper?torso_mass=2", "hopper?torso_mass=3", "hopper?torso_mass=4",
-           "hopper?torso_mass=5"]
-    heavy: ["hopper?torso_mass=6", "hopper?torso_mass=7", "hopper?torso_mass=8"]
+  groups:                             # as the thesis groups them: lighter or heavier than the source
+    lighter: ["hopper?torso_mass=1", "hopper?torso_mass=2", "hopper?torso_mass=3"]
+    heavier: ["hopper?torso_mass=4", "hopper?torso_mass=5", "hopper?torso_mass=6", "hopper?torso_mass=7",
+              "hopper?torso_mass=8"]
+    hardest: ["hopper?torso_mass=6", "hopper?torso_mass=7", "hopper?torso_mass=8"]   # §5.3.1's [6-8]
   threshold: 2500

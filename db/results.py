@@ -47,6 +47,8 @@ class EvaluationRow:
     """population std over the episodes"""
     train_return: float | None
     """the snapshot's training return (mean return of the episodes its last rollout finished)"""
+    uri: str = ""
+    """where the snapshot is in the object store"""
 
 
 @dataclass(frozen=True)
@@ -115,13 +117,15 @@ def experiment_results(session: Session, name: str) -> ExperimentResults:
             mean_return=float(mean),
             std_return=float(std),
             train_return=None if train_return is None else float(train_return),
+            uri=str(uri),
         )
-        for run_id, iteration, timesteps, train_return, target, episodes, mean, std in session.execute(
+        for run_id, iteration, timesteps, train_return, uri, target, episodes, mean, std in session.execute(
             select(
                 Snapshot.run_id,
                 Snapshot.iteration,
                 Snapshot.timesteps,
                 Snapshot.train_return,
+                Snapshot.uri,
                 TargetEnv.name,
                 Evaluation.episodes,
                 Evaluation.mean_return,

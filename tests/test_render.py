@@ -200,3 +200,69 @@ def test_no_gl_backend_is_one_clear_error(
     assert result.exit_code == 1
     assert result.stderr.splitlines()[0].startswith("error: no OpenGL backend for headless rendering")
     assert "libosmesa6" in result.stderr and not (tmp_path / "x.gif").exists()
+
+
+@pytest.mark.slow  # two 400-step clips rendered in child processes: ~15 s on a quiet box, more under load
+def test_report_embeds_a_clip_of_the_best_snapshot_per_target(
+    db: Database, store: SnapshotStore, tmp_path: Path
+) -> None:
+    import base64
+    import io
+    import re
+
+    from PIL import Image
+
+    from db.models import Evaluation, ExperimentTarget, TargetEnv
+    from orchestrator.report import figure_count
+
+    worse, better = hopper_snapshot(store, seed=3), hopper_snapshot(store, seed=4)
+    record_snapshot(db, worse, iteration=5)
+    with db.session() as s:
+        s.add(
+            Snapshot(
+                run_id=1,
+                role=Role.PROTAGONIST,
+                iteration=6,
+                timesteps=600,
+                uri=better,
+                sha256="0" * 64,
+                bytes=1,
+            )
+        )
+        s.flush()
+        for name in ("hopper", "hopper?torso_mass=6"):
+            env = TargetEnv(name=name, base="hopper", params_json="{}")
+            s.add(env)
+            s.flush()
+            s.add(ExperimentTarget(experiment_id=1, target_env_id=env.id))
+            for snapshot_id, mean in ((1, 10.0), (2, 20.0 if name == "hopper" else 5.0)):
+                s.add(
+                    Evaluation(
+                        snapshot_id=snapshot_id,
+                        target_env_id=env.id,
+                        episodes=1,
+                        mean_return=mean,
+                        std_return=0.0,
+                        mean_length=10.0,
+                    )
+                )
+    out = tmp_path / "r.html"
+    args = ["report", "tiny", "--videos", "-o", str(out), "--db", db.url, "--store", store.url]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output + result.stderr
+    page = out.read_text()
+    gifs = re.findall(r"src='data:image/gif;base64,([^']+)'", page)
+    assert len(gifs) == 2 and "href='#videos'" in page
+    with Image.open(io.BytesIO(base64.b64decode(gifs[0]))) as gif:
+        assert gif.size == (320, 240) and gif.n_frames > 1
+    # the best snapshot on each target: iteration 6 on the source, iteration 5 on the heavy torso
+    assert re.findall(r"iteration (\d+): evaluated", page) == ["6", "5"]
+    assert figure_count(page) == figure_count(build_plain(db))
+
+
+def build_plain(db: Database) -> str:
+    from db.results import experiment_results
+    from orchestrator.report import build_report
+
+    with db.session() as s:
+        return build_report(experiment_results(s, "tiny"), reps=100)

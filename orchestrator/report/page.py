@@ -113,6 +113,8 @@ table.results tr.top td:not(.target) { font-weight: 600; background: #eef6ee; }
 .controls button { font: inherit; font-size: 13px; padding: 3px 10px; margin-left: 6px;
                    border: 1px solid #bbb; background: #fff; border-radius: 4px; cursor: pointer; }
 .controls button.active { background: #2c6fbb; color: #fff; border-color: #2c6fbb; }
+.clips { display: flex; flex-wrap: wrap; gap: 12px; } figure.clip { margin: 0; max-width: 340px; }
+figure.clip figcaption { font-size: 13px; color: #444; }
 nav a { margin-right: 14px; } dl dt { font-weight: 600; margin-top: 8px; } dl dd { margin-left: 16px; }
 """
 

@@ -59,9 +59,11 @@ class SnapshotStore:
         return f"{self._protocol}://{path}"
 
     def put(self, data: bytes) -> StoredObject:
+        """Store `data` under its sha256. An object already there is kept only if its bytes still
+        match its name; a damaged one is overwritten (the store heals on the next write)."""
         sha = hashlib.sha256(data).hexdigest()
         path = self._path(sha)
-        if not self._fs.exists(path):
+        if not self._fs.exists(path) or self._damaged(path, sha):
             self._fs.makedirs(posixpath.dirname(path), exist_ok=True)
             tmp = f"{path}.{uuid.uuid4().hex}.tmp"
             try:
@@ -71,6 +73,23 @@ class SnapshotStore:
             except OSError as exc:
                 raise StoreError(f"cannot write snapshot {sha[:12]} to {self.url}: {exc}") from exc
         return StoredObject(uri=self._uri(path), sha256=sha, bytes=len(data))
+
+    def _damaged(self, path: str, sha: str) -> bool:
+        try:
+            with self._fs.open(path, "rb") as f:
+                return hashlib.sha256(f.read()).hexdigest() != sha
+        except OSError:
+            return True
+
+    def verify(self, uri: str) -> str | None:
+        """None when the object at `uri` is there and its bytes match its sha256, else why not."""
+        try:
+            self.get(uri)
+        except StoreError as exc:
+            return str(exc)
+        except OSError as exc:
+            return f"snapshot {uri} cannot be read: {exc}"
+        return None
 
     def get(self, uri: str) -> bytes:
         expected = sha256_of_uri(uri)

@@ -63,3 +63,36 @@ def test_loading_never_unpickles(store: SnapshotStore) -> None:
     obj = store.put(pickle.dumps({"evil": 1}))
     with pytest.raises(StoreError, match="not a safetensors file"):  # nothing is unpickled
         store.get_tensors(obj.uri)
+
+
+def test_put_heals_an_object_whose_bytes_no_longer_match_its_name(store: SnapshotStore) -> None:
+    obj = store.put_tensors({"w": torch.ones(8)}, {"k": "v"})
+    path = Path(obj.uri.removeprefix("file://"))
+    good = path.read_bytes()
+    path.write_bytes(good[:-1] + bytes([good[-1] ^ 0xFF]))
+    assert store.verify(obj.uri) is not None
+
+    again = store.put_tensors({"w": torch.ones(8)}, {"k": "v"})
+
+    assert again == obj
+    assert path.read_bytes() == good
+    assert store.verify(obj.uri) is None
+    assert store.get_tensors(obj.uri)[1] == {"k": "v"}
+
+
+def test_put_heals_a_truncated_object(store: SnapshotStore) -> None:
+    obj = store.put(b"some snapshot bytes")
+    Path(obj.uri.removeprefix("file://")).write_bytes(b"")
+    store.put(b"some snapshot bytes")
+    assert store.get(obj.uri) == b"some snapshot bytes"
+
+
+def test_verify_says_why_an_object_does_not_verify(store: SnapshotStore) -> None:
+    obj = store.put(b"bytes")
+    assert store.verify(obj.uri) is None
+    path = Path(obj.uri.removeprefix("file://"))
+    path.write_bytes(b"other")
+    assert "corrupt" in (store.verify(obj.uri) or "")
+    path.unlink()
+    assert "missing" in (store.verify(obj.uri) or "")
+    assert "not a snapshot object" in (store.verify("file:///etc/passwd") or "")

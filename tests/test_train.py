@@ -361,3 +361,33 @@ def test_resume_with_another_config_is_refused(store_url: str) -> None:
     snapshot = train(TINY, store_url)[-1].snapshots[0]
     with pytest.raises(ValueError, match="clip"):
         Trainer(dataclasses.replace(TINY, clip=0.1), store_url, resume_uri=snapshot.uri)
+
+
+# --- non-finite training ------------------------------------------------------------------------
+
+
+def test_a_diverging_run_stops_with_a_non_finite_error(tmp_path: Path) -> None:
+    from workers.errors import NonFiniteError
+
+    config = dataclasses.replace(TINY, lr=1e12)  # the first update blows the weights up
+    with pytest.raises(NonFiniteError, match=r"iteration 1: the protagonist's \w+ is (nan|inf)"):
+        train(config, f"file://{tmp_path / 'store'}")
+    assert not (tmp_path / "store" / "objects").exists(), "no snapshot of a diverged policy is written"
+
+
+def test_a_non_finite_parameter_stops_the_run_before_its_snapshot(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from workers.errors import NonFiniteError
+
+    with Trainer(TINY, f"file://{tmp_path / 'store'}") as trainer:
+        state_tensors = trainer.algorithm.state_tensors
+
+        def poisoned(role: str) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+            tensors, metadata = state_tensors(role)
+            tensors["policy.log_std"] = torch.full_like(tensors["policy.log_std"], math.inf)
+            return tensors, metadata
+
+        monkeypatch.setattr(trainer.algorithm, "state_tensors", poisoned)
+        with pytest.raises(NonFiniteError, match="iteration 1: the protagonist's policy.log_std is not finite"):
+            trainer.run_iterations(1)

@@ -18,6 +18,7 @@ import torch
 
 from db.store import SnapshotStore
 from workers.algos import Algorithm, PhaseMetrics
+from workers.errors import NonFiniteError
 from workers.snapshot import write_snapshot
 
 ALGORITHMS = ("ppo", "rarl", "sc-rarl", "acc-rarl")
@@ -27,6 +28,8 @@ IMPLEMENTED_ALGORITHMS = ALGORITHMS
 SCHEDULES = ("constant", "linear")
 CURRICULA = ("none", "last_t", "ps")
 PROTAGONIST = "protagonist"
+FINITE_METRICS = ("policy_loss", "value_loss", "entropy", "approx_kl")
+"""metrics that a sound update keeps finite; a NaN or inf one ends the run with NonFiniteError"""
 
 
 @dataclass(frozen=True)
@@ -247,6 +250,7 @@ class Trainer:
             steps_per_s = (self.algorithm.timesteps - timesteps_before) / elapsed
             for phase in phases:
                 phase.metrics["steps_per_s"] = steps_per_s
+                check_finite_metrics(self.iteration, phase)
             snapshots = self._write_snapshots(phases) if self._snapshot_due() else ()
             for i, phase in enumerate(phases):
                 results.append(
@@ -269,6 +273,7 @@ class Trainer:
         records = []
         for role in self.algorithm.roles:
             tensors, metadata = self.algorithm.state_tensors(role)
+            check_finite_tensors(self.iteration, role, tensors)
             stored = write_snapshot(self.store, tensors, metadata)
             train_return = metrics_of.get(role, {}).get("train_return", math.nan)
             records.append(
@@ -292,6 +297,24 @@ class Trainer:
 
     def __exit__(self, *exc_info: object) -> None:
         self.close()
+
+
+def check_finite_metrics(iteration: int, phase: PhaseMetrics) -> None:
+    for name in FINITE_METRICS:
+        value = phase.metrics.get(name)
+        if value is not None and not math.isfinite(value):
+            raise NonFiniteError(
+                f"training diverged at iteration {iteration}: the {phase.phase}'s {name} is {value}"
+            )
+
+
+def check_finite_tensors(iteration: int, role: str, tensors: Mapping[str, torch.Tensor]) -> None:
+    """No snapshot with a NaN or infinite parameter (or normaliser statistic) is written."""
+    for name, tensor in tensors.items():
+        if tensor.is_floating_point() and not bool(torch.isfinite(tensor).all()):
+            raise NonFiniteError(
+                f"training diverged at iteration {iteration}: the {role}'s {name} is not finite"
+            )
 
 
 def train(

@@ -21,7 +21,9 @@ from __future__ import annotations
 import itertools
 import re
 import sqlite3
+import time
 from collections.abc import Iterator
+from contextlib import AbstractContextManager, contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -39,6 +41,10 @@ class ReadOnlyViolation(DatabaseError):
 
 class QueryError(DatabaseError):
     """The database could not run the query (a syntax error, an unknown column, ...)."""
+
+    def __init__(self, message: str, *, hint: str | None = None) -> None:
+        super().__init__(message)
+        self.hint = hint
 
 
 Rows = tuple[list[str], list[tuple[Any, ...]]]
@@ -205,15 +211,47 @@ def check_query(sql: str, dialect: str) -> None:
 
 # --- running it ------------------------------------------------------------------------------------
 
+DEFAULT_TIMEOUT_S = 60.0
+"""how long a query may run (including reading its rows) before it is stopped"""
+MAX_VALUE_BYTES = 16 * 2**20
+"""the longest string or blob a SQLite query may build (`zeroblob(1e9)` is an error, not 1 GB)"""
+_FETCH = 512
 
-def run_readonly_query(url: str, query: str, *, max_rows: int | None = None) -> Rows:
-    """(column names, rows) of one read-only query; ReadOnlyViolation if it could write."""
+
+class QueryTimeout(QueryError):
+    """The query ran past its statement timeout and was stopped."""
+
+
+def run_readonly_query(
+    url: str, query: str, *, max_rows: int | None = None, timeout_s: float = DEFAULT_TIMEOUT_S
+) -> Rows:
+    """(column names, rows) of one read-only query (at most `max_rows`); ReadOnlyViolation if it
+    could write, QueryError if the database cannot run it, QueryTimeout past `timeout_s`."""
+    with stream_readonly_query(url, query, timeout_s=timeout_s) as (columns, rows):
+        return columns, list(rows if max_rows is None else itertools.islice(rows, max_rows))
+
+
+@contextmanager
+def stream_readonly_query(
+    url: str, query: str, *, timeout_s: float = DEFAULT_TIMEOUT_S
+) -> Iterator[tuple[list[str], Iterator[tuple[Any, ...]]]]:
+    """(column names, rows as they come) of one read-only query; the connection closes on exit.
+
+    The rows are fetched a few hundred at a time, so a caller that writes them out holds no more.
+    The timeout covers the whole query, the reading of its rows included; errors while reading
+    are raised from the iterator as they are from the call.
+    """
+    if not timeout_s > 0:
+        raise QueryError(f"the timeout must be positive; got {timeout_s}")
     parsed = make_url(url)
     dialect = parsed.get_backend_name()
     check_query(query, dialect)
     if dialect == "sqlite":
-        return _sqlite_query(parsed.database or "", query, max_rows)
-    return _server_query(url, query, max_rows)
+        with _sqlite_stream(parsed.database or "", query, timeout_s) as streamed:
+            yield streamed
+    else:
+        with _server_stream(url, query, timeout_s) as streamed:
+            yield streamed
 
 
 _READ_ACTIONS = {sqlite3.SQLITE_SELECT, sqlite3.SQLITE_READ, sqlite3.SQLITE_RECURSIVE}
@@ -288,57 +326,173 @@ class _Authorizer:
         return sqlite3.SQLITE_DENY
 
 
-def _sqlite_query(path: str, query: str, max_rows: int | None) -> Rows:
+def _sqlite_stream(
+    path: str, query: str, timeout_s: float
+) -> AbstractContextManager[tuple[list[str], Iterator[tuple[Any, ...]]]]:
     if not path or path == ":memory:" or not Path(path).exists():
         raise DatabaseError(f"no database at {path or ':memory:'}")
+    return _sqlite_connection_stream(path, query, timeout_s)
+
+
+@contextmanager
+def _sqlite_connection_stream(
+    path: str, query: str, timeout_s: float
+) -> Iterator[tuple[list[str], Iterator[tuple[Any, ...]]]]:
     conn = sqlite3.connect(f"{Path(path).resolve().as_uri()}?mode=ro", uri=True, timeout=30)
     authorizer = _Authorizer()
+    deadline = time.monotonic() + timeout_s
+    # SQLite calls this every few thousand VM steps; a non-zero answer interrupts the statement
+    conn.set_progress_handler(lambda: int(time.monotonic() > deadline), 10_000)
+    conn.setlimit(sqlite3.SQLITE_LIMIT_LENGTH, MAX_VALUE_BYTES)
+
+    def failure(exc: Exception) -> DatabaseError:
+        message = str(exc)
+        if isinstance(exc, MemoryError):
+            return QueryError("query failed: out of memory (its result is too big to hold)")
+        if isinstance(exc, sqlite3.ProgrammingError):
+            if "one statement" in message:  # more than one statement, by SQLite's own parser
+                return ReadOnlyViolation(f"refused: {exc}")
+            return QueryError(f"query failed: {message}", hint=_sqlite_tables(path))
+        if authorizer.denied is not None or "not authorized" in message or "readonly" in message:
+            reason = authorizer.denied or message
+            return ReadOnlyViolation(f"refused: orch sql is read-only ({reason})")
+        if "interrupted" in message and time.monotonic() > deadline:
+            return QueryTimeout(
+                f"query stopped after its {timeout_s:g} s timeout", hint="`--timeout S` allows longer"
+            )
+        if "too big" in message:
+            return QueryError(
+                f"query failed: {message} (orch sql refuses values over {MAX_VALUE_BYTES // 2**20} MiB)"
+            )
+        if any(word in message for word in _DATABASE_TROUBLE):
+            return DatabaseError(f"database {path}: {message}")
+        return QueryError(f"query failed: {message}", hint=_sqlite_tables(path))
+
     try:
         conn.execute("PRAGMA query_only = ON")
         conn.set_authorizer(authorizer)
         try:
             cur = conn.execute(query)
-            columns = [d[0] for d in cur.description or ()]
-            rows = cur.fetchmany(max_rows) if max_rows else cur.fetchall()
-        except sqlite3.ProgrammingError as exc:  # more than one statement, by SQLite's own parser
-            raise ReadOnlyViolation(f"refused: {exc}") from None
-        except sqlite3.DatabaseError as exc:
-            message = str(exc)
-            if authorizer.denied is not None or "not authorized" in message or "readonly" in message:
-                reason = authorizer.denied or message
-                raise ReadOnlyViolation(f"refused: orch sql is read-only ({reason})") from None
-            raise QueryError(f"query failed: {message}") from None
-        return columns, [tuple(r) for r in rows]
+        except (sqlite3.Error, MemoryError) as exc:
+            raise failure(exc) from None
+        columns = [d[0] for d in cur.description or ()]
+
+        def rows() -> Iterator[tuple[Any, ...]]:
+            while True:
+                try:
+                    batch = cur.fetchmany(_FETCH)
+                except (sqlite3.Error, MemoryError) as exc:
+                    raise failure(exc) from None
+                if not batch:
+                    return
+                yield from batch
+
+        yield columns, rows()
     finally:
         conn.close()
 
 
-def _server_query(url: str, query: str, max_rows: int | None) -> Rows:
-    engine = create_engine(url, connect_args=_read_only_connect_args(url))
+_DATABASE_TROUBLE = ("locked", "busy", "disk I/O", "unable to open", "malformed", "not a database")
+"""SQLite errors about the database rather than the query (exit 1, not bad input)"""
+
+
+def _sqlite_tables(path: str) -> str | None:
+    """The hint for a query error: the tables and views there are."""
+    try:
+        conn = sqlite3.connect(f"{Path(path).resolve().as_uri()}?mode=ro", uri=True, timeout=5)
+        try:
+            names = [
+                str(name)
+                for (name,) in conn.execute(
+                    "SELECT name FROM sqlite_master WHERE type IN ('table', 'view') "
+                    "AND name NOT LIKE 'sqlite_%' ORDER BY type DESC, name"
+                )
+            ]
+        finally:
+            conn.close()
+    except sqlite3.Error:
+        return None
+    return _tables_hint(names)
+
+
+def _tables_hint(names: list[str]) -> str | None:
+    return f"tables and views: {', '.join(names)}" if names else None
+
+
+@contextmanager
+def _server_stream(
+    url: str, query: str, timeout_s: float
+) -> Iterator[tuple[list[str], Iterator[tuple[Any, ...]]]]:
+    parsed = make_url(url)
+    options = _read_only_connect_args(url, timeout_s)
+    engine = create_engine(url, connect_args=options)
+
+    def failure(exc: SQLAlchemyError, conn: Any) -> DatabaseError:
+        msg = str(getattr(exc, "orig", exc)).strip().splitlines()[0]
+        if "read-only" in msg or "read only" in msg:
+            return ReadOnlyViolation(f"refused: orch sql is read-only ({msg})")
+        if "statement timeout" in msg:
+            return QueryTimeout(
+                f"query stopped after its {timeout_s:g} s timeout", hint="`--timeout S` allows longer"
+            )
+        return QueryError(f"query failed: {msg}", hint=_server_tables(conn))
+
     try:
         with engine.connect() as conn:
             try:
-                conn.execute(text("SET TRANSACTION READ ONLY"))
-                # no bound parameters: a ':name' in the query is SQL, not a placeholder
-                result = conn.exec_driver_sql(query)
-                columns = list(result.keys())
-                rows = result.fetchmany(max_rows) if max_rows else result.fetchall()
-            except SQLAlchemyError as exc:
-                msg = str(getattr(exc, "orig", exc)).strip().splitlines()[0]
-                if "read-only" in msg or "read only" in msg:
-                    raise ReadOnlyViolation(f"refused: orch sql is read-only ({msg})") from None
-                raise QueryError(f"query failed: {msg}") from None
+                try:
+                    conn.execute(text("SET TRANSACTION READ ONLY"))
+                    if parsed.get_backend_name() == "postgresql" and not options:
+                        # drivers without libpq options: the timeout for this transaction only
+                        conn.execute(text(f"SET LOCAL statement_timeout = {int(timeout_s * 1000)}"))
+                    # no bound parameters: a ':name' in the query is SQL, not a placeholder
+                    result = conn.exec_driver_sql(query)
+                    columns = list(result.keys())
+                except SQLAlchemyError as exc:
+                    raise failure(exc, conn) from None
+
+                def rows() -> Iterator[tuple[Any, ...]]:
+                    while True:
+                        try:
+                            batch = result.fetchmany(_FETCH)
+                        except SQLAlchemyError as exc:
+                            raise failure(exc, conn) from None
+                        if not batch:
+                            return
+                        yield from (tuple(r) for r in batch)
+
+                yield columns, rows()
             finally:
                 conn.rollback()
-            return columns, [tuple(r) for r in rows]
     finally:
         engine.dispose()
 
 
-def _read_only_connect_args(url: str) -> dict[str, Any]:
-    """Make every transaction of the session read-only, for drivers that take libpq options."""
+def _server_tables(conn: Any) -> str | None:
+    try:
+        conn.rollback()
+        names = [
+            str(name)
+            for (name,) in conn.execute(
+                text(
+                    "SELECT table_name FROM information_schema.tables "
+                    "WHERE table_schema = current_schema() ORDER BY table_type, table_name"
+                )
+            )
+        ]
+    except Exception:  # the hint is a courtesy: never let it hide the query's own error
+        return None
+    return _tables_hint(names)
+
+
+def _read_only_connect_args(url: str, timeout_s: float = DEFAULT_TIMEOUT_S) -> dict[str, Any]:
+    """Make every transaction of the session read-only and time-limited, for drivers that take libpq
+    options."""
     parsed = make_url(url)
     if parsed.get_backend_name() == "postgresql" and parsed.get_driver_name() in ("psycopg2", "psycopg"):
         # standard_conforming_strings: backslashes in '...' are literal, as the lexer assumes
-        return {"options": "-c default_transaction_read_only=on -c standard_conforming_strings=on"}
+        return {
+            "options": "-c default_transaction_read_only=on -c standard_conforming_strings=on "
+            f"-c statement_timeout={int(timeout_s * 1000)}"
+        }
     return {}

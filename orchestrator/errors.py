@@ -55,8 +55,8 @@ def describe_error(exc: BaseException) -> ShownError | None:
         return ShownError(str(exc), exc.hint, exc.exit_code)
     if isinstance(exc, ReadOnlyViolation):  # its message says what is allowed
         return ShownError(str(exc), None, EXIT_BAD_INPUT)
-    if isinstance(exc, QueryError):
-        return ShownError(str(exc), None, EXIT_FAILURE)
+    if isinstance(exc, QueryError):  # the user's query: its hint lists the tables and views
+        return ShownError(str(exc), exc.hint, EXIT_BAD_INPUT)
     if isinstance(exc, NotFoundError):
         return ShownError(str(exc), "`orch status` lists experiments", EXIT_BAD_INPUT)
     if isinstance(exc, CorruptObjectError):

@@ -213,10 +213,24 @@ def test_the_connection_refuses_what_the_text_check_would(
     assert contents(db_path) == before
 
 
-def test_a_failing_query_is_one_line_exit_1(db_path: Path) -> None:
-    result = orch_sql(db_path, "SELECT no_such_column FROM runs")
-    assert result.exit_code == 1
-    assert result.stderr.strip().splitlines() == ["error: query failed: no such column: no_such_column"]
+@pytest.mark.parametrize(
+    ("query", "message"),
+    [
+        ("SELECT no_such_column FROM runs", "no such column: no_such_column"),
+        ("SELECT * FROM no_such_table", "no such table: no_such_table"),
+        ("SELECT ?", "Incorrect number of bindings"),
+        ("SELECT FROM", "syntax error"),
+    ],
+)
+def test_a_failing_query_is_one_line_exit_2_with_the_tables_as_hint(
+    db_path: Path, query: str, message: str
+) -> None:
+    result = orch_sql(db_path, query)
+    assert result.exit_code == 2, result.output
+    error, hint = result.stderr.strip().splitlines()
+    assert error.startswith("error: query failed: ") and message in error
+    assert hint.startswith("hint: tables and views: ")
+    assert {"runs", "evaluations", "episodes", "buffer_results"} <= set(hint.split(": ", 2)[2].split(", "))
 
 
 def test_no_database(tmp_path: Path) -> None:
@@ -308,8 +322,12 @@ class FakeConnection:
             def keys(self) -> list[str]:
                 return ["x"]
 
-            def fetchall(self) -> list[tuple[int]]:
-                return [(1,)]
+            def __init__(self) -> None:
+                self.rows = [(1,)]
+
+            def fetchmany(self, size: int) -> list[tuple[int]]:
+                batch, self.rows = self.rows[:size], self.rows[size:]
+                return batch
 
         return Result()
 
@@ -347,3 +365,76 @@ def test_postgres_runs_in_a_read_only_transaction_that_is_rolled_back(
     with pytest.raises(ReadOnlyViolation):
         run_readonly_query(url, "SELECT 1; DROP TABLE runs")
     assert len(engines) == 1, "a refused query never connects"
+
+
+# --- what a query may cost ------------------------------------------------------------------------
+
+INFINITE = "WITH RECURSIVE n(x) AS (SELECT 1 UNION ALL SELECT x + 1 FROM n) SELECT x FROM n"
+
+
+@pytest.mark.parametrize("options", [(), ("--csv",), ("--json",)])
+def test_an_infinite_recursive_query_is_stopped_by_the_timeout(
+    db_path: Path, options: tuple[str, ...]
+) -> None:
+    result = orch_sql(db_path, INFINITE, "--timeout", "0.5", *options)
+    assert result.exit_code == 2, result.output
+    assert result.stderr.strip().splitlines() == [
+        "error: query stopped after its 0.5 s timeout",
+        "hint: `--timeout S` allows longer",
+    ]
+
+
+def test_a_query_that_needs_no_reading_is_stopped_too(db_path: Path) -> None:
+    query = "WITH RECURSIVE n(x) AS (SELECT 1 UNION ALL SELECT x + 1 FROM n) SELECT count(*) FROM n"
+    with pytest.raises(db.readonly.QueryTimeout):
+        run_readonly_query(f"sqlite:///{db_path}", query, timeout_s=0.3)
+
+
+def test_the_default_timeout_is_a_minute() -> None:
+    assert db.readonly.DEFAULT_TIMEOUT_S == 60.0
+
+
+@pytest.mark.parametrize("query", ["SELECT zeroblob(1e9)", "SELECT length(randomblob(2e9))"])
+def test_memory_bombs_end_in_one_line(db_path: Path, query: str) -> None:
+    result = orch_sql(db_path, query)
+    assert result.exit_code == 2, result.output
+    (line,) = result.stderr.strip().splitlines()[:1]
+    assert "too big" in line and "MiB" in line
+    assert "Traceback" not in result.output
+
+
+def test_the_table_shows_a_capped_number_of_rows_and_says_how_many_it_left_out(db_path: Path) -> None:
+    query = "WITH RECURSIVE n(x) AS (SELECT 1 UNION ALL SELECT x + 1 FROM n WHERE x < 2500) SELECT x FROM n"
+    result = orch_sql(db_path, query)
+    assert result.exit_code == 0, result.output
+    assert "│ 1000 │" in result.stdout and "│ 1001 │" not in result.stdout
+    assert "1000 of 2500 rows shown (1500 not shown); --csv or --json prints them all" in result.stdout
+    fewer = orch_sql(db_path, query, "--max-rows", "10")
+    assert "10 of 2500 rows shown" in fewer.stdout
+
+
+@pytest.mark.parametrize("option", ["--csv", "--json"])
+def test_csv_and_json_stream_every_row(db_path: Path, option: str) -> None:
+    query = "WITH RECURSIVE n(x) AS (SELECT 1 UNION ALL SELECT x + 1 FROM n WHERE x < 5000) SELECT x FROM n"
+    result = orch_sql(db_path, query, option)
+    assert result.exit_code == 0, result.output
+    if option == "--json":
+        assert json.loads(result.stdout) == [{"x": i} for i in range(1, 5001)]
+    else:
+        assert [int(r[0]) for r in list(csv.reader(io.StringIO(result.stdout)))[1:]] == list(range(1, 5001))
+
+
+def test_rows_are_fetched_as_they_are_written(db_path: Path) -> None:
+    with db.readonly.stream_readonly_query(f"sqlite:///{db_path}", INFINITE, timeout_s=5) as (columns, rows):
+        first = [next(rows) for _ in range(3)]
+    assert columns == ["x"] and first == [(1,), (2,), (3,)], "an endless query still yields its first rows"
+
+
+def test_an_empty_json_result_is_an_empty_list(db_path: Path) -> None:
+    result = orch_sql(db_path, "SELECT id FROM runs WHERE id < 0", "--json")
+    assert json.loads(result.stdout) == []
+
+
+def test_postgres_sessions_get_the_statement_timeout() -> None:
+    options = db.readonly._read_only_connect_args("postgresql+psycopg2://orch@db/orch", 2.5)["options"]
+    assert "-c statement_timeout=2500" in options and "default_transaction_read_only=on" in options

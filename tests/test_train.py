@@ -389,5 +389,6 @@ def test_a_non_finite_parameter_stops_the_run_before_its_snapshot(
             return tensors, metadata
 
         monkeypatch.setattr(trainer.algorithm, "state_tensors", poisoned)
-        with pytest.raises(NonFiniteError, match="iteration 1: the protagonist's policy.log_std is not finite"):
+        message = r"iteration 1: the protagonist's policy\.log_std is not finite"
+        with pytest.raises(NonFiniteError, match=message):
             trainer.run_iterations(1)

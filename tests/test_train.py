@@ -369,9 +369,11 @@ def test_resume_with_another_config_is_refused(store_url: str) -> None:
 def test_a_diverging_run_stops_with_a_non_finite_error(tmp_path: Path) -> None:
     from workers.errors import NonFiniteError
 
-    config = dataclasses.replace(TINY, lr=1e12)  # the first update blows the weights up
-    with pytest.raises(NonFiniteError, match=r"iteration 1: the protagonist's \w+ is (nan|inf)"):
-        train(config, f"file://{tmp_path / 'store'}")
+    with Trainer(TINY, f"file://{tmp_path / 'store'}") as trainer:
+        with torch.no_grad():  # a policy whose update blew its weights up
+            trainer.algorithm.policy.mean_net[0].weight.fill_(math.nan)  # type: ignore[attr-defined]
+        with pytest.raises(NonFiniteError, match=r"iteration 1: the protagonist's \w+ is nan"):
+            trainer.run_iterations(1)
     assert not (tmp_path / "store" / "objects").exists(), "no snapshot of a diverged policy is written"
 
 

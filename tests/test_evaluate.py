@@ -286,3 +286,45 @@ def test_the_callers_torch_threads_are_restored(store_url: str, snapshots: list[
         assert torch.get_num_threads() == 2
     finally:
         torch.set_num_threads(before)
+
+
+# --- faults: a corrupt snapshot, non-finite returns -----------------------------------------------
+
+
+def corrupt(uri: str) -> None:
+    path = Path(uri.removeprefix("file://"))
+    data = bytearray(path.read_bytes())
+    data[-1] ^= 0xFF
+    path.write_bytes(bytes(data))
+
+
+def test_one_corrupt_snapshot_does_not_fail_its_batch(store_url: str) -> None:
+    snaps = [SnapshotToEvaluate(i, write_policy(store_url, *scaled_policy(i, 10.0))) for i in range(8)]
+    corrupt(snaps[3].uri)
+
+    results = evaluate(store_url, snaps, "hopper", episodes=2, steps_per_seed=30)
+
+    assert [r.snapshot_id for r in results] == list(range(8))
+    bad = results[3]
+    assert bad.episodes == () and bad.error is not None
+    assert "snapshot 3" in bad.error and snaps[3].uri[-76:-12] in bad.error and "corrupt" in bad.error
+    healthy = [r for r in results if r.snapshot_id != 3]
+    assert all(r.error is None and len(r.episodes) >= 2 for r in healthy)
+    alone = evaluate(store_url, snaps[4:5], "hopper", episodes=2, steps_per_seed=30)
+    assert alone == [results[4]], "the healthy ones are evaluated exactly as without the corrupt one"
+
+
+def test_a_missing_or_malformed_snapshot_is_an_error_result(store_url: str) -> None:
+    missing = SnapshotToEvaluate(1, write_policy(store_url, *scaled_policy(0, 1.0)))
+    Path(missing.uri.removeprefix("file://")).unlink()
+    not_a_policy = SnapshotToEvaluate(2, SnapshotStore(store_url).put_tensors({"w": torch.ones(2)}, {}).uri)
+    results = evaluate(store_url, [missing, not_a_policy], "hopper", episodes=1, steps_per_seed=5)
+    assert [r.snapshot_id for r in results] == [1, 2]
+    assert "missing" in (results[0].error or "") and "format" in (results[1].error or "")
+
+
+def test_non_finite_returns_are_data(store_url: str, snapshots: list[SnapshotToEvaluate]) -> None:
+    (result,) = evaluate(store_url, snapshots[:1], "hopper?gravity_scale=1e308", episodes=2, steps_per_seed=5)
+    assert result.error is None
+    assert not np.isfinite(result.mean_return)
+    assert result.episodes

@@ -18,6 +18,7 @@ one job per CPU (BENCHMARKS.md, Evaluation).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
@@ -27,7 +28,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from db.store import SnapshotStore
+from db.store import SnapshotStore, StoreError, sha256_of_uri
 from workers.algos.networks import GaussianPolicy
 from workers.algos.normalizer import OBS_CLIP, RunningMeanStd
 from workers.envs import make as make_env
@@ -65,6 +66,9 @@ class SnapshotEvaluation:
     mean_return: float
     std_return: float
     mean_length: float
+    error: str | None = None
+    """why the snapshot could not be evaluated (then `episodes` is empty and the means are NaN); a
+    NaN or infinite return of an evaluated snapshot is data, not an error"""
 
 
 def evaluate(
@@ -79,17 +83,26 @@ def evaluate(
 
     The episode cut by the budget is dropped, unless its stream finished none: then it is kept with
     `complete=False`, so every seed has at least one row. Mean and (population) std are over the rows.
-    Results come in the order of `snapshots`.
+    Results come in the order of `snapshots`, one per snapshot: a snapshot that cannot be loaded
+    (corrupt, missing, not a policy) gets a result with its `error`, and the others are evaluated.
     """
     if episodes < 1 or steps_per_seed < 1:
         raise ValueError(f"episodes and steps_per_seed must be at least 1; got {episodes}, {steps_per_seed}")
     store = SnapshotStore(store_url)
-    loaded = [load_policy(store, s.uri) for s in snapshots]
     results: list[SnapshotEvaluation | None] = [None] * len(snapshots)
+    loaded: dict[int, tuple[GaussianPolicy, RunningMeanStd]] = {}
+    for i, snapshot in enumerate(snapshots):
+        try:
+            loaded[i] = load_policy(store, snapshot.uri)
+        except Exception as exc:  # corrupt, missing, malformed: this snapshot's result says so
+            results[i] = unevaluated(snapshot, target, exc)
+    healthy = list(loaded)
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # one job per CPU; also keeps elementwise kernels unsplit (batch-invariant)
     try:
-        for indices in passes(architecture_groups([policy for policy, _ in loaded]), episodes):
+        groups = architecture_groups([loaded[i][0] for i in healthy])
+        for positions in passes(groups, episodes):
+            indices = [healthy[p] for p in positions]
             stacked = StackedPolicies.stack([loaded[i] for i in indices])
             streams = make_streams(target, len(indices) * episodes)
             try:
@@ -101,6 +114,25 @@ def evaluate(
     finally:
         torch.set_num_threads(threads)  # a caller that also trains keeps its threads
     return [r for r in results if r is not None]
+
+
+def unevaluated(snapshot: SnapshotToEvaluate, target: str, exc: Exception) -> SnapshotEvaluation:
+    """The result of a snapshot that could not be loaded: its id, sha256 and why, no episodes."""
+    try:
+        sha = sha256_of_uri(snapshot.uri)
+    except StoreError:
+        sha = "unknown"
+    text = str(exc).strip()
+    reason = f"{type(exc).__name__}: {text.splitlines()[0] if text else ''}"
+    return SnapshotEvaluation(
+        snapshot_id=snapshot.snapshot_id,
+        target=target,
+        episodes=(),
+        mean_return=math.nan,
+        std_return=math.nan,
+        mean_length=math.nan,
+        error=f"snapshot {snapshot.snapshot_id} (sha256 {sha}) could not be loaded: {reason}"[:1000],
+    )
 
 
 def passes(groups: Sequence[list[int]], episodes: int) -> list[list[int]]:

@@ -20,7 +20,7 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 
 def utcnow() -> datetime:
@@ -41,6 +41,14 @@ class RunStatus(str, enum.Enum):
     FINISHED = "finished"
     FAILED = "failed"
     CANCELLED = "cancelled"
+
+
+class EvaluationStatus(str, enum.Enum):
+    OK = "ok"
+    NON_FINITE = "non_finite"
+    """evaluated, but a return is NaN or infinite: mean_return (or std_return) is NULL"""
+    FAILED = "failed"
+    """not evaluated (its snapshot is corrupt or missing): no episodes, the means are NULL"""
 
 
 class Role(str, enum.Enum):
@@ -182,9 +190,15 @@ class Evaluation(Base):
     snapshot_id: Mapped[int] = mapped_column(ForeignKey("snapshots.id", ondelete="CASCADE"))
     target_env_id: Mapped[int] = mapped_column(ForeignKey("target_envs.id"))
     episodes: Mapped[int] = mapped_column(Integer)
-    mean_return: Mapped[float] = mapped_column(Float)
-    std_return: Mapped[float] = mapped_column(Float)
-    mean_length: Mapped[float] = mapped_column(Float)
+    mean_return: Mapped[float | None] = mapped_column(Float, nullable=True)
+    """NULL when it is not finite or the snapshot was not evaluated (see `status`)"""
+    std_return: Mapped[float | None] = mapped_column(Float, nullable=True)
+    mean_length: Mapped[float | None] = mapped_column(Float, nullable=True)
+    status: Mapped[EvaluationStatus] = mapped_column(
+        _enum(EvaluationStatus, "evaluation_status"), default=EvaluationStatus.OK
+    )
+    error: Mapped[str | None] = mapped_column(Text, nullable=True)
+    """why the status is not ok: which returns are not finite, or why the snapshot was not evaluated"""
     created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
 
 
@@ -195,7 +209,8 @@ class Episode(Base):
     )
     seed: Mapped[int] = mapped_column(Integer, primary_key=True)
     episode: Mapped[int] = mapped_column(Integer, primary_key=True)
-    return_: Mapped[float] = mapped_column("return", Float)
+    return_: Mapped[float | None] = mapped_column("return", Float, nullable=True)
+    """NULL when the return is NaN or infinite"""
     length: Mapped[int] = mapped_column(Integer)
     complete: Mapped[bool] = mapped_column(Boolean, default=True)
 
@@ -224,7 +239,7 @@ CREATE VIEW IF NOT EXISTS buffer_results AS
 SELECT e.name AS experiment, r.id AS run_id, r.algorithm AS algorithm, r.clip AS clip, r.seed AS seed,
        s.role AS role, s.iteration AS iteration, s.timesteps AS timesteps, t.name AS target,
        v.episodes AS episodes, v.mean_return AS mean_return, v.std_return AS std_return,
-       s.id AS snapshot_id, r.key AS run_key, v.mean_length AS mean_length
+       s.id AS snapshot_id, r.key AS run_key, v.mean_length AS mean_length, v.status AS status
 FROM evaluations v
 JOIN snapshots s ON s.id = v.snapshot_id
 JOIN runs r ON r.id = s.run_id

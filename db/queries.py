@@ -12,6 +12,7 @@ from sqlalchemy.orm import Session
 from db.errors import NotFoundError
 from db.models import (
     Evaluation,
+    EvaluationStatus,
     Experiment,
     ExperimentTarget,
     Role,
@@ -77,6 +78,10 @@ class ExperimentSummary:
     evaluations_expected: int
     scheduler: SchedulerInfo | None
     run_details: tuple[RunInfo, ...] = field(default=())
+    evaluations_non_finite: int = 0
+    """evaluations done whose returns are not all finite (their mean_return is NULL)"""
+    evaluations_failed: int = 0
+    """evaluations that could not be done (a corrupt or missing snapshot); counted in done"""
 
     def to_dict(self) -> dict[str, object]:
         sched = self.scheduler
@@ -92,6 +97,8 @@ class ExperimentSummary:
             "targets": self.targets,
             "evaluations_done": self.evaluations_done,
             "evaluations_expected": self.evaluations_expected,
+            "evaluations_non_finite": self.evaluations_non_finite,
+            "evaluations_failed": self.evaluations_failed,
             "scheduler": None
             if sched is None
             else {
@@ -203,18 +210,23 @@ def experiment_summaries(
         targets = session.scalar(
             select(func.count()).select_from(ExperimentTarget).where(ExperimentTarget.experiment_id == exp.id)
         )
-        evaluations = session.scalar(
-            select(func.count())
-            .select_from(Evaluation)
-            .join(Snapshot, Snapshot.id == Evaluation.snapshot_id)
-            .join(Run, Run.id == Snapshot.run_id)
-            .join(
-                ExperimentTarget,
-                (ExperimentTarget.experiment_id == exp.id)
-                & (ExperimentTarget.target_env_id == Evaluation.target_env_id),
+        by_eval_status = {
+            (st.value if isinstance(st, EvaluationStatus) else str(st)): int(n)
+            for st, n in session.execute(
+                select(Evaluation.status, func.count())
+                .select_from(Evaluation)
+                .join(Snapshot, Snapshot.id == Evaluation.snapshot_id)
+                .join(Run, Run.id == Snapshot.run_id)
+                .join(
+                    ExperimentTarget,
+                    (ExperimentTarget.experiment_id == exp.id)
+                    & (ExperimentTarget.target_env_id == Evaluation.target_env_id),
+                )
+                .where(Run.experiment_id == exp.id)
+                .group_by(Evaluation.status)
             )
-            .where(Run.experiment_id == exp.id)
-        )
+        }
+        evaluations = sum(by_eval_status.values())
         out.append(
             ExperimentSummary(
                 id=exp.id,
@@ -227,10 +239,12 @@ def experiment_summaries(
                 total_timesteps=int(total),
                 snapshots=int(snapshots or 0),
                 targets=int(targets or 0),
-                evaluations_done=int(evaluations or 0),
+                evaluations_done=evaluations,
                 evaluations_expected=int(max(planned_snaps, snapshots or 0) * (targets or 0)),
                 scheduler=latest_scheduler(session, exp.id),
                 run_details=run_infos(session, exp.id) if with_runs else (),
+                evaluations_non_finite=by_eval_status.get(EvaluationStatus.NON_FINITE.value, 0),
+                evaluations_failed=by_eval_status.get(EvaluationStatus.FAILED.value, 0),
             )
         )
     return out

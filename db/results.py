@@ -12,6 +12,7 @@ from db.errors import NotFoundError
 from db.models import (
     TRAIN_METRIC_COLUMNS,
     Evaluation,
+    EvaluationStatus,
     ExperimentTarget,
     Role,
     Run,
@@ -77,6 +78,10 @@ class ExperimentResults:
     evaluations_done: int
     evaluations_expected: int
     episodes_per_evaluation: int | None = None
+    evaluations_non_finite: int = 0
+    """done, but with a NaN or infinite return: left out of `evaluations`"""
+    evaluations_failed: int = 0
+    """not done (a corrupt or missing snapshot): left out of `evaluations`"""
 
 
 def experiment_results(session: Session, name: str) -> ExperimentResults:
@@ -139,7 +144,11 @@ def experiment_results(session: Session, name: str) -> ExperimentResults:
                 (ExperimentTarget.experiment_id == exp.id)
                 & (ExperimentTarget.target_env_id == Evaluation.target_env_id),
             )
-            .where(Run.experiment_id == exp.id, Snapshot.role == Role.PROTAGONIST)
+            .where(
+                Run.experiment_id == exp.id,
+                Snapshot.role == Role.PROTAGONIST,
+                Evaluation.status == EvaluationStatus.OK,
+            )
             .order_by(Snapshot.run_id, TargetEnv.name, Snapshot.iteration)
         )
     )
@@ -175,6 +184,8 @@ def experiment_results(session: Session, name: str) -> ExperimentResults:
         evaluations_done=summary.evaluations_done,
         evaluations_expected=summary.evaluations_expected,
         episodes_per_evaluation=evaluate.get("episodes"),
+        evaluations_non_finite=summary.evaluations_non_finite,
+        evaluations_failed=summary.evaluations_failed,
     )
 
 

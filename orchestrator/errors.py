@@ -60,7 +60,12 @@ def describe_error(exc: BaseException) -> ShownError | None:
     if isinstance(exc, NotFoundError):
         return ShownError(str(exc), "`orch status` lists experiments", EXIT_BAD_INPUT)
     if isinstance(exc, CorruptObjectError):
-        return ShownError(str(exc), "the object store was modified; re-run the snapshot's run", 1)
+        return ShownError(
+            str(exc),
+            "the object store was modified; `orch resume EXPERIMENT --run RUN` trains the snapshot's "
+            "run again from its last snapshot that verifies",
+            1,
+        )
     if isinstance(exc, StoreError):
         return ShownError(str(exc), "check ORCH_STORE_URL", 1)
     if isinstance(exc, DatabaseError):

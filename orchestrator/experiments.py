@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import dataclass
 
-from sqlalchemy import select, update
+from sqlalchemy import delete, select, update
 
 from db.models import (
     Experiment,
@@ -13,11 +14,13 @@ from db.models import (
     ExperimentTarget,
     Run,
     RunStatus,
+    Snapshot,
     TargetEnv,
+    TrainMetric,
 )
 from db.queries import get_experiment, pending_evaluations
 from db.session import Database
-from orchestrator.errors import SpecError
+from orchestrator.errors import BadInputError, SpecError
 from orchestrator.spec import EvaluateSpec, GridSpec
 
 UNFINISHED = (RunStatus.PENDING, RunStatus.RUNNING, RunStatus.FAILED, RunStatus.CANCELLED)
@@ -147,6 +150,57 @@ def prepare_resume(db: Database, name: str) -> tuple[int, int]:
         evaluations = len(pending_evaluations(s, exp.id))
         exp.status = ExperimentStatus.PENDING if runs or evaluations else ExperimentStatus.FINISHED
         return runs, evaluations
+
+
+@dataclass(frozen=True)
+class Retrain:
+    """What `retrain_run` did to one run."""
+
+    run_id: int
+    from_iteration: int
+    """the snapshot training restarts after (0: from scratch)"""
+    dropped: tuple[str, ...]
+    """why each dropped snapshot did not verify (its later snapshots go with it)"""
+
+
+def retrain_run(db: Database, name: str, run_id: int, verify: Callable[[str], str | None]) -> Retrain:
+    """Put run `run_id` of experiment `name` back in the queue, even if it finished, to be trained
+    again from its last snapshot before the first one that does not verify (`verify(uri)`: None when
+    the object is sound, else why not). That snapshot and every later one (with their evaluations
+    and metrics) are dropped, so training writes them again and they are evaluated again."""
+    with db.session() as s:
+        exp = get_experiment(s, name)
+        run = s.get(Run, run_id)
+        if run is None or run.experiment_id != exp.id:
+            raise BadInputError(
+                f"experiment {name} has no run {run_id}", hint=f"`orch status {name}` lists its runs"
+            )
+        snaps = list(
+            s.scalars(select(Snapshot).where(Snapshot.run_id == run_id).order_by(Snapshot.iteration))
+        )
+        bad = next(((snap, why) for snap in snaps if (why := verify(snap.uri)) is not None), None)
+        dropped: tuple[str, ...] = ()
+        if bad is not None:
+            first_bad = bad[0].iteration
+            dropped = tuple(
+                f"{snap.role.value} snapshot {snap.id} at iteration {snap.iteration}: {why}"
+                for snap in snaps
+                if snap.iteration >= first_bad and (why := verify(snap.uri)) is not None
+            )
+            s.execute(delete(Snapshot).where(Snapshot.run_id == run_id, Snapshot.iteration >= first_bad))
+            s.execute(
+                delete(TrainMetric).where(TrainMetric.run_id == run_id, TrainMetric.iteration >= first_bad)
+            )
+            run.status = RunStatus.PENDING
+            run.finished_at = None
+        elif run.status in UNFINISHED:
+            run.status = RunStatus.PENDING
+        if run.status == RunStatus.PENDING:
+            run.attempts = 0
+            run.error = None
+            exp.status = ExperimentStatus.PENDING
+        kept = [snap.iteration for snap in snaps if bad is None or snap.iteration < bad[0].iteration]
+        return Retrain(run_id, max(kept, default=0), dropped)
 
 
 def request_cancel(db: Database, name: str) -> int:

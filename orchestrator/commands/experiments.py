@@ -185,6 +185,15 @@ def _print_results_location(settings: Settings, name: str, status: str) -> None:
     console.print(f"  orch sql \"SELECT * FROM buffer_results WHERE experiment='{name}' LIMIT 5\"")
 
 
+def _evaluation_faults(x) -> str:  # type: ignore[no-untyped-def]
+    faults = [
+        f"{n} {what}"
+        for n, what in ((x.evaluations_non_finite, "non-finite"), (x.evaluations_failed, "failed"))
+        if n
+    ]
+    return f" ({', '.join(faults)})" if faults else ""
+
+
 @shows_errors
 def status_command(
     experiment: str | None = typer.Argument(None, help="An experiment's name (default: all)."),
@@ -220,7 +229,7 @@ def status_command(
             runs,
             f"{_si(x.timesteps_done)}/{_si(x.total_timesteps)}",
             str(x.snapshots),
-            f"{x.evaluations_done}/{x.evaluations_expected}",
+            f"{x.evaluations_done}/{x.evaluations_expected}" + _evaluation_faults(x),
             _scheduler_text(x.scheduler),
         )
     console.print(table)
@@ -284,17 +293,29 @@ def resume_command(
     experiment: str = typer.Argument(..., help="The experiment to continue."),
     wait: bool = typer.Option(False, "--wait", help="Run the scheduler here and show progress bars."),
     train_cpus: int = TrainCpusOption,
+    run: list[int] = typer.Option(
+        [],
+        "--run",
+        help="Also train this run again (even if it finished) from its last snapshot before the first "
+        "one that does not verify; repeatable.",
+    ),
     db: str | None = DbOption,
     store: str | None = StoreOption,
 ) -> None:
     """Continue unfinished work (after a crash, a reboot or a cancel)."""
-    from orchestrator.experiments import prepare_resume
+    from db.store import SnapshotStore
+    from orchestrator.experiments import prepare_resume, retrain_run
 
     settings = settings_from(db, store)
     database = _database(settings)
     _refuse_if_running(database, experiment)
-    runs, evals = prepare_resume(database, experiment)
     console = out_console()
+    for run_id in run:
+        retrain = retrain_run(database, experiment, run_id, SnapshotStore(settings.store_url).verify)
+        for why in retrain.dropped:
+            console.print(f"run {run_id}: dropped {why}")
+        console.print(f"run {run_id}: trains again after iteration {retrain.from_iteration}")
+    runs, evals = prepare_resume(database, experiment)
     if runs == 0 and evals == 0:
         console.print(f"experiment {experiment}: nothing left to do")
         return

@@ -332,6 +332,12 @@ def render(
             f"In progress: {r.evaluations_done} of {r.evaluations_expected} evaluations done; "
             f"curves end where the evaluations do."
         )
+    if r.evaluations_non_finite or r.evaluations_failed:
+        notes.append(
+            f"Left out: {r.evaluations_non_finite} evaluations with a NaN or infinite return and "
+            f"{r.evaluations_failed} that failed (a corrupt or missing snapshot); "
+            "`orch sql \"SELECT * FROM evaluations WHERE status != 'ok'\"` says why."
+        )
     if data.threshold is None:
         notes.append(
             "No threshold: set evaluate.threshold in the grid, or pass --threshold, for threshold areas."

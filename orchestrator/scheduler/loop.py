@@ -101,6 +101,11 @@ class Queue:
         """How many `take(batch)` empty the queue."""
         return sum(-(-len(q) // batch) for q in self.by_target.values())
 
+    def discard(self, snapshot_ids: frozenset[int]) -> None:
+        """Forget the snapshots `snapshot_ids` (their rows are gone)."""
+        for target_id, q in self.by_target.items():
+            self.by_target[target_id] = deque(item for item in q if item[0] not in snapshot_ids)
+
     def take(self, batch: int) -> tuple[int, list[tuple[int, str]]] | None:
         """The longest queue's first ``batch`` snapshots: fuller batches amortise env and model set-up."""
         if not len(self):
@@ -147,6 +152,8 @@ class Scheduler:
         self._evals_total = 0
         self._evals_expected = 0
         self._evals_failed = 0
+        self._evals_unloadable = 0
+        """evaluations recorded as failed: their snapshot could not be loaded"""
 
     # --- set-up ---------------------------------------------------------------------------------
     def _load(self) -> None:
@@ -233,11 +240,19 @@ class Scheduler:
     # --- training -------------------------------------------------------------------------------
     def _start_run(self, run_id: int) -> bool:
         """Start (or restart from its last snapshot) one run's training actor; False if nothing to do."""
-        start = self.recorder.start_run(run_id)
+        from db.store import SnapshotStore  # imports torch: only once there is a run to start
+
+        start = self.recorder.start_run(run_id, verify=SnapshotStore(self.settings.store_url).verify)
         if not isinstance(start, RunStart):
             if start == RunStatus.FINISHED:
                 self.display.run_ended(run_id, "finished")
             return False
+        if start.skipped:
+            self.queue.discard(start.dropped_snapshots)
+            self.display.message(
+                f"run {run_id}: resuming from iteration {start.resumed_at}; these later snapshots do not "
+                f"verify and are trained again: {'; '.join(start.skipped)}"
+            )
         from workers.train import TrainConfig
 
         backend = self.backend
@@ -294,7 +309,10 @@ class Scheduler:
         message = one_line_error(exc)
         attempts = self.recorder.record_failure(job.run_id, message)
         self.backend.kill(job.actor)
-        if attempts < MAX_ATTEMPTS:
+        if _is_non_finite(exc):  # a retry from the same snapshot diverges again
+            self.display.message(f"run {job.run_id} failed, not retried: {message}")
+            self._end_run(job, RunStatus.FAILED, kill=False)
+        elif attempts < MAX_ATTEMPTS:
             self.display.message(f"run {job.run_id} failed ({message}); retrying from its last snapshot")
             if not self._start_run(job.run_id):
                 self.display.run_ended(job.run_id, "not restarted")
@@ -336,7 +354,12 @@ class Scheduler:
             )
             self._evals_failed += len(job.snapshot_ids)
             return
-        self._evals_done += self.recorder.record_evaluations(job.target_env_id, results)
+        recorded = self.recorder.record_evaluations(job.target_env_id, results)
+        target = self.queue.names[job.target_env_id]
+        for fault in recorded.faults:
+            self.display.message(f"evaluation on {target}: {fault}")
+        self._evals_done += recorded.written
+        self._evals_unloadable += recorded.failed
         self._show_evaluations()
 
     def _show_evaluations(self) -> None:
@@ -366,7 +389,11 @@ class Scheduler:
             self.display.message(
                 f"{self._evals_failed} evaluations failed (see above); `orch resume {self.name}` retries them"
             )
-        if RunStatus.FAILED in statuses or self._evals_failed:
+        if self._evals_unloadable:
+            self.display.message(
+                f"{self._evals_unloadable} evaluations failed: their snapshots could not be loaded"
+            )
+        if RunStatus.FAILED in statuses or self._evals_failed or self._evals_unloadable:
             return ExperimentStatus.FAILED
         if RunStatus.CANCELLED in statuses:
             return ExperimentStatus.CANCELLED
@@ -376,6 +403,13 @@ class Scheduler:
         self.recorder.finish(status)
         self.display.message(f"experiment {self.name} {status.value}")
         return status.value
+
+
+def _is_non_finite(exc: BaseException) -> bool:
+    """Training diverged (NaN or inf); Ray's error for it is also an instance of the job's error type."""
+    from workers.errors import NonFiniteError
+
+    return isinstance(exc, NonFiniteError) or isinstance(getattr(exc, "cause", None), NonFiniteError)
 
 
 def one_line_error(exc: BaseException) -> str:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 import os
 import socket
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -22,6 +22,7 @@ from db.models import (
     TRAIN_METRIC_COLUMNS,
     Episode,
     Evaluation,
+    EvaluationStatus,
     Experiment,
     ExperimentStatus,
     Role,
@@ -66,6 +67,20 @@ class RunStart:
     resumed_at: int
     total_iterations: int
     fallback_label: str
+    skipped: tuple[str, ...] = ()
+    """why each newer protagonist snapshot was passed over (it does not verify), newest first"""
+    dropped_snapshots: frozenset[int] = frozenset()
+    """snapshot rows removed with them (both roles, their evaluations too): training writes them again"""
+
+
+@dataclass(frozen=True)
+class RecordedEvaluations:
+    written: int
+    """evaluations recorded (whatever their status)"""
+    failed: int
+    """of which failed: the snapshot could not be loaded"""
+    faults: tuple[str, ...]
+    """one line per evaluation that is not ok: the snapshot and why"""
 
 
 @dataclass(frozen=True)
@@ -81,6 +96,8 @@ class Recorder:
         self.log_path = log_path
         self.experiment_id = 0
         self._sched_id = 0
+        self._notes: dict[int, str] = {}
+        """per run: the snapshots it was resumed past, kept as its error once it finishes"""
 
     @contextmanager
     def _write(self) -> Iterator[Session]:
@@ -160,21 +177,35 @@ class Recorder:
                 proc.heartbeat_at = utcnow()
 
     # --- runs -----------------------------------------------------------------------------------
-    def start_run(self, run_id: int) -> RunStart | RunStatus:
+    def start_run(
+        self, run_id: int, verify: Callable[[str], str | None] | None = None
+    ) -> RunStart | RunStatus:
         """Mark the run running from its last protagonist snapshot; its status instead if nothing is to
-        be trained (cancelled, or finished: it is marked so)."""
+        be trained (cancelled, or finished: it is marked so).
+
+        With `verify` (a store's: None when the object at a URI is sound, else why not), the last
+        snapshot that verifies: newer ones are dropped (said in the run's error) and trained again.
+        """
         with self._write() as s:
             run = s.get(Run, run_id)
             assert run is not None
             if run.status == RunStatus.CANCELLED:
                 return RunStatus.CANCELLED
-            last = s.scalar(
-                select(Snapshot)
-                .where(Snapshot.run_id == run_id, Snapshot.role == Role.PROTAGONIST)
-                .order_by(Snapshot.iteration.desc())
-                .limit(1)
-            )
+            last, skipped = _newest_verified_snapshot(s, run_id, verify or (lambda uri: None))
             resumed_at = last.iteration if last is not None else 0
+            dropped: frozenset[int] = frozenset()
+            if skipped:
+                note = (
+                    f"resumed from iteration {resumed_at}: {len(skipped)} later snapshots do not verify "
+                    f"(the newest: {skipped[0]})"
+                )
+                self._notes[run_id] = run.error = note[:2000]
+                dropped = frozenset(
+                    s.scalars(
+                        select(Snapshot.id).where(Snapshot.run_id == run_id, Snapshot.iteration > resumed_at)
+                    )
+                )
+                s.execute(delete(Snapshot).where(Snapshot.id.in_(dropped)))
             # iterations after the snapshot are trained again; their old metrics go
             s.execute(
                 delete(TrainMetric).where(TrainMetric.run_id == run_id, TrainMetric.iteration > resumed_at)
@@ -195,6 +226,8 @@ class Recorder:
                 resumed_at=resumed_at,
                 total_iterations=run.total_iterations,
                 fallback_label=f"{run.algorithm} seed={run.seed}",
+                skipped=tuple(skipped),
+                dropped_snapshots=dropped,
             )
 
     def record_iterations(
@@ -269,7 +302,7 @@ class Recorder:
             run = s.get(Run, run_id)
             assert run is not None
             if status == RunStatus.FINISHED:
-                run.error = None
+                run.error = self._notes.get(run_id)
             run.status = status
             run.finished_at = utcnow()
 
@@ -282,11 +315,19 @@ class Recorder:
                     run.status = status
 
     # --- evaluations ----------------------------------------------------------------------------
-    def record_evaluations(self, target_env_id: int, results: Sequence[SnapshotEvaluation]) -> int:
-        """Write a batch's evaluations and their episodes; how many were new."""
-        written = 0
+    def record_evaluations(
+        self, target_env_id: int, results: Sequence[SnapshotEvaluation]
+    ) -> RecordedEvaluations:
+        """Write a batch's evaluations and their episodes. A NaN or infinite return is stored as NULL
+        with the evaluation's status `non_finite`; a snapshot that could not be loaded gets a `failed`
+        evaluation with its error. Results for snapshots that are gone meanwhile are dropped."""
+        written = failed = 0
+        faults: list[str] = []
         with self._write() as s:
             for res in results:
+                snapshot = s.get(Snapshot, res.snapshot_id)
+                if snapshot is None:  # dropped meanwhile: its run is trained again
+                    continue
                 exists = s.scalar(
                     select(Evaluation.id).where(
                         Evaluation.snapshot_id == res.snapshot_id,
@@ -295,14 +336,14 @@ class Recorder:
                 )
                 if exists is not None:
                     continue
-                ev = Evaluation(
-                    snapshot_id=res.snapshot_id,
-                    target_env_id=target_env_id,
-                    episodes=len(res.episodes),
-                    mean_return=float(res.mean_return),
-                    std_return=float(res.std_return),
-                    mean_length=float(res.mean_length),
-                )
+                ev = evaluation_row(res, target_env_id)
+                if ev.status == EvaluationStatus.FAILED:
+                    ev.error = (
+                        f"{ev.error}; `orch resume {self.name} --run {snapshot.run_id}` trains its run again"
+                    )[:2000]
+                    failed += 1
+                if ev.status != EvaluationStatus.OK:
+                    faults.append(f"snapshot {res.snapshot_id}: {ev.error}")
                 s.add(ev)
                 s.flush()
                 s.add_all(
@@ -310,14 +351,59 @@ class Recorder:
                         evaluation_id=ev.id,
                         seed=e.seed,
                         episode=e.episode,
-                        return_=float(e.return_),
+                        return_=_finite(e.return_),
                         length=int(e.length),
                         complete=bool(e.complete),
                     )
                     for e in res.episodes
                 )
                 written += 1
-        return written
+        return RecordedEvaluations(written, failed, tuple(faults))
+
+
+def _newest_verified_snapshot(
+    s: Session, run_id: int, verify: Callable[[str], str | None]
+) -> tuple[Snapshot | None, list[str]]:
+    """The run's newest protagonist snapshot whose object verifies, and why each newer one does not."""
+    skipped: list[str] = []
+    for snap in s.scalars(
+        select(Snapshot)
+        .where(Snapshot.run_id == run_id, Snapshot.role == Role.PROTAGONIST)
+        .order_by(Snapshot.iteration.desc())
+    ):
+        why = verify(snap.uri)
+        if why is None:
+            return snap, skipped
+        skipped.append(f"iteration {snap.iteration}, sha256 {snap.sha256[:12]}: {why}")
+    return None, skipped
+
+
+def evaluation_row(res: SnapshotEvaluation, target_env_id: int) -> Evaluation:
+    """The `evaluations` row of a worker's result: NaN and inf become NULL, and the status says why."""
+    mean, std, length = _finite(res.mean_return), _finite(res.std_return), _finite(res.mean_length)
+    ev = Evaluation(
+        snapshot_id=res.snapshot_id,
+        target_env_id=target_env_id,
+        episodes=len(res.episodes),
+        mean_return=mean,
+        std_return=std,
+        mean_length=length,
+        status=EvaluationStatus.OK,
+    )
+    if res.error is not None:
+        ev.status, ev.error = EvaluationStatus.FAILED, res.error[:2000]
+    elif mean is None or std is None:
+        returns = [e.return_ for e in res.episodes]
+        bad = [r for r in returns if _finite(r) is None]
+        nan = sum(1 for r in bad if r != r)
+        ev.status = EvaluationStatus.NON_FINITE
+        ev.error = (
+            f"{len(bad)} of {len(returns)} episode returns are not finite "
+            f"({nan} NaN, {len(bad) - nan} infinite)"
+            if bad
+            else f"the mean or std of the returns overflows (mean {res.mean_return}, std {res.std_return})"
+        )
+    return ev
 
 
 def _finite(value: object) -> float | None:

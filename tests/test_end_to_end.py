@@ -121,8 +121,16 @@ def test_submit_wait_trains_snapshots_evaluates_and_resubmit_adds_nothing(workdi
     resumed = runner.invoke(app, ["resume", "tiny", "--wait"])
     assert resumed.exit_code == 1, resumed.output
     assert "corrupt" in resumed.output
-    assert json.loads(runner.invoke(app, ["status", "tiny", "--json"]).output)["status"] == "failed"
-    assert counts(db_url)["evaluations"] == n["evaluations"] - 2
+    status = json.loads(runner.invoke(app, ["status", "tiny", "--json"]).output)
+    assert status["status"] == "failed"
+    # the corrupt snapshot's evaluations are recorded as failed, naming it and how to train it again
+    assert counts(db_url)["evaluations"] == n["evaluations"]
+    assert status["evaluations_failed"] == 2
+    with Database(db_url, create=False).session() as s:
+        errors = s.execute(text("SELECT error FROM evaluations WHERE status = 'failed'")).scalars().all()
+    assert len(errors) == 2
+    assert all(f"snapshot {snap_id} " in e and "corrupt" in e for e in errors)
+    assert all("orch resume tiny --run 1" in e for e in errors)
 
 
 def test_bad_grid_through_the_cli_exits_2_and_writes_nothing(workdir: Path) -> None:

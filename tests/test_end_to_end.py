@@ -105,7 +105,8 @@ def test_submit_wait_trains_snapshots_evaluates_and_resubmit_adds_nothing(workdi
 
     # a snapshot whose bytes no longer match its sha256 is refused, and the experiment says so
     with Database(db_url, create=False).session() as s:
-        snap_id, uri = s.execute(text("SELECT id, uri FROM snapshots ORDER BY id LIMIT 1")).one()
+        first = text("SELECT id, uri, run_id FROM snapshots ORDER BY id LIMIT 1")
+        snap_id, uri, run_id = s.execute(first).one()
         s.execute(
             text(
                 "DELETE FROM episodes WHERE evaluation_id IN"
@@ -130,7 +131,7 @@ def test_submit_wait_trains_snapshots_evaluates_and_resubmit_adds_nothing(workdi
         errors = s.execute(text("SELECT error FROM evaluations WHERE status = 'failed'")).scalars().all()
     assert len(errors) == 2
     assert all(f"snapshot {snap_id} " in e and "corrupt" in e for e in errors)
-    assert all("orch resume tiny --run 1" in e for e in errors)
+    assert all(f"orch resume tiny --run {run_id}" in e for e in errors)
 
 
 def test_bad_grid_through_the_cli_exits_2_and_writes_nothing(workdir: Path) -> None:

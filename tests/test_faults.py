@@ -79,3 +79,33 @@ def test_a_non_finite_target_is_recorded_and_the_experiment_finishes(workdir: Pa
     again = CliRunner().invoke(app, ["resume", "nan", "--wait"])
     assert again.exit_code == 0, again.output
     assert "nothing left to do" in again.output
+
+
+def test_the_corrupt_snapshot_hint_names_a_command_that_exists() -> None:
+    from db.store import CorruptObjectError
+    from orchestrator.errors import describe_error
+
+    shown = describe_error(CorruptObjectError("snapshot file:///x is corrupt"))
+    assert shown is not None and shown.hint is not None
+    assert "`orch resume EXPERIMENT --run RUN`" in shown.hint
+    help_text = CliRunner().invoke(app, ["resume", "--help"], env={"COLUMNS": "200"}).stdout
+    assert "--run" in help_text
+
+
+def test_resume_run_refuses_a_run_of_another_experiment(workdir: Path) -> None:
+    path = workdir / "one.yaml"
+    path.write_text(GRID.format(name="one", steps=128, targets="[hopper]"))
+    from orchestrator.experiments import record_grid
+    from orchestrator.spec import load_grid
+
+    db = Database(os.environ["ORCH_DB_URL"])
+    try:
+        record_grid(db, load_grid(path))
+    finally:
+        db.dispose()
+    result = CliRunner().invoke(app, ["resume", "one", "--run", "99"])
+    assert result.exit_code == 2
+    assert result.stderr.strip().splitlines() == [
+        "error: experiment one has no run 99",
+        "hint: `orch status one` lists its runs",
+    ]

@@ -323,8 +323,15 @@ def test_a_missing_or_malformed_snapshot_is_an_error_result(store_url: str) -> N
     assert "missing" in (results[0].error or "") and "format" in (results[1].error or "")
 
 
-def test_non_finite_returns_are_data(store_url: str, snapshots: list[SnapshotToEvaluate]) -> None:
-    (result,) = evaluate(store_url, snapshots[:1], "hopper?gravity_scale=1e308", episodes=2, steps_per_seed=5)
-    assert result.error is None
-    assert not np.isfinite(result.mean_return)
-    assert result.episodes
+def test_non_finite_returns_are_data(store_url: str) -> None:
+    policy, rms = scaled_policy(0, 1.0)
+    with torch.no_grad():  # a diverged policy: NaN actions, NaN rewards
+        policy.mean_net[-1].bias.fill_(float("nan"))
+    diverged = SnapshotToEvaluate(1, write_policy(store_url, policy, rms))
+    sound = SnapshotToEvaluate(2, write_policy(store_url, *scaled_policy(1, 10.0)))
+
+    results = evaluate(store_url, [diverged, sound], "hopper", episodes=2, steps_per_seed=20)
+
+    assert all(r.error is None and r.episodes for r in results)
+    assert np.isnan(results[0].mean_return) and all(np.isnan(e.return_) for e in results[0].episodes)
+    assert results[1] == evaluate(store_url, [sound], "hopper", episodes=2, steps_per_seed=20)[0]

@@ -34,12 +34,6 @@ evaluate:
 """
 
 
-def submit(workdir: Path, name: str, *, steps: int = 256, targets: str = "[hopper]") -> CliRunner:
-    path = workdir / f"{name}.yaml"
-    path.write_text(GRID.format(name=name, steps=steps, targets=targets))
-    return CliRunner().invoke(app, ["submit", str(path), "--wait"])
-
-
 def status(name: str) -> dict:
     result = CliRunner().invoke(app, ["status", name, "--json"])
     assert result.exit_code == 0, result.output
@@ -55,8 +49,42 @@ def rows(query: str) -> list[tuple]:
         db.dispose()
 
 
-def test_a_non_finite_target_is_recorded_and_the_experiment_finishes(workdir: Path) -> None:
-    result = submit(workdir, "nan", targets="[hopper, 'hopper?gravity_scale=1e308']")
+def test_a_diverged_policy_is_recorded_and_the_experiment_finishes(workdir: Path) -> None:
+    """Through the CLI and Ray: a run whose last snapshot is a diverged policy (NaN weights, as an
+    extreme target such as gravity_scale=1e308 also gives) has its evaluations recorded as
+    non-finite; the experiment finishes, `orch status` shows them, and a resume does not die."""
+    import torch
+
+    from db.models import Role, Snapshot
+    from db.store import SnapshotStore
+    from orchestrator.experiments import record_grid
+    from orchestrator.spec import load_grid
+    from workers.algos.networks import GaussianPolicy
+    from workers.algos.normalizer import RunningMeanStd
+    from workers.snapshot import policy_state, write_snapshot
+
+    path = workdir / "nan.yaml"
+    path.write_text(GRID.format(name="nan", steps=256, targets="[hopper, {env: hopper, torso_mass: 6}]"))
+    db = Database(os.environ["ORCH_DB_URL"])
+    store = SnapshotStore(os.environ["ORCH_STORE_URL"])
+    diverged = GaussianPolicy(11, 3)
+    with torch.no_grad():
+        diverged.mean_net[-1].bias.fill_(float("nan"))
+    try:
+        record_grid(db, load_grid(path))
+        with db.session() as s:  # trained already: a sound snapshot, then the diverged last one
+            for iteration, policy in ((1, GaussianPolicy(11, 3)), (2, diverged)):
+                stored = write_snapshot(store, *policy_state(policy, RunningMeanStd(11)))
+                s.add(
+                    Snapshot(
+                        run_id=1, role=Role.PROTAGONIST, iteration=iteration, timesteps=128 * iteration,
+                        uri=stored.uri, sha256=stored.sha256, bytes=stored.bytes,
+                    )
+                )  # fmt: skip
+    finally:
+        db.dispose()
+
+    result = CliRunner().invoke(app, ["resume", "nan", "--wait"])
     assert result.exit_code == 0, result.output
 
     data = status("nan")
@@ -66,15 +94,20 @@ def test_a_non_finite_target_is_recorded_and_the_experiment_finishes(workdir: Pa
     table = CliRunner().invoke(app, ["status", "nan"], env={"COLUMNS": "250"})
     assert "4/4 (2 non-finite)" in table.stdout
     recorded = rows(
-        "SELECT t.name, v.status, v.mean_return, v.error FROM evaluations v "
-        "JOIN target_envs t ON t.id = v.target_env_id ORDER BY t.name, v.id"
+        "SELECT s.iteration, v.status, v.mean_return, v.error FROM evaluations v "
+        "JOIN snapshots s ON s.id = v.snapshot_id ORDER BY s.iteration, v.id"
     )
-    assert [(name, st) for name, st, _, _ in recorded] == [
-        ("hopper", "ok"), ("hopper", "ok"), ("hopper?gravity_scale=1e308", "non_finite"),
-        ("hopper?gravity_scale=1e308", "non_finite"),
-    ]  # fmt: skip
+    assert [(it, st) for it, st, _, _ in recorded] == [
+        (1, "ok"),
+        (1, "ok"),
+        (2, "non_finite"),
+        (2, "non_finite"),
+    ]
     assert all(mean is None and "not finite" in error for _, st, mean, error in recorded if st != "ok")
     assert rows("SELECT count(*) FROM episodes WHERE return IS NULL")[0][0] >= 4
+    report = CliRunner().invoke(app, ["report", "nan", "-o", str(workdir / "r.html")])
+    assert report.exit_code == 0, report.output
+    assert "Left out: 2 evaluations with a NaN or infinite return" in (workdir / "r.html").read_text()
 
     again = CliRunner().invoke(app, ["resume", "nan", "--wait"])
     assert again.exit_code == 0, again.output

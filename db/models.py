@@ -230,6 +230,35 @@ class SchedulerProcess(Base):
     __table_args__ = (CheckConstraint("pid > 0"),)
 
 
+class Tag(Base):
+    """A label on an experiment, or on one of its snapshots (snapshot_id set)."""
+
+    __tablename__ = "tags"
+    __table_args__ = (UniqueConstraint("experiment_id", "snapshot_id", "name"),)
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    experiment_id: Mapped[int] = mapped_column(ForeignKey("experiments.id", ondelete="CASCADE"))
+    snapshot_id: Mapped[int | None] = mapped_column(
+        ForeignKey("snapshots.id", ondelete="CASCADE"), nullable=True
+    )
+    name: Mapped[str] = mapped_column(String(64))
+    created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+
+
+class Note(Base):
+    """Free text on an experiment, or on one of its snapshots (snapshot_id set); kept in order."""
+
+    __tablename__ = "notes"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    experiment_id: Mapped[int] = mapped_column(ForeignKey("experiments.id", ondelete="CASCADE"))
+    snapshot_id: Mapped[int | None] = mapped_column(
+        ForeignKey("snapshots.id", ondelete="CASCADE"), nullable=True
+    )
+    text: Mapped[str] = mapped_column(Text)
+    created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+
+
+Index("ix_tags_experiment", Tag.experiment_id)
+Index("ix_notes_experiment", Note.experiment_id)
 Index("ix_runs_experiment_status", Run.experiment_id, Run.status)
 Index("ix_snapshots_run", Snapshot.run_id)
 Index("ix_evaluations_target", Evaluation.target_env_id)

@@ -283,3 +283,33 @@ def pending_evaluations(session: Session, experiment_id: int) -> list[tuple[int,
         for tid, tname in targets
         if (sid, tid) not in done
     ]
+
+
+@dataclass(frozen=True)
+class RunProgress:
+    """A run's latest training iteration, for the live view."""
+
+    run_id: int
+    iteration: int
+    train_return: float | None
+    steps_per_s: float | None
+
+
+def latest_train_metrics(session: Session, run_ids: list[int]) -> dict[int, RunProgress]:
+    """The protagonist's last recorded iteration of each run in `run_ids`."""
+    from db.models import TrainMetric
+
+    if not run_ids:
+        return {}
+    last = (
+        select(TrainMetric.run_id, func.max(TrainMetric.iteration).label("iteration"))
+        .where(TrainMetric.run_id.in_(run_ids), TrainMetric.phase == Role.PROTAGONIST)
+        .group_by(TrainMetric.run_id)
+        .subquery()
+    )
+    rows = session.execute(
+        select(TrainMetric.run_id, TrainMetric.iteration, TrainMetric.train_return, TrainMetric.steps_per_s)
+        .join(last, (last.c.run_id == TrainMetric.run_id) & (last.c.iteration == TrainMetric.iteration))
+        .where(TrainMetric.phase == Role.PROTAGONIST)
+    )
+    return {int(r): RunProgress(int(r), int(i), ret, sps) for r, i, ret, sps in rows}

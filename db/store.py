@@ -106,6 +106,18 @@ class SnapshotStore:
             )
         return data
 
+    def delete(self, uri: str) -> bool:
+        """Remove one object; False if it was not there. Callers check no snapshot row still names it."""
+        sha256_of_uri(uri)
+        fs, path = fsspec.core.url_to_fs(uri)
+        try:
+            fs.rm(path)
+        except FileNotFoundError:
+            return False
+        except OSError as exc:
+            raise StoreError(f"cannot delete snapshot {uri}: {exc}") from exc
+        return True
+
     def put_tensors(self, tensors: dict[str, torch.Tensor], metadata: dict[str, str]) -> StoredObject:
         return self.put(encode_tensors(tensors, metadata))
 

@@ -96,7 +96,10 @@ def step_rates(grid: GridSpec, settings: Settings) -> StepRates:
     return StepRates(train, basis, env_rate, f"measured {grid.source} step rate with policy inference")
 
 
-def describe_grid(grid: GridSpec, settings: Settings, *, json_output: bool) -> None:
+def describe_grid(
+    grid: GridSpec, settings: Settings, *, json_output: bool, extra: dict[str, object] | None = None
+) -> None:
+    """Print what `grid` expands to and costs; `extra` is added to the JSON document."""
     rates = step_rates(grid, settings)
     train_h = grid.train_timesteps / rates.train_steps_per_s / 3600
     eval_h = grid.eval_timesteps / rates.eval_steps_per_s / 3600
@@ -123,7 +126,7 @@ def describe_grid(grid: GridSpec, settings: Settings, *, json_output: bool) -> N
         "eval_steps_per_s": round(rates.eval_steps_per_s),
     }
     if json_output:
-        print_json(data)
+        print_json({**data, **(extra or {})})
         return
     console = out_console()
     table = Table(title=f"{grid.name} (dry run: nothing was written)", show_header=False)

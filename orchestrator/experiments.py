@@ -1,29 +1,122 @@
-"""Recording experiments and changing their state from the command line (submit, cancel, resume)."""
+"""Recording experiments and changing their state from the command line (submit, cancel, resume, tag,
+note, delete)."""
 
 from __future__ import annotations
 
 import json
+import re
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from sqlalchemy import delete, select, update
+from sqlalchemy import delete, func, select, update
 
 from db.models import (
+    Episode,
+    Evaluation,
     Experiment,
     ExperimentStatus,
     ExperimentTarget,
+    Note,
     Run,
     RunStatus,
+    SchedulerProcess,
     Snapshot,
+    Tag,
     TargetEnv,
     TrainMetric,
 )
 from db.queries import get_experiment, pending_evaluations
 from db.session import Database
+from db.store import SnapshotStore
 from orchestrator.errors import BadInputError, SpecError
 from orchestrator.spec import EvaluateSpec, GridSpec
 
 UNFINISHED = (RunStatus.PENDING, RunStatus.RUNNING, RunStatus.FAILED, RunStatus.CANCELLED)
+
+
+@dataclass(frozen=True)
+class ResubmitPlan:
+    """What submitting `grid` again under an existing experiment's name would do."""
+
+    existing: tuple[str, ...]
+    """keys of the grid's runs that the experiment has already"""
+    new: tuple[str, ...]
+    """keys of the grid's runs it would add"""
+    new_targets: tuple[str, ...]
+    changed: dict[str, tuple[list[object], list[object]]]
+    """keys fixed in the experiment whose value the grid changes: key -> (old values, new values)"""
+
+
+def _values(configs: list[dict[str, object]], key: str) -> list[object]:
+    seen: dict[str, object] = {}
+    for c in configs:
+        if key in c:
+            seen.setdefault(json.dumps(c[key], sort_keys=True, default=str), c[key])
+    return list(seen.values())
+
+
+def changed_keys(
+    old: list[dict[str, object]], new: list[dict[str, object]]
+) -> dict[str, tuple[list[object], list[object]]]:
+    """Keys the experiment's runs all share one value of that the new grid no longer has.
+
+    Adding axis values keeps an experiment's results comparable: more seeds, or new values of a key
+    the experiment already sweeps, or a fixed key turned into an axis that still holds the old value.
+    Changing a fixed key's value would mix two settings under one configuration label.
+    """
+    out: dict[str, tuple[list[object], list[object]]] = {}
+    keys = sorted({k for c in old for k in c} & {k for c in new for k in c} - {"seed"})
+    for key in keys:
+        before, after = _values(old, key), _values(new, key)
+        if len(before) == 1 and json.dumps(before[0], default=str) not in {
+            json.dumps(v, default=str) for v in after
+        }:
+            out[key] = (before, after)
+    return out
+
+
+def plan_resubmit(db: Database, grid: GridSpec) -> ResubmitPlan | None:
+    """None when no experiment has the grid's name (or there is no database to look in)."""
+    with db.session() as s:
+        exp = s.scalar(select(Experiment).where(Experiment.name == grid.name))
+        if exp is None:
+            return None
+        rows = s.execute(select(Run.key, Run.config_json).where(Run.experiment_id == exp.id)).all()
+        linked = set(
+            s.scalars(
+                select(TargetEnv.name)
+                .join(ExperimentTarget, ExperimentTarget.target_env_id == TargetEnv.id)
+                .where(ExperimentTarget.experiment_id == exp.id)
+            )
+        )
+    keys = {k for k, _ in rows}
+    return ResubmitPlan(
+        existing=tuple(r.key for r in grid.runs if r.key in keys),
+        new=tuple(r.key for r in grid.runs if r.key not in keys),
+        new_targets=tuple(t for t in grid.evaluate.targets if t not in linked),
+        changed=changed_keys([json.loads(c) for _, c in rows], [r.config for r in grid.runs]),
+    )
+
+
+def refuse_changed(grid: GridSpec, changed: dict[str, tuple[list[object], list[object]]]) -> None:
+    if not changed:
+        return
+    parts = [
+        f"{k} {'/'.join(map(_show, old))} there, {'/'.join(map(_show, new))} here"
+        for k, (old, new) in changed.items()
+    ]
+    first = next(iter(changed))
+    old_value = _show(changed[first][0][0])
+    raise SpecError(
+        grid.path,
+        f"train.{first}" if len(changed) == 1 else None,
+        f"experiment {grid.name!r} already exists with other settings ({'; '.join(parts)})",
+        hint=f"use a new name, or keep the old value in the grid ({first}: [{old_value}, ...]) to sweep it",
+    )
+
+
+def _show(value: object) -> str:
+    return f"{value:g}" if isinstance(value, float) else str(value)
 
 
 @dataclass(frozen=True)
@@ -64,6 +157,10 @@ def record_grid(db: Database, grid: GridSpec) -> SubmitOutcome:
                     f"experiment {grid.name!r} already exists with source {exp.source!r}",
                     hint="use a new name for a different source env",
                 )
+            old_configs = [
+                json.loads(c) for c in s.scalars(select(Run.config_json).where(Run.experiment_id == exp.id))
+            ]
+            refuse_changed(grid, changed_keys(old_configs, [r.config for r in grid.runs]))
             old = EvaluateSpec.from_json(exp.evaluate_json)
             if not old.same_protocol(grid.evaluate):
                 raise SpecError(
@@ -203,14 +300,172 @@ def retrain_run(db: Database, name: str, run_id: int, verify: Callable[[str], st
         return Retrain(run_id, max(kept, default=0), dropped)
 
 
-def request_cancel(db: Database, name: str) -> int:
-    """Mark the experiment cancelled; a running scheduler sees it and stops its jobs."""
+@dataclass(frozen=True)
+class CancelOutcome:
+    status: str
+    """the experiment's status before the cancel"""
+    runs_stopped: int
+
+    @property
+    def changed(self) -> bool:
+        return self.status not in ("finished", "cancelled")
+
+
+def request_cancel(db: Database, name: str) -> CancelOutcome:
+    """Mark the experiment cancelled; a running scheduler sees it and stops its jobs.
+
+    A finished or already cancelled experiment is left as it is.
+    """
     with db.session() as s:
         exp = get_experiment(s, name)
+        before = exp.status.value
+        if exp.status in (ExperimentStatus.FINISHED, ExperimentStatus.CANCELLED):
+            return CancelOutcome(before, 0)
         exp.status = ExperimentStatus.CANCELLED
         result = s.execute(
             update(Run)
             .where(Run.experiment_id == exp.id, Run.status.in_((RunStatus.PENDING, RunStatus.RUNNING)))
             .values(status=RunStatus.CANCELLED)
         )
-        return int(result.rowcount or 0)
+        return CancelOutcome(before, int(result.rowcount or 0))
+
+
+# --- tags, notes, deleting ---------------------------------------------------------------------------
+
+TAG_RE = re.compile(r"[A-Za-z0-9_.:-]{1,64}")
+
+
+def _snapshot_of(s, exp: Experiment, snapshot_id: int | None) -> int | None:  # type: ignore[no-untyped-def]
+    if snapshot_id is None:
+        return None
+    found = s.scalar(
+        select(Snapshot.id)
+        .join(Run, Run.id == Snapshot.run_id)
+        .where(Snapshot.id == snapshot_id, Run.experiment_id == exp.id)
+    )
+    if found is None:
+        raise BadInputError(
+            f"experiment {exp.name!r} has no snapshot {snapshot_id}",
+            hint='`orch sql "SELECT snapshot_id, run_id, iteration FROM buffer_results '
+            f"WHERE experiment='{exp.name}'\"` lists them",
+        )
+    return int(found)
+
+
+def set_tags(
+    db: Database, name: str, tags: list[str], *, snapshot_id: int | None = None, remove: bool = False
+) -> list[str]:
+    """Add (or remove) tags on an experiment or one of its snapshots; the tags it has afterwards."""
+    for tag in tags:
+        if not TAG_RE.fullmatch(tag):
+            raise BadInputError(f"bad tag {tag[:80]!r}", hint="a tag is 1-64 letters, digits, and _ . : -")
+    with db.session() as s:
+        exp = get_experiment(s, name)
+        snap = _snapshot_of(s, exp, snapshot_id)
+        where = (Tag.experiment_id == exp.id) & (
+            Tag.snapshot_id.is_(None) if snap is None else Tag.snapshot_id == snap
+        )
+        have = set(s.scalars(select(Tag.name).where(where)))
+        if remove:
+            s.execute(delete(Tag).where(where, Tag.name.in_(tags)))
+            return sorted(have - set(tags))
+        s.add_all(
+            Tag(experiment_id=exp.id, snapshot_id=snap, name=t) for t in dict.fromkeys(tags) if t not in have
+        )
+        return sorted(have | set(tags))
+
+
+def add_note(db: Database, name: str, text: str, *, snapshot_id: int | None = None) -> None:
+    if not text.strip():
+        raise BadInputError("the note is empty")
+    with db.session() as s:
+        exp = get_experiment(s, name)
+        s.add(Note(experiment_id=exp.id, snapshot_id=_snapshot_of(s, exp, snapshot_id), text=text.strip()))
+
+
+@dataclass(frozen=True)
+class DeletePlan:
+    experiment: str
+    runs: int
+    snapshots: int
+    evaluations: int
+    objects: tuple[str, ...]
+    """store objects (URIs) only this experiment's snapshots name: deleted with it"""
+    shared: int
+    """objects this experiment's snapshots name that another experiment's snapshots name too: kept"""
+
+
+def plan_delete(db: Database, name: str) -> DeletePlan:
+    with db.session() as s:
+        exp = get_experiment(s, name)
+        runs = s.scalar(select(func.count()).select_from(Run).where(Run.experiment_id == exp.id)) or 0
+        mine = s.execute(
+            select(Snapshot.sha256, Snapshot.uri)
+            .join(Run, Run.id == Snapshot.run_id)
+            .where(Run.experiment_id == exp.id)
+        ).all()
+        evaluations = (
+            s.scalar(
+                select(func.count())
+                .select_from(Evaluation)
+                .join(Snapshot, Snapshot.id == Evaluation.snapshot_id)
+                .join(Run, Run.id == Snapshot.run_id)
+                .where(Run.experiment_id == exp.id)
+            )
+            or 0
+        )
+        shas = {sha for sha, _ in mine}
+        elsewhere = (
+            set(
+                s.scalars(
+                    select(Snapshot.sha256)
+                    .join(Run, Run.id == Snapshot.run_id)
+                    .where(Run.experiment_id != exp.id, Snapshot.sha256.in_(shas))
+                )
+            )
+            if shas
+            else set()
+        )
+    uris = {sha: uri for sha, uri in mine}
+    return DeletePlan(
+        experiment=name,
+        runs=int(runs),
+        snapshots=len(mine),
+        evaluations=int(evaluations),
+        objects=tuple(sorted(uris[sha] for sha in shas - elsewhere)),
+        shared=len(shas & elsewhere),
+    )
+
+
+def delete_experiment(db: Database, store: SnapshotStore, plan: DeletePlan) -> int:
+    """Delete the experiment's rows (runs, snapshots, evaluations, episodes, metrics, tags, notes, scheduler
+    records), then the store objects no other experiment names; the number of objects removed.
+
+    Rows go first: an object left behind by a failure afterwards is unreferenced and harmless.
+    """
+    with db.session() as s:
+        exp = get_experiment(s, plan.experiment)
+        run_ids = select(Run.id).where(Run.experiment_id == exp.id).scalar_subquery()
+        snap_ids = select(Snapshot.id).where(Snapshot.run_id.in_(run_ids)).scalar_subquery()
+        eval_ids = select(Evaluation.id).where(Evaluation.snapshot_id.in_(snap_ids)).scalar_subquery()
+        # explicit, child tables first: the same on every backend, whatever its foreign-key settings
+        s.execute(delete(Episode).where(Episode.evaluation_id.in_(eval_ids)))
+        s.execute(delete(Evaluation).where(Evaluation.snapshot_id.in_(snap_ids)))
+        s.execute(delete(Tag).where(Tag.experiment_id == exp.id))
+        s.execute(delete(Note).where(Note.experiment_id == exp.id))
+        s.execute(delete(Snapshot).where(Snapshot.run_id.in_(run_ids)))
+        s.execute(delete(TrainMetric).where(TrainMetric.run_id.in_(run_ids)))
+        s.execute(delete(Run).where(Run.experiment_id == exp.id))
+        s.execute(delete(SchedulerProcess).where(SchedulerProcess.experiment_id == exp.id))
+        s.execute(delete(ExperimentTarget).where(ExperimentTarget.experiment_id == exp.id))
+        s.execute(delete(Experiment).where(Experiment.id == exp.id))
+        still = (
+            set(s.scalars(select(Snapshot.uri).where(Snapshot.uri.in_(plan.objects))))
+            if plan.objects
+            else set()
+        )
+    removed = 0
+    for uri in plan.objects:
+        if uri not in still and store.delete(uri):
+            removed += 1
+    return removed

@@ -1,4 +1,4 @@
-"""`orch submit`, `orch status`, `orch resume`, `orch cancel`."""
+"""`orch submit`, `orch resume`, `orch cancel`."""
 
 from __future__ import annotations
 
@@ -7,17 +7,19 @@ import socket
 from pathlib import Path
 
 import typer
-from rich.table import Table
 
 from orchestrator.commands.common import (
     DbOption,
     StoreOption,
     err_console,
+    existing_database,
+    naming_experiment,
     out_console,
     print_json,
     settings_from,
     shows_errors,
 )
+from orchestrator.commands.tables import plural, print_table
 from orchestrator.errors import BadInputError
 from orchestrator.settings import Settings
 
@@ -45,7 +47,11 @@ def _available_algorithms() -> tuple[str, ...]:
 def submit_command(
     grid: Path = typer.Argument(..., help="Grid file (YAML).", show_default=False),
     wait: bool = typer.Option(False, "--wait", help="Run the scheduler here and show progress bars."),
-    dry_run: bool = typer.Option(False, "--dry-run", help="Show what the grid expands to; change nothing."),
+    dry_run: bool = typer.Option(
+        False,
+        "--dry-run",
+        help="Show what the grid expands to (and, for an existing name, which runs are new).",
+    ),
     json_output: bool = typer.Option(False, "--json", help="Print the outcome as JSON."),
     train_cpus: int = TrainCpusOption,
     db: str | None = DbOption,
@@ -56,10 +62,9 @@ def submit_command(
 
     spec = load_grid(grid, available_algorithms=_available_algorithms())
     settings = settings_from(db, store)
+    notes = rounding_notes(spec)
     if dry_run:
-        from orchestrator.estimate import describe_grid
-
-        describe_grid(spec, settings, json_output=json_output)
+        _dry_run(spec, settings, notes, json_output=json_output)
         return
 
     from orchestrator.experiments import record_grid
@@ -71,29 +76,99 @@ def submit_command(
         print_json(
             {
                 "experiment": outcome.experiment,
+                "database": settings.db_url,
                 "created": outcome.created,
                 "new_runs": outcome.new_runs,
                 "existing_runs": outcome.existing_runs,
                 "new_targets": outcome.new_targets,
+                "notes": notes,
             }
         )
-    elif outcome.created:
-        console.print(
-            f"experiment [bold]{spec.name}[/]: {outcome.new_runs} runs, {len(spec.evaluate.targets)} targets"
-        )
-    elif outcome.changed:
-        console.print(
-            f"experiment [bold]{spec.name}[/] exists: {outcome.new_runs} new runs, "
-            f"{outcome.existing_runs} already there, {outcome.new_targets} new targets"
-        )
     else:
-        console.print(
-            f"experiment [bold]{spec.name}[/] exists and this grid adds nothing new "
-            f"({outcome.existing_runs} runs already recorded)"
-        )
-        _say_whats_next(database, settings, spec.name)
+        for note in notes:
+            console.print(note, markup=False)
+        if outcome.created:
+            console.print(
+                f"experiment [bold]{spec.name}[/]: {plural(outcome.new_runs, 'run')}, "
+                f"{plural(len(spec.evaluate.targets), 'target')}; results go to {settings.db_url}"
+            )
+        elif outcome.changed:
+            console.print(
+                f"experiment [bold]{spec.name}[/] exists: {plural(outcome.new_runs, 'new run')}, "
+                f"{outcome.existing_runs:,} already there, {plural(outcome.new_targets, 'new target')}"
+            )
+        else:
+            console.print(
+                f"experiment [bold]{spec.name}[/] exists and this grid adds nothing new "
+                f"({plural(outcome.existing_runs, 'run')} already recorded)"
+            )
+    if not outcome.changed:
+        if not json_output:
+            _say_whats_next(database, settings, spec.name)
         return
     _start_scheduler(database, settings, spec.name, wait=wait, quiet=json_output, train_cpus=train_cpus)
+
+
+def rounding_notes(spec) -> list[str]:  # type: ignore[no-untyped-def]
+    """One line per requested total_timesteps that training rounds up to whole iterations."""
+    seen: dict[tuple[int, int], int] = {}
+    for r in spec.runs:
+        asked = int(r.config["total_timesteps"])
+        if r.total_timesteps != asked:
+            seen.setdefault((asked, r.total_timesteps), r.total_timesteps // r.total_iterations)
+    return [
+        f"total_timesteps {asked:,} is rounded up to whole iterations: {actual:,} env steps "
+        f"({plural(actual // per, 'iteration')} of {per:,} steps)"
+        for (asked, actual), per in seen.items()
+    ]
+
+
+def _dry_run(spec, settings: Settings, notes: list[str], *, json_output: bool) -> None:  # type: ignore[no-untyped-def]
+    from orchestrator.estimate import describe_grid
+    from orchestrator.experiments import plan_resubmit, refuse_changed
+
+    plan = None
+    if settings.database_exists():
+        database = existing_database(settings)
+        try:
+            plan = plan_resubmit(database, spec)
+        finally:
+            database.dispose()
+    if plan is not None:
+        refuse_changed(spec, plan.changed)
+    if json_output:
+        extra = {"notes": notes, "database": settings.db_url, "exists": plan is not None}
+        if plan is not None:
+            extra.update(
+                {
+                    "new_run_keys": list(plan.new),
+                    "existing_run_keys": list(plan.existing),
+                    "new_targets": list(plan.new_targets),
+                }
+            )
+        describe_grid(spec, settings, json_output=True, extra=extra)
+        return
+    describe_grid(spec, settings, json_output=False)
+    console = out_console()
+    for note in notes:
+        console.print(note, markup=False)
+    if plan is None:
+        console.print(f"new experiment; it would be recorded in {settings.db_url}", markup=False)
+        return
+    console.print(
+        f"experiment {spec.name} exists in {settings.db_url}: {plural(len(plan.new), 'run')} would be new, "
+        f"{len(plan.existing):,} exist; {plural(len(plan.new_targets), 'new target')}",
+        markup=False,
+    )
+    from orchestrator.spec import configuration_labels
+
+    new = set(plan.new)
+    labels = configuration_labels([r.config for r in spec.runs])
+    rows = [
+        [r.key, label, str(r.seed), "new" if r.key in new else "exists"]
+        for r, label in zip(spec.runs, labels, strict=True)
+    ]
+    print_table(console, ["run key", "configuration", "seed", "state"], rows)
 
 
 def _say_whats_next(database, settings: Settings, name: str) -> None:  # type: ignore[no-untyped-def]
@@ -185,109 +260,6 @@ def _print_results_location(settings: Settings, name: str, status: str) -> None:
     console.print(f"  orch sql \"SELECT * FROM buffer_results WHERE experiment='{name}' LIMIT 5\"")
 
 
-def _evaluation_faults(x) -> str:  # type: ignore[no-untyped-def]
-    faults = [
-        f"{n} {what}"
-        for n, what in ((x.evaluations_non_finite, "non-finite"), (x.evaluations_failed, "failed"))
-        if n
-    ]
-    return f" ({', '.join(faults)})" if faults else ""
-
-
-@shows_errors
-def status_command(
-    experiment: str | None = typer.Argument(None, help="An experiment's name (default: all)."),
-    json_output: bool = typer.Option(False, "--json", help="Print JSON for scripts."),
-    db: str | None = DbOption,
-) -> None:
-    """Runs by state, progress, evaluations done/total, and whether the scheduler is alive."""
-    from db.queries import experiment_summaries
-
-    settings = settings_from(db)
-    database = _database(settings)
-    with database.session() as s:
-        summaries = experiment_summaries(s, experiment, with_runs=experiment is not None)
-    if json_output:
-        data = [x.to_dict() for x in summaries]
-        print_json(data[0] if experiment is not None else data)
-        return
-    console = out_console()
-    if not summaries:
-        console.print("no experiments yet; start one with `orch submit GRID.yaml`")
-        return
-    table = Table(title=f"experiments in {settings.db_url}")
-    for col in ("experiment", "status", "runs done", "env steps", "snapshots", "evaluations", "scheduler"):
-        table.add_column(col, overflow="fold")
-    for x in summaries:
-        active = {k: n for k, n in x.runs_by_status.items() if k != "finished"}
-        runs = f"{x.runs_by_status.get('finished', 0)}/{x.runs}"
-        if active:
-            runs += " (" + ", ".join(f"{n} {k}" for k, n in sorted(active.items())) + ")"
-        table.add_row(
-            x.name,
-            _status_text(x),
-            runs,
-            f"{_si(x.timesteps_done)}/{_si(x.total_timesteps)}",
-            str(x.snapshots),
-            f"{x.evaluations_done}/{x.evaluations_expected}" + _evaluation_faults(x),
-            _scheduler_text(x.scheduler),
-        )
-    console.print(table)
-    if experiment is not None:
-        x = summaries[0]
-        from orchestrator.spec import configuration_labels
-
-        runs_table = Table(title=f"runs of {x.name}")
-        for col in ("run", "configuration", "seed", "status", "iterations", "attempts", "error"):
-            runs_table.add_column(col, overflow="fold")
-        labels = configuration_labels([r.config for r in x.run_details])
-        for r, label in zip(x.run_details, labels, strict=True):
-            runs_table.add_row(
-                str(r.id),
-                label,
-                str(r.seed),
-                r.status,
-                f"{r.iterations_done}/{r.total_iterations}",
-                str(r.attempts),
-                (r.error or "")[:80],
-            )
-        console.print(runs_table)
-        if x.scheduler is not None:
-            sched = x.scheduler
-            console.print(
-                f"scheduler pid {sched.pid} on {sched.host}, last heartbeat {sched.heartbeat_age_s:.0f}s ago"
-                + (f"; log: {sched.log_path}" if sched.log_path else "")
-            )
-    interrupted = [x.name for x in summaries if _status_text(x) == "interrupted"]
-    for name in interrupted:
-        console.print(f"{name} was interrupted: `orch resume {name}` continues it")
-
-
-def _si(n: int) -> str:
-    for unit, size in (("G", 1e9), ("M", 1e6), ("k", 1e3)):
-        if n >= size:
-            return f"{n / size:.3g}{unit}"
-    return str(n)
-
-
-def _status_text(summary) -> str:  # type: ignore[no-untyped-def]
-    """A running experiment whose scheduler is gone is interrupted, whatever the row says."""
-    sched = summary.scheduler
-    if summary.status in ("running", "pending") and sched is not None and not sched.alive:
-        return "interrupted"
-    return summary.status
-
-
-def _scheduler_text(sched) -> str:  # type: ignore[no-untyped-def]
-    if sched is None:
-        return "never started"
-    if sched.alive:
-        return f"alive (pid {sched.pid})"
-    if sched.stopped_at is not None:
-        return "stopped"
-    return f"dead (no heartbeat for {sched.heartbeat_age_s:.0f}s)"
-
-
 @shows_errors
 def resume_command(
     experiment: str = typer.Argument(..., help="The experiment to continue."),
@@ -307,8 +279,9 @@ def resume_command(
     from orchestrator.experiments import prepare_resume, retrain_run
 
     settings = settings_from(db, store)
-    database = _database(settings)
-    _refuse_if_running(database, experiment)
+    database = existing_database(settings)
+    with naming_experiment(database, settings, experiment):
+        _refuse_if_running(database, experiment)
     console = out_console()
     for run_id in run:
         retrain = retrain_run(database, experiment, run_id, SnapshotStore(settings.store_url).verify)
@@ -319,7 +292,9 @@ def resume_command(
     if runs == 0 and evals == 0:
         console.print(f"experiment {experiment}: nothing left to do")
         return
-    console.print(f"experiment {experiment}: {runs} runs to continue, {evals} evaluations to do")
+    console.print(
+        f"experiment {experiment}: {plural(runs, 'run')} to continue, {plural(evals, 'evaluation')} to do"
+    )
     _start_scheduler(database, settings, experiment, wait=wait, train_cpus=train_cpus)
 
 
@@ -332,10 +307,19 @@ def cancel_command(
     from orchestrator.experiments import request_cancel
 
     settings = settings_from(db)
-    database = _database(settings)
-    n = request_cancel(database, experiment)
-    live = _live_scheduler(database, experiment)
+    database = existing_database(settings)
+    with naming_experiment(database, settings, experiment):
+        outcome = request_cancel(database, experiment)
     console = out_console()
-    console.print(f"experiment {experiment} cancelled: {n} unfinished runs stopped")
+    if not outcome.changed:
+        console.print(
+            f"experiment {experiment} is {outcome.status}: nothing to cancel, nothing changed"
+            + ("; its results stay as they are" if outcome.status == "finished" else "")
+        )
+        return
+    live = _live_scheduler(database, experiment)
+    console.print(
+        f"experiment {experiment} cancelled: {plural(outcome.runs_stopped, 'unfinished run')} stopped"
+    )
     if live is not None:
         console.print(f"its scheduler (pid {live.pid}) stops its jobs within a few seconds")

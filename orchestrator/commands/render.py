@@ -6,7 +6,15 @@ from pathlib import Path
 
 import typer
 
-from orchestrator.commands.common import DbOption, StoreOption, out_console, settings_from, shows_errors
+from orchestrator.commands.common import (
+    DbOption,
+    StoreOption,
+    existing_database,
+    naming_experiment,
+    out_console,
+    settings_from,
+    shows_errors,
+)
 from orchestrator.errors import BadInputError, OrchError
 
 
@@ -34,7 +42,6 @@ def render_command(
 ) -> None:
     """A snapshot's deterministic rollout as a video, with the target and the return in each frame."""
     from db.results import find_snapshot
-    from db.session import Database
     from workers.envs.render import NoGLBackendError
     from workers.video import FORMATS, render_video
 
@@ -43,9 +50,9 @@ def render_command(
     if not output.parent.is_dir():
         raise BadInputError(f"cannot write {output}: no directory {output.parent}")
     settings = settings_from(db, store)
-    database = Database(settings.db_url, create=False)
+    database = existing_database(settings)
     try:
-        with database.session() as s:
+        with naming_experiment(database, settings, experiment), database.session() as s:
             ref = find_snapshot(s, experiment, run, iteration)
             if target is None:
                 from db.queries import get_experiment

@@ -6,7 +6,15 @@ from pathlib import Path
 
 import typer
 
-from orchestrator.commands.common import DbOption, StoreOption, out_console, settings_from, shows_errors
+from orchestrator.commands.common import (
+    DbOption,
+    StoreOption,
+    existing_database,
+    naming_experiment,
+    out_console,
+    settings_from,
+    shows_errors,
+)
 from orchestrator.errors import BadInputError
 
 X_HELP = (
@@ -64,7 +72,6 @@ def report_command(
 ) -> None:
     """Plots and tables of experiments' results (Plotly, works offline)."""
     from db.results import experiment_results
-    from db.session import Database
     from orchestrator.report import X_AXES, TableOptions, build_report, combine
 
     if x not in X_AXES:
@@ -73,10 +80,13 @@ def report_command(
         config=config, iterations=_iterations(iterations), validation=validation, best_on=best_on, top=top
     )
     settings = settings_from(db, store)
-    database = Database(settings.db_url)
+    database = existing_database(settings)
     try:
-        with database.session() as s:
-            results = combine([experiment_results(s, name) for name in experiments])
+        loaded = []
+        for name in experiments:
+            with naming_experiment(database, settings, name), database.session() as s:
+                loaded.append(experiment_results(s, name))
+        results = combine(loaded)
     finally:
         database.dispose()
     sections, extras = None, None

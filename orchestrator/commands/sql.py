@@ -7,9 +7,16 @@ import json
 import sys
 
 import typer
-from rich.table import Table
 
-from orchestrator.commands.common import DbOption, fail, out_console, settings_from, shows_errors
+from orchestrator.commands.common import (
+    DbOption,
+    existing_database,
+    fail,
+    out_console,
+    settings_from,
+    shows_errors,
+)
+from orchestrator.commands.tables import plural, print_table
 from orchestrator.errors import EXIT_BAD_INPUT
 
 MAX_TABLE_ROWS = 1000
@@ -40,6 +47,7 @@ def sql_command(
     if csv_output and json_output:
         raise fail("--csv and --json exclude each other", code=EXIT_BAD_INPUT)
     settings = settings_from(db)
+    existing_database(settings).dispose()  # exit 2 naming the URL when there is none; creates nothing
     with stream_readonly_query(settings.db_url, query, timeout_s=timeout) as (columns, rows):
         if json_output:
             out, n = sys.stdout, 0
@@ -58,17 +66,29 @@ def sql_command(
         else:
             shown = [r for _, r in zip(range(max_rows), rows, strict=False)]
             hidden = sum(1 for _ in rows)
-            table = Table(*columns)
-            for r in shown:
-                table.add_row(
-                    *("" if v is None else f"{v:.6g}" if isinstance(v, float) else str(v) for v in r)
-                )
-            out_console().print(table)
+            console = out_console()
+            numeric = [
+                c
+                for i, c in enumerate(columns)
+                if shown and all(isinstance(r[i], (int, float)) for r in shown)
+            ]
+            print_table(console, columns, [[_cell(v) for v in r] for r in shown], right=numeric)
             if hidden:
-                out_console().print(
-                    f"{len(shown)} of {len(shown) + hidden} rows shown ({hidden} not shown); "
+                console.print(
+                    f"{len(shown):,} of {len(shown) + hidden:,} rows shown ({hidden:,} not shown); "
                     "--csv or --json prints them all, --max-rows N shows more",
                     style="dim",
+                    markup=False,
                 )
             else:
-                out_console().print(f"{len(shown)} rows", style="dim")
+                console.print(plural(len(shown), "row"), style="dim", markup=False)
+
+
+def _cell(value: object) -> str:
+    if value is None:
+        return ""
+    if isinstance(value, float):
+        return f"{value:.6g}"
+    if isinstance(value, bytes):
+        return f"<{len(value):,} bytes>"
+    return str(value)

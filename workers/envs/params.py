@@ -109,7 +109,7 @@ PARAMS: dict[str, tuple[ParamSpec, ...]] = {
         ParamSpec(
             name="torso_mass",
             kind="float",
-            doc="torso mass in absolute units; its inertia scales with it",
+            doc="torso mass in kg; its inertia scales with it",
             default=HOPPER_TORSO_MASS,
             minimum=0.0,
             min_inclusive=False,

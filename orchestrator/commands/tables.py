@@ -1,0 +1,116 @@
+"""Tables that read: fitted to the terminal, one record per block when a row does not fit, plain when piped.
+
+- On a terminal, a table whose columns fit (wrapping cells only between words) is drawn as a Rich
+  table; headers and values never break inside a word.
+- On a terminal too narrow for that, each row is printed as a block of ``column | value`` lines, as
+  psql's expanded mode (``\\x``) does.
+- When stdout is not a terminal, columns are aligned with spaces, without box drawing, colour or
+  truncation, so the output can be read in a log and cut with standard tools.
+"""
+
+from __future__ import annotations
+
+import textwrap
+from collections.abc import Sequence
+
+from rich.console import Console
+from rich.measure import Measurement
+from rich.table import Table
+
+GAP = "  "
+
+
+def plural(n: int, word: str, many: str | None = None) -> str:
+    """'1 run', '2 runs', '0 runs' (`many` for irregular plurals)."""
+    return f"{n:,} {word if n == 1 else (many or word + 's')}"
+
+
+def print_table(
+    console: Console,
+    columns: Sequence[str],
+    rows: Sequence[Sequence[str]],
+    *,
+    title: str | None = None,
+    right: Sequence[str] = (),
+    expanded: bool | None = None,
+) -> None:
+    """Print `rows` (already formatted as strings) under `columns` in the form the console suits.
+
+    `right` names columns aligned to the right (numbers); `expanded` forces (True) or forbids (False)
+    the one-record-per-block form on a terminal; None chooses it when the table does not fit.
+    """
+    if not console.is_terminal:
+        _print_plain(console, columns, rows, title=title, right=right)
+        return
+    table = _rich_table(columns, rows, title=title, right=right)
+    if expanded is None:
+        expanded = bool(columns) and not fits(console, table)
+    if expanded:
+        _print_expanded(console, columns, rows, title=title)
+    else:
+        console.print(table)
+
+
+def fits(console: Console, table: Table) -> bool:
+    """Whether `table` fits the console's width with cells wrapped only between words."""
+    return Measurement.get(console, console.options, table).minimum <= console.width
+
+
+def _rich_table(
+    columns: Sequence[str], rows: Sequence[Sequence[str]], *, title: str | None, right: Sequence[str]
+) -> Table:
+    table = Table(title=title, title_justify="left")
+    for name in columns:
+        table.add_column(name, justify="right" if name in right else "left", overflow="fold")
+    for row in rows:
+        table.add_row(*row)
+    return table
+
+
+def _print_plain(
+    console: Console,
+    columns: Sequence[str],
+    rows: Sequence[Sequence[str]],
+    *,
+    title: str | None,
+    right: Sequence[str],
+) -> None:
+    if title:
+        _line(console, title)
+    cells = [[_one_line(c) for c in columns], *([_one_line(c) for c in row] for row in rows)]
+    widths = [max(len(r[i]) for r in cells) for i in range(len(columns))]
+    for row in cells:
+        parts = [
+            c.rjust(w) if name in right else c.ljust(w)
+            for c, w, name in zip(row, widths, columns, strict=True)
+        ]
+        _line(console, GAP.join(parts).rstrip())
+
+
+def _print_expanded(
+    console: Console, columns: Sequence[str], rows: Sequence[Sequence[str]], *, title: str | None
+) -> None:
+    if title:
+        _line(console, title)
+    label_width = max(len(c) for c in columns)
+    value_width = max(console.width - label_width - 3, 16)
+    for n, row in enumerate(rows, start=1):
+        header = f"-[ RECORD {n} ]"
+        _line(console, header + "-" * max(console.width - len(header) - 1, 3))
+        for name, value in zip(columns, row, strict=True):
+            lines = [
+                piece
+                for part in (value.splitlines() or [""])
+                for piece in (textwrap.wrap(part, value_width, break_on_hyphens=False) or [""])
+            ]
+            _line(console, f"{name.ljust(label_width)} | {lines[0]}".rstrip())
+            for more in lines[1:]:
+                _line(console, f"{' ' * label_width} | {more}".rstrip())
+
+
+def _one_line(value: str) -> str:
+    return " ".join(value.split("\n"))
+
+
+def _line(console: Console, text: str) -> None:
+    console.print(text, markup=False, highlight=False, soft_wrap=True, emoji=False)

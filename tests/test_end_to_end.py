@@ -277,6 +277,7 @@ def test_cancel_stops_a_running_experiment(workdir: Path) -> None:
 
 @pytest.mark.parametrize("command", ["status", "resume", "cancel", "report"])
 def test_unknown_experiment_is_exit_2(command: str, workdir: Path) -> None:
+    Database(os.environ["ORCH_DB_URL"]).dispose()  # an empty database: reading commands create none
     result = CliRunner().invoke(app, [command, "no-such-experiment"])
     assert result.exit_code == 2, result.output
     assert "no experiment named 'no-such-experiment'" in result.output

@@ -251,7 +251,7 @@ def test_cli_writes_the_report(results_db: Database, tmp_path: Path) -> None:
 def test_cli_unknown_experiment_is_one_line_and_exit_2(results_db: Database) -> None:
     result = CliRunner().invoke(app, ["report", "nope", "--db", results_db.url])
     assert result.exit_code == 2
-    assert result.stderr.splitlines()[0] == "error: no experiment named 'nope'"
+    assert result.stderr.splitlines()[0] == f"error: no experiment named 'nope' in {results_db.url}"
 
 
 def test_cli_experiment_without_evaluations_says_so(db: Database, tmp_path: Path) -> None:

@@ -235,7 +235,7 @@ def test_a_failing_query_is_one_line_exit_2_with_the_tables_as_hint(
 
 def test_no_database(tmp_path: Path) -> None:
     result = orch_sql(tmp_path / "missing.db", "SELECT 1")
-    assert result.exit_code == 1 and "no database" in result.stderr
+    assert result.exit_code == 2 and f"no database at sqlite:///{tmp_path / 'missing.db'}" in result.stderr
     assert not (tmp_path / "missing.db").exists()
 
 

@@ -13,6 +13,7 @@ code and the block after it must be the CSV it prints.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import hashlib
 import io
 import random
@@ -27,8 +28,9 @@ GRID = ROOT / "configs" / "quickstart.yaml"
 BLOCK = re.compile(r"```sql\n(?P<sql>.*?)```\n\n```\n(?P<out>.*?)```", re.DOTALL)
 
 
-def build(db_url: str) -> None:
-    """Record the quickstart experiment with deterministic training and evaluation rows."""
+def build(db_url: str, name: str | None = None) -> None:
+    """Record the quickstart experiment (under `name` if given) with deterministic training and evaluation
+    rows."""
     from sqlalchemy import select
 
     from db.models import (
@@ -47,6 +49,8 @@ def build(db_url: str) -> None:
     from orchestrator.spec import load_grid
 
     grid = load_grid(GRID)
+    if name is not None:
+        grid = dataclasses.replace(grid, name=name)
     db = Database(db_url)
     try:
         record_grid(db, grid)

@@ -33,7 +33,9 @@ def test_every_documented_output_is_what_the_query_prints(documented) -> None:  
     blocks = doc.outputs(url, doc.DOC.read_text())
     assert len(blocks) >= 11  # the overview and the ten questions
     for query, shown, got in blocks:
-        assert shown == got, f"docs/queries.md is stale after:\n{query}\n(run `python docs/queries_doc.py --write`)"
+        assert shown == got, (
+            f"docs/queries.md is stale after:\n{query}\n(run `python docs/queries_doc.py --write`)"
+        )
 
 
 def test_the_documented_experiment_is_the_quickstart_grid_as_submitted(documented) -> None:  # type: ignore[no-untyped-def]
@@ -45,5 +47,7 @@ def test_the_documented_experiment_is_the_quickstart_grid_as_submitted(documente
 
 def test_a_changed_output_is_caught(documented) -> None:  # type: ignore[no-untyped-def]
     doc, url = documented
-    text = doc.DOC.read_text().replace("quickstart,1,ppo,0.01,0,finished", "quickstart,1,ppo,0.01,0,failed", 1)
+    text = doc.DOC.read_text().replace(
+        "quickstart,1,ppo,0.01,0,finished", "quickstart,1,ppo,0.01,0,failed", 1
+    )
     assert any(shown != got for _, shown, got in doc.outputs(url, text))

@@ -267,6 +267,10 @@ def _watch(database, name: str, interval: float, *, json_output: bool) -> None: 
     last: Any = None
     while True:
         status, header, columns, rows = live_view(database, name)
+        if status in ENDED:
+            # the view's queries are not one snapshot on SQLite: a scheduler that stopped between
+            # them looks like an interruption, so an end is read twice
+            status, header, columns, rows = live_view(database, name)
         if json_output:
             current: Any = {
                 "status": status,

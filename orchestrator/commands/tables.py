@@ -1,7 +1,7 @@
-"""Tables that read: fitted to the terminal, one record per block when a row does not fit, plain when piped.
+"""Tables that read: fitted to the terminal, a block per record when a row does not fit, plain when piped.
 
 - On a terminal, a table whose columns fit (wrapping cells only between words) is drawn as a Rich
-  table; headers and values never break inside a word.
+  table with a rule under its header; headers and values never break inside a word.
 - On a terminal too narrow for that, each row is printed as a block of ``column | value`` lines, as
   psql's expanded mode (``\\x``) does.
 - When stdout is not a terminal, columns are aligned with spaces, without box drawing, colour or
@@ -13,8 +13,8 @@ from __future__ import annotations
 import textwrap
 from collections.abc import Sequence
 
+from rich import box
 from rich.console import Console
-from rich.measure import Measurement
 from rich.table import Table
 
 GAP = "  "
@@ -39,44 +39,58 @@ def print_table(
     `right` names columns aligned to the right (numbers); `expanded` forces (True) or forbids (False)
     the one-record-per-block form on a terminal; None chooses it when the table does not fit.
     """
+    if title:  # on a line of its own: a long URL in it stays whole
+        _line(console, title)
     if not console.is_terminal:
-        _print_plain(console, columns, rows, title=title, right=right)
+        _print_plain(console, columns, rows, right=right)
         return
-    table = _rich_table(columns, rows, title=title, right=right)
     if expanded is None:
-        expanded = bool(columns) and not fits(console, table)
+        expanded = bool(columns) and min_width(columns, rows) > console.width
     if expanded:
-        _print_expanded(console, columns, rows, title=title)
+        _print_expanded(console, columns, rows)
     else:
-        console.print(table)
+        console.print(_rich_table(columns, rows, right=right, width=console.width))
 
 
-def fits(console: Console, table: Table) -> bool:
-    """Whether `table` fits the console's width with cells wrapped only between words."""
-    return Measurement.get(console, console.options, table).minimum <= console.width
+def min_width(columns: Sequence[str], rows: Sequence[Sequence[str]]) -> int:
+    """The narrowest a boxed table of these cells can be with cells wrapped only between words."""
+    longest = [max(len(w) for w in (name.split() or [""])) for name in columns]
+    for row in rows:
+        for i, cell in enumerate(row):
+            longest[i] = max(longest[i], max((len(w) for w in cell.split()), default=0))
+    return sum(longest) + 3 * len(columns) - 3  # three spaces between columns, none at the edges
 
 
 def _rich_table(
-    columns: Sequence[str], rows: Sequence[Sequence[str]], *, title: str | None, right: Sequence[str]
+    columns: Sequence[str], rows: Sequence[Sequence[str]], *, right: Sequence[str], width: int
 ) -> Table:
-    table = Table(title=title, title_justify="left")
-    for name in columns:
-        table.add_column(name, justify="right" if name in right else "left", overflow="fold")
+    """A table with the column widths chosen here: the widest columns give way first, down to their
+    longest word, so Rich never has to break a word."""
+    cells = [list(columns), *(list(r) for r in rows)]
+    natural = [
+        max(len(line) for row in cells for line in (row[i].splitlines() or [""])) for i in range(len(columns))
+    ]
+    minimum = [max(len(w) for row in cells for w in (row[i].split() or [""])) for i in range(len(columns))]
+    widths = list(natural)
+    excess = sum(widths) + 3 * len(columns) - 3 - width
+    while excess > 0:
+        shrinkable = [i for i in range(len(widths)) if widths[i] > minimum[i]]
+        if not shrinkable:
+            break
+        widest = max(shrinkable, key=lambda i: widths[i])
+        widths[widest] -= 1
+        excess -= 1
+    table = Table(box=box.SIMPLE_HEAD, show_edge=False, pad_edge=False)
+    for name, w in zip(columns, widths, strict=True):
+        table.add_column(name, justify="right" if name in right else "left", overflow="fold", width=w)
     for row in rows:
         table.add_row(*row)
     return table
 
 
 def _print_plain(
-    console: Console,
-    columns: Sequence[str],
-    rows: Sequence[Sequence[str]],
-    *,
-    title: str | None,
-    right: Sequence[str],
+    console: Console, columns: Sequence[str], rows: Sequence[Sequence[str]], *, right: Sequence[str]
 ) -> None:
-    if title:
-        _line(console, title)
     cells = [[_one_line(c) for c in columns], *([_one_line(c) for c in row] for row in rows)]
     widths = [max(len(r[i]) for r in cells) for i in range(len(columns))]
     for row in cells:
@@ -87,11 +101,7 @@ def _print_plain(
         _line(console, GAP.join(parts).rstrip())
 
 
-def _print_expanded(
-    console: Console, columns: Sequence[str], rows: Sequence[Sequence[str]], *, title: str | None
-) -> None:
-    if title:
-        _line(console, title)
+def _print_expanded(console: Console, columns: Sequence[str], rows: Sequence[Sequence[str]]) -> None:
     label_width = max(len(c) for c in columns)
     value_width = max(console.width - label_width - 3, 16)
     for n, row in enumerate(rows, start=1):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -247,7 +248,7 @@ def test_detached_scheduler_survives_its_terminal_and_resume_after_a_crash(workd
     os.kill(first["scheduler"]["pid"], signal.SIGKILL)  # the scheduler crashes mid-experiment
     _wait_for(lambda: not _pid_alive(first["scheduler"]["pid"]))
     resumed = _orch("resume", "detached", "--wait")
-    assert "runs to continue" in resumed.stdout
+    assert re.search(r"\b[12] runs? to continue", resumed.stdout)
     final = _status("detached")
     assert final["status"] == "finished"
     assert final["runs_by_status"] == {"finished": 2}

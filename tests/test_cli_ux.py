@@ -84,6 +84,7 @@ READING = [
     ["status", "quickstart"],
     ["status", "quickstart", "--watch"],
     ["report", "quickstart"],
+    ["render", "quickstart", "--run", "1", "-o", "clip.gif"],
     ["sql", "SELECT 1"],
     ["cancel", "quickstart"],
     ["resume", "quickstart"],

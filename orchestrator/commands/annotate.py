@@ -86,7 +86,7 @@ def delete_command(
     from orchestrator.experiments import delete_experiment, plan_delete
 
     settings = settings_from(db, store)
-    database = existing_database(settings)
+    database = _writable(settings)
     with naming_experiment(database, settings, experiment):
         _refuse_if_running(database, experiment)
         plan = plan_delete(database, experiment)

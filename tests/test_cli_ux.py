@@ -177,10 +177,8 @@ def test_piped_output_is_plain_aligned_text(project: Path) -> None:
     assert result.exit_code == 0
     lines = result.stdout.splitlines()
     assert not BOX & set(result.stdout) and "…" not in result.stdout and "\x1b" not in result.stdout
-    assert lines[0].split() == [
-        "experiment", "run_id", "algorithm", "clip", "seed", "role", "iteration", "timesteps", "target",
-        "episodes", "mean_return", "std_return", "snapshot_id", "run_key", "mean_length",
-    ]  # fmt: skip
+    header = orch("sql", QUERY, "--csv").stdout.splitlines()[0].split(",")
+    assert lines[0].split() == header and "run_key" in header
     assert len(lines) == 7 and lines[-1] == "5 rows"
     starts = {line.index("protagonist") for line in lines[1:6]}
     assert len(starts) == 1  # aligned

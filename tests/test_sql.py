@@ -407,7 +407,8 @@ def test_the_table_shows_a_capped_number_of_rows_and_says_how_many_it_left_out(d
     query = "WITH RECURSIVE n(x) AS (SELECT 1 UNION ALL SELECT x + 1 FROM n WHERE x < 2500) SELECT x FROM n"
     result = orch_sql(db_path, query)
     assert result.exit_code == 0, result.output
-    assert "│ 1000 │" in result.stdout and "│ 1001 │" not in result.stdout
+    shown = [line.strip() for line in result.stdout.splitlines()]
+    assert "1000" in shown and "1001" not in shown
     assert "1000 of 2500 rows shown (1500 not shown); --csv or --json prints them all" in result.stdout
     fewer = orch_sql(db_path, query, "--max-rows", "10")
     assert "10 of 2500 rows shown" in fewer.stdout

@@ -75,7 +75,7 @@ def sql_command(
             print_table(console, columns, [[_cell(v) for v in r] for r in shown], right=numeric)
             if hidden:
                 console.print(
-                    f"{len(shown):,} of {len(shown) + hidden:,} rows shown ({hidden:,} not shown); "
+                    f"{len(shown)} of {len(shown) + hidden} rows shown ({hidden} not shown); "
                     "--csv or --json prints them all, --max-rows N shows more",
                     style="dim",
                     markup=False,

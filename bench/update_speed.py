@@ -1,4 +1,4 @@
-"""Speed of the PPO update: autograd reference against the hand-written (fused) step.
+"""Speed of the PPO update: the autograd backend (the reference) against the manual (hand-written) one.
 
     python bench/update_speed.py              # ~15 s on 2 cores
     python bench/update_speed.py --repeats 3  # quicker
@@ -10,9 +10,11 @@ Every variant runs on torch with one intra-op thread and starts from the same ne
 state; the variants alternate within each repeat, and each figure is seconds per `ppo_update` call
 (min and median over the repeats, after one warm-up call each).
 
-  autograd      `ppo._joint_epochs`: the fallback path (and what ran before with one CPU)
-  fused         `fused_update.fused_epochs` on one thread: `ppo_update` with ORCH_ENV_THREADS=1
+  autograd      `ppo_update(backend="autograd")`: `update.autograd_epochs`, the reference
+  fused         `ppo_update(backend="manual")` on one thread (ORCH_ENV_THREADS=1)
   fused_2thr    the same with the critic's steps on a helper thread: `ppo_update` with 2 CPUs
+
+(the variants keep the names of the figures recorded in BENCHMARKS.md)
 
 The last line printed is one JSON object; `max_param_diff` is the largest absolute difference of any
 parameter after one update from the same start, fused against autograd, and
@@ -36,7 +38,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import torch
 
 from bench.common import machine, table
-from workers.algos import fused_update, ppo
+from workers.algos import ppo
+from workers.algos.common import ADAM_BETAS, ADAM_EPS
 from workers.algos.networks import Critic, GaussianPolicy
 from workers.fastenv import THREADS_ENV_VAR
 
@@ -50,8 +53,8 @@ def setup(seed: int):
     optimizer = torch.optim.Adam(
         [*policy.parameters(), *critic.parameters()],
         lr=3e-4,
-        betas=ppo.ADAM_BETAS,
-        eps=ppo.ADAM_EPS,
+        betas=ADAM_BETAS,
+        eps=ADAM_EPS,
         foreach=True,
     )
     obs = torch.randn(N, OBS, generator=g)
@@ -66,16 +69,11 @@ def run(variant: str, start, seed: int) -> tuple[float, list[torch.Tensor]]:
     policy, critic, optimizer, batch = copy.deepcopy(start)
     generator = torch.Generator().manual_seed(seed)
     args = (policy, critic, optimizer, batch, CLIP, EPOCHS, MINIBATCH, ENTROPY_COEF, VF_COEF)
-    fused = mock.patch.object(fused_update, "supports", fused_update.supports)
-    patches = {
-        "autograd": mock.patch.object(fused_update, "supports", lambda *a: False),
-        "fused": fused,
-        "fused_2thr": fused,
-    }
+    backend = "autograd" if variant == "autograd" else "manual"
     threads = "2" if variant == "fused_2thr" else "1"
-    with patches[variant], mock.patch.dict(os.environ, {THREADS_ENV_VAR: threads}):
+    with mock.patch.dict(os.environ, {THREADS_ENV_VAR: threads}):
         started = time.perf_counter()
-        ppo.ppo_update(*args, generator=generator)
+        ppo.ppo_update(*args, generator=generator, backend=backend)
         elapsed = time.perf_counter() - started
     return elapsed, [p.detach().clone() for p in (*policy.parameters(), *critic.parameters())]
 

@@ -20,6 +20,8 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
+from db.store import Role as Role  # defined with the store, which the workers may import
+
 SCHEMA_VERSION = 2
 
 
@@ -49,11 +51,6 @@ class EvaluationStatus(str, enum.Enum):
     """evaluated, but a return is NaN or infinite: mean_return (or std_return) is NULL"""
     FAILED = "failed"
     """not evaluated (its snapshot is corrupt or missing): no episodes, the means are NULL"""
-
-
-class Role(str, enum.Enum):
-    PROTAGONIST = "protagonist"
-    ADVERSARY = "adversary"
 
 
 def _enum(cls: type[enum.Enum], name: str) -> Enum:

@@ -19,6 +19,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from workers.algos.update import Backend
 from workers.evaluate import SnapshotToEvaluate, evaluate
 from workers.train import TrainConfig, Trainer
 
@@ -54,10 +55,12 @@ def state_hash(
     return digest.hexdigest()
 
 
-def run(config: TrainConfig, store_url: str, **algorithm: object) -> tuple[str, str]:
-    """Train `config` to its end (3 iterations); (hash, uri of the last protagonist snapshot)."""
+def run(config: TrainConfig, store_url: str, backend: Backend = "auto") -> tuple[str, str]:
+    """Train `config` to its end (3 iterations) with the update's `backend`; (hash, uri of the last
+    protagonist snapshot)."""
     with Trainer(config, store_url) as trainer:
         assert trainer.algorithm.vec_env.fast and trainer.algorithm.vec_env.processes == 2
+        trainer.algorithm.backend = backend
         results = trainer.run_iterations(3)
         assert trainer.done
         tensors, metadata = trainer.algorithm.state_tensors("protagonist")
@@ -81,11 +84,8 @@ def test_ppo_training_and_evaluation_are_unchanged(tmp_path: Path) -> None:
 
 
 @pytest.mark.usefixtures("two_env_processes")
-def test_ppo_training_by_autograd_is_unchanged(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from workers.algos import fused_update
-
-    monkeypatch.setattr(fused_update, "supports", lambda *a: False)
-    assert run(PPO, f"file://{tmp_path / 'store'}")[0] == RECORDED["ppo-autograd"]
+def test_ppo_training_by_autograd_is_unchanged(tmp_path: Path) -> None:
+    assert run(PPO, f"file://{tmp_path / 'store'}", backend="autograd")[0] == RECORDED["ppo-autograd"]
 
 
 @pytest.mark.usefixtures("two_env_processes")

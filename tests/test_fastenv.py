@@ -26,7 +26,7 @@ from workers.envgroups import EnvProcessError
 from workers.envs import make
 from workers.fastenv import default_threads, fast_spec
 from workers.fastenv.hopper import HopperBatch
-from workers.sampling import VecEnv
+from workers.sampling import LearnerBuffers, VecEnv
 
 
 @pytest.fixture
@@ -435,34 +435,33 @@ def test_collect_with_two_actors_fills_their_columns() -> None:
         vec.collect([actor_params(pro, rms)], torch.zeros(1, 2, 3))
 
 
-def _where_and_sum(arrays: dict[str, np.ndarray], offset: float) -> tuple[int, float]:
-    return os.getpid(), float(arrays["learner.returns"].sum()) + offset
+def _where_and_sum(buffers: LearnerBuffers, offset: float) -> tuple[int, float]:
+    return os.getpid(), float(buffers.returns.sum()) + offset
 
 
-def _fail(arrays: dict[str, np.ndarray]) -> None:
+def _fail(buffers: LearnerBuffers) -> None:
     raise LookupError("failed beside the envs")
 
 
 def test_work_beside_the_envs_runs_in_an_env_process_on_the_shared_buffers() -> None:
     with VecEnv("hopper", 16, seed=0, processes=2, horizon=4) as vec:
-        buffers = vec.learner_buffers()
-        assert buffers is not None
-        obs, returns = buffers
+        executor = vec.executor
+        assert executor is not None
+        obs, returns = executor.buffers
         assert obs.shape == (64, 11) and returns.shape == (64,)
         returns[:] = 0.5
         vec.reset()
-        pending = vec.start_beside(_where_and_sum, 1.0)
+        pending = executor.start(_where_and_sum, 1.0)
         with pytest.raises(RuntimeError, match="still running"):
             vec.step(np.zeros((16, 3)))
         pid, total = pending.result()
         assert pid == vec.env_pids[0] and total == 33.0
         vec.step(np.zeros((16, 3)))  # the envs take commands again
         with pytest.raises(EnvProcessError, match="LookupError: failed beside the envs"):
-            vec.start_beside(_fail).result()
+            executor.start(_fail).result()
         vec.step(np.zeros((16, 3)))
     with VecEnv("hopper", 16, seed=0, processes=1, horizon=4) as vec:
-        assert vec.learner_buffers() is None  # no env process to run it: the caller does the work
-        assert vec.start_beside(_where_and_sum, 2.0).result() == (os.getpid(), 2.0)
+        assert vec.executor is None  # no env process to run it: the caller does the work
 
 
 def test_default_threads(monkeypatch: pytest.MonkeyPatch) -> None:

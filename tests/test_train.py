@@ -11,12 +11,12 @@ import torch
 
 import workers.sampling
 from db.store import SnapshotStore
+from workers.algos.common import schedule_multiplier
 from workers.algos.ppo import (
     PPOBatch,
     collect_rollout,
     make_ppo_batch,
     ppo_update,
-    schedule_multiplier,
 )
 from workers.envs import make
 from workers.sampling import VecEnv

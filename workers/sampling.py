@@ -73,6 +73,33 @@ class Rollout(NamedTuple):
     """[E] int64 their lengths"""
 
 
+class LearnerBuffers(NamedTuple):
+    """Float32 arrays an `EnvExecutor` shares with the env processes, for a learner's batch."""
+
+    obs: np.ndarray
+    """[T * N, obs_dim] normalised observations"""
+    returns: np.ndarray
+    """[T * N] value targets"""
+
+
+class EnvExecutor:
+    """Runs work in the first env process of a VecEnv while the caller goes on (the envs are idle
+    meanwhile: a learner's update does not step them), on `buffers` both processes share."""
+
+    def __init__(self, runner: GroupRunner, buffers: LearnerBuffers) -> None:
+        self._runner = runner
+        self.buffers = buffers
+
+    def start(self, fn: Callable[..., Any], *args: Any) -> Pending:
+        """Run `fn(buffers, *args)` in the env process; `.result()` waits for its return value. Until
+        then the envs take no command."""
+        return self._runner.start_beside(_on_learner_buffers, (fn, args))
+
+
+def _on_learner_buffers(arrays: dict[str, np.ndarray], fn: Callable[..., Any], args: tuple[Any, ...]) -> Any:
+    return fn(LearnerBuffers(arrays["learner.obs"], arrays["learner.returns"]), *args)
+
+
 class VecEnv:
     """N envs made by `workers.envs.make(env_name, **env_kwargs)`; env i is seeded with `seed + i`.
 
@@ -280,20 +307,15 @@ class VecEnv:
             episode_lengths=torch.from_numpy(a["rollout.episode_lengths"][dones]),
         )
 
-    def learner_buffers(self) -> tuple[np.ndarray, np.ndarray] | None:
-        """[T * N, obs_dim] and [T * N] float32 arrays the env processes share, for a learner's
-        batch (normalised observations, value targets) that work beside the envs reads as
-        `arrays["learner.obs"]`, `arrays["learner.returns"]`; None where no env process would run it
-        or the VecEnv has no horizon."""
+    @property
+    def executor(self) -> EnvExecutor | None:
+        """Where a learner's work can run beside the envs, in an env process, on buffers for a batch of
+        this VecEnv's rollouts; None where there is no env process or the VecEnv has no horizon."""
         if self._runner.processes < 2 or self.horizon is None:
             return None
-        return self._arrays["learner.obs"], self._arrays["learner.returns"]
-
-    def start_beside(self, fn: Callable[..., Any], *args: Any) -> Pending:
-        """Run `fn(arrays, *args)` in an env process while this process goes on (the envs are idle
-        meanwhile: a learner's update does not step them); `.result()` waits for its return value.
-        Inline, at once, where there is no env process."""
-        return self._runner.start_beside(fn, args)
+        return EnvExecutor(
+            self._runner, LearnerBuffers(self._arrays["learner.obs"], self._arrays["learner.returns"])
+        )
 
     def collect_profile(self) -> list[dict[str, float]]:
         """Where each process's time went in the last `collect`: seconds stepping envs (physics and

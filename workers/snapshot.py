@@ -84,6 +84,16 @@ def policy_from_state(
     return policy, RunningMeanStd.from_tensors(rms_tensors)
 
 
+def normalizer_from_tensors(tensors: Tensors, prefix: str = "") -> RunningMeanStd:
+    """The normaliser stored as `<prefix>obs_rms.{mean,var,count}`."""
+    try:
+        return RunningMeanStd.from_tensors(
+            {k: tensors[f"{prefix}obs_rms.{k}"] for k in ("mean", "var", "count")}
+        )
+    except KeyError as exc:
+        raise SnapshotFormatError(f"snapshot has no {exc.args[0]}") from exc
+
+
 def optimizer_state(optimizer: torch.optim.Optimizer, prefix: str = "optimizer") -> tuple[Tensors, Metadata]:
     """Flatten `optimizer.state_dict()`: per-parameter tensors as `<prefix>.state.<i>.<key>`,
     non-tensor per-parameter values and the param groups as JSON metadata."""

@@ -24,11 +24,11 @@ from typing import NamedTuple
 
 import torch
 
+from db.store import Role
 from workers.algos.gae import compute_gae
 
-PROTAGONIST = "protagonist"
-ADVERSARY = "adversary"
-PHASES = (PROTAGONIST, ADVERSARY)
+PROTAGONIST, ADVERSARY = Role.PROTAGONIST, Role.ADVERSARY
+PHASES = tuple(Role)
 STRUCTURES = ("rarl", "sc-rarl", "acc-rarl")
 
 
@@ -50,11 +50,11 @@ class PhaseTargets(NamedTuple):
     """[T, N] value targets in the phase's reward scale (A + baseline)"""
     baseline: torch.Tensor
     """[T, N] the baseline the advantages were computed from, in the phase's reward scale"""
-    trained_critic: str | None
+    trained_critic: Role | None
     """whose critic regresses on `value_targets` in this phase; None: no critic is trained"""
 
 
-def _check(structure: str, phase: str) -> None:
+def _check(structure: str, phase: Role) -> None:
     if structure not in STRUCTURES:
         raise ValueError(f"unknown critic structure {structure!r}: expected one of {', '.join(STRUCTURES)}")
     if phase not in PHASES:
@@ -67,7 +67,7 @@ def critics_of(structure: str) -> tuple[str, ...]:
     return (PROTAGONIST,) if structure == "sc-rarl" else (PROTAGONIST, ADVERSARY)
 
 
-def critics_used(structure: str, phase: str) -> tuple[str, ...]:
+def critics_used(structure: str, phase: Role) -> tuple[str, ...]:
     """The critics whose values the phase's advantages need."""
     _check(structure, phase)
     if structure == "acc-rarl":
@@ -77,7 +77,7 @@ def critics_used(structure: str, phase: str) -> tuple[str, ...]:
     return (phase,)
 
 
-def trained_critic(structure: str, phase: str) -> str | None:
+def trained_critic(structure: str, phase: Role) -> str | None:
     """The critic a phase trains: its own, except SC-RARL's adversary phase, which trains none."""
     _check(structure, phase)
     if structure == "sc-rarl" and phase == ADVERSARY:
@@ -86,7 +86,7 @@ def trained_critic(structure: str, phase: str) -> str | None:
 
 
 def protagonist_baseline(
-    structure: str, phase: str, critic_values: Mapping[str, CriticValues]
+    structure: str, phase: Role, critic_values: Mapping[str, CriticValues]
 ) -> CriticValues:
     """b(s_t) and b(s_{t+1}) in the protagonist's reward scale (see the module table)."""
     _check(structure, phase)
@@ -104,7 +104,7 @@ def protagonist_baseline(
 
 def phase_targets(
     structure: str,
-    phase: str,
+    phase: Role,
     rewards: torch.Tensor,
     critic_values: Mapping[str, CriticValues],
     terminated: torch.Tensor,

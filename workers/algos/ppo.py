@@ -18,20 +18,31 @@ from typing import TYPE_CHECKING, NamedTuple
 import numpy as np
 import torch
 
-from workers.algos import PhaseMetrics, fused_update
+from db.store import Role
+from workers.algos import PhaseMetrics
+from workers.algos.batch import PPOBatch
+from workers.algos.common import (
+    EnvStarts,
+    assemble,
+    explained_variance,
+    iteration_schedule,
+    make_adam,
+    progress_metadata,
+    progress_of,
+    set_lr,
+)
 from workers.algos.gae import compute_gae
-from workers.algos.losses import entropy_bonus, policy_loss, value_loss
 from workers.algos.networks import Critic, GaussianPolicy
 from workers.algos.normalizer import RunningMeanStd
 from workers.algos.rollout import actor_params, normalized_tensor
-from workers.fastenv import default_threads
+from workers.algos.update import Backend, ppo_update
 from workers.sampling import VecEnv
 from workers.snapshot import (
-    SnapshotFormatError,
     load_module_tensors,
     load_optimizer_state,
     load_rng_state,
     module_tensors,
+    normalizer_from_tensors,
     optimizer_state,
     policy_state,
     rng_state,
@@ -39,11 +50,6 @@ from workers.snapshot import (
 
 if TYPE_CHECKING:
     from workers.train import TrainConfig
-
-ADAM_BETAS = (0.9, 0.999)
-ADAM_EPS = 1e-5
-ADVANTAGE_EPS = 1e-8
-"""Guards the advantage standardisation against a batch of identical advantages."""
 
 
 class RolloutBatch(NamedTuple):
@@ -67,21 +73,6 @@ class RolloutBatch(NamedTuple):
     """[E] float64 returns of the episodes that finished during this rollout."""
     episode_lengths: torch.Tensor
     """[E] int64 lengths of those episodes."""
-
-
-class PPOBatch(NamedTuple):
-    """The flattened samples of one iteration, B = T * N, ready for minibatches."""
-
-    obs: torch.Tensor
-    """[B, obs_dim] float32 normalised observations."""
-    actions: torch.Tensor
-    """[B, act_dim]"""
-    logp_old: torch.Tensor
-    """[B] log-probabilities under the policy before the update."""
-    advantages: torch.Tensor
-    """[B] GAE advantages, not yet standardised."""
-    returns: torch.Tensor
-    """[B] value targets."""
 
 
 def collect_rollout(
@@ -135,119 +126,6 @@ def make_ppo_batch(
     return PPOBatch(obs, actions, logp_old, advantages.reshape(-1), returns.reshape(-1))
 
 
-def ppo_update(
-    policy: GaussianPolicy,
-    critic: Critic | None,
-    optimizer: torch.optim.Optimizer,
-    batch: PPOBatch,
-    clip: float,
-    epochs: int,
-    minibatch_size: int,
-    entropy_coef: float,
-    vf_coef: float,
-    *,
-    max_grad_norm: float | None = None,
-    generator: torch.Generator | None = None,
-    beside: fused_update.Beside | None = None,
-) -> dict[str, float]:
-    """`epochs` passes over `batch`, each a fresh shuffle cut into minibatches of `minibatch_size`.
-
-    A trailing partial minibatch is dropped (as ppo1's `Dataset`); a `minibatch_size` larger than the
-    batch means the whole batch. Returns the means over all minibatch steps of `policy_loss`,
-    `value_loss`, `entropy`, `approx_kl`, `clip_fraction`. With `critic=None` only the policy learns
-    (no value loss, no `value_loss` metric): SC-RARL's adversary phase.
-
-    Where `fused_update.supports` it (one plain Adam over exactly these networks' parameters, the
-    standard networks, no gradient clipping), the steps are the hand-written ones of
-    `fused_update.fused_epochs` (`bench/update_speed.py` times both); otherwise autograd's, `_joint_epochs`.
-    `beside`: the VecEnv of the rollout, whose idle env processes may take the critic's steps.
-    """
-    n = batch.obs.shape[0]
-    minibatch_size = min(minibatch_size, n)
-    advantages = batch.advantages
-    advantages = (advantages - advantages.mean()) / (advantages.std(correction=0) + ADVANTAGE_EPS)
-    # Nothing else draws from `generator` during the update, so the shuffles can be drawn up front.
-    orders = [torch.randperm(n, generator=generator) for _ in range(epochs)]
-    minibatches = [slice(s, s + minibatch_size) for s in range(0, n - minibatch_size + 1, minibatch_size)]
-    args = (batch, advantages, orders, minibatches, clip, entropy_coef, vf_coef)
-    if max_grad_norm is None and fused_update.supports(policy, critic, optimizer, batch):
-        # the critic's steps on a second thread where there is a second CPU (ORCH_ENV_THREADS=1: not)
-        threads = default_threads(2)
-        totals = fused_update.fused_epochs(policy, critic, optimizer, *args, threads=threads, beside=beside)
-    else:
-        totals = _joint_epochs(policy, critic, optimizer, *args, max_grad_norm)
-    steps = len(orders) * len(minibatches)
-    return {key: float(value) / steps for key, value in totals.items()}
-
-
-def _joint_epochs(
-    policy: GaussianPolicy,
-    critic: Critic | None,
-    optimizer: torch.optim.Optimizer,
-    batch: PPOBatch,
-    advantages: torch.Tensor,
-    orders: list[torch.Tensor],
-    minibatches: list[slice],
-    clip: float,
-    entropy_coef: float,
-    vf_coef: float,
-    max_grad_norm: float | None,
-) -> dict[str, torch.Tensor]:
-    """The update as one loss over policy and critic, one optimizer step per minibatch, by autograd.
-
-    The reference the hand-written `fused_update.fused_epochs` is tested against, and the path for
-    what that does not cover (another optimizer or network, gradient clipping). Returns the metrics'
-    sums over the minibatch steps."""
-    params = [p for group in optimizer.param_groups for p in group["params"]]
-    totals: dict[str, torch.Tensor] = {}
-    for order in orders:
-        # One gather per epoch; each minibatch is then a contiguous view of the shuffled copies.
-        obs_e, actions_e, logp_old_e, adv_e, returns_e = (
-            t[order] for t in (batch.obs, batch.actions, batch.logp_old, advantages, batch.returns)
-        )
-        for mb in minibatches:
-            obs = obs_e[mb]
-            logp, entropy = policy.evaluate_actions(obs, actions_e[mb])
-            pg_loss, pg_metrics = policy_loss(logp, logp_old_e[mb], adv_e[mb], clip)
-            if critic is not None:
-                v_loss, v_metrics = value_loss(critic(obs), returns_e[mb])
-            else:
-                v_loss, v_metrics = torch.zeros(()), {}
-            ent_loss, ent_metrics = entropy_bonus(entropy)
-            loss = pg_loss + vf_coef * v_loss + entropy_coef * ent_loss
-
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            if max_grad_norm is not None:
-                torch.nn.utils.clip_grad_norm_(params, max_grad_norm)
-            optimizer.step()
-
-            for key, value in (pg_metrics | v_metrics | ent_metrics).items():
-                totals[key] = totals.get(key, 0.0) + value
-    return totals
-
-
-def schedule_multiplier(schedule: str, iteration: int, total_iterations: int) -> float:
-    """ppo1's multiplier for iteration 1..total: 1 (constant) or 1 - (iteration - 1) / total (linear).
-
-    ppo1 computes it before the iteration from the steps done so far, so the first iteration runs at
-    the full value and the last at 1/total.
-    """
-    if schedule == "constant":
-        return 1.0
-    if schedule == "linear":
-        return max(1.0 - (iteration - 1) / total_iterations, 0.0)
-    raise ValueError(f"unknown schedule {schedule!r}: expected 'constant' or 'linear'")
-
-
-def explained_variance(predicted: torch.Tensor, target: torch.Tensor) -> float:
-    """1 - Var[target - predicted] / Var[target]; NaN when the targets are constant."""
-    target_var = target.var(correction=0)
-    if target_var == 0:
-        return math.nan
-    return float(1.0 - (target - predicted).var(correction=0) / target_var)
-
-
 def _mean_or_nan(values: torch.Tensor) -> float:
     return float(values.to(torch.float64).mean()) if values.numel() else math.nan
 
@@ -256,46 +134,38 @@ class PPO:
     """The `Algorithm` for `algorithm: ppo`: one policy, one critic, one Adam.
 
     All randomness (network init, action noise, minibatch shuffles) comes from one torch generator
-    seeded with `config.seed`; env i is seeded `config.seed + i`. After `load_state` the envs are reset
-    (a mid-episode MuJoCo state is not in the snapshot) with seeds `config.seed + iteration * N + i`,
-    so a resumed run does not replay its first episodes.
+    seeded with `config.seed`; env i is seeded `config.seed + i`, and after `load_state` reset as
+    `common.EnvStarts` says. `backend` (public: it may change between iterations): the update's
+    (`workers.algos.update`).
     """
 
-    roles: tuple[str, ...] = ("protagonist",)
+    roles: tuple[Role, ...] = (Role.PROTAGONIST,)
 
-    def __init__(self, config: TrainConfig) -> None:
+    def __init__(self, config: TrainConfig, backend: Backend = "auto") -> None:
         self.config = config
+        self.backend: Backend = backend
         self.total_iterations = config.iterations
         self.generator = torch.Generator().manual_seed(config.seed)
-        # PPO draws nothing from numpy; the generator is saved and restored for algorithms built on
-        # this one (e.g. RARL curricula) so that they resume exactly too.
+        # PPO draws nothing from numpy; its generator is in the snapshot as RARL's is.
         self.rng = np.random.default_rng(config.seed)
         self.vec_env = VecEnv(config.source, config.num_envs, seed=config.seed, horizon=config.horizon)
         obs_dim, act_dim = self.vec_env.obs_dim, self.vec_env.act_dim
         self.policy = GaussianPolicy(obs_dim, act_dim, generator=self.generator)
         self.critic = Critic(obs_dim, generator=self.generator)
         self.obs_rms = RunningMeanStd(obs_dim)
-        self.optimizer = torch.optim.Adam(
-            [*self.policy.parameters(), *self.critic.parameters()],
-            lr=config.lr,
-            betas=ADAM_BETAS,
-            eps=ADAM_EPS,
-            foreach=True,  # bit-identical to the per-tensor loop on CPU, and faster
-        )
+        self.optimizer = make_adam([*self.policy.parameters(), *self.critic.parameters()], config.lr)
         self.iteration = 0
         self.timesteps = 0
-        self._envs_need_reset = True
+        self.env_starts = EnvStarts(self.vec_env, config.seed)
 
     def iterate(self) -> list[PhaseMetrics]:
         cfg = self.config
-        if self._envs_need_reset:
-            self.vec_env.reset(seed=cfg.seed + self.iteration * cfg.num_envs)
-            self._envs_need_reset = False
+        self.env_starts.ensure(self.iteration)
         self.iteration += 1
-        lr = cfg.lr * schedule_multiplier(cfg.lr_schedule, self.iteration, self.total_iterations)
-        clip = cfg.clip * schedule_multiplier(cfg.clip_schedule, self.iteration, self.total_iterations)
-        for group in self.optimizer.param_groups:
-            group["lr"] = lr
+        lr, clip = iteration_schedule(
+            cfg.lr, cfg.lr_schedule, cfg.clip, cfg.clip_schedule, self.iteration, self.total_iterations
+        )
+        set_lr([self.optimizer], lr)
 
         started = time.perf_counter()
         rollout = collect_rollout(
@@ -324,7 +194,8 @@ class PPO:
             entropy_coef=cfg.entropy_coef,
             vf_coef=cfg.vf_coef,
             generator=self.generator,
-            beside=self.vec_env,
+            backend=self.backend,
+            executor=self.vec_env.executor,
         )
         updated = time.perf_counter()
         self.timesteps += cfg.horizon * cfg.num_envs
@@ -340,42 +211,34 @@ class PPO:
             "rollout_s": collected - started,
             "update_s": updated - collected,
         }
-        return [PhaseMetrics("protagonist", self.timesteps, metrics)]
+        return [PhaseMetrics(Role.PROTAGONIST, self.timesteps, metrics)]
 
-    def state_tensors(self, role: str = "protagonist") -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+    def state_tensors(self, role: Role = Role.PROTAGONIST) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
         if role not in self.roles:
             raise ValueError(f"PPO has no {role!r} policy")
-        tensors, metadata = policy_state(self.policy, self.obs_rms)
-        tensors.update(module_tensors(self.critic, "critic"))
-        for part_tensors, part_metadata in (
-            optimizer_state(self.optimizer),
-            rng_state(self.generator, self.rng),
-        ):
-            tensors.update(part_tensors)
-            metadata.update(part_metadata)
-        metadata.update(
-            algorithm=self.config.algorithm,
-            role=role,
-            iteration=str(self.iteration),
-            timesteps=str(self.timesteps),
-            config=self.config.to_json(),
+        return assemble(
+            [
+                policy_state(self.policy, self.obs_rms),
+                (module_tensors(self.critic, "critic"), {}),
+                optimizer_state(self.optimizer),
+                rng_state(self.generator, self.rng),
+                (
+                    {},
+                    progress_metadata(self.config.algorithm, Role(role), self.iteration, self.timesteps)
+                    | {"config": self.config.to_json()},
+                ),
+            ]
         )
-        return tensors, metadata
 
     def load_state(self, tensors: dict[str, torch.Tensor], metadata: dict[str, str]) -> None:
-        try:
-            iteration, timesteps = int(metadata["iteration"]), int(metadata["timesteps"])
-        except KeyError as exc:
-            raise SnapshotFormatError(f"snapshot has no {exc.args[0]}; it cannot be resumed") from exc
+        iteration, timesteps = progress_of(metadata)
         load_module_tensors(self.policy, tensors, "policy")
         load_module_tensors(self.critic, tensors, "critic")
-        self.obs_rms = RunningMeanStd.from_tensors(
-            {k: tensors[f"obs_rms.{k}"] for k in ("mean", "var", "count")}
-        )
+        self.obs_rms = normalizer_from_tensors(tensors)
         load_optimizer_state(self.optimizer, tensors, metadata)
         load_rng_state(self.generator, self.rng, tensors, metadata)
         self.iteration, self.timesteps = iteration, timesteps
-        self._envs_need_reset = True
+        self.env_starts.pending = True
 
     def close(self) -> None:
         self.vec_env.close()

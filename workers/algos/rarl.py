@@ -30,11 +30,20 @@ from typing import TYPE_CHECKING, NamedTuple
 import numpy as np
 import torch
 
-from db.store import SnapshotStore
+from db.store import Role, SnapshotStore
 from workers.algos import PhaseMetrics
+from workers.algos.batch import PPOBatch
+from workers.algos.common import (
+    EnvStarts,
+    assemble,
+    explained_variance,
+    iteration_schedule,
+    make_adam,
+    progress_metadata,
+    progress_of,
+    set_lr,
+)
 from workers.algos.critics import (
-    ADVERSARY,
-    PROTAGONIST,
     CriticValues,
     PhaseTargets,
     critics_of,
@@ -44,15 +53,8 @@ from workers.algos.critics import (
 from workers.algos.curriculum import AdversaryCurriculum
 from workers.algos.networks import Critic, GaussianPolicy
 from workers.algos.normalizer import RunningMeanStd
-from workers.algos.ppo import (
-    ADAM_BETAS,
-    ADAM_EPS,
-    PPOBatch,
-    explained_variance,
-    ppo_update,
-    schedule_multiplier,
-)
 from workers.algos.rollout import actor_params, normalized_tensor
+from workers.algos.update import Backend, ppo_update
 from workers.envs import make as make_env
 from workers.sampling import VecEnv
 from workers.snapshot import (
@@ -61,6 +63,7 @@ from workers.snapshot import (
     load_optimizer_state,
     load_rng_state,
     module_tensors,
+    normalizer_from_tensors,
     optimizer_state,
     policy_from_state,
     policy_state,
@@ -70,7 +73,8 @@ from workers.snapshot import (
 if TYPE_CHECKING:
     from workers.train import TrainConfig
 
-ADVERSARY_PREFIX = "adversary."
+PROTAGONIST, ADVERSARY = Role.PROTAGONIST, Role.ADVERSARY
+ADVERSARY_PREFIX = f"{ADVERSARY.value}."
 SUMMED_METRICS = ("rollout_s", "update_s")
 
 
@@ -219,12 +223,15 @@ class RARL:
     private in-memory store stands in when None.
     """
 
-    roles: tuple[str, ...] = (PROTAGONIST, ADVERSARY)
+    roles: tuple[Role, ...] = (PROTAGONIST, ADVERSARY)
 
-    def __init__(self, config: TrainConfig, store: SnapshotStore | None = None) -> None:
+    def __init__(
+        self, config: TrainConfig, store: SnapshotStore | None = None, backend: Backend = "auto"
+    ) -> None:
         if not config.is_rarl:
             raise ValueError(f"RARL runs rarl, sc-rarl or acc-rarl, not {config.algorithm!r}")
         self.config = config
+        self.backend: Backend = backend
         self.structure = config.algorithm
         self.total_iterations = config.iterations
         self.store = store if store is not None else SnapshotStore(f"memory://orch-rarl/{uuid.uuid4().hex}")
@@ -242,48 +249,39 @@ class RARL:
         self.protagonist = GaussianPolicy(obs_dim, pro_dim, generator=self.generator)
         protagonist_critic = Critic(obs_dim, generator=self.generator)
         self.adversary = GaussianPolicy(obs_dim, adv_dim, generator=self.generator)
-        self.critics: dict[str, Critic] = {PROTAGONIST: protagonist_critic}
+        self.critics: dict[Role, Critic] = {PROTAGONIST: protagonist_critic}
         if ADVERSARY in critics_of(self.structure):
             self.critics[ADVERSARY] = Critic(obs_dim, generator=self.generator)
         self.obs_rms = RunningMeanStd(obs_dim)
         self.optimizers = {
-            role: torch.optim.Adam(
+            role: make_adam(
                 [
                     *self._policy(role).parameters(),
                     *(c.parameters() if (c := self.critics.get(role)) else ()),
                 ],
-                lr=config.lr,
-                betas=ADAM_BETAS,
-                eps=ADAM_EPS,
-                foreach=True,  # as PPO's
+                config.lr,
             )
             for role in self.roles
         }
         self.curriculum = AdversaryCurriculum(config.curriculum, config.curriculum_last_t, config.chi)
         self.iteration = 0
         self.timesteps = 0
-        self._envs_need_reset = True
+        self.env_starts = EnvStarts(self.vec_env, config.seed)
 
-    def _policy(self, role: str) -> GaussianPolicy:
+    def _policy(self, role: Role) -> GaussianPolicy:
         return self.protagonist if role == PROTAGONIST else self.adversary
 
     # --- training -------------------------------------------------------------------------------
-    def _reset_envs_if_needed(self) -> None:
-        if self._envs_need_reset:
-            self.vec_env.reset(seed=self.config.seed + self.iteration * self.config.num_envs)
-            self._envs_need_reset = False
-
     def iterate(self) -> list[PhaseMetrics]:
         cfg = self.config
-        self._reset_envs_if_needed()
+        self.env_starts.ensure(self.iteration)
         if self.curriculum.enabled and not self.curriculum.pool:
             self._add_adversary_to_curriculum()  # the initial adversary, iteration 0
         self.iteration += 1
-        lr = cfg.lr * schedule_multiplier(cfg.lr_schedule, self.iteration, self.total_iterations)
-        clip = cfg.clip * schedule_multiplier(cfg.clip_schedule, self.iteration, self.total_iterations)
-        for optimizer in self.optimizers.values():
-            for group in optimizer.param_groups:
-                group["lr"] = lr
+        lr, clip = iteration_schedule(
+            cfg.lr, cfg.lr_schedule, cfg.clip, cfg.clip_schedule, self.iteration, self.total_iterations
+        )
+        set_lr(self.optimizers.values(), lr)
 
         protagonist = [self.phase_iteration(PROTAGONIST, clip) for _ in range(cfg.iterations_pro)]
         protagonist_timesteps = self.timesteps
@@ -296,11 +294,11 @@ class RARL:
             PhaseMetrics(ADVERSARY, self.timesteps, summarize_phase(adversary) | schedule),
         ]
 
-    def phase_iteration(self, phase: str, clip: float) -> PhaseIteration:
+    def phase_iteration(self, phase: Role, clip: float) -> PhaseIteration:
         """One inner iteration: a fresh rollout, then a PPO update of `phase`'s policy (and the critic
         the structure trains in that phase); the other policy and critic are left as they are."""
         cfg = self.config
-        self._reset_envs_if_needed()
+        self.env_starts.ensure(self.iteration)
         adversary, adversary_iteration = (
             self._protagonists_adversary()
             if phase == PROTAGONIST
@@ -340,7 +338,8 @@ class RARL:
             entropy_coef=cfg.entropy_coef if phase == PROTAGONIST else cfg.adversary_entropy_coef,
             vf_coef=cfg.vf_coef,
             generator=self.generator,
-            beside=self.vec_env,
+            backend=self.backend,
+            executor=self.vec_env.executor,
         )
         updated = time.perf_counter()
         self.timesteps += cfg.horizon * cfg.num_envs
@@ -367,41 +366,39 @@ class RARL:
         self.curriculum.add(self.iteration, stored.uri)
 
     # --- snapshots ------------------------------------------------------------------------------
-    def _metadata(self, role: str) -> dict[str, str]:
-        return {
-            "algorithm": self.config.algorithm,
-            "role": role,
-            "iteration": str(self.iteration),
-            "timesteps": str(self.timesteps),
-            "adversary_max_force": repr(self.adversary_max_force),
+    def _metadata(self, role: Role) -> dict[str, str]:
+        return progress_metadata(self.config.algorithm, role, self.iteration, self.timesteps) | {
+            "adversary_max_force": repr(self.adversary_max_force)
         }
 
-    def state_tensors(self, role: str = PROTAGONIST) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
+    def state_tensors(self, role: Role = PROTAGONIST) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
         if role not in self.roles:
             raise ValueError(f"RARL has no {role!r} policy")
-        adv_tensors, adv_metadata = policy_state(self.adversary, self.obs_rms, prefix=ADVERSARY_PREFIX)
+        role = Role(role)
+        adversary_policy = policy_state(self.adversary, self.obs_rms, prefix=ADVERSARY_PREFIX)
         if role == ADVERSARY:
-            return adv_tensors, adv_metadata | self._metadata(role)
-
-        tensors, metadata = policy_state(self.protagonist, self.obs_rms)
-        tensors |= module_tensors(self.critics[PROTAGONIST], "critic") | adv_tensors
-        metadata |= adv_metadata
+            return assemble([adversary_policy, ({}, self._metadata(role))])
+        critics = [(module_tensors(self.critics[PROTAGONIST], "critic"), {}), adversary_policy]
         if ADVERSARY in self.critics:
-            tensors |= module_tensors(self.critics[ADVERSARY], f"{ADVERSARY_PREFIX}critic")
-        for part_tensors, part_metadata in (
-            optimizer_state(self.optimizers[PROTAGONIST], "optimizer"),
-            optimizer_state(self.optimizers[ADVERSARY], f"{ADVERSARY_PREFIX}optimizer"),
-            rng_state(self.generator, self.rng),
-        ):
-            tensors |= part_tensors
-            metadata |= part_metadata
-        metadata |= self._metadata(role)
-        metadata |= {"config": self.config.to_json(), "curriculum": self.curriculum.to_json()}
-        return tensors, metadata
+            critics.append((module_tensors(self.critics[ADVERSARY], f"{ADVERSARY_PREFIX}critic"), {}))
+        return assemble(
+            [
+                policy_state(self.protagonist, self.obs_rms),
+                *critics,
+                optimizer_state(self.optimizers[PROTAGONIST], "optimizer"),
+                optimizer_state(self.optimizers[ADVERSARY], f"{ADVERSARY_PREFIX}optimizer"),
+                rng_state(self.generator, self.rng),
+                (
+                    {},
+                    self._metadata(role)
+                    | {"config": self.config.to_json(), "curriculum": self.curriculum.to_json()},
+                ),
+            ]
+        )
 
     def load_state(self, tensors: dict[str, torch.Tensor], metadata: dict[str, str]) -> None:
+        iteration, timesteps = progress_of(metadata)
         try:
-            iteration, timesteps = int(metadata["iteration"]), int(metadata["timesteps"])
             curriculum = AdversaryCurriculum.from_json(metadata["curriculum"])
         except KeyError as exc:
             raise SnapshotFormatError(f"snapshot has no {exc.args[0]}; it cannot be resumed") from exc
@@ -410,17 +407,13 @@ class RARL:
         load_module_tensors(self.critics[PROTAGONIST], tensors, "critic")
         if ADVERSARY in self.critics:
             load_module_tensors(self.critics[ADVERSARY], tensors, f"{ADVERSARY_PREFIX}critic")
-        try:
-            rms = {k: tensors[f"obs_rms.{k}"] for k in ("mean", "var", "count")}
-        except KeyError as exc:
-            raise SnapshotFormatError(f"snapshot has no {exc.args[0]}") from exc
-        self.obs_rms = RunningMeanStd.from_tensors(rms)
+        self.obs_rms = normalizer_from_tensors(tensors)
         load_optimizer_state(self.optimizers[PROTAGONIST], tensors, metadata, "optimizer")
         load_optimizer_state(self.optimizers[ADVERSARY], tensors, metadata, f"{ADVERSARY_PREFIX}optimizer")
         load_rng_state(self.generator, self.rng, tensors, metadata)
         self.curriculum = curriculum
         self.iteration, self.timesteps = iteration, timesteps
-        self._envs_need_reset = True
+        self.env_starts.pending = True
 
     def close(self) -> None:
         self.vec_env.close()

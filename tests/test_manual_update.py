@@ -1,7 +1,8 @@
-"""The hand-written PPO update (`workers/algos/fused_update.py`) against the autograd reference.
+"""The hand-written PPO update (`workers/algos/manual_update.py`) against the autograd reference.
 
-`ppo_update` takes the fused path wherever `fused_update.supports` says so; these tests force the
-reference path by patching `supports` to False and compare parameters, Adam moments and metrics.
+`ppo_update` runs the backend it is asked for (`backend="manual"` refuses what the hand-written steps
+do not support); these tests run both on the same networks and batches and compare parameters, Adam
+moments and metrics.
 """
 
 from __future__ import annotations
@@ -13,9 +14,11 @@ import pytest
 import torch
 from torch import nn
 
-from workers.algos import fused_update, ppo
+from workers.algos import manual_update, ppo, update_parallel
+from workers.algos.common import ADAM_BETAS, ADAM_EPS
 from workers.algos.losses import policy_loss
 from workers.algos.networks import Critic, GaussianPolicy
+from workers.algos.update import resolve_backend
 from workers.snapshot import load_optimizer_state, optimizer_state
 
 OBS, ACT = 11, 3
@@ -32,7 +35,7 @@ def learner(seed: int, *, critic: bool = True, lr: float = LR):
     with torch.no_grad():
         policy.log_std.copy_(0.3 * torch.randn(ACT, generator=g))
     params = [*policy.parameters(), *(value.parameters() if value is not None else ())]
-    optimizer = torch.optim.Adam(params, lr=lr, betas=ppo.ADAM_BETAS, eps=ppo.ADAM_EPS, foreach=True)
+    optimizer = torch.optim.Adam(params, lr=lr, betas=ADAM_BETAS, eps=ADAM_EPS, foreach=True)
     return policy, value, optimizer
 
 
@@ -49,7 +52,7 @@ def batch_for(policy: GaussianPolicy, n: int, seed: int, spread: float = 0.5) ->
 
 
 def update(policy, critic, optimizer, batch, *, fused: bool, monkeypatch, seed: int = 5, **kwargs):
-    """`ppo_update` on the fused or (forced) autograd path; checks which path ran."""
+    """`ppo_update` by the manual (hand-written) or the autograd backend."""
     args = {
         "clip": 0.2,
         "epochs": 1,
@@ -58,20 +61,17 @@ def update(policy, critic, optimizer, batch, *, fused: bool, monkeypatch, seed: 
         "vf_coef": 1.0,
     }
     args |= kwargs
-    calls = []
-    with monkeypatch.context() as m:
-        if fused:
-            real = fused_update.fused_epochs
-            m.setattr(fused_update, "fused_epochs", lambda *a, **k: calls.append("fused") or real(*a, **k))
-        else:
-            m.setattr(fused_update, "supports", lambda *a: False)
-        real_joint = ppo._joint_epochs
-        m.setattr(ppo, "_joint_epochs", lambda *a: calls.append("autograd") or real_joint(*a))
-        metrics = ppo.ppo_update(
-            policy, critic, optimizer, batch, generator=torch.Generator().manual_seed(seed), **args
-        )
-    assert calls == ["fused" if fused else "autograd"]
-    return metrics
+    backend = "manual" if fused else "autograd"
+    assert resolve_backend(backend, policy, critic, optimizer, batch) == backend
+    return ppo.ppo_update(
+        policy,
+        critic,
+        optimizer,
+        batch,
+        generator=torch.Generator().manual_seed(seed),
+        backend=backend,
+        **args,
+    )
 
 
 def params_of(policy, critic) -> list[nn.Parameter]:
@@ -152,7 +152,7 @@ def test_surrogate_weight_is_autograds_at_ties_and_bounds() -> None:
     torch.minimum(r * adv, torch.clamp(r, 1 - clip, 1 + clip) * adv).sum().backward()
 
     surrogate, clamped = ratio * adv, torch.clamp(ratio, 1 - clip, 1 + clip)
-    weight = fused_update.surrogate_weight(
+    weight = manual_update.surrogate_weight(
         surrogate, clamped * adv, clamped, ratio, out=torch.empty_like(ratio), scratch=torch.empty_like(ratio)
     )
     assert torch.equal((1 + weight) / 2 * adv, r.grad)
@@ -172,7 +172,7 @@ def test_policy_loss_gradient_matches_losses_module() -> None:
 
     ratio = (logp.detach() - logp_old).exp()
     surrogate, clamped = ratio * adv, ratio.clamp(1 - clip, 1 + clip)
-    weight = fused_update.surrogate_weight(
+    weight = manual_update.surrogate_weight(
         surrogate, clamped * adv, clamped, ratio, out=torch.empty(m), scratch=torch.empty(m)
     )
     half_d = surrogate * (-0.5 / m)
@@ -217,7 +217,7 @@ def test_other_shapes_stay_close_to_autograd(
         g = torch.Generator().manual_seed(12)
         policy = GaussianPolicy(obs_dim, act_dim, policy_hidden, generator=g)
         value = Critic(obs_dim, critic_hidden, generator=g)
-        optimizer = torch.optim.Adam(params_of(policy, value), lr=LR, betas=ppo.ADAM_BETAS, eps=ppo.ADAM_EPS)
+        optimizer = torch.optim.Adam(params_of(policy, value), lr=LR, betas=ADAM_BETAS, eps=ADAM_EPS)
         n = 300
         obs = torch.randn(n, obs_dim, generator=g)
         with torch.no_grad():
@@ -235,7 +235,7 @@ def test_other_shapes_stay_close_to_autograd(
         torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
 
 
-def test_fused_update_is_deterministic(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_manual_update_is_deterministic(monkeypatch: pytest.MonkeyPatch) -> None:
     outcomes = []
     for _ in range(2):
         policy, value, optimizer = learner(4)
@@ -247,26 +247,19 @@ def test_fused_update_is_deterministic(monkeypatch: pytest.MonkeyPatch) -> None:
     assert torch.equal(outcomes[0][0], outcomes[1][0]) and outcomes[0][1] == outcomes[1][1]
 
 
-@pytest.mark.parametrize("critic", [True, False])
-def test_two_threads_are_bit_identical_to_one(critic: bool, monkeypatch: pytest.MonkeyPatch) -> None:
-    """With 2 CPUs the critic's steps run on a helper thread; ORCH_ENV_THREADS=1 keeps one."""
-    real = fused_update.fused_epochs
+def test_two_threads_are_bit_identical_to_one() -> None:
+    """With 2 CPUs `ppo_update` runs the critic's steps on a helper thread (ORCH_ENV_THREADS=1: not):
+    the same parameters, Adam state and metrics as one thread."""
     outcomes = []
-    for threads in (1, 2):
-        seen: list[dict] = []
-        with monkeypatch.context() as m:
-            m.setenv("ORCH_ENV_THREADS", str(threads))
-            m.setattr(
-                fused_update, "fused_epochs", lambda *a, seen=seen, **k: seen.append(k) or real(*a, **k)
-            )
-            policy, value, optimizer = learner(8, critic=critic)
-            batch = batch_for(policy, 700, 21)
-            generator = torch.Generator().manual_seed(0)
-            metrics = ppo.ppo_update(
-                policy, value, optimizer, batch, 0.2, 3, 128, 0.01, 0.5, generator=generator
-            )
-        assert seen == [{"threads": threads, "beside": None}]
-        outcomes.append(outcome(policy, value, optimizer, metrics))
+    for epochs in (manual_update.manual_epochs, update_parallel.epochs_with_critic_on_thread):
+        policy, value, optimizer = learner(8)
+        batch = batch_for(policy, 700, 21)
+        orders = [torch.randperm(700, generator=torch.Generator().manual_seed(k)) for k in range(3)]
+        minibatches = [slice(s, s + 128) for s in range(0, 700 - 127, 128)]
+        totals = epochs(
+            policy, value, optimizer, batch, batch.advantages, orders, minibatches, 0.2, 0.01, 0.5
+        )
+        outcomes.append(outcome(policy, value, optimizer, totals))
     assert_bit_identical(*outcomes)
 
 
@@ -284,26 +277,23 @@ def assert_bit_identical(first: tuple, second: tuple) -> None:
     assert metrics == metrics_2 and list(metrics) == list(metrics_2)
 
 
-class SpyBeside:
-    """A VecEnv as `beside`, recording where each job ran."""
+class SpyExecutor:
+    """A VecEnv's executor, recording where each job ran."""
 
     def __init__(self, vec) -> None:
-        self.vec = vec
+        self.executor = vec.executor
+        self.buffers = self.executor.buffers
+        self.pid = vec.env_pids[0]
         self.ran_in: list[int] = []
 
-    def learner_buffers(self):
-        return self.vec.learner_buffers()
-
-    def start_beside(self, fn, *args):
-        import os
-
-        pending = self.vec.start_beside(fn, *args)
+    def start(self, fn, *args):
+        pending = self.executor.start(fn, *args)
         outer = self
 
         class Recorded:
             def result(self):
                 value = pending.result()
-                outer.ran_in.append(os.getpid() if not outer.vec.env_pids else outer.vec.env_pids[0])
+                outer.ran_in.append(outer.pid)
                 return value
 
         return Recorded()
@@ -321,17 +311,17 @@ def test_the_critic_in_an_env_process_is_bit_identical(
     horizon, n = 40, 16  # B = 640
     outcomes = []
     with VecEnv("hopper", n, seed=0, processes=2, horizon=horizon) as vec:
-        for beside in (None, SpyBeside(vec)):
+        for executor in (None, SpyExecutor(vec)):
             policy, value, optimizer = learner(4)
             batch = batch_for(policy, horizon * n, 6)
             calls = 2 if with_state else 1  # the second starts from moments the first left
             for k in range(calls):
                 metrics = ppo.ppo_update(
                     policy, value, optimizer, batch, 0.2, 3, 128, 0.01, 0.5,
-                    generator=torch.Generator().manual_seed(k), beside=beside,
+                    generator=torch.Generator().manual_seed(k), executor=executor,
                 )  # fmt: skip
-            if beside is not None:
-                assert beside.ran_in == [vec.env_pids[0]] * calls
+            if executor is not None:
+                assert executor.ran_in == [vec.env_pids[0]] * calls
             outcomes.append(outcome(policy, value, optimizer, metrics))
     assert_bit_identical(*outcomes)
 
@@ -343,12 +333,12 @@ def test_a_critic_failing_in_the_env_process_reaches_the_caller(monkeypatch: pyt
     def broken(*args: object) -> None:
         raise RuntimeError("critic step failed")
 
-    monkeypatch.setattr(fused_update.CriticStep, "step", broken)  # the env process inherits it at the fork
+    monkeypatch.setattr(manual_update.CriticStep, "step", broken)  # the env process inherits it at the fork
     with VecEnv("hopper", 16, seed=0, processes=2, horizon=8) as vec:
         policy, value, optimizer = learner(9)
         batch = batch_for(policy, 128, 2)
         with pytest.raises(EnvProcessError, match="critic step failed"):
-            ppo.ppo_update(policy, value, optimizer, batch, 0.2, 1, 64, 0.0, 1.0, beside=vec)
+            ppo.ppo_update(policy, value, optimizer, batch, 0.2, 1, 64, 0.0, 1.0, executor=vec.executor)
         vec.reset()  # the envs take commands again
 
 
@@ -356,14 +346,14 @@ def test_an_error_on_the_helper_thread_reaches_the_caller(monkeypatch: pytest.Mo
     def broken(*args: object) -> None:
         raise RuntimeError("critic step failed")
 
-    monkeypatch.setattr(fused_update.CriticStep, "step", broken)
+    monkeypatch.setattr(manual_update.CriticStep, "step", broken)
     policy, value, optimizer = learner(9)
     before = [p.detach().clone() for p in params_of(policy, value)]
     batch = batch_for(policy, 256, 2)
     with pytest.raises(RuntimeError, match="critic step failed"):
-        fused_update.fused_epochs(
+        update_parallel.epochs_with_critic_on_thread(
             policy, value, optimizer, batch, batch.advantages, [torch.randperm(256)], [slice(0, 128)],
-            0.2, 0.0, 1.0, threads=2,
+            0.2, 0.0, 1.0,
         )  # fmt: skip
     # nothing written back: parameters and optimizer as they were
     assert all(torch.equal(p, b) for p, b in zip(params_of(policy, value), before, strict=True))
@@ -463,13 +453,13 @@ def test_fallbacks_to_autograd(monkeypatch: pytest.MonkeyPatch) -> None:
     batch = batch_for(policy, 128, 1)
     params = params_of(policy, value)
 
-    def runs_fused(optimizer, *, critic=value, pol=policy, **kwargs) -> bool:
-        calls = []
-        with monkeypatch.context() as m:
-            real = fused_update.fused_epochs
-            m.setattr(fused_update, "fused_epochs", lambda *a, **k: calls.append(1) or real(*a, **k))
-            ppo.ppo_update(pol, critic, optimizer, batch, 0.2, 1, 64, 0.0, 1.0, **kwargs)
-        return bool(calls)
+    def runs_fused(optimizer, *, critic=value, pol=policy, max_grad_norm=None) -> bool:
+        """Whether `auto` takes the manual backend; where it does not, `manual` refuses."""
+        chosen = resolve_backend("auto", pol, critic, optimizer, batch, max_grad_norm)
+        if chosen == "autograd":
+            with pytest.raises(ValueError, match="manual update does not support"):
+                resolve_backend("manual", pol, critic, optimizer, batch, max_grad_norm)
+        return chosen == "manual"
 
     adam = torch.optim.Adam(params, lr=1e-4, eps=1e-5)
     assert runs_fused(adam)
@@ -505,32 +495,40 @@ def test_fallbacks_to_autograd(monkeypatch: pytest.MonkeyPatch) -> None:
     # a float64 batch
     with monkeypatch.context():
         double = batch._replace(obs=batch.obs.double())
-        assert not fused_update.supports(policy, value, adam, double)
+        assert not manual_update.supports(policy, value, adam, double)
 
 
-def test_ppo_and_rarl_updates_take_the_fused_path(monkeypatch: pytest.MonkeyPatch) -> None:
-    """The optimizers PPO and every RARL structure build are ones the fused path covers."""
+def test_ppo_and_rarl_updates_take_the_manual_backend() -> None:
+    """The optimizers PPO and every RARL structure build are ones the manual backend covers: it runs
+    (it refuses what it does not support), and `auto` chooses it."""
     from workers.algos.rarl import RARL
     from workers.train import TrainConfig
 
-    calls = []
-    real = fused_update.fused_epochs
-    monkeypatch.setattr(
-        fused_update, "fused_epochs", lambda *a, **k: calls.append(a[1] is None) or real(*a, **k)
-    )
-    monkeypatch.setattr(ppo, "_joint_epochs", lambda *a: pytest.fail("autograd path taken"))
     config = TrainConfig(num_envs=2, horizon=32, batch_size=16, total_timesteps=64, snapshot_every=10)
-    algo = ppo.PPO(config)
+    algo = ppo.PPO(config, backend="manual")
     try:
         algo.iterate()
+        assert (
+            resolve_backend("auto", algo.policy, algo.critic, algo.optimizer, batch_for_dims(11, 3))
+            == "manual"
+        )
     finally:
         algo.close()
-    assert calls == [False]
     for structure in ("rarl", "sc-rarl", "acc-rarl"):
-        calls.clear()
-        algo = RARL(dataclasses.replace(config, algorithm=structure))
+        algo = RARL(dataclasses.replace(config, algorithm=structure), backend="manual")
         try:
             algo.iterate()
         finally:
             algo.close()
-        assert calls == [False, structure == "sc-rarl"], structure
+
+
+def test_an_unknown_backend_is_refused() -> None:
+    policy, value, optimizer = learner(1)
+    batch = batch_for(policy, 64, 1)
+    with pytest.raises(ValueError, match="backend must be one of auto, autograd, manual"):
+        ppo.ppo_update(policy, value, optimizer, batch, 0.2, 1, 64, 0.0, 1.0, backend="fused")
+
+
+def batch_for_dims(obs_dim: int, act_dim: int) -> ppo.PPOBatch:
+    n = 8
+    return ppo.PPOBatch(torch.zeros(n, obs_dim), torch.zeros(n, act_dim), *(torch.zeros(n) for _ in range(3)))

@@ -1,0 +1,151 @@
+"""PPO's update: `epochs` passes of shuffled minibatches over one iteration's batch, by one of two
+backends that compute the same thing.
+
+    autograd   `autograd_epochs`: the loss as `workers.algos.losses` writes it, torch's autograd and
+               optimizer; the readable reference, and the backend for any network or optimizer
+    manual     `workers.algos.manual_update`: the same steps written out by hand (forward, gradients,
+               Adam), a few times faster, for what `manual_update.supports` (the standard networks,
+               one plain Adam, no gradient clipping); tested against the reference
+    auto       manual where it is supported, else autograd (what training uses)
+
+The manual backend can run the critic's steps beside the policy's: in another process given a
+`CriticExecutor` (an idle env process of the rollout's VecEnv), else on a helper thread where there
+is a second CPU (`workers.algos.update_parallel`); the results are the same to the bit.
+"""
+
+from __future__ import annotations
+
+from typing import Literal, cast
+
+import torch
+
+from workers.algos import manual_update, update_parallel
+from workers.algos.batch import PPOBatch
+from workers.algos.losses import entropy_bonus, policy_loss, value_loss
+from workers.algos.networks import Critic, GaussianPolicy
+from workers.algos.update_parallel import CriticExecutor
+from workers.fastenv import default_threads
+
+Backend = Literal["auto", "autograd", "manual"]
+BACKENDS: tuple[Backend, ...] = ("auto", "autograd", "manual")
+ADVANTAGE_EPS = 1e-8
+"""Guards the advantage standardisation against a batch of identical advantages."""
+
+
+def resolve_backend(
+    backend: Backend,
+    policy: GaussianPolicy,
+    critic: Critic | None,
+    optimizer: torch.optim.Optimizer,
+    batch: PPOBatch,
+    max_grad_norm: float | None = None,
+) -> Literal["autograd", "manual"]:
+    """The backend `ppo_update` runs for `backend`; `manual` where it is not supported is a ValueError."""
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {', '.join(BACKENDS)}; got {backend!r}")
+    if backend == "autograd":
+        return "autograd"
+    supported = max_grad_norm is None and manual_update.supports(policy, critic, optimizer, batch)
+    if backend == "manual" and not supported:
+        raise ValueError(
+            "the manual update does not support these networks, optimizer or gradient clipping; "
+            "use backend='autograd' or 'auto'"
+        )
+    return "manual" if supported else "autograd"
+
+
+def ppo_update(
+    policy: GaussianPolicy,
+    critic: Critic | None,
+    optimizer: torch.optim.Optimizer,
+    batch: PPOBatch,
+    clip: float,
+    epochs: int,
+    minibatch_size: int,
+    entropy_coef: float,
+    vf_coef: float,
+    *,
+    max_grad_norm: float | None = None,
+    generator: torch.Generator | None = None,
+    backend: Backend = "auto",
+    executor: CriticExecutor | None = None,
+) -> dict[str, float]:
+    """`epochs` passes over `batch`, each a fresh shuffle cut into minibatches of `minibatch_size`.
+
+    A trailing partial minibatch is dropped (as ppo1's `Dataset`); a `minibatch_size` larger than the
+    batch means the whole batch. Returns the means over all minibatch steps of `policy_loss`,
+    `value_loss`, `entropy`, `approx_kl`, `clip_fraction`. With `critic=None` only the policy learns
+    (no value loss, no `value_loss` metric): SC-RARL's adversary phase. `backend`: see the module's
+    docstring; `executor`: where the manual backend may run the critic's steps.
+    """
+    chosen = resolve_backend(backend, policy, critic, optimizer, batch, max_grad_norm)
+    n = batch.obs.shape[0]
+    minibatch_size = min(minibatch_size, n)
+    advantages = batch.advantages
+    advantages = (advantages - advantages.mean()) / (advantages.std(correction=0) + ADVANTAGE_EPS)
+    # Nothing else draws from `generator` during the update, so the shuffles can be drawn up front.
+    orders = [torch.randperm(n, generator=generator) for _ in range(epochs)]
+    minibatches = [slice(s, s + minibatch_size) for s in range(0, n - minibatch_size + 1, minibatch_size)]
+    args = (batch, advantages, orders, minibatches, clip, entropy_coef, vf_coef)
+    totals: dict[str, float] | dict[str, torch.Tensor]
+    if chosen == "autograd":
+        totals = autograd_epochs(policy, critic, optimizer, *args, max_grad_norm=max_grad_norm)
+    else:
+        adam = cast(torch.optim.Adam, optimizer)  # as `manual_update.supports` checked
+        if critic is None or not orders or not minibatches:
+            totals = manual_update.manual_epochs(policy, critic, adam, *args)
+        elif executor is not None and update_parallel.fits(executor, batch):
+            totals = update_parallel.epochs_with_critic_in(executor, policy, critic, adam, *args)
+        elif default_threads(2) >= 2:  # a second CPU (ORCH_ENV_THREADS=1: not)
+            totals = update_parallel.epochs_with_critic_on_thread(policy, critic, adam, *args)
+        else:
+            totals = manual_update.manual_epochs(policy, critic, adam, *args)
+    steps = len(orders) * len(minibatches)
+    return {key: float(value) / steps for key, value in totals.items()}
+
+
+def autograd_epochs(
+    policy: GaussianPolicy,
+    critic: Critic | None,
+    optimizer: torch.optim.Optimizer,
+    batch: PPOBatch,
+    advantages: torch.Tensor,
+    orders: list[torch.Tensor],
+    minibatches: list[slice],
+    clip: float,
+    entropy_coef: float,
+    vf_coef: float,
+    *,
+    max_grad_norm: float | None = None,
+) -> dict[str, torch.Tensor]:
+    """The update as one loss over policy and critic, one optimizer step per minibatch, by autograd.
+
+    `advantages` [B] already standardised; each order a permutation of range(B), each minibatch a
+    slice of it. Returns the metrics' sums over the minibatch steps."""
+    params = [p for group in optimizer.param_groups for p in group["params"]]
+    totals: dict[str, torch.Tensor] = {}
+    for order in orders:
+        # One gather per epoch; each minibatch is then a contiguous view of the shuffled copies.
+        obs_e, actions_e, logp_old_e, adv_e, returns_e = (
+            t[order] for t in (batch.obs, batch.actions, batch.logp_old, advantages, batch.returns)
+        )
+        for mb in minibatches:
+            obs = obs_e[mb]
+            logp, entropy = policy.evaluate_actions(obs, actions_e[mb])
+            pg_loss, pg_metrics = policy_loss(logp, logp_old_e[mb], adv_e[mb], clip)
+            if critic is not None:
+                v_loss, v_metrics = value_loss(critic(obs), returns_e[mb])
+            else:
+                v_loss, v_metrics = torch.zeros(()), {}
+            ent_loss, ent_metrics = entropy_bonus(entropy)
+            loss = pg_loss + vf_coef * v_loss + entropy_coef * ent_loss
+
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            if max_grad_norm is not None:
+                torch.nn.utils.clip_grad_norm_(params, max_grad_norm)
+            optimizer.step()
+
+            for key, value in (pg_metrics | v_metrics | ent_metrics).items():
+                totals[key] = totals.get(key, 0.0) + value
+    return totals

@@ -3,7 +3,8 @@
 The collect loop (`workers.envgroups`) runs in forked env processes, so it takes a policy as plain
 arrays (`ActorParams`, picklable, a few KiB) and computes its actions with numpy into preallocated
 buffers: a GaussianPolicy's sample `mean(normalise(obs)) + std * noise`, the normalisation exactly as
-`RunningMeanStd.normalize` does it, the tanh MLP in float32 like the torch module.
+`normalizer.standardize` does it, the MLP in float32 like the torch module. What it runs is declared
+in `NumpyActor.SUPPORTS` (see `workers.algos.policy_spec`) and checked when it is built.
 
 Batch invariance: BLAS may compute one row of a matmul differently depending on how many rows the
 call has, so actions are always computed in the same fixed groups of envs (`workers.envgroups`), and
@@ -12,13 +13,23 @@ a rollout does not depend on how many processes step it.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import NamedTuple
 
 import numpy as np
 
+from workers.algos.policy_spec import Supports, UnsupportedPolicyError
+
+
+def _relu(x: np.ndarray, out: np.ndarray) -> np.ndarray:
+    return np.maximum(x, np.float32(0.0), out=out)
+
+
+_ACTIVATIONS: dict[str, Callable[..., np.ndarray]] = {"tanh": np.tanh, "relu": _relu}
+
 
 class ActorParams(NamedTuple):
-    """A Gaussian tanh-MLP policy, its observation normaliser, and the action columns it fills."""
+    """A Gaussian MLP policy, its observation normaliser, and the action columns it fills."""
 
     weights: tuple[np.ndarray, ...]
     """per linear layer, float32 [in, out] (the torch weight transposed), C-contiguous"""
@@ -33,6 +44,8 @@ class ActorParams(NamedTuple):
     obs_clip: float
     first_column: int
     """the actor's actions are columns first_column : first_column + act_dim of the env's action"""
+    activation: str = "tanh"
+    """of the hidden layers (`PolicySpec.activation`)"""
 
     @property
     def act_dim(self) -> int:
@@ -42,7 +55,12 @@ class ActorParams(NamedTuple):
 class NumpyActor:
     """`ActorParams` with the scratch buffers for batches of `rows` observations."""
 
+    SUPPORTS = Supports("NumpyActor", activations=tuple(_ACTIVATIONS))
+
     def __init__(self, params: ActorParams, rows: int) -> None:
+        if params.activation not in _ACTIVATIONS:
+            raise UnsupportedPolicyError(f"NumpyActor has no {params.activation!r} activation")
+        self._activation = _ACTIVATIONS[params.activation]
         self.params = params
         self.columns = slice(params.first_column, params.first_column + params.act_dim)
         obs_dim = params.obs_mean.shape[0]
@@ -67,17 +85,17 @@ class NumpyActor:
 
     def mean(self, obs: np.ndarray, out: np.ndarray) -> None:
         """out = mean(normalise(obs)); obs [K, obs_dim] float64, out [K, act_dim] float32."""
-        p, x64 = self.params, self._x64
+        p, x64, activation = self.params, self._x64, self._activation
+        # normalizer.standardize's ops, inlined (a call per step costs more than they do)
         np.subtract(obs, p.obs_mean, out=x64)
         np.divide(x64, p.obs_scale, out=x64)
-        # np.clip as maximum then minimum (the same op; np.clip's Python wrapper costs more than it)
         np.minimum(np.maximum(x64, self._clip_low, out=x64), self._clip_high, out=x64)
         x: np.ndarray = self._x32
         x[:] = x64
         for w, b, h in zip(p.weights[:-1], p.biases[:-1], self._hidden, strict=True):
             np.matmul(x, w, out=h)
             np.add(h, b, out=h)
-            np.tanh(h, out=h)
+            activation(h, out=h)
             x = h
         np.matmul(x, p.weights[-1], out=out)
         np.add(out, p.biases[-1], out=out)

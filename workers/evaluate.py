@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import ClassVar, Protocol
 
 import gymnasium as gym
 import numpy as np
@@ -30,7 +30,8 @@ from torch import nn
 
 from db.store import SnapshotStore, StoreError, sha256_of_uri
 from workers.algos.networks import GaussianPolicy
-from workers.algos.normalizer import OBS_CLIP, RunningMeanStd
+from workers.algos.normalizer import RunningMeanStd, standardize
+from workers.algos.policy_spec import Supports, UnsupportedPolicyError
 from workers.envs import make as make_env
 from workers.fastenv import FastSpec, SliceBuffers, fast_spec, make_batch
 from workers.snapshot import load_policy
@@ -145,7 +146,7 @@ def architecture_groups(policies: Sequence[GaussianPolicy]) -> list[list[int]]:
     """Indices of `policies` grouped by network shape (the weights of a group stack), in first-seen order."""
     groups: dict[tuple[object, ...], list[int]] = {}
     for i, policy in enumerate(policies):
-        key = (policy.obs_dim, policy.act_dim, tuple(type(m) for m in policy.mean_net), policy.hidden)
+        key = (policy.spec, tuple(type(m) for m in policy.mean_net))
         groups.setdefault(key, []).append(i)
     return list(groups.values())
 
@@ -159,8 +160,11 @@ class StackedPolicies:
 
     `normalize` and `mean_actions` take [S, E, ...] batches (E streams per policy) and give, row by
     row, exactly what `RunningMeanStd.normalize` and `GaussianPolicy.mean_action(batch_invariant=True)`
-    give for that policy alone.
+    give for that policy alone. `stack` refuses policies outside `SUPPORTS` (`PolicySpec`) and
+    policies of different specs.
     """
+
+    SUPPORTS: ClassVar[Supports] = Supports("StackedPolicies")
 
     layers: tuple[tuple[torch.Tensor, torch.Tensor] | nn.Module, ...]
     """(weight [S, 1, out, in], bias [S, 1, out]) per linear layer; parameter-free modules as they are"""
@@ -170,10 +174,16 @@ class StackedPolicies:
     """[S, 1, obs_dim] float64: each normaliser's `scale`, sqrt(var + VAR_EPSILON)"""
     action_std: torch.Tensor
     """[S, 1, act_dim] exp(log_std)"""
+    obs_clip: float
+    """the policies' `PolicySpec.obs_clip`"""
     _buffers: dict[int, torch.Tensor] = field(default_factory=dict, compare=False, repr=False)
 
     @classmethod
     def stack(cls, policies: Sequence[tuple[GaussianPolicy, RunningMeanStd]]) -> StackedPolicies:
+        spec = policies[0][0].spec
+        cls.SUPPORTS.check(spec)
+        if any(policy.spec != spec for policy, _ in policies):
+            raise UnsupportedPolicyError("StackedPolicies stacks policies of one PolicySpec")
         nets = [policy.mean_net for policy, _ in policies]
         layers: list[tuple[torch.Tensor, torch.Tensor] | nn.Module] = []
         for position, first in enumerate(nets[0]):
@@ -192,6 +202,7 @@ class StackedPolicies:
             obs_mean=np.stack([r.mean for r in rms])[:, None, :],
             obs_scale=np.stack([r.scale for r in rms])[:, None, :],
             action_std=torch.stack([p.log_std.detach().exp() for p, _ in policies]).unsqueeze(1),
+            obs_clip=spec.obs_clip,
         )
 
     @property
@@ -200,9 +211,7 @@ class StackedPolicies:
 
     def normalize(self, obs: np.ndarray) -> torch.Tensor:
         """[S, E, obs_dim] float64 -> clipped standardised float32, as `RunningMeanStd.normalize`."""
-        result = np.subtract(obs, self.obs_mean)
-        result /= self.obs_scale
-        np.clip(result, -OBS_CLIP, OBS_CLIP, out=result)
+        result = standardize(obs, self.obs_mean, self.obs_scale, -self.obs_clip, self.obs_clip)
         return torch.from_numpy(result.astype(np.float32))
 
     def mean_actions(self, x: torch.Tensor) -> torch.Tensor:

@@ -7,7 +7,8 @@ Layout of a snapshot written by PPO (other algorithms add their own prefixed ent
     critic.<param>              critic weights
     optimizer.state.<i>.<key>   Adam moments and step of parameter i
     rng.torch                   torch generator state (uint8)
-    metadata: format, obs_dim, act_dim, hidden, optimizer.{param_groups,state_scalars}, rng.numpy (JSON),
+    metadata: format, obs_dim, act_dim, hidden, activation (only where not tanh),
+              optimizer.{param_groups,state_scalars}, rng.numpy (JSON),
               algorithm, role, iteration, timesteps, config (JSON of the TrainConfig)
 """
 
@@ -23,6 +24,7 @@ from torch import nn
 from db.store import SnapshotStore, StoredObject
 from workers.algos.networks import GaussianPolicy
 from workers.algos.normalizer import RunningMeanStd
+from workers.algos.policy_spec import PolicySpec
 
 SNAPSHOT_FORMAT = "orch-snapshot-1"
 
@@ -60,6 +62,9 @@ def policy_state(
         f"{prefix}act_dim": str(policy.act_dim),
         f"{prefix}hidden": json.dumps(list(policy.hidden)),
     }
+    activation = policy.spec.activation
+    if activation != "tanh":  # ppo1's, and what snapshots without the key hold
+        metadata[f"{prefix}activation"] = activation
     return tensors, metadata
 
 
@@ -75,10 +80,14 @@ def policy_from_state(
         obs_dim = int(metadata[f"{prefix}obs_dim"])
         act_dim = int(metadata[f"{prefix}act_dim"])
         hidden = tuple(int(h) for h in json.loads(metadata[f"{prefix}hidden"]))
+        activation = metadata.get(f"{prefix}activation", "tanh")
         rms_tensors = {k: tensors[f"{prefix}obs_rms.{k}"] for k in ("mean", "var", "count")}
     except KeyError as exc:
         raise SnapshotFormatError(f"snapshot has no {exc.args[0]}") from exc
-    policy = GaussianPolicy(obs_dim, act_dim, hidden)
+    try:
+        policy = GaussianPolicy.from_spec(PolicySpec(obs_dim, act_dim, hidden, activation))
+    except ValueError as exc:
+        raise SnapshotFormatError(f"snapshot holds no policy this version can build: {exc}") from exc
     load_module_tensors(policy, tensors, f"{prefix}policy")
     policy.eval()
     return policy, RunningMeanStd.from_tensors(rms_tensors)

@@ -37,6 +37,7 @@ from torch import nn
 from workers.algos.batch import PPOBatch
 from workers.algos.flat_buffers import FlatAdam, ShuffledBatch, Workspace, scalar
 from workers.algos.networks import Critic, GaussianPolicy
+from workers.algos.policy_spec import Supports, UnsupportedPolicyError
 
 LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
 """The constant Normal.log_prob subtracts per action dimension."""
@@ -44,6 +45,9 @@ ENTROPY_CONST = 0.5 + 0.5 * math.log(2 * math.pi)
 """Normal.entropy is this plus log(std), per action dimension."""
 METRIC_ORDER = ("policy_loss", "approx_kl", "clip_fraction", "value_loss", "entropy")
 """The reference's order: policy_loss's metrics, then value_loss's, then entropy_bonus's."""
+
+SUPPORTS = Supports("the manual update", activations=("tanh",), min_hidden_layers=1)
+"""the policies `PolicyStep` computes (with the structural checks of `supports`)"""
 
 _tanh_backward = torch.ops.aten.tanh_backward.grad_input  # grad * (1 - tanh^2), as autograd's
 
@@ -81,6 +85,11 @@ def supports(
     if not all(isinstance(v, float | int) for v in (group["lr"], group["eps"], *group["betas"])):
         return False
     if type(policy) is not GaussianPolicy or tanh_linears(policy.mean_net) is None:
+        return False
+    try:
+        if not SUPPORTS.covers(policy.spec):
+            return False
+    except UnsupportedPolicyError:
         return False
     if critic is not None:
         linears = tanh_linears(critic.value_net)
@@ -453,6 +462,23 @@ def manual_epochs(
     )
     run.policy_epochs()
     return run.finish()
+
+
+def mean_actions(policy: GaussianPolicy, obs: torch.Tensor) -> torch.Tensor:
+    """The manual update's forward pass (`TanhMLP`, as `PolicyStep` runs it): the mean actions
+    [m, act_dim] of obs [m, obs_dim], to hold against the reference."""
+    SUPPORTS.check(policy.spec)
+    linears = tanh_linears(policy.mean_net)
+    if linears is None:
+        raise UnsupportedPolicyError(f"the manual update does not run {policy.mean_net}")
+    params = list(policy.parameters())
+    m, obs_dim = obs.shape
+    with torch.inference_mode():
+        flat = FlatAdam(params, torch.optim.Adam(params), 1, [policy.mean_net[0]])
+        mlp = TanhMLP(linears, flat, Workspace(), m, transposed_out=True)
+        x = torch.ones(m, obs_dim + 1)
+        x[:, :obs_dim] = obs
+        return mlp.forward(x).t().clone()
 
 
 def in_metric_order(totals: dict[str, float]) -> dict[str, float]:

@@ -1,4 +1,8 @@
-"""Policy and critic networks of Baselines ppo1's `MlpPolicy` (thesis §2.5, §3.5): tanh MLPs."""
+"""Policy and critic networks of Baselines ppo1's `MlpPolicy` (thesis §2.5, §3.5): tanh MLPs.
+
+`GaussianPolicy` is the reference implementation of a `workers.algos.policy_spec.PolicySpec`; the
+faster forms elsewhere are checked against it.
+"""
 
 from __future__ import annotations
 
@@ -8,6 +12,10 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 from torch.distributions import Normal
+
+from workers.algos.policy_spec import PolicySpec, Supports, UnsupportedPolicyError
+
+ACTIVATION_MODULES: dict[str, type[nn.Module]] = {"tanh": nn.Tanh, "relu": nn.ReLU}
 
 
 def normc_(weight: torch.Tensor, std: float, generator: torch.Generator | None = None) -> None:
@@ -25,12 +33,14 @@ def tanh_mlp(
     out_dim: int,
     out_std: float,
     generator: torch.Generator | None = None,
+    activation: str = "tanh",
 ) -> nn.Sequential:
-    """Linear-tanh layers then a linear output; normc init (std 1 hidden, `out_std` output), zero biases."""
+    """Linear-activation layers then a linear output; normc init (std 1 hidden, `out_std` output),
+    zero biases. `activation`: a key of ACTIVATION_MODULES (ppo1's is tanh)."""
     layers: list[nn.Module] = []
     sizes = [in_dim, *hidden]
     for n_in, n_out in itertools.pairwise(sizes):
-        layers += [nn.Linear(n_in, n_out), nn.Tanh()]
+        layers += [nn.Linear(n_in, n_out), ACTIVATION_MODULES[activation]()]
     layers.append(nn.Linear(sizes[-1], out_dim))
     linears = [m for m in layers if isinstance(m, nn.Linear)]
     for i, linear in enumerate(linears):
@@ -56,11 +66,14 @@ def batch_invariant_forward(mlp: nn.Sequential, x: torch.Tensor) -> torch.Tensor
 
 
 class GaussianPolicy(nn.Module):
-    """Diagonal Gaussian policy: tanh-MLP mean, state-independent log-std vector (init 0).
+    """Diagonal Gaussian policy: MLP mean (tanh, or `activation`), state-independent log-std vector
+    (init 0). It takes observations already standardised (`PolicySpec`'s normaliser).
 
     Shapes: obs [B, obs_dim], actions [B, act_dim]; log-probs and entropies are summed over action
     dimensions, [B].
     """
+
+    SUPPORTS = Supports("GaussianPolicy")
 
     def __init__(
         self,
@@ -68,13 +81,37 @@ class GaussianPolicy(nn.Module):
         act_dim: int,
         hidden: Sequence[int] = (64, 64),
         generator: torch.Generator | None = None,
+        activation: str = "tanh",
     ) -> None:
         super().__init__()
         self.obs_dim = obs_dim
         self.act_dim = act_dim
         self.hidden = tuple(hidden)
-        self.mean_net = tanh_mlp(obs_dim, self.hidden, act_dim, out_std=0.01, generator=generator)
+        self.mean_net = tanh_mlp(obs_dim, self.hidden, act_dim, 0.01, generator, activation)
         self.log_std = nn.Parameter(torch.zeros(act_dim))
+
+    @classmethod
+    def from_spec(cls, spec: PolicySpec, generator: torch.Generator | None = None) -> GaussianPolicy:
+        cls.SUPPORTS.check(spec)
+        return cls(spec.obs_dim, spec.act_dim, spec.hidden, generator, spec.activation)
+
+    @property
+    def spec(self) -> PolicySpec:
+        """What this policy is, read from its layers (so an edited `mean_net` is described as it is);
+        `UnsupportedPolicyError` where no `PolicySpec` describes them."""
+        layers = list(self.mean_net)
+        linears, activations = layers[0::2], layers[1::2]
+        kinds = {type(m) for m in activations}
+        names = [name for name, module in ACTIVATION_MODULES.items() if {module} == kinds]
+        widths = [m.out_features for m in linears[:-1] if isinstance(m, nn.Linear)]
+        if (
+            type(self.mean_net) is not nn.Sequential
+            or any(type(m) is not nn.Linear or m.bias is None for m in linears)
+            or (activations and not names)
+            or len(widths) != len(activations)
+        ):
+            raise UnsupportedPolicyError(f"no PolicySpec describes this mean network: {self.mean_net}")
+        return PolicySpec(self.obs_dim, self.act_dim, tuple(widths), names[0] if names else "tanh")
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """The mean action, [B, act_dim]."""

@@ -12,6 +12,23 @@ VAR_EPSILON = 1e-8
 """Added to the variance before the square root, so constant features do not divide by zero."""
 
 
+def standardize(
+    obs: np.ndarray,
+    mean: np.ndarray,
+    scale: np.ndarray,
+    low: float | np.ndarray,
+    high: float | np.ndarray,
+    out: np.ndarray | None = None,
+) -> np.ndarray:
+    """clip((obs - mean) / scale, low, high), into `out` if given: the one definition of how a policy
+    sees an observation (`RunningMeanStd.normalize`, evaluation's `StackedPolicies`; the collect
+    loop's `NumpyActor` inlines these three ops). np.clip as maximum then minimum: the same op, and
+    np.clip's Python wrapper costs more than it."""
+    result = np.subtract(obs, mean, out=out)
+    np.divide(result, scale, out=result)
+    return np.minimum(np.maximum(result, low, out=result), high, out=result)
+
+
 class RunningMeanStd:
     """Mean and variance over every observation seen so far, in float64.
 
@@ -52,9 +69,7 @@ class RunningMeanStd:
 
     def normalize(self, obs: np.ndarray, clip: float = OBS_CLIP, out: np.ndarray | None = None) -> np.ndarray:
         """clip((obs - mean) / sqrt(var + 1e-8), ±clip) for obs [..., *shape]; into `out` if given."""
-        result = np.subtract(obs, self.mean, out=out)
-        result /= self.scale
-        return np.clip(result, -clip, clip, out=result)
+        return standardize(obs, self.mean, self.scale, -clip, clip, out)
 
     def state_tensors(self) -> dict[str, torch.Tensor]:
         return {

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from workers.actors import ActorParams
+from workers.actors import ActorParams, NumpyActor
 from workers.algos.networks import GaussianPolicy
-from workers.algos.normalizer import OBS_CLIP, RunningMeanStd
+from workers.algos.normalizer import RunningMeanStd
 
 
 def normalized_tensor(obs_rms: RunningMeanStd, obs: np.ndarray) -> torch.Tensor:
@@ -17,7 +17,10 @@ def normalized_tensor(obs_rms: RunningMeanStd, obs: np.ndarray) -> torch.Tensor:
 
 def actor_params(policy: GaussianPolicy, obs_rms: RunningMeanStd, first_column: int = 0) -> ActorParams:
     """`policy` and `obs_rms` as the arrays `VecEnv.collect` samples actions with (a copy: later
-    changes to the policy do not reach it)."""
+    changes to the policy do not reach it); `UnsupportedPolicyError` for a policy `NumpyActor` does not
+    compute."""
+    spec = policy.spec
+    NumpyActor.SUPPORTS.check(spec)
     linears = [m for m in policy.mean_net if isinstance(m, torch.nn.Linear)]
     with torch.no_grad():
         return ActorParams(
@@ -28,6 +31,7 @@ def actor_params(policy: GaussianPolicy, obs_rms: RunningMeanStd, first_column: 
             std=policy.log_std.detach().exp().numpy().astype(np.float32, copy=True),
             obs_mean=obs_rms.mean.astype(np.float64, copy=True),
             obs_scale=obs_rms.scale,
-            obs_clip=OBS_CLIP,
+            obs_clip=spec.obs_clip,
             first_column=first_column,
+            activation=spec.activation,
         )

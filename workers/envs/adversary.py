@@ -2,15 +2,26 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any, SupportsFloat
+from typing import Any, Protocol, SupportsFloat
 
 import gymnasium
 import mujoco
 import numpy as np
 from gymnasium import spaces
 
-if TYPE_CHECKING:
-    from workers.envs.registry import AdversarySpec
+
+class AdversarySpec(Protocol):
+    """What the wrapper reads of `workers.envs.registry.AdversarySpec` (a protocol: the registry
+    imports this module, so this one does not import it back)."""
+
+    @property
+    def body(self) -> str: ...
+
+    @property
+    def axes(self) -> tuple[int, ...]: ...
+
+    @property
+    def dim(self) -> int: ...
 
 
 class AdversaryWrapper(gymnasium.Wrapper):

@@ -1,0 +1,131 @@
+"""The packages' import rules, over every import in the source (also those inside functions and
+`TYPE_CHECKING` blocks):
+
+    orchestrator  may import workers and db
+    workers       may import db.store only (never the database, never the orchestrator)
+    db            imports neither orchestrator nor workers
+
+and no module imports itself through others (no import cycles).
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("orchestrator", "workers", "db")
+ALLOWED = {
+    "orchestrator": ("orchestrator", "workers", "db"),
+    "workers": ("workers", "db.store"),
+    "db": ("db",),
+}
+
+
+def module_name(path: Path) -> str:
+    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+    if parts[-1] == "__init__":
+        parts.pop()
+    return ".".join(parts)
+
+
+def modules() -> dict[str, Path]:
+    return {module_name(p): p for package in PACKAGES for p in sorted((ROOT / package).rglob("*.py"))}
+
+
+def imports_of(name: str, path: Path, known: dict[str, Path]) -> set[str]:
+    """The project modules `path` imports: `from a import b` counts as a.b where that is a module."""
+    is_package = path.name == "__init__.py"
+    found: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        targets: list[str] = []
+        if isinstance(node, ast.Import):
+            targets = [alias.name for alias in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            if node.level:
+                base = name.split(".") if is_package else name.split(".")[:-1]
+                base = base[: len(base) - node.level + 1]
+                module = ".".join([*base, node.module] if node.module else base)
+            else:
+                module = node.module or ""
+            targets = [
+                f"{module}.{alias.name}" if f"{module}.{alias.name}" in known else module
+                for alias in node.names
+            ]
+        for target in targets:
+            while target and target not in known:
+                target = target.rpartition(".")[0]
+            if target and target.split(".")[0] in PACKAGES and target != name:
+                found.add(target)
+    return found
+
+
+def graph() -> dict[str, set[str]]:
+    known = modules()
+    return {name: imports_of(name, path, known) for name, path in known.items()}
+
+
+def allowed(importer: str, imported: str) -> bool:
+    rules = ALLOWED[importer.split(".")[0]]
+    return any(imported == rule or imported.startswith(rule + ".") for rule in rules)
+
+
+def test_packages_import_only_what_they_may() -> None:
+    violations = sorted(
+        f"{importer} imports {imported}"
+        for importer, targets in graph().items()
+        for imported in targets
+        if not allowed(importer, imported)
+    )
+    assert violations == []
+
+
+def test_there_are_no_import_cycles() -> None:
+    edges = graph()
+    cycles = []
+    state: dict[str, int] = {}  # 1: on the current path, 2: done
+    path: list[str] = []
+
+    def visit(node: str) -> None:
+        state[node] = 1
+        path.append(node)
+        for nxt in sorted(edges.get(node, ())):
+            if state.get(nxt) == 1:
+                cycles.append(" -> ".join([*path[path.index(nxt) :], nxt]))
+            elif nxt not in state:
+                visit(nxt)
+        path.pop()
+        state[node] = 2
+
+    for node in sorted(edges):
+        if node not in state:
+            visit(node)
+    assert cycles == []
+
+
+@pytest.mark.parametrize(
+    "importer, imported, ok",
+    [
+        ("workers.train", "db.store", True),
+        ("workers.train", "db.models", False),
+        ("workers.sampling", "orchestrator.spec", False),
+        ("db.models", "workers.snapshot", False),
+        ("orchestrator.scheduler", "workers.train", True),
+    ],
+)
+def test_the_rules_read_as_documented(importer: str, imported: str, ok: bool) -> None:
+    assert allowed(importer, imported) is ok
+
+
+def test_the_graph_sees_imports_in_functions_and_type_checking_blocks(tmp_path: Path) -> None:
+    source = tmp_path / "workers" / "example.py"
+    source.parent.mkdir()
+    source.write_text(
+        "from typing import TYPE_CHECKING\n"
+        "if TYPE_CHECKING:\n    from db.models import Run\n"
+        "def f():\n    import orchestrator.spec\n"
+    )
+    known = {"db.models": Path(), "orchestrator.spec": Path(), "workers.example": source}
+    assert imports_of("workers.example", source, known) == {"db.models", "orchestrator.spec"}

@@ -51,7 +51,7 @@ def batch_for(policy: GaussianPolicy, n: int, seed: int, spread: float = 0.5) ->
     return ppo.PPOBatch(obs, actions, logp_old, torch.randn(n, generator=g), torch.randn(n, generator=g))
 
 
-def update(policy, critic, optimizer, batch, *, fused: bool, monkeypatch, seed: int = 5, **kwargs):
+def update(policy, critic, optimizer, batch, *, manual: bool, monkeypatch, seed: int = 5, **kwargs):
     """`ppo_update` by the manual (hand-written) or the autograd backend."""
     args = {
         "clip": 0.2,
@@ -61,7 +61,7 @@ def update(policy, critic, optimizer, batch, *, fused: bool, monkeypatch, seed: 
         "vf_coef": 1.0,
     }
     args |= kwargs
-    backend = "manual" if fused else "autograd"
+    backend = "manual" if manual else "autograd"
     assert resolve_backend(backend, policy, critic, optimizer, batch) == backend
     return ppo.ppo_update(
         policy,
@@ -86,11 +86,11 @@ def assert_close_rel(actual: torch.Tensor, expected: torch.Tensor, rel: float) -
 
 def both_paths(seed: int, monkeypatch, *, critic: bool = True, n: int = 512, spread: float = 0.5, **kwargs):
     results = []
-    for fused in (False, True):
+    for manual in (False, True):
         policy, value, optimizer = learner(seed, critic=critic)
         start = [p.detach().clone() for p in params_of(policy, value)]
         batch = batch_for(policy, n, seed + 100, spread)
-        metrics = update(policy, value, optimizer, batch, fused=fused, monkeypatch=monkeypatch, **kwargs)
+        metrics = update(policy, value, optimizer, batch, manual=manual, monkeypatch=monkeypatch, **kwargs)
         results.append((policy, value, optimizer, start, metrics))
     return results
 
@@ -160,7 +160,7 @@ def test_surrogate_weight_is_autograds_at_ties_and_bounds() -> None:
 
 
 def test_policy_loss_gradient_matches_losses_module() -> None:
-    """The d_logp the fused step uses, rebuilt from its pieces, is autograd's through
+    """The d_logp the manual step uses, rebuilt from its pieces, is autograd's through
     `losses.policy_loss` (the reference's own loss function)."""
     g = torch.Generator().manual_seed(3)
     m, clip = 300, 0.2
@@ -187,12 +187,12 @@ def test_multi_epoch_update_stays_close_to_autograd(critic: bool, monkeypatch: p
     """4 epochs of 8 minibatches, with a trailing partial minibatch (dropped) and a second update
     starting from the moments the first left."""
     runs = []
-    for fused in (False, True):
+    for manual in (False, True):
         policy, value, optimizer = learner(2, critic=critic)
         batch = batch_for(policy, 8 * 96 + 17, 11)
         for k in range(2):
             metrics = update(
-                policy, value, optimizer, batch, fused=fused, monkeypatch=monkeypatch, seed=k,
+                policy, value, optimizer, batch, manual=manual, monkeypatch=monkeypatch, seed=k,
                 epochs=4, minibatch_size=96, entropy_coef=0.01, vf_coef=0.5,
             )  # fmt: skip
         runs.append((policy, value, optimizer, metrics))
@@ -213,7 +213,7 @@ def test_other_shapes_stay_close_to_autograd(
     obs_dim: int, act_dim: int, policy_hidden: tuple, critic_hidden: tuple, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     runs = []
-    for fused in (False, True):
+    for manual in (False, True):
         g = torch.Generator().manual_seed(12)
         policy = GaussianPolicy(obs_dim, act_dim, policy_hidden, generator=g)
         value = Critic(obs_dim, critic_hidden, generator=g)
@@ -225,7 +225,7 @@ def test_other_shapes_stay_close_to_autograd(
             logp_old = policy.log_prob(obs, actions) + 0.3 * torch.randn(n, generator=g)
         batch = ppo.PPOBatch(obs, actions, logp_old, torch.randn(n, generator=g), torch.randn(n, generator=g))
         metrics = update(
-            policy, value, optimizer, batch, fused=fused, monkeypatch=monkeypatch, epochs=2,
+            policy, value, optimizer, batch, manual=manual, monkeypatch=monkeypatch, epochs=2,
             minibatch_size=100, entropy_coef=0.01, vf_coef=0.5,
         )  # fmt: skip
         runs.append((params_of(policy, value), metrics))
@@ -241,7 +241,14 @@ def test_manual_update_is_deterministic(monkeypatch: pytest.MonkeyPatch) -> None
         policy, value, optimizer = learner(4)
         batch = batch_for(policy, 600, 9)
         metrics = update(
-            policy, value, optimizer, batch, fused=True, monkeypatch=monkeypatch, epochs=3, minibatch_size=128
+            policy,
+            value,
+            optimizer,
+            batch,
+            manual=True,
+            monkeypatch=monkeypatch,
+            epochs=3,
+            minibatch_size=128,
         )
         outcomes.append((torch.cat([p.detach().flatten() for p in params_of(policy, value)]), metrics))
     assert torch.equal(outcomes[0][0], outcomes[1][0]) and outcomes[0][1] == outcomes[1][1]
@@ -364,12 +371,12 @@ def test_an_error_on_the_helper_thread_reaches_the_caller(monkeypatch: pytest.Mo
 
 
 def test_adam_state_is_torchs_so_either_path_can_continue(monkeypatch: pytest.MonkeyPatch) -> None:
-    """After a fused update the optimizer's state_dict (through a snapshot's flattening) loads into a
-    fresh torch Adam, and continuing there by autograd gives what continuing fused gives."""
+    """After a manual update the optimizer's state_dict (through a snapshot's flattening) loads into a
+    fresh torch Adam, and continuing there by autograd gives what continuing by the manual backend gives."""
     policy, value, optimizer = learner(5)
     batch = batch_for(policy, 512, 13)
     kwargs = {"epochs": 2, "minibatch_size": 128, "entropy_coef": 0.01}
-    update(policy, value, optimizer, batch, fused=True, monkeypatch=monkeypatch, **kwargs)
+    update(policy, value, optimizer, batch, manual=True, monkeypatch=monkeypatch, **kwargs)
 
     tensors, metadata = optimizer_state(optimizer)
     twin_policy, twin_value, twin_optimizer = learner(99)  # other weights and a fresh Adam
@@ -378,9 +385,16 @@ def test_adam_state_is_torchs_so_either_path_can_continue(monkeypatch: pytest.Mo
     load_optimizer_state(twin_optimizer, tensors, metadata)
     assert twin_optimizer.state_dict()["param_groups"] == optimizer.state_dict()["param_groups"]
 
-    update(policy, value, optimizer, batch, fused=True, monkeypatch=monkeypatch, seed=8, **kwargs)
+    update(policy, value, optimizer, batch, manual=True, monkeypatch=monkeypatch, seed=8, **kwargs)
     update(
-        twin_policy, twin_value, twin_optimizer, batch, fused=False, monkeypatch=monkeypatch, seed=8, **kwargs
+        twin_policy,
+        twin_value,
+        twin_optimizer,
+        batch,
+        manual=False,
+        monkeypatch=monkeypatch,
+        seed=8,
+        **kwargs,
     )
     for p, q in zip(params_of(policy, value), params_of(twin_policy, twin_value), strict=True):
         torch.testing.assert_close(p, q, rtol=1e-5, atol=1e-6)
@@ -391,18 +405,18 @@ def test_adam_state_is_torchs_so_either_path_can_continue(monkeypatch: pytest.Mo
 
 
 def test_a_run_may_switch_paths_at_any_update(monkeypatch: pytest.MonkeyPatch) -> None:
-    """fused, autograd, fused on the same networks and optimizer stays close to autograd three times."""
+    """manual, autograd, manual on the same networks and optimizer stays close to autograd three times."""
     runs = []
     for paths in ((True, False, True), (False, False, False)):
         policy, value, optimizer = learner(10)
         batch = batch_for(policy, 384, 4)
-        for k, fused in enumerate(paths):
+        for k, manual in enumerate(paths):
             update(
                 policy,
                 value,
                 optimizer,
                 batch,
-                fused=fused,
+                manual=manual,
                 monkeypatch=monkeypatch,
                 seed=k,
                 epochs=2,
@@ -416,14 +430,14 @@ def test_a_run_may_switch_paths_at_any_update(monkeypatch: pytest.MonkeyPatch) -
         assert not any(t.is_inference() for t in optimizer.state[p].values())
 
 
-def test_fused_state_has_torchs_layout_and_keeps_the_tensors(monkeypatch: pytest.MonkeyPatch) -> None:
-    """A first fused update creates the state as torch's Adam would (keys, dtypes, shapes, layout); a
+def test_manual_state_has_torchs_layout_and_keeps_the_tensors(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A first manual update creates the state as torch's Adam would (keys, dtypes, shapes, layout); a
     later one updates those very tensors, and the parameters stay the same objects."""
     states = []
-    for fused in (True, False):
+    for manual in (True, False):
         policy, value, optimizer = learner(6)
         batch = batch_for(policy, 256, 3)
-        update(policy, value, optimizer, batch, fused=fused, monkeypatch=monkeypatch)
+        update(policy, value, optimizer, batch, manual=manual, monkeypatch=monkeypatch)
         states.append(optimizer.state_dict())
     (ours, theirs) = states
     assert ours["param_groups"] == theirs["param_groups"] and ours["state"].keys() == theirs["state"].keys()
@@ -436,16 +450,16 @@ def test_fused_state_has_torchs_layout_and_keeps_the_tensors(monkeypatch: pytest
     policy, value, optimizer = learner(6)
     params = params_of(policy, value)
     batch = batch_for(policy, 256, 3)
-    update(policy, value, optimizer, batch, fused=True, monkeypatch=monkeypatch)
+    update(policy, value, optimizer, batch, manual=True, monkeypatch=monkeypatch)
     tensors = {id(t) for p in params for t in optimizer.state[p].values()}
     before = [p.detach().clone() for p in params]
-    update(policy, value, optimizer, batch, fused=True, monkeypatch=monkeypatch, seed=6)
+    update(policy, value, optimizer, batch, manual=True, monkeypatch=monkeypatch, seed=6)
     assert params_of(policy, value) == params
     assert {id(t) for p in params for t in optimizer.state[p].values()} == tensors
     assert all(not torch.equal(p, b) for p, b in zip(params, before, strict=True))
 
 
-# --- when the fused path applies ---------------------------------------------------------------------
+# --- when the manual backend applies -------------------------------------------------------------------
 
 
 def test_fallbacks_to_autograd(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -453,7 +467,7 @@ def test_fallbacks_to_autograd(monkeypatch: pytest.MonkeyPatch) -> None:
     batch = batch_for(policy, 128, 1)
     params = params_of(policy, value)
 
-    def runs_fused(optimizer, *, critic=value, pol=policy, max_grad_norm=None) -> bool:
+    def runs_manual(optimizer, *, critic=value, pol=policy, max_grad_norm=None) -> bool:
         """Whether `auto` takes the manual backend; where it does not, `manual` refuses."""
         chosen = resolve_backend("auto", pol, critic, optimizer, batch, max_grad_norm)
         if chosen == "autograd":
@@ -462,28 +476,28 @@ def test_fallbacks_to_autograd(monkeypatch: pytest.MonkeyPatch) -> None:
         return chosen == "manual"
 
     adam = torch.optim.Adam(params, lr=1e-4, eps=1e-5)
-    assert runs_fused(adam)
-    assert not runs_fused(adam, max_grad_norm=0.5)
-    assert not runs_fused(torch.optim.SGD(params, lr=1e-3))
-    assert not runs_fused(torch.optim.AdamW(params, lr=1e-4))
-    assert not runs_fused(torch.optim.Adam(params, lr=1e-4, weight_decay=1e-3))
-    assert not runs_fused(torch.optim.Adam(params, lr=1e-4, amsgrad=True))
-    assert not runs_fused(torch.optim.Adam(params, lr=torch.tensor(1e-4)))
-    assert not runs_fused(torch.optim.Adam([{"params": params[:3]}, {"params": params[3:]}], lr=1e-4))
+    assert runs_manual(adam)
+    assert not runs_manual(adam, max_grad_norm=0.5)
+    assert not runs_manual(torch.optim.SGD(params, lr=1e-3))
+    assert not runs_manual(torch.optim.AdamW(params, lr=1e-4))
+    assert not runs_manual(torch.optim.Adam(params, lr=1e-4, weight_decay=1e-3))
+    assert not runs_manual(torch.optim.Adam(params, lr=1e-4, amsgrad=True))
+    assert not runs_manual(torch.optim.Adam(params, lr=torch.tensor(1e-4)))
+    assert not runs_manual(torch.optim.Adam([{"params": params[:3]}, {"params": params[3:]}], lr=1e-4))
     extra = nn.Parameter(torch.zeros(2))
-    assert not runs_fused(torch.optim.Adam([*params, extra], lr=1e-4))
-    assert not runs_fused(torch.optim.Adam(params[:-1], lr=1e-4))
-    # the policy's parameters alone: fused without a critic (SC-RARL's adversary), not with one
+    assert not runs_manual(torch.optim.Adam([*params, extra], lr=1e-4))
+    assert not runs_manual(torch.optim.Adam(params[:-1], lr=1e-4))
+    # the policy's parameters alone: manual without a critic (SC-RARL's adversary), not with one
     policy_adam = torch.optim.Adam(list(policy.parameters()), lr=1e-4)
-    assert runs_fused(policy_adam, critic=None)
-    assert not runs_fused(policy_adam)
-    assert not runs_fused(adam, critic=None)
+    assert runs_manual(policy_adam, critic=None)
+    assert not runs_manual(policy_adam)
+    assert not runs_manual(adam, critic=None)
     # networks other than the standard tanh MLPs
     relu = copy.deepcopy(policy)
     relu.mean_net[1] = nn.ReLU()
-    assert not runs_fused(torch.optim.Adam([*relu.parameters(), *value.parameters()]), pol=relu)
+    assert not runs_manual(torch.optim.Adam([*relu.parameters(), *value.parameters()]), pol=relu)
     linear = GaussianPolicy(OBS, ACT, hidden=())
-    assert not runs_fused(torch.optim.Adam([*linear.parameters(), *value.parameters()]), pol=linear)
+    assert not runs_manual(torch.optim.Adam([*linear.parameters(), *value.parameters()]), pol=linear)
     # state not left by torch's Adam over all of them together
     partial = torch.optim.Adam(params, lr=1e-4)
     partial.state[params[0]] = {
@@ -491,7 +505,7 @@ def test_fallbacks_to_autograd(monkeypatch: pytest.MonkeyPatch) -> None:
         "exp_avg": torch.zeros(3),
         "exp_avg_sq": torch.zeros(3),
     }
-    assert not runs_fused(partial)
+    assert not runs_manual(partial)
     # a float64 batch
     with monkeypatch.context():
         double = batch._replace(obs=batch.obs.double())

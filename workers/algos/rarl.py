@@ -4,7 +4,7 @@ One outer iteration: `iterations_pro` protagonist iterations on fresh rollouts w
 fixed, then `iterations_adv` adversary iterations on fresh rollouts with the protagonist fixed. In
 every rollout both policies sample their actions; the env's action is (protagonist, adversary)
 concatenated and the adversary's reward is -r. Each inner iteration is a PPO iteration of the
-learning side (`ppo.ppo_update`, the grid's hyperparameters; entropy_coef for the protagonist,
+learning side (`update.ppo_update`, the grid's hyperparameters; entropy_coef for the protagonist,
 adversary_entropy_coef for the adversary) with advantages from the critic structure (`critics.py`).
 
 Both policies read observations through one shared running normaliser, updated with every rollout of
@@ -220,7 +220,8 @@ class RARL:
     `load_state` reset with `config.seed + iteration * N + i`.
 
     `store` keeps the curriculum's adversaries (one small object per iteration with last_t or ps); a
-    private in-memory store stands in when None.
+    private in-memory store stands in when None. `backend` (public: it may change between
+    iterations): the updates' (`workers.algos.update`).
     """
 
     roles: tuple[Role, ...] = (PROTAGONIST, ADVERSARY)

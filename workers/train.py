@@ -12,146 +12,25 @@ import math
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
 
 import torch
 
 from db.store import SnapshotStore
 from workers.algos import Algorithm, PhaseMetrics
+from workers.config import (  # noqa: F401 (re-exported: the config used to live here)
+    ALGORITHMS,
+    CURRICULA,
+    IMPLEMENTED_ALGORITHMS,
+    RARL_ALGORITHMS,
+    SCHEDULES,
+    TrainConfig,
+)
 from workers.errors import NonFiniteError
 from workers.snapshot import write_snapshot
 
-ALGORITHMS = ("ppo", "rarl", "sc-rarl", "acc-rarl")
-RARL_ALGORITHMS = ("rarl", "sc-rarl", "acc-rarl")
-IMPLEMENTED_ALGORITHMS = ALGORITHMS
-"""what `make_algorithm` can build; grid validation refuses the others"""
-SCHEDULES = ("constant", "linear")
-CURRICULA = ("none", "last_t", "ps")
 PROTAGONIST = "protagonist"
 FINITE_METRICS = ("policy_loss", "value_loss", "entropy", "approx_kl")
 """metrics that a sound update keeps finite; a NaN or inf one ends the run with NonFiniteError"""
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """One training run (thesis Table 5.1); every field is a grid key."""
-
-    source: str = "hopper"
-    """source env name, e.g. hopper or hopper?torso_mass=6"""
-    algorithm: str = "ppo"
-    """ppo | rarl | sc-rarl | acc-rarl"""
-    seed: int = 0
-    """seed of the networks, the sampling and (seed + i) of env i"""
-    clip: float = 0.2
-    """PPO clipping parameter epsilon (strict clipping: down to 0.01)"""
-    clip_schedule: str = "constant"
-    """constant | linear (clip decays with the lr multiplier 1 - (iteration - 1) / iterations)"""
-    lr: float = 3e-4
-    """Adam step size"""
-    lr_schedule: str = "constant"
-    """constant | linear (decays to 1/iterations of lr at the last iteration)"""
-    num_envs: int = 16
-    """number of seeded envs sampled in parallel (the thesis's 16 processes)"""
-    horizon: int = 2048
-    """steps per env per iteration"""
-    batch_size: int = 64
-    """minibatch size per env: a gradient step uses batch_size * num_envs samples"""
-    epochs: int = 10
-    """passes over each iteration's samples"""
-    gamma: float = 0.99
-    """discount"""
-    lam: float = 0.95
-    """GAE lambda"""
-    entropy_coef: float = 0.0
-    """entropy bonus coefficient of the protagonist"""
-    vf_coef: float = 1.0
-    """value loss coefficient (ppo1: 1)"""
-    total_timesteps: int = 1_000_000
-    """env steps to train for, over all envs"""
-    snapshot_every: int = 10
-    """iterations between snapshots (the last iteration is always snapshotted)"""
-    adversary_entropy_coef: float = 0.0
-    """entropy bonus coefficient of the adversary (RARL family)"""
-    iterations_pro: int = 1
-    """protagonist iterations per RARL round"""
-    iterations_adv: int = 1
-    """adversary iterations per RARL round"""
-    adversary_max_force: float | None = None
-    """bound on the adversary's force; None: the env's default"""
-    curriculum: str = "none"
-    """adversary of the protagonist's rollouts: none (the current one), last_t (uniform over the last
-    curriculum_last_t adversaries) or ps (PS-Curriculum); see docs/rarl.md"""
-    curriculum_last_t: int = 10
-    """T of the last-T-adversaries curriculum"""
-    chi: float = 0.5
-    """chi of the PS-Curriculum: the adversary of iteration ~ Uniform(chi * v, v), v the newest one"""
-
-    def __post_init__(self) -> None:
-        if self.algorithm not in ALGORITHMS:
-            raise ValueError(f"algorithm must be one of {', '.join(ALGORITHMS)}; got {self.algorithm!r}")
-        for name in ("clip_schedule", "lr_schedule"):
-            if getattr(self, name) not in SCHEDULES:
-                raise ValueError(f"{name} must be one of {', '.join(SCHEDULES)}; got {getattr(self, name)!r}")
-        if self.curriculum not in CURRICULA:
-            raise ValueError(f"curriculum must be one of {', '.join(CURRICULA)}; got {self.curriculum!r}")
-        for name in (
-            "num_envs",
-            "horizon",
-            "batch_size",
-            "epochs",
-            "total_timesteps",
-            "snapshot_every",
-            "iterations_pro",
-            "iterations_adv",
-            "curriculum_last_t",
-        ):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be at least 1; got {getattr(self, name)}")
-        for name in ("entropy_coef", "adversary_entropy_coef", "vf_coef"):
-            if not getattr(self, name) >= 0:
-                raise ValueError(f"{name} must be >= 0; got {getattr(self, name)}")
-        if not 0 < self.chi <= 1:
-            raise ValueError(f"chi must be in (0, 1]; got {self.chi}")
-        if self.adversary_max_force is not None and not self.adversary_max_force > 0:
-            raise ValueError(f"adversary_max_force must be positive or None; got {self.adversary_max_force}")
-        for name in ("clip", "lr"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be positive; got {getattr(self, name)}")
-        for name in ("gamma", "lam"):
-            if not 0 <= getattr(self, name) <= 1:
-                raise ValueError(f"{name} must be in [0, 1]; got {getattr(self, name)}")
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> TrainConfig:
-        """Build from a mapping of field names; an unknown key is a TypeError naming it."""
-        fields = {f.name: f for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - set(fields))
-        if unknown:
-            raise TypeError(f"unknown training config key {unknown[0]!r} (known: {', '.join(fields)})")
-        # YAML writes 1 for 1.0; a float field takes an int.
-        values = {
-            k: float(v) if fields[k].type in ("float", "float | None") and type(v) is int else v
-            for k, v in d.items()
-        }
-        return cls(**values)
-
-    def to_json(self) -> str:
-        return json.dumps(dataclasses.asdict(self), sort_keys=True)
-
-    @property
-    def is_rarl(self) -> bool:
-        return self.algorithm in RARL_ALGORITHMS
-
-    @property
-    def iteration_timesteps(self) -> int:
-        """env steps one training iteration takes: an RARL iteration is iterations_pro protagonist
-        rollouts and iterations_adv adversary rollouts"""
-        rollouts = self.iterations_pro + self.iterations_adv if self.is_rarl else 1
-        return self.num_envs * self.horizon * rollouts
-
-    @property
-    def iterations(self) -> int:
-        return math.ceil(self.total_timesteps / self.iteration_timesteps)
 
 
 @dataclass(frozen=True)

@@ -38,7 +38,7 @@ def _database(settings: Settings):  # type: ignore[no-untyped-def]
 
 
 def _available_algorithms() -> tuple[str, ...]:
-    from workers.train import IMPLEMENTED_ALGORITHMS
+    from workers.config import IMPLEMENTED_ALGORITHMS
 
     return tuple(IMPLEMENTED_ALGORITHMS)
 

@@ -49,7 +49,7 @@ from workers.snapshot import (
 )
 
 if TYPE_CHECKING:
-    from workers.train import TrainConfig
+    from workers.config import TrainConfig
 
 
 class RolloutBatch(NamedTuple):

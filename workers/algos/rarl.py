@@ -71,7 +71,7 @@ from workers.snapshot import (
 )
 
 if TYPE_CHECKING:
-    from workers.train import TrainConfig
+    from workers.config import TrainConfig
 
 PROTAGONIST, ADVERSARY = Role.PROTAGONIST, Role.ADVERSARY
 ADVERSARY_PREFIX = f"{ADVERSARY.value}."

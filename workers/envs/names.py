@@ -11,10 +11,10 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from workers.envs.errors import EnvParamError
+from workers.envs.errors import EnvParamError, shown
 from workers.envs.params import ParamValue, format_number, param_specs, validate_params
 
-_ALLOWED = re.compile(r"^[A-Za-z0-9_.=?&-]+$")
+_ALLOWED = re.compile(r"[A-Za-z0-9_.=?&-]+")
 MAX_NAME_LENGTH = 200
 
 
@@ -47,7 +47,7 @@ def _format_value(value: ParamValue) -> str:
 def target_spec(base: str, params: Mapping[str, Any]) -> TargetSpec:
     """Validate `params` for `base` and build its TargetSpec; raises EnvParamError."""
     if not isinstance(base, str):
-        raise EnvParamError(f"env must be a string (got {base!r})")
+        raise EnvParamError(f"env must be a string (got {shown(base)})")
     coerced = validate_params(base, dict(params))
     spec = TargetSpec(base=base, params=tuple(sorted(coerced.items())))
     _check_name_chars(spec.name)
@@ -65,7 +65,7 @@ def parse_target(name: str) -> TargetSpec:
     Keys may come in any order and numbers in any decimal form; `.name` of the result is canonical.
     """
     if not isinstance(name, str):
-        raise EnvParamError(f"target env name must be a string (got {name!r})")
+        raise EnvParamError(f"target env name must be a string (got {shown(name)})")
     _check_name_chars(name)
     base, sep, query = name.partition("?")
     param_specs(base)  # unknown base: a clear error before looking at parameters
@@ -87,8 +87,8 @@ def _check_name_chars(name: str) -> None:
     if not name:
         raise EnvParamError("target env name is empty")
     if len(name) > MAX_NAME_LENGTH:
-        raise EnvParamError(f"target env name longer than {MAX_NAME_LENGTH} characters: {name!r}")
-    if ".." in name or not _ALLOWED.match(name):
+        raise EnvParamError(f"target env name longer than {MAX_NAME_LENGTH} characters: {name[:60]!r}...")
+    if ".." in name or not _ALLOWED.fullmatch(name):
         raise EnvParamError(
             f"target env name {name!r} may only use letters, digits and _ . = ? & - (no '..')"
         )

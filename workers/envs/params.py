@@ -11,11 +11,12 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 from workers.envs.errors import EnvParamError
+from workers.envs.errors import shown as _shown
 
 ParamValue = float | str
 
 # Decimal numbers only: no "nan", "inf", "1_000" or hex, which float() would accept.
-_NUMBER = re.compile(r"^-?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?$")
+_NUMBER = re.compile(r"-?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?")
 
 # Torso mass of the compiled Gymnasium v5 Hopper (MuJoCo >= 2 capsule volume; the thesis's
 # Table 5.2 gives 3.53429174 from an older MuJoCo). A test checks it against the model.
@@ -33,46 +34,58 @@ class ParamSpec:
     """Value of the unmodified env; None where absence means "not applied" (e.g. no box)."""
     minimum: float | None = None
     min_inclusive: bool = True
+    maximum: float | None = None
+    """Upper bound (inclusive)."""
     choices: tuple[str, ...] = ()
     unit: str = ""
+    why: str = ""
+    """What physical or practical reason sets the bounds."""
 
     @property
     def valid_range(self) -> str:
-        """Human-readable valid range, e.g. "> 0" or "tall | short"."""
+        """Human-readable valid range, e.g. "(0, 100]" or "tall | short"."""
         if self.kind == "choice":
             return " | ".join(self.choices)
-        if self.minimum is None:
-            return "any"
-        return f"{'>=' if self.min_inclusive else '>'} {format_number(self.minimum)}"
+        lo = "-inf" if self.minimum is None else format_number(self.minimum)
+        hi = "inf" if self.maximum is None else format_number(self.maximum)
+        left = "[" if self.min_inclusive and self.minimum is not None else "("
+        right = "]" if self.maximum is not None else ")"
+        return f"{left}{lo}, {hi}{right}"
 
     def coerce(self, base: str, value: Any) -> ParamValue:
         """Validate `value` (a number, or a string from a name or YAML) and return it typed."""
         if self.kind == "choice":
             if not isinstance(value, str) or value not in self.choices:
                 raise EnvParamError(
-                    f"{base}: {self.name} must be one of {', '.join(self.choices)} (got {value!r})"
+                    f"{base}: {self.name} must be one of {', '.join(self.choices)} (got {_shown(value)})"
                 )
             return value
         number = _to_float(value)
         if number is None:
-            raise EnvParamError(f"{base}: {self.name} must be a number (got {value!r})")
-        if self.minimum is not None:
-            too_small = number < self.minimum if self.min_inclusive else number <= self.minimum
-            if too_small:
-                raise EnvParamError(
-                    f"{base}: {self.name} must be {self.valid_range} (got {format_number(number)})"
-                )
+            raise EnvParamError(f"{base}: {self.name} must be a number (got {_shown(value)})")
+        too_small = self.minimum is not None and (
+            number < self.minimum if self.min_inclusive else number <= self.minimum
+        )
+        too_large = self.maximum is not None and number > self.maximum
+        if too_small or too_large:
+            unit = f" {self.unit}" if self.unit else ""
+            raise EnvParamError(
+                f"{base}: {self.name} must be in {self.valid_range}{unit} (got {format_number(number)})"
+            )
         return number
 
 
 def _to_float(value: Any) -> float | None:
     if isinstance(value, bool):  # YAML `true` is not a mass
         return None
-    if isinstance(value, int | float):
-        number = float(value)
-    elif isinstance(value, str) and _NUMBER.match(value.strip()):
-        number = float(value.strip())
-    else:
+    try:
+        if isinstance(value, int | float):
+            number = float(value)
+        elif isinstance(value, str) and _NUMBER.fullmatch(value.strip()):
+            number = float(value.strip())
+        else:
+            return None
+    except OverflowError:  # an int too large for a float
         return None
     return number if math.isfinite(number) else None
 
@@ -94,7 +107,10 @@ _GRAVITY = ParamSpec(
     doc="multiplies opt.gravity (1 = Earth, -9.81 m/s^2)",
     default=1.0,
     minimum=0.0,
+    maximum=10.0,
+    why="0 is weightless; 10 g is four times Jupiter's, past which no v5 controller can stand",
 )
+_FRICTION_WHY = "0 is frictionless; real dry contacts are below 2 (rubber on concrete ~1): 10 is far past any"
 
 PARAMS: dict[str, tuple[ParamSpec, ...]] = {
     "hopper": (
@@ -104,6 +120,8 @@ PARAMS: dict[str, tuple[ParamSpec, ...]] = {
             doc="tangential friction of every contact with the floor (the v5 foot-floor contact has 2)",
             default=2.0,
             minimum=0.0,
+            maximum=10.0,
+            why=_FRICTION_WHY,
         ),
         _GRAVITY,
         ParamSpec(
@@ -111,9 +129,13 @@ PARAMS: dict[str, tuple[ParamSpec, ...]] = {
             kind="float",
             doc="torso mass in kg; its inertia scales with it",
             default=HOPPER_TORSO_MASS,
-            minimum=0.0,
-            min_inclusive=False,
+            minimum=0.01,
+            maximum=100.0,
             unit="kg",
+            why=(
+                "the thesis sweeps 1-8 kg; 100 kg is six times the whole Hopper (15.8 kg), and below "
+                "0.01 kg the torso is 500 times lighter than the foot and the contact solver loses precision"
+            ),
         ),
     ),
     "humanoid": (
@@ -121,9 +143,10 @@ PARAMS: dict[str, tuple[ParamSpec, ...]] = {
             name="delivery_mass",
             kind="float",
             doc="mass of a 15 cm box held in the right hand (absent: no box; thesis uses 5)",
-            minimum=0.0,
-            min_inclusive=False,
+            minimum=0.01,
+            maximum=100.0,
             unit="kg",
+            why="the thesis carries 5 kg; 100 kg is more than twice the Humanoid (42 kg), 0.01 kg is no load",
         ),
         ParamSpec(
             name="friction",
@@ -131,6 +154,8 @@ PARAMS: dict[str, tuple[ParamSpec, ...]] = {
             doc="tangential friction of every contact with the floor (v5: 1)",
             default=1.0,
             minimum=0.0,
+            maximum=10.0,
+            why=_FRICTION_WHY,
         ),
         _GRAVITY,
         ParamSpec(
@@ -138,6 +163,7 @@ PARAMS: dict[str, tuple[ParamSpec, ...]] = {
             kind="choice",
             doc="tall: one upper-waist segment added; short: removed (absent: standard)",
             choices=("tall", "short"),
+            why="the thesis's two morphology variants",
         ),
     ),
 }
@@ -146,7 +172,7 @@ PARAMS: dict[str, tuple[ParamSpec, ...]] = {
 def param_specs(base: str) -> dict[str, ParamSpec]:
     """The parameters of `base` by name; EnvParamError for an unknown base."""
     if base not in PARAMS:
-        raise EnvParamError(f"unknown env {base!r} (known: {', '.join(sorted(PARAMS))})")
+        raise EnvParamError(f"unknown env {_shown(base)} (known: {', '.join(sorted(PARAMS))})")
     return {p.name: p for p in PARAMS[base]}
 
 
@@ -156,6 +182,8 @@ def validate_params(base: str, params: dict[str, Any]) -> dict[str, ParamValue]:
     out: dict[str, ParamValue] = {}
     for key, value in params.items():
         if not isinstance(key, str) or key not in specs:
-            raise EnvParamError(f"{base}: unknown parameter {key!r} (known: {', '.join(sorted(specs))})")
+            raise EnvParamError(
+                f"{base}: unknown parameter {_shown(key)} (known: {', '.join(sorted(specs))})"
+            )
         out[key] = specs[key].coerce(base, value)
     return out

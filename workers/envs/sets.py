@@ -8,18 +8,20 @@ A set file is `{name: ..., description: ..., targets: [entry, ...]}`; its name i
 from __future__ import annotations
 
 import itertools
+import math
 import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import yaml
-
-from workers.envs.errors import EnvParamError
+from workers import strict_yaml
+from workers.envs.errors import EnvParamError, shown
 from workers.envs.names import canonical_name
 
-_SET_NAME = re.compile(r"^[A-Za-z0-9_-]+$")
+_SET_NAME = re.compile(r"[A-Za-z0-9_-]{1,128}")
+MAX_TARGETS = 10_000
+"""targets one entry may expand to: each is evaluated for every snapshot of the grid"""
 _SET_KEYS = {"name", "description", "targets"}
 
 
@@ -47,9 +49,9 @@ def expand_target_entry(entry: Mapping[str, Any]) -> list[str]:
     `["hopper?gravity_scale=1.5&torso_mass=1", "hopper?gravity_scale=1.5&torso_mass=2"]`.
     """
     if not isinstance(entry, Mapping):
-        raise EnvParamError(f"a target entry must be a mapping like {{env: hopper}} (got {entry!r})")
+        raise EnvParamError(f"a target entry must be a mapping like {{env: hopper}} (got {shown(entry)})")
     if "env" not in entry:
-        keys = ", ".join(map(str, entry)) or "nothing"
+        keys = shown(", ".join(map(str, entry)) or "nothing")
         raise EnvParamError(f"a target entry needs an 'env' key (got {keys})")
     base = entry["env"]
     axes: list[tuple[str, list[Any]]] = []
@@ -60,6 +62,11 @@ def expand_target_entry(entry: Mapping[str, Any]) -> list[str]:
         if not values:
             raise EnvParamError(f"{base}: {key} is an empty list")
         axes.append((key, values))
+    count = math.prod(len(values) for _, values in axes)
+    if count > MAX_TARGETS:
+        raise EnvParamError(
+            f"{shown(base)}: the entry expands to {count:,} targets, more than {MAX_TARGETS:,}"
+        )
     names: list[str] = []
     for combination in itertools.product(*(values for _, values in axes)):
         params = {key: v for (key, _), v in zip(axes, combination, strict=True)}
@@ -79,11 +86,11 @@ def expand_targets(
     for entry in entries:
         if isinstance(entry, Mapping) and "set" in entry:
             if set(entry) != {"set"}:
-                raise EnvParamError(f"a set include takes only the 'set' key (got {dict(entry)!r})")
+                raise EnvParamError(f"a set include takes only the 'set' key (got {shown(dict(entry))})")
             set_name = entry["set"]
             if set_name not in target_sets:
                 known = ", ".join(sorted(target_sets)) or "none"
-                raise EnvParamError(f"unknown target set {set_name!r} (known: {known})")
+                raise EnvParamError(f"unknown target set {shown(set_name)} (known: {known})")
             for included in target_sets[set_name]:
                 names.extend(expand_target_entry(included))
         else:
@@ -94,16 +101,16 @@ def expand_targets(
 def read_target_set(path: Path) -> TargetSet:
     """Read and validate one set file; raises TargetSetError naming the file."""
     try:
-        doc = yaml.safe_load(path.read_text())
-    except (OSError, yaml.YAMLError) as e:
-        raise TargetSetError(f"{path}: cannot read target set: {e}") from e
+        doc = strict_yaml.load(path.read_text())
+    except (OSError, UnicodeDecodeError, strict_yaml.StrictYAMLError) as e:
+        raise TargetSetError(f"{path}: cannot read target set: {strict_yaml.shorten(str(e), 200)}") from None
     if not isinstance(doc, dict):
         raise TargetSetError(f"{path}: a target set is a mapping with 'name' and 'targets'")
     unknown = sorted(set(map(str, doc)) - _SET_KEYS)
     if unknown:
-        raise TargetSetError(f"{path}: unknown key {unknown[0]!r} (allowed: description, name, targets)")
+        raise TargetSetError(f"{path}: unknown key {shown(unknown[0])} (allowed: description, name, targets)")
     name = doc.get("name", path.stem)
-    if not isinstance(name, str) or not _SET_NAME.match(name) or name != path.stem:
+    if not isinstance(name, str) or not _SET_NAME.fullmatch(name) or name != path.stem:
         raise TargetSetError(
             f"{path}: 'name' must equal the file name {path.stem!r} (letters, digits, - and _)"
         )

@@ -523,7 +523,8 @@ def test_envs_table() -> None:
         "morphology",
         "delivery_mass",
         "tall | short",
-        "> 0",
+        "[0.01, 100]",
+        "[0, 10]",
         "humanoid-morphology",
         "humanoid?morphology=tall",
         "hopper?torso_mass=8",
@@ -541,7 +542,8 @@ def test_envs_json() -> None:
     hopper_params = {p["name"]: p for p in envs["hopper"]["params"]}
     assert set(hopper_params) == {"torso_mass", "gravity_scale", "friction"}
     assert hopper_params["torso_mass"]["default"] == pytest.approx(HOPPER_TORSO_MASS)
-    assert hopper_params["torso_mass"]["valid_range"] == "> 0"
+    assert hopper_params["torso_mass"]["valid_range"] == "[0.01, 100]"
+    assert all(p["why"] for e in envs.values() for p in e["params"])  # every range says why
     assert {p["name"] for p in envs["humanoid"]["params"]} == {
         "gravity_scale",
         "friction",

@@ -130,6 +130,15 @@ def _choice(*choices: str) -> Range:
 _ENTROPY_WHY = "advantages are standardised to unit scale: at 1 the bonus outweighs the policy gradient"
 
 
+ADVERSARY_FORCE_RANGE = _float(
+    0,
+    1000,
+    "the Humanoid weighs 412 N: a push of more than 1000 N throws any robot over",
+    lo_open=True,
+    optional=True,
+)
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """One training run (thesis Table 5.1); every field but `source` is a grid key."""
@@ -147,9 +156,8 @@ class TrainConfig:
         _float(
             0,
             1,
-            "ε = 0 stops learning; at ε >= 1 the ratio may reach 0: no clipping",
+            "ε = 0 stops learning; at ε = 1 the ratio is clipped to [0, 2], past it 1 - ε bounds nothing",
             lo_open=True,
-            hi_open=True,
         ),
     )
     clip_schedule: str = key(
@@ -213,13 +221,7 @@ class TrainConfig:
     adversary_max_force: float | None = key(
         None,
         "bound on each component of the adversary's force in N; null: the env's default (5 or 13)",
-        _float(
-            0,
-            1000,
-            "the Humanoid weighs 412 N: a push of more than 1000 N throws any robot over",
-            lo_open=True,
-            optional=True,
-        ),
+        ADVERSARY_FORCE_RANGE,
     )
     curriculum: str = key(
         "none",

@@ -11,6 +11,7 @@ from rich.console import Console
 from rich.table import Table
 
 from orchestrator.commands.common import fail, out_console, print_json
+from workers.config import ADVERSARY_FORCE_RANGE
 from workers.envs import describe
 from workers.envs.registry import format_default
 from workers.envs.sets import TargetSet, default_sets_dir, read_target_sets
@@ -58,13 +59,14 @@ def _print_tables(console: Console, sets: list[TargetSet], sets_dir: Path) -> No
         envs.add_row(info.name, "", "", "", "", f"Gymnasium {info.gym_id}", end_section=False)
         for p in info.params:
             default = format_default(p.default) + (f" {p.unit}" if p.unit and p.default else "")
-            envs.add_row("", p.name, p.type, default, p.valid_range, p.doc)
+            valid = p.valid_range + (f" {p.unit}" if p.unit else "")
+            envs.add_row("", p.name, p.type, default, valid, f"{p.doc} (range: {p.why})" if p.why else p.doc)
         envs.add_row(
             "",
             "adversary",
             f"{info.adversary_dim}-D force",
             f"{format_default(info.adversary_default_max_force)} N",
-            ">= 0",
+            ADVERSARY_FORCE_RANGE.text.removesuffix(" or null") + " N",
             info.adversary_doc,
             end_section=True,
         )

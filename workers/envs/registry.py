@@ -119,6 +119,8 @@ class ParamInfo:
     valid_range: str
     doc: str
     unit: str
+    why: str
+    """what sets the bounds of `valid_range`"""
 
 
 @dataclass(frozen=True)
@@ -146,6 +148,7 @@ def _param_info(p: ParamSpec) -> ParamInfo:
         valid_range=p.valid_range,
         doc=p.doc,
         unit=p.unit,
+        why=p.why,
     )
 
 

@@ -6,6 +6,14 @@ from dataclasses import dataclass
 
 EXIT_BAD_INPUT = 2
 EXIT_FAILURE = 1
+MAX_MESSAGE = 400
+"""characters of an error line: a message that echoes a user's value never runs longer"""
+
+
+def one_line(text: str, limit: int = MAX_MESSAGE) -> str:
+    """`text` with its line breaks folded, cut to `limit` characters."""
+    text = " ".join(text.split())
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 class OrchError(Exception):
@@ -15,9 +23,9 @@ class OrchError(Exception):
     hint: str | None = None
 
     def __init__(self, message: str, *, hint: str | None = None) -> None:
-        super().__init__(message)
+        super().__init__(one_line(message))
         if hint is not None:
-            self.hint = hint
+            self.hint = one_line(hint)
 
 
 class SpecError(OrchError):

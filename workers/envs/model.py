@@ -14,6 +14,8 @@ import gymnasium.envs.mujoco
 import mujoco
 import numpy as np
 
+from workers.envs.errors import ModelError, mujoco_reason
+
 ASSETS = Path(gymnasium.envs.mujoco.__file__).parent / "assets"
 FLOOR_GEOM = "floor"
 
@@ -24,8 +26,12 @@ def asset_path(base: str) -> Path:
 
 
 def load_spec(base: str) -> mujoco.MjSpec:
-    """A fresh, editable spec of the v5 model of `base`."""
-    return mujoco.MjSpec.from_file(str(asset_path(base)))
+    """A fresh, editable spec of the v5 model of `base`; ModelError with MuJoCo's reason if it refuses."""
+    path = asset_path(base)
+    try:
+        return mujoco.MjSpec.from_file(str(path))
+    except ValueError as exc:
+        raise ModelError(f"MuJoCo refused {path}: {mujoco_reason(exc)}") from None
 
 
 def scale_gravity(spec: mujoco.MjSpec, scale: float) -> None:
@@ -50,8 +56,14 @@ def set_floor_friction(spec: mujoco.MjSpec, friction: float) -> None:
 
 
 def compile_for_env(spec: mujoco.MjSpec, width: int, height: int) -> tuple[mujoco.MjModel, mujoco.MjData]:
-    """Compile `spec` the way `MujocoEnv._initialize_simulation` loads its XML."""
-    model = spec.compile()
+    """Compile `spec` the way `MujocoEnv._initialize_simulation` loads its XML.
+
+    ModelError (one line, MuJoCo's whole reason) if MuJoCo refuses the edited model.
+    """
+    try:
+        model = spec.compile()
+    except ValueError as exc:
+        raise ModelError(f"MuJoCo refused the model {spec.modelname!r}: {mujoco_reason(exc)}") from None
     model.vis.global_.offwidth = max(model.vis.global_.offwidth, width)
     model.vis.global_.offheight = max(model.vis.global_.offheight, height)
     return model, mujoco.MjData(model)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import time
 from collections import Counter
 from dataclasses import dataclass
@@ -24,32 +25,37 @@ class StepRates:
 
 
 def measure_env_rate(name: str, seconds: float = MEASURE_S) -> float:
-    """Env steps/s of one env on one core with a 2x64 tanh policy forward per step."""
+    """Env steps/s of one env on one core with a 2x64 tanh policy forward per step.
+
+    The forward is numpy's (the same arithmetic as the training job's NumPy actor), so a dry run
+    never imports torch.
+    """
     import numpy as np
-    import torch
 
     from workers.envs import make
 
     env = make(name)
     obs_dim = env.observation_space.shape[0]
     act_dim = env.action_space.shape[0]
-    net = torch.nn.Sequential(
-        torch.nn.Linear(obs_dim, 64),
-        torch.nn.Tanh(),
-        torch.nn.Linear(64, 64),
-        torch.nn.Tanh(),
-        torch.nn.Linear(64, act_dim),
-    )
+    rng = np.random.default_rng(0)
+    sizes = (obs_dim, 64, 64, act_dim)
+    layers = [
+        (rng.normal(0, 1 / np.sqrt(n_in), (n_in, n_out)).astype(np.float32), np.zeros(n_out, np.float32))
+        for n_in, n_out in itertools.pairwise(sizes)
+    ]
     obs, _ = env.reset(seed=0)
     steps = 0
     start = time.perf_counter()
-    with torch.no_grad():
-        while time.perf_counter() - start < seconds:
-            action = net(torch.as_tensor(obs, dtype=torch.float32)).numpy().astype(np.float64)
-            obs, _, term, trunc, _ = env.step(action)
-            steps += 1
-            if term or trunc:
-                obs, _ = env.reset()
+    while time.perf_counter() - start < seconds:
+        h = np.asarray(obs, dtype=np.float32)
+        for i, (w, b) in enumerate(layers):
+            h = h @ w + b
+            if i < len(layers) - 1:
+                h = np.tanh(h)
+        obs, _, term, trunc, _ = env.step(h.astype(np.float64))
+        steps += 1
+        if term or trunc:
+            obs, _ = env.reset()
     env.close()
     return steps / (time.perf_counter() - start)
 
@@ -96,6 +102,15 @@ def step_rates(grid: GridSpec, settings: Settings) -> StepRates:
     return StepRates(train, basis, env_rate, f"measured {grid.source} step rate with policy inference")
 
 
+def _axes(grid: GridSpec) -> list[str]:
+    """Config keys whose value differs between runs (one pass over the runs)."""
+    values: dict[str, set[str]] = {}
+    for run in grid.runs:
+        for k, v in run.config.items():
+            values.setdefault(k, set()).add(str(v))
+    return sorted(k for k, seen in values.items() if len(seen) > 1)
+
+
 def describe_grid(
     grid: GridSpec, settings: Settings, *, json_output: bool, extra: dict[str, object] | None = None
 ) -> None:
@@ -109,9 +124,7 @@ def describe_grid(
         "source": grid.source,
         "runs": len(grid.runs),
         "runs_by_algorithm": dict(by_algo),
-        "axes": sorted(
-            {k for r in grid.runs for k in r.config if len({str(x.config[k]) for x in grid.runs}) > 1}
-        ),
+        "axes": _axes(grid),
         "train_timesteps": grid.train_timesteps,
         "snapshots": grid.snapshots,
         "targets": list(grid.evaluate.targets),

@@ -24,6 +24,8 @@ from workers.config import (  # noqa: F401 (ALGORITHMS re-exported)
     TrainConfig,
     cross_key_problems,
     grid_keys,
+    iteration_timesteps_of,
+    iterations_of,
 )
 
 NAME_RE = re.compile(r"[A-Za-z0-9_-]{1,128}")
@@ -37,7 +39,7 @@ TOP_KEYS = {"name", "description", "source", "train", "variants", "evaluate"}
 
 
 @dataclass(frozen=True)
-class RunSpec:  # not slotted: caches its TrainConfig
+class RunSpec:  # not slotted: caches its iteration count
     key: str
     config: dict[str, Any]
 
@@ -53,17 +55,17 @@ class RunSpec:  # not slotted: caches its TrainConfig
     def seed(self) -> int:
         return int(self.config["seed"])
 
-    @property
+    @functools.cached_property
     def total_iterations(self) -> int:
         """As the training job counts them (an RARL iteration is a protagonist and an adversary phase)."""
-        return self._train_config.iterations
+        return iterations_of(self.config)
 
     @property
     def total_timesteps(self) -> int:
-        return self._train_config.iteration_timesteps * self.total_iterations
+        return iteration_timesteps_of(self.config) * self.total_iterations
 
-    @functools.cached_property
-    def _train_config(self) -> TrainConfig:
+    def train_config(self) -> TrainConfig:
+        """The config as the training job takes it."""
         return TrainConfig.from_dict(self.config)
 
     @property

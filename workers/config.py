@@ -266,14 +266,25 @@ class TrainConfig:
 
     @property
     def iteration_timesteps(self) -> int:
-        """env steps one training iteration takes: an RARL iteration is iterations_pro protagonist
-        rollouts and iterations_adv adversary rollouts"""
-        rollouts = self.iterations_pro + self.iterations_adv if self.is_rarl else 1
-        return self.num_envs * self.horizon * rollouts
+        """env steps one training iteration takes (see `iteration_timesteps_of`)"""
+        return iteration_timesteps_of(vars(self))
 
     @property
     def iterations(self) -> int:
-        return math.ceil(self.total_timesteps / self.iteration_timesteps)
+        return iterations_of(vars(self))
+
+
+def iteration_timesteps_of(config: Mapping[str, Any]) -> int:
+    """env steps one training iteration of `config` takes: an RARL iteration is iterations_pro
+    protagonist rollouts and iterations_adv adversary rollouts"""
+    rarl = config["algorithm"] in RARL_ALGORITHMS
+    rollouts = config["iterations_pro"] + config["iterations_adv"] if rarl else 1
+    return config["num_envs"] * config["horizon"] * rollouts
+
+
+def iterations_of(config: Mapping[str, Any]) -> int:
+    """Iterations a run of `config` trains for: total_timesteps rounded up to whole iterations."""
+    return math.ceil(config["total_timesteps"] / iteration_timesteps_of(config))
 
 
 @dataclass(frozen=True)
@@ -326,8 +337,7 @@ def cross_key_problems(config: Mapping[str, Any]) -> list[tuple[str, str]]:
             )
         )
     else:
-        rollouts = config["iterations_pro"] + config["iterations_adv"] if config["algorithm"] != "ppo" else 1
-        iterations = math.ceil(config["total_timesteps"] / (samples * rollouts))
+        iterations = iterations_of(config)
         if iterations > MAX_ITERATIONS:
             problems.append(
                 (

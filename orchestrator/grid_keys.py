@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 from orchestrator.errors import SpecError
 from workers import strict_yaml
-from workers.config import KeySpec, Range
+from workers.config import KeySpec, Range, format_bound, grid_keys
 
 EVALUATE_KEYS: dict[str, KeySpec] = {
     k.name: k
@@ -97,3 +97,82 @@ class GridLimits:
                 f"{what} {value:,} is more than the limit of {limit:,}",
                 hint=f"make the grid smaller, or raise the limit with {LIMIT_ENV[name]}={value}",
             )
+
+
+def _cell(text: object) -> str:
+    return str(text).replace("|", "\\|")
+
+
+def _default(value: object) -> str:
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, int | float):
+        return format_bound(value)
+    return str(value)
+
+
+def _param_default(value: object) -> str:
+    return f"{value:.5g}" if isinstance(value, float) else _default(value)
+
+
+def _rows(header: tuple[str, ...], rows: list[tuple[object, ...]]) -> list[str]:
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines.extend("| " + " | ".join(_cell(c) for c in row) + " |" for row in rows)
+    return lines
+
+
+def _key_rows(keys: Mapping[str, KeySpec]) -> list[tuple[object, ...]]:
+    rows: list[tuple[object, ...]] = []
+    for k in keys.values():
+        valid = {"list": "list", "mapping": "mapping", "bool": "true | false"}.get(k.type) or k.range.text
+        rows.append((f"`{k.name}`", _default(k.default), valid, k.doc, k.range.why))
+    return rows
+
+
+def key_tables() -> str:
+    """The README's tables of grid keys, evaluate keys, env parameters and limits (Markdown)."""
+    from workers.envs.params import PARAMS
+
+    header = ("key", "default", "valid", "meaning", "why these bounds")
+    params = [
+        (base, f"`{p.name}`", p.unit or "-", _param_default(p.default), p.valid_range, p.doc, p.why)
+        for base, specs in PARAMS.items()
+        for p in specs
+    ]
+    limits = GridLimits()
+    limit_rows = [
+        ("runs", format_bound(limits.runs), f"`{LIMIT_ENV['runs']}`"),
+        ("training env steps, all runs", format_bound(limits.train_steps), f"`{LIMIT_ENV['train_steps']}`"),
+        (
+            "evaluation env steps, all evaluations",
+            format_bound(limits.eval_steps),
+            f"`{LIMIT_ENV['eval_steps']}`",
+        ),
+    ]
+    lines = [
+        "`train:` (and each of `variants:`) takes these keys; a list is an axis of the grid.",
+        "",
+        *_rows(header, _key_rows(grid_keys())),
+        "",
+        "Across keys: `batch_size` <= `horizon`; `num_envs` x `horizon` <= 2^20 samples per iteration;",
+        "at most 10^6 iterations per run.",
+        "",
+        "`evaluate:` takes these keys.",
+        "",
+        *_rows(header, _key_rows(EVALUATE_KEYS)),
+        "",
+        "Env parameters (target names `base?key=value`, and `{env: base, key: value-or-list}` entries).",
+        "",
+        *_rows(("env", "parameter", "unit", "default", "valid", "meaning", "why these bounds"), params),
+        "",
+        "Limits on one grid (exceeded: exit 2 naming the variable that raises it).",
+        "",
+        *_rows(("limit", "default", "raise with"), limit_rows),
+    ]
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    print(key_tables(), end="")

@@ -29,11 +29,12 @@ MAX_ITERATIONS = 1_000_000
 
 
 def format_bound(x: float) -> str:
-    """A bound as written in docs and errors: 1024, 0.01, 1e10."""
-    if float(x).is_integer() and abs(x) < 1e6:
-        return str(int(x))
-    text = f"{x:g}"
-    return text.replace("e+", "e").replace("e0", "e").replace("e-0", "e-")
+    """A bound as written in docs and errors: 1024, 2147483647, 0.01, 1e10."""
+    if float(x).is_integer():
+        n = int(x)
+        k = len(str(abs(n))) - 1
+        return f"{'-' if n < 0 else ''}1e{k}" if k >= 6 and abs(n) == 10**k else str(n)
+    return f"{x:g}"
 
 
 @dataclass(frozen=True)
@@ -144,7 +145,9 @@ class TrainConfig:
     """One training run (thesis Table 5.1); every field but `source` is a grid key."""
 
     source: str = key("hopper", "source env name, e.g. hopper or hopper?torso_mass=6", Range("str"))
-    algorithm: str = key("ppo", "ppo | rarl | sc-rarl | acc-rarl", _choice(*ALGORITHMS))
+    algorithm: str = key(
+        "ppo", "the training algorithm (the RARL family: docs/rarl.md)", _choice(*ALGORITHMS)
+    )
     seed: int = key(
         0,
         "seed of the networks, the sampling and (seed + i) of env i",
@@ -161,7 +164,7 @@ class TrainConfig:
         ),
     )
     clip_schedule: str = key(
-        "constant", "constant | linear (clip decays with the lr multiplier)", _choice(*SCHEDULES)
+        "constant", "clip constant, or decayed with the lr multiplier", _choice(*SCHEDULES)
     )
     lr: float = key(
         3e-4,
@@ -169,7 +172,9 @@ class TrainConfig:
         _float(0, 1, "Adam moves each weight by about lr: past 1 it diverges", lo_open=True),
     )
     lr_schedule: str = key(
-        "constant", "constant | linear (to 1/iterations of lr at the last iteration)", _choice(*SCHEDULES)
+        "constant",
+        "lr constant, or decayed linearly to lr/iterations at the end",
+        _choice(*SCHEDULES),
     )
     num_envs: int = key(
         16,

@@ -133,8 +133,8 @@ PARAMS: dict[str, tuple[ParamSpec, ...]] = {
             maximum=100.0,
             unit="kg",
             why=(
-                "the thesis sweeps 1-8 kg; 100 kg is six times the whole Hopper (15.8 kg), and below "
-                "0.01 kg the torso is 500 times lighter than the foot and the contact solver loses precision"
+                "the thesis sweeps 1-8 kg; 100 kg is six whole Hoppers (15.8 kg); under 0.01 kg "
+                "(1/500 of the foot) the contact solver loses precision"
             ),
         ),
     ),

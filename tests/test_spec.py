@@ -185,12 +185,24 @@ def test_yaml_scientific_notation_without_dot_is_a_number() -> None:
     assert grid.runs[0].config["lr"] == pytest.approx(3e-4)
 
 
-def test_submit_refuses_algorithms_the_workers_cannot_build() -> None:
+def test_every_algorithm_submit_accepts_is_one_the_workers_build() -> None:
     from orchestrator.commands.experiments import _available_algorithms
+    from workers.config import ALGORITHMS, RARL_ALGORITHMS
     from workers.train import TrainConfig, make_algorithm
 
-    for algorithm in _available_algorithms():
-        make_algorithm(TrainConfig(algorithm=algorithm, num_envs=1, horizon=8, batch_size=8)).close()
+    available = _available_algorithms()
+    assert set(available) <= set(ALGORITHMS) and "ppo" in available
+    for algorithm in available:
+        built = make_algorithm(TrainConfig(algorithm=algorithm, num_envs=1, horizon=8, batch_size=8))
+        try:
+            assert built.roles[0] == "protagonist", algorithm
+            assert ("adversary" in built.roles) == (algorithm in RARL_ALGORITHMS), algorithm
+        finally:
+            built.close()
+    text = GRID.replace("algorithm: ppo", f"algorithm: [{', '.join(available)}]")
+    assert {r.algorithm for r in parse_grid(text, "g.yaml", available_algorithms=available).runs} == set(
+        available
+    )
 
 
 VARIANTS = (
@@ -235,3 +247,38 @@ def test_bad_variants_name_the_variant_and_key(tail: str, key: str) -> None:
     with pytest.raises(SpecError) as info:
         parse_grid(GRID + tail, "v.yaml")
     assert f"v.yaml: {key}:" in str(info.value)
+
+
+# --- configuration labels -----------------------------------------------------------------------------
+
+
+def test_runs_differing_only_by_seed_share_one_label() -> None:
+    from orchestrator.spec import configuration_labels
+
+    runs = parse_grid(GRID, "g.yaml").runs
+    labels = dict(
+        zip(((r.clip, r.seed) for r in runs), configuration_labels([r.config for r in runs]), strict=True)
+    )
+    assert {labels[(0.01, s)] for s in (0, 1, 2)} == {"ppo clip=0.01"}
+    assert {labels[(0.2, s)] for s in (0, 1, 2)} == {"ppo clip=0.2"}
+    assert not any("#" in label for label in labels.values())
+
+
+def test_colliding_configurations_are_numbered_to_the_last_and_seeds_share_the_number() -> None:
+    from orchestrator.spec import configuration_labels
+
+    # chi applies only to the PS-Curriculum: without it these configurations differ in no labelled key
+    configs = [
+        {"algorithm": "rarl", "curriculum": "none", "chi": c, "seed": s}
+        for s in (0, 1)
+        for c in (0.3, 0.5, 0.7)
+    ]
+    assert configuration_labels(configs) == ["rarl #1", "rarl #2", "rarl #3"] * 2
+
+
+def test_labels_are_linear_in_the_runs() -> None:
+    from orchestrator.spec import configuration_labels
+
+    configs = [{"algorithm": "ppo", "clip": 0.1 + i % 10 / 100, "seed": i} for i in range(20_000)]
+    labels = configuration_labels(configs)  # quadratic (labels.count per label) took minutes here
+    assert len(set(labels)) == 10 and labels[0] == labels[10]

@@ -263,7 +263,8 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
     print(
         f"experiment_summaries: all {in_process_all * 1e3:.0f} ms, {NAME} with runs "
         f"{in_process_one * 1e3:.0f} ms; `orch status` {cli_all:.2f} s, `orch status {NAME} --json` "
-        f"{cli_one:.2f} s ({cli_one_cpu:.2f} s CPU); `orch status --help` (start-up and imports, no database) {startup:.2f} s",
+        f"{cli_one:.2f} s ({cli_one_cpu:.2f} s CPU); `orch status --help` (start-up and imports, "
+        f"no database) {startup:.2f} s",
         flush=True,
     )
     result = {

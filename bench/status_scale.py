@@ -1,4 +1,5 @@
-"""`orch status` on a big results database (DESIGN.md §4: under 1 s with 1M episode rows).
+"""`orch status` on a big results database (targets: under 1 s with 1M episode rows, under 2 s for
+`orch status EXP` on an experiment of 10^5 runs).
 
     python bench/status_scale.py                 # build a 1M-episode database in a temp dir, time status
     python bench/status_scale.py --quick         # 100k episodes

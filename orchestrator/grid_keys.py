@@ -14,6 +14,7 @@ from dataclasses import dataclass
 from orchestrator.errors import SpecError
 from workers import strict_yaml
 from workers.config import KeySpec, Range, format_bound, grid_keys
+from workers.envs.params import PARAMS
 
 EVALUATE_KEYS: dict[str, KeySpec] = {
     k.name: k
@@ -133,8 +134,6 @@ def _key_rows(keys: Mapping[str, KeySpec]) -> list[tuple[object, ...]]:
 
 def key_tables() -> str:
     """The README's tables of grid keys, evaluate keys, env parameters and limits (Markdown)."""
-    from workers.envs.params import PARAMS
-
     header = ("key", "default", "valid", "meaning", "why these bounds")
     params = [
         (base, f"`{p.name}`", p.unit or "-", _param_default(p.default), p.valid_range, p.doc, p.why)

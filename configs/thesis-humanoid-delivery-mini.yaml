@@ -6,7 +6,7 @@
 name: thesis-humanoid-delivery-mini
 description: >-
   §5.3.2 Humanoid delivery at laptop scale: eps 0.1 vs strict eps 0.01, snapshots every 25 carrying
-  a 5-unit box in the right hand; a smoke test of the comparison, not a reproduction.
+  a 5 kg box in the right hand; a smoke test of the comparison, not a reproduction.
 source: humanoid
 train:
   algorithm: ppo
@@ -31,5 +31,5 @@ evaluate:
   deterministic: true
   targets:
     - humanoid
-    - {set: humanoid-delivery}     # a 5-unit box in the right hand
+    - {set: humanoid-delivery}     # a 5 kg box in the right hand
   threshold: 400

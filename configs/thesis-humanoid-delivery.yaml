@@ -1,12 +1,12 @@
 # Thesis §5.3.2, Figs. 5.20-5.21 and Table 5.4: the same buffer (eps 0.1 vs strict eps 0.01) on the
-# delivery humanoid, a 5-unit box in its right hand (our v5 humanoid weighs 42.1 against the thesis's
+# delivery humanoid, a 5 kg box in its right hand (our v5 humanoid weighs 42.1 against the thesis's
 # 39.6, so the box is relatively lighter: docs/thesis.md), and on the source.
 #   orch submit configs/thesis-humanoid-delivery.yaml --dry-run
 #   orch report thesis-humanoid-delivery --best-on "humanoid?delivery_mass=5"
 name: thesis-humanoid-delivery
 description: >-
   §5.3.2 Humanoid delivery: eps 0.1 vs strict eps 0.01, snapshots every 50 iterations carrying a
-  5-unit box in the right hand.
+  5 kg box in the right hand.
 source: humanoid
 train:
   algorithm: ppo
@@ -31,5 +31,5 @@ evaluate:
   deterministic: true
   targets:
     - humanoid
-    - {set: humanoid-delivery}     # a 5-unit box in the right hand
+    - {set: humanoid-delivery}     # a 5 kg box in the right hand
   threshold: 5000

@@ -82,12 +82,8 @@ def test_packages_import_only_what_they_may() -> None:
     assert violations == []
 
 
-PENDING_CYCLES = {
-    "workers.train -> workers.algos.ppo -> workers.train",
-    "workers.train -> workers.algos.rarl -> workers.train",
-}
-"""The algorithms annotate with `TrainConfig`, which still lives in the training job's module; these
-go when it moves to a module of its own (and must not grow)."""
+PENDING_CYCLES: set[str] = set()
+"""Cycles still to remove (none since `TrainConfig` moved to `workers.config`; must not grow)."""
 
 
 def find_cycles(edges: dict[str, set[str]]) -> list[str]:

@@ -43,6 +43,8 @@ class RunStatus(str, enum.Enum):
     FINISHED = "finished"
     FAILED = "failed"
     CANCELLED = "cancelled"
+    PRUNED = "pruned"
+    """stopped early on request (a tuner's pruner), not to be resumed"""
 
 
 class EvaluationStatus(str, enum.Enum):
@@ -108,6 +110,9 @@ class Run(Base):
     node: Mapped[str | None] = mapped_column(String(256), nullable=True)
     started_at: Mapped[datetime | None] = mapped_column(DateTime, nullable=True)
     finished_at: Mapped[datetime | None] = mapped_column(DateTime, nullable=True)
+    stop_status: Mapped[RunStatus | None] = mapped_column(_enum(RunStatus, "run_stop_status"), nullable=True)
+    """set by a stop request: the scheduler stops the run at its next tick and marks it so"""
+    stop_reason: Mapped[str | None] = mapped_column(Text, nullable=True)
     experiment: Mapped[Experiment] = relationship(back_populates="runs")
 
 
@@ -180,9 +185,39 @@ class ExperimentTarget(Base):
     target_env_id: Mapped[int] = mapped_column(ForeignKey("target_envs.id"), primary_key=True)
 
 
+PROTOCOL = "protocol"
+"""evaluations.purpose of the experiment's own evaluations (its evaluate: section)"""
+
+
+class EvaluationRequest(Base):
+    """A snapshot to evaluate on a target with a budget of its own (a tuner's validation, ...)."""
+
+    __tablename__ = "evaluation_requests"
+    __table_args__ = (
+        UniqueConstraint(
+            "experiment_id",
+            "snapshot_id",
+            "target_env_id",
+            "purpose",
+            "episodes",
+            "steps_per_seed",
+            "deterministic",
+        ),
+    )
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    experiment_id: Mapped[int] = mapped_column(ForeignKey("experiments.id", ondelete="CASCADE"))
+    snapshot_id: Mapped[int] = mapped_column(ForeignKey("snapshots.id", ondelete="CASCADE"))
+    target_env_id: Mapped[int] = mapped_column(ForeignKey("target_envs.id"))
+    episodes: Mapped[int] = mapped_column(Integer)
+    steps_per_seed: Mapped[int] = mapped_column(Integer)
+    deterministic: Mapped[bool] = mapped_column(Boolean)
+    purpose: Mapped[str] = mapped_column(String(32))
+    created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+
+
 class Evaluation(Base):
     __tablename__ = "evaluations"
-    __table_args__ = (UniqueConstraint("snapshot_id", "target_env_id"),)
+    __table_args__ = (UniqueConstraint("snapshot_id", "target_env_id", "purpose", "budget"),)
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     snapshot_id: Mapped[int] = mapped_column(ForeignKey("snapshots.id", ondelete="CASCADE"))
     target_env_id: Mapped[int] = mapped_column(ForeignKey("target_envs.id"))
@@ -197,6 +232,13 @@ class Evaluation(Base):
     error: Mapped[str | None] = mapped_column(Text, nullable=True)
     """why the status is not ok: which returns are not finite, or why the snapshot was not evaluated"""
     created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+    purpose: Mapped[str] = mapped_column(String(32), default=PROTOCOL, server_default=PROTOCOL)
+    """"protocol" (the experiment's own evaluation) or the purpose of the request it answers"""
+    budget: Mapped[str] = mapped_column(String(64), default="", server_default="")
+    """empty for the experiment's protocol, else the request's e{episodes}-s{steps_per_seed}-det|sto"""
+    request_id: Mapped[int | None] = mapped_column(
+        ForeignKey("evaluation_requests.id", ondelete="SET NULL"), nullable=True
+    )
 
 
 class Episode(Base):
@@ -212,6 +254,25 @@ class Episode(Base):
     complete: Mapped[bool] = mapped_column(Boolean, default=True)
 
 
+class ExperimentLease(Base):
+    """Which scheduler owns an experiment (db.lease): one row per experiment, taken atomically.
+
+    `token` goes up by one at every take-over: a scheduler's writes first check it (fencing).
+    """
+
+    __tablename__ = "experiment_leases"
+    experiment_id: Mapped[int] = mapped_column(
+        ForeignKey("experiments.id", ondelete="CASCADE"), primary_key=True
+    )
+    token: Mapped[int] = mapped_column(Integer)
+    host: Mapped[str] = mapped_column(String(256))
+    pid: Mapped[int] = mapped_column(Integer)
+    process_start: Mapped[str | None] = mapped_column(String(32), nullable=True)
+    """the holder's start time on its host (from /proc): with the pid, it names the process"""
+    renewed_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+    released_at: Mapped[datetime | None] = mapped_column(DateTime, nullable=True)
+
+
 class SchedulerProcess(Base):
     """A scheduler's heartbeat: `orch status` uses it to tell whether work is going on."""
 
@@ -220,6 +281,7 @@ class SchedulerProcess(Base):
     experiment_id: Mapped[int] = mapped_column(ForeignKey("experiments.id", ondelete="CASCADE"))
     host: Mapped[str] = mapped_column(String(256))
     pid: Mapped[int] = mapped_column(Integer)
+    process_start: Mapped[str | None] = mapped_column(String(32), nullable=True)
     log_path: Mapped[str | None] = mapped_column(Text, nullable=True)
     started_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
     heartbeat_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
@@ -259,6 +321,8 @@ Index("ix_notes_experiment", Note.experiment_id)
 Index("ix_runs_experiment_status", Run.experiment_id, Run.status)
 Index("ix_snapshots_run", Snapshot.run_id)
 Index("ix_evaluations_target", Evaluation.target_env_id)
+Index("ix_evaluation_requests_experiment", EvaluationRequest.experiment_id, EvaluationRequest.id)
+Index("ix_evaluations_request", Evaluation.request_id)
 
 BUFFER_RESULTS_VIEW = """
 CREATE VIEW IF NOT EXISTS buffer_results AS
@@ -271,4 +335,26 @@ JOIN snapshots s ON s.id = v.snapshot_id
 JOIN runs r ON r.id = s.run_id
 JOIN experiments e ON e.id = r.experiment_id
 JOIN target_envs t ON t.id = v.target_env_id
+WHERE v.purpose = 'protocol'
 """
+"""the experiment's own evaluations (its evaluate: protocol)"""
+
+VALIDATION_RESULTS_VIEW = """
+CREATE VIEW IF NOT EXISTS validation_results AS
+SELECT e.name AS experiment, r.id AS run_id, r.algorithm AS algorithm, r.clip AS clip, r.seed AS seed,
+       s.role AS role, s.iteration AS iteration, s.timesteps AS timesteps, t.name AS target,
+       v.purpose AS purpose, q.episodes AS budget_episodes, q.steps_per_seed AS steps_per_seed,
+       q.deterministic AS deterministic, v.episodes AS episodes, v.mean_return AS mean_return,
+       v.std_return AS std_return, s.id AS snapshot_id, r.key AS run_key, v.mean_length AS mean_length,
+       v.request_id AS request_id, v.status AS status
+FROM evaluations v
+JOIN evaluation_requests q ON q.id = v.request_id
+JOIN snapshots s ON s.id = v.snapshot_id
+JOIN runs r ON r.id = s.run_id
+JOIN experiments e ON e.id = r.experiment_id
+JOIN target_envs t ON t.id = v.target_env_id
+WHERE v.purpose <> 'protocol'
+"""
+"""evaluations asked for with a budget of their own (evaluation_requests): validation and the like"""
+
+VIEWS = (BUFFER_RESULTS_VIEW, VALIDATION_RESULTS_VIEW)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import json
+import socket
 from dataclasses import dataclass, field
 from datetime import datetime
 
@@ -11,8 +12,11 @@ from sqlalchemy import String, func, select, type_coerce
 from sqlalchemy.orm import Session
 
 from db.errors import NotFoundError
+from db.lease import LEASE_TTL_S, process_alive
 from db.models import (
+    PROTOCOL,
     Evaluation,
+    EvaluationRequest,
     EvaluationStatus,
     Experiment,
     ExperimentTarget,
@@ -25,7 +29,8 @@ from db.models import (
     utcnow,
 )
 
-HEARTBEAT_STALE_S = 20.0
+HEARTBEAT_STALE_S = LEASE_TTL_S
+"""a scheduler on another host with no heartbeat for this long is dead (its lease has expired)"""
 
 
 @dataclass(frozen=True)
@@ -36,6 +41,7 @@ class SchedulerInfo:
     started_at: datetime
     heartbeat_at: datetime
     stopped_at: datetime | None
+    process_start: str | None = None
 
     @property
     def heartbeat_age_s(self) -> float:
@@ -43,7 +49,12 @@ class SchedulerInfo:
 
     @property
     def alive(self) -> bool:
-        return self.stopped_at is None and self.heartbeat_age_s < HEARTBEAT_STALE_S
+        """Not stopped, and on this host its process runs; on another, its heartbeat is recent."""
+        if self.stopped_at is not None:
+            return False
+        if self.host == socket.gethostname():
+            return process_alive(self.pid, self.process_start)
+        return self.heartbeat_age_s < HEARTBEAT_STALE_S
 
 
 @dataclass(frozen=True)
@@ -89,11 +100,19 @@ class ExperimentSummary:
     evaluations_failed: int = 0
     """evaluations that could not be done (a corrupt or missing snapshot); counted in done"""
 
+    @property
+    def effective_status(self) -> str:
+        """The status, except that a running experiment whose scheduler is gone is "interrupted"."""
+        sched = self.scheduler
+        if self.status in ("running", "pending") and sched is not None and not sched.alive:
+            return "interrupted"
+        return self.status
+
     def to_dict(self) -> dict[str, object]:
         sched = self.scheduler
         return {
             "name": self.name,
-            "status": self.status,
+            "status": self.effective_status,
             "created_at": self.created_at.isoformat(),
             "runs": self.runs,
             "runs_by_status": self.runs_by_status,
@@ -157,6 +176,7 @@ def latest_scheduler(session: Session, experiment_id: int) -> SchedulerInfo | No
         started_at=row.started_at,
         heartbeat_at=row.heartbeat_at,
         stopped_at=row.stopped_at,
+        process_start=row.process_start,
     )
 
 
@@ -228,7 +248,7 @@ def experiment_summaries(
                     (ExperimentTarget.experiment_id == exp.id)
                     & (ExperimentTarget.target_env_id == Evaluation.target_env_id),
                 )
-                .where(Run.experiment_id == exp.id)
+                .where(Run.experiment_id == exp.id, Evaluation.purpose == PROTOCOL)
                 .group_by(Evaluation.status)
             )
         }
@@ -280,7 +300,7 @@ def pending_evaluations(session: Session, experiment_id: int) -> list[tuple[int,
             select(Evaluation.snapshot_id, Evaluation.target_env_id)
             .join(Snapshot, Snapshot.id == Evaluation.snapshot_id)
             .join(Run, Run.id == Snapshot.run_id)
-            .where(Run.experiment_id == experiment_id)
+            .where(Run.experiment_id == experiment_id, Evaluation.purpose == PROTOCOL)
         ).all()
     )
     return [
@@ -319,3 +339,48 @@ def latest_train_metrics(session: Session, run_ids: list[int]) -> dict[int, RunP
         .where(TrainMetric.phase == Role.PROTAGONIST)
     )
     return {int(r): RunProgress(int(r), int(i), ret, sps) for r, i, ret, sps in rows}
+
+
+@dataclass(frozen=True)
+class RequestedEvaluation:
+    """An evaluation request (evaluation_requests) not answered yet."""
+
+    request_id: int
+    snapshot_id: int
+    uri: str
+    target_env_id: int
+    target: str
+    episodes: int
+    steps_per_seed: int
+    deterministic: bool
+    purpose: str
+
+
+def pending_requests(session: Session, experiment_id: int, after_id: int = 0) -> list[RequestedEvaluation]:
+    """The experiment's evaluation requests with an id above `after_id` that no evaluation answers yet."""
+    rows = session.execute(
+        select(
+            EvaluationRequest.id,
+            EvaluationRequest.snapshot_id,
+            Snapshot.uri,
+            EvaluationRequest.target_env_id,
+            TargetEnv.name,
+            EvaluationRequest.episodes,
+            EvaluationRequest.steps_per_seed,
+            EvaluationRequest.deterministic,
+            EvaluationRequest.purpose,
+        )
+        .join(Snapshot, Snapshot.id == EvaluationRequest.snapshot_id)
+        .join(TargetEnv, TargetEnv.id == EvaluationRequest.target_env_id)
+        .outerjoin(Evaluation, Evaluation.request_id == EvaluationRequest.id)
+        .where(
+            EvaluationRequest.experiment_id == experiment_id,
+            EvaluationRequest.id > after_id,
+            Evaluation.id.is_(None),
+        )
+        .order_by(EvaluationRequest.id)
+    )
+    return [
+        RequestedEvaluation(int(i), int(sid), str(uri), int(tid), str(t), int(e), int(n), bool(d), str(p))
+        for i, sid, uri, tid, t, e, n, d, p in rows
+    ]

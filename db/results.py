@@ -10,6 +10,7 @@ from sqlalchemy.orm import Session
 
 from db.errors import NotFoundError
 from db.models import (
+    PROTOCOL,
     TRAIN_METRIC_COLUMNS,
     Evaluation,
     EvaluationStatus,
@@ -148,6 +149,7 @@ def experiment_results(session: Session, name: str) -> ExperimentResults:
                 Run.experiment_id == exp.id,
                 Snapshot.role == Role.PROTAGONIST,
                 Evaluation.status == EvaluationStatus.OK,
+                Evaluation.purpose == PROTOCOL,
             )
             .order_by(Snapshot.run_id, TargetEnv.name, Snapshot.iteration)
         )

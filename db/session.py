@@ -12,7 +12,7 @@ from sqlalchemy.exc import IntegrityError, OperationalError, SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
 from db.errors import DatabaseError, DuplicateError
-from db.models import BUFFER_RESULTS_VIEW, SCHEMA_VERSION, Base, SchemaInfo
+from db.models import SCHEMA_VERSION, VIEWS, Base, SchemaInfo
 
 SQLITE_BUSY_TIMEOUT_MS = 30_000
 
@@ -74,11 +74,11 @@ class Database:
     def create_schema(self) -> None:
         try:
             Base.metadata.create_all(self.engine)
-            view = BUFFER_RESULTS_VIEW
-            if self.engine.dialect.name != "sqlite":
-                view = view.replace("CREATE VIEW IF NOT EXISTS", "CREATE OR REPLACE VIEW")
             with self.engine.begin() as conn:
-                conn.execute(text(view))
+                for view in VIEWS:
+                    if self.engine.dialect.name != "sqlite":
+                        view = view.replace("CREATE VIEW IF NOT EXISTS", "CREATE OR REPLACE VIEW")
+                    conn.execute(text(view))
         except SQLAlchemyError as exc:
             raise DatabaseError(f"cannot create schema in {self.url}: {_one_line(exc)}") from exc
         with self.session() as s:

@@ -56,6 +56,7 @@ class ShownError:
 def describe_error(exc: BaseException) -> ShownError | None:
     """Map an exception to what the CLI prints; None for errors that are bugs (let them raise)."""
     from db.errors import DatabaseError, NotFoundError
+    from db.lease import LeaseHeldError, LeaseLostError
     from db.readonly import QueryError, ReadOnlyViolation
     from db.store import CorruptObjectError, StoreError
 
@@ -76,6 +77,12 @@ def describe_error(exc: BaseException) -> ShownError | None:
         )
     if isinstance(exc, StoreError):
         return ShownError(str(exc), "check ORCH_STORE_URL", 1)
+    if isinstance(exc, LeaseHeldError):
+        return ShownError(str(exc), f"`orch status {exc.experiment}` shows its progress", EXIT_BAD_INPUT)
+    if isinstance(exc, LeaseLostError):
+        return ShownError(
+            str(exc), "another scheduler runs the experiment now; this one wrote nothing more", 1
+        )
     if isinstance(exc, DatabaseError):
         return ShownError(str(exc), "check ORCH_DB_URL", 1)
     return None

@@ -25,9 +25,14 @@ from db.models import (
     TargetEnv,
     TrainMetric,
 )
-from db.queries import get_experiment, pending_evaluations
+from db.queries import get_experiment, pending_evaluations, pending_requests
 from db.session import Database
 from db.store import SnapshotStore
+from orchestrator.additions import Budget as Budget
+from orchestrator.additions import _add_pending_runs
+from orchestrator.additions import add_runs as add_runs
+from orchestrator.additions import request_evaluations as request_evaluations
+from orchestrator.additions import request_stop as request_stop
 from orchestrator.errors import BadInputError, SpecError
 from orchestrator.spec import EvaluateSpec, GridSpec
 
@@ -205,21 +210,7 @@ def record_grid(db: Database, grid: GridSpec) -> SubmitOutcome:
 
         existing = set(s.scalars(select(Run.key).where(Run.experiment_id == exp.id)))
         new_runs = [r for r in grid.runs if r.key not in existing]
-        s.add_all(
-            Run(
-                experiment_id=exp.id,
-                key=r.key,
-                algorithm=r.algorithm,
-                clip=r.clip,
-                seed=r.seed,
-                config_json=json.dumps(r.config, sort_keys=True),
-                status=RunStatus.PENDING,
-                total_iterations=r.total_iterations,
-                total_timesteps=r.total_timesteps,
-                planned_snapshots=r.snapshots,
-            )
-            for r in new_runs
-        )
+        _add_pending_runs(s, exp, new_runs)
         if (new_runs or new_targets) and exp.status in (ExperimentStatus.FINISHED, ExperimentStatus.FAILED):
             exp.status = ExperimentStatus.PENDING
         return SubmitOutcome(
@@ -241,10 +232,10 @@ def prepare_resume(db: Database, name: str) -> tuple[int, int]:
         result = s.execute(
             update(Run)
             .where(Run.experiment_id == exp.id, Run.status.in_(UNFINISHED))
-            .values(status=RunStatus.PENDING, attempts=0, error=None)
+            .values(status=RunStatus.PENDING, attempts=0, error=None, stop_status=None, stop_reason=None)
         )
         runs = int(result.rowcount or 0)
-        evaluations = len(pending_evaluations(s, exp.id))
+        evaluations = len(pending_evaluations(s, exp.id)) + len(pending_requests(s, exp.id))
         exp.status = ExperimentStatus.PENDING if runs or evaluations else ExperimentStatus.FINISHED
         return runs, evaluations
 

@@ -20,7 +20,6 @@ from orchestrator.commands.common import (
     shows_errors,
 )
 from orchestrator.commands.tables import plural, print_table
-from orchestrator.errors import BadInputError
 from orchestrator.settings import Settings
 
 TrainCpusOption = typer.Option(
@@ -202,12 +201,14 @@ def _live_scheduler(database, name: str):  # type: ignore[no-untyped-def]
 
 
 def _refuse_if_running(database, name: str) -> None:  # type: ignore[no-untyped-def]
-    live = _live_scheduler(database, name)
-    if live is not None:
-        raise BadInputError(
-            f"experiment {name!r} already has a running scheduler (pid {live.pid} on {live.host})",
-            hint=f"`orch status {name}` shows its progress",
-        )
+    """Exit 2 if a live scheduler holds the experiment's lease (the scheduler itself checks again)."""
+    from db.lease import LeaseHeldError, holder
+    from db.queries import get_experiment
+
+    with database.session() as s:
+        current = holder(s, get_experiment(s, name).id)
+    if current is not None and current.alive():
+        raise LeaseHeldError(name, current.pid, current.host)
 
 
 def _pid_alive(pid: int) -> bool:
@@ -240,10 +241,14 @@ def _start_scheduler(  # type: ignore[no-untyped-def]
 
     from orchestrator.progress import RichDisplay
     from orchestrator.scheduler import Scheduler
+    from orchestrator.scheduler.registry import hooks_for
 
+    hooks = hooks_for(database, name)
     with RichDisplay(err_console() if quiet else console) as display:
         try:
-            status = Scheduler(database, settings, name, display=display, train_cpus=train_cpus).run()
+            status = Scheduler(
+                database, settings, name, display=display, train_cpus=train_cpus, hooks=hooks
+            ).run()
         except KeyboardInterrupt:
             display.message(f"interrupted; `orch resume {name}` continues where it stopped")
             raise typer.Exit(130) from None

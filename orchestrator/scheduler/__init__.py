@@ -7,43 +7,54 @@ Its parts, one job each:
   `inprocess.InProcessBackend` runs them in this process, for tests;
 - `recorder`: `Recorder`, the only code that writes the database;
 - `slots`: how many jobs to start, as a pure function;
+- `evalqueue`: snapshots waiting for evaluation, per target and budget;
+- `hooks`: code the scheduler calls in its process (`SchedulerHook`), and what it may ask of it
+  (`SchedulerControl`, carried out by `control`); `registry.hooks_for` says which hooks an
+  experiment runs with;
 - `daemon`: the detached scheduler process and its log file.
+
+Runs and evaluations are added to an experiment, and runs stopped, from anywhere with
+`orchestrator.experiments.add_runs`, `request_evaluations` and `request_stop`; a running scheduler picks
+them up within a heartbeat.
 """
 
-from orchestrator.scheduler.backend import Backend, Future, RayBackend, TrainerHandle
-from orchestrator.scheduler.daemon import log_file_for, main, spawn_detached
-from orchestrator.scheduler.loop import (
-    HEARTBEAT_EVERY_S,
-    MAX_ATTEMPTS,
-    Display,
-    EvalJob,
-    LogDisplay,
-    Queue,
-    Scheduler,
-    TrainingJob,
-)
-from orchestrator.scheduler.recorder import Recorder
-from orchestrator.scheduler.slots import SlotLimits, SlotPlan, plan_slots, slot_limits
+# The names below are loaded on first use, so that importing one part (`orchestrator.scheduler.hooks`,
+# say) does not import the others.
+_EXPORTS = {
+    "Backend": "backend",
+    "Future": "backend",
+    "RayBackend": "backend",
+    "TrainerHandle": "backend",
+    "log_file_for": "daemon",
+    "main": "daemon",
+    "spawn_detached": "daemon",
+    "Display": "display",
+    "LogDisplay": "display",
+    "Queue": "evalqueue",
+    "BaseHook": "hooks",
+    "EvaluationRecord": "hooks",
+    "SchedulerControl": "hooks",
+    "SchedulerHook": "hooks",
+    "HEARTBEAT_EVERY_S": "loop",
+    "MAX_ATTEMPTS": "loop",
+    "EvalJob": "loop",
+    "Scheduler": "loop",
+    "TrainingJob": "loop",
+    "Recorder": "recorder",
+    "hooks_for": "registry",
+    "SlotLimits": "slots",
+    "SlotPlan": "slots",
+    "plan_slots": "slots",
+    "slot_limits": "slots",
+}
 
-__all__ = [
-    "HEARTBEAT_EVERY_S",
-    "MAX_ATTEMPTS",
-    "Backend",
-    "Display",
-    "EvalJob",
-    "Future",
-    "LogDisplay",
-    "Queue",
-    "RayBackend",
-    "Recorder",
-    "Scheduler",
-    "SlotLimits",
-    "SlotPlan",
-    "TrainerHandle",
-    "TrainingJob",
-    "log_file_for",
-    "main",
-    "plan_slots",
-    "slot_limits",
-    "spawn_detached",
-]
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str) -> object:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    import importlib
+
+    return getattr(importlib.import_module(f"{__name__}.{module}"), name)

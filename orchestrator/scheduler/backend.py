@@ -219,5 +219,6 @@ def _ray_remote_classes(train_cpus: int, eval_cpus: int) -> tuple[Any, Any]:
         max_restarts=0,
         runtime_env={"env_vars": {"ORCH_ENV_THREADS": str(train_cpus)}},
     )(TrainerActor)
+
     eval_fn = ray.remote(num_cpus=eval_cpus, max_retries=2)(evaluate)
     return actor_cls, eval_fn

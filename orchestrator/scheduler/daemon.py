@@ -5,13 +5,27 @@ from __future__ import annotations
 import argparse
 import logging
 import os
+import subprocess
 import sys
+import time
 from datetime import datetime
 from pathlib import Path
 
+from db.lease import LeaseHeldError, LeaseLostError, holder
 from db.models import ExperimentStatus
+from db.queries import get_experiment
 from db.session import Database
+from orchestrator.errors import OrchError
+from orchestrator.scheduler.backend import Backend
+from orchestrator.scheduler.loop import Scheduler
+from orchestrator.scheduler.registry import hooks_for
 from orchestrator.settings import Settings
+
+EXIT_LEASE_HELD = 2
+"""exit code of a scheduler that finds another one running the experiment"""
+EXIT_LEASE_LOST = 3
+"""exit code of a scheduler whose experiment another one took over while it ran"""
+START_TIMEOUT_S = 60.0
 
 
 def log_file_for(settings: Settings, experiment: str) -> Path:
@@ -21,15 +35,17 @@ def log_file_for(settings: Settings, experiment: str) -> Path:
 
 
 def spawn_detached(settings: Settings, experiment: str, *, train_cpus: int = 1) -> Path:
-    """Start a scheduler that outlives this terminal; its output goes to a log file."""
-    import subprocess
+    """Start a scheduler that outlives this terminal; its output goes to a log file.
 
+    Returns once it holds the experiment (or after START_TIMEOUT_S); raises LeaseHeldError if another
+    scheduler has it.
+    """
     log_path = log_file_for(settings, experiment)
     env = dict(os.environ, ORCH_DB_URL=settings.db_url, ORCH_STORE_URL=settings.store_url)
     if settings.ray_address:
         env["RAY_ADDRESS"] = settings.ray_address
     with open(log_path, "ab") as out:
-        subprocess.Popen(
+        child = subprocess.Popen(
             [
                 sys.executable,
                 "-m",
@@ -47,13 +63,49 @@ def spawn_detached(settings: Settings, experiment: str, *, train_cpus: int = 1) 
             env=env,
             cwd=os.getcwd(),
         )
+    _wait_until_running(settings, experiment, child, log_path)
     return log_path
 
 
-def main(argv: list[str] | None = None) -> int:
-    """`python -m orchestrator.scheduler EXP`: run the experiment's scheduler in this process."""
-    from orchestrator.scheduler.loop import Scheduler
+def _wait_until_running(
+    settings: Settings, experiment: str, child: subprocess.Popen[bytes], log_path: Path
+) -> None:
+    """Until the new scheduler holds the experiment's lease; its last log line as an error if it exits
+    first (exit 2: another scheduler runs the experiment)."""
+    db = Database(settings.db_url, create=False)
+    try:
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while time.monotonic() < deadline:
+            code = child.poll()
+            if code == 0:  # it had nothing to do
+                return
+            if code is not None:
+                lines = log_path.read_text(errors="replace").strip().splitlines()
+                last = lines[-1] if lines else f"exit code {code}"
+                if code == EXIT_LEASE_HELD:
+                    with db.session() as s:
+                        current = holder(s, get_experiment(s, experiment).id)
+                    if current is not None:
+                        raise LeaseHeldError(experiment, current.pid, current.host)
+                raise SchedulerStartError(f"the scheduler stopped at once: {last} (log: {log_path})")
+            with db.session() as s:
+                current = holder(s, get_experiment(s, experiment).id)
+            if current is not None and current.pid == child.pid and not current.released:
+                return
+            time.sleep(0.1)
+    finally:
+        db.dispose()
 
+
+class SchedulerStartError(OrchError):
+    """A detached scheduler ended before it took the experiment over."""
+
+
+def main(argv: list[str] | None = None, *, backend: Backend | None = None) -> int:
+    """`python -m orchestrator.scheduler EXP`: run the experiment's scheduler in this process.
+
+    Exit 0 when it finished, 1 when it ended otherwise, EXIT_LEASE_HELD / EXIT_LEASE_LOST as above.
+    """
     parser = argparse.ArgumentParser(prog="python -m orchestrator.scheduler")
     parser.add_argument("experiment")
     parser.add_argument("--log-path", default=None)
@@ -62,7 +114,20 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(message)s", stream=sys.stdout)
     settings = Settings.resolve()
     db = Database(settings.db_url)
-    status = Scheduler(
-        db, settings, args.experiment, log_path=args.log_path, train_cpus=args.train_cpus
-    ).run()
+    try:
+        status = Scheduler(
+            db,
+            settings,
+            args.experiment,
+            log_path=args.log_path,
+            train_cpus=args.train_cpus,
+            hooks=hooks_for(db, args.experiment),
+            backend=backend,
+        ).run()
+    except LeaseHeldError as exc:
+        print(f"error: {exc}", flush=True)
+        return EXIT_LEASE_HELD
+    except LeaseLostError as exc:
+        print(f"error: {exc}", flush=True)
+        return EXIT_LEASE_LOST
     return 0 if status == ExperimentStatus.FINISHED.value else 1

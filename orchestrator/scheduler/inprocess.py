@@ -1,12 +1,14 @@
 """A backend that runs every job in this process, for tests: no Ray, the same event loop.
 
-Calls run lazily, when the scheduler waits for them, an actor's in the order they were queued (as Ray runs
-an actor's calls from one caller), so a test sees exactly which calls were queued when. By default the
-real `Trainer` and `evaluate` run; `trainer_factory` and `evaluate_fn` swap in scripted fakes.
+Calls run lazily, when the scheduler waits for them, oldest first, an actor's in the order they were
+queued (as Ray runs an actor's calls from one caller), so a test sees exactly which calls were queued
+when. By default the real `Trainer` and `evaluate` run; `trainer_factory` and `evaluate_fn` swap in
+scripted fakes.
 """
 
 from __future__ import annotations
 
+import itertools
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -34,8 +36,11 @@ EvaluateFn = Callable[..., "list[SnapshotEvaluation]"]
 class _Call:
     """One queued call: run at most once; its value or its error kept."""
 
+    made = itertools.count()
+
     def __init__(self, fn: Callable[[], object], actor: InProcessTrainer | None) -> None:
         self.fn, self.actor = fn, actor
+        self.order = next(self.made)
         self.done = False
         self.value: object = None
         self.error: BaseException | None = None
@@ -141,16 +146,13 @@ class InProcessBackend:
         )
 
     def wait(self, futures: Sequence[Future[object]], timeout: float) -> list[Future[object]]:
-        """The first of `futures` that can run next (an actor's call runs after those queued before it)."""
-        for future in futures:
-            call = _call(future)
-            if call.actor is None or call.done or (call.actor.queue and call.actor.queue[0] is call):
-                self._run(call)
-                return [future]
-        if futures:  # every call waits behind another: run the first's predecessors
-            self._run(_call(futures[0]))
-            return [futures[0]]
-        return []
+        """The oldest of `futures`, run (an actor's calls queued before it run first): calls finish in the
+        order they were made, as they would on a machine with a CPU per job."""
+        if not futures:
+            return []
+        oldest = min(futures, key=lambda f: _call(f).order)
+        self._run(_call(oldest))
+        return [oldest]
 
     def _run(self, call: _Call) -> None:
         if call.actor is not None:

@@ -12,56 +12,36 @@ import logging
 import os
 import socket
 import time
-from collections import defaultdict, deque
-from dataclasses import dataclass, field
-from typing import TYPE_CHECKING, Protocol
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-from db.models import ExperimentStatus, RunStatus
+from db.lease import HEARTBEAT_EVERY_S, LeaseLostError
+from db.models import PROTOCOL, ExperimentStatus, RunStatus
+from db.queries import RequestedEvaluation
 from db.session import Database
+from orchestrator.additions import Budget
 from orchestrator.scheduler.backend import Backend, Future, RayBackend, TrainerHandle
+from orchestrator.scheduler.control import Control
+from orchestrator.scheduler.display import Display, LogDisplay
+from orchestrator.scheduler.evalqueue import EvalBatch, Queue
+from orchestrator.scheduler.hooks import SchedulerHook
 from orchestrator.scheduler.recorder import Recorder, RunStart
 from orchestrator.scheduler.slots import SlotLimits, plan_slots, slot_limits
 from orchestrator.settings import Settings
 from orchestrator.spec import EvaluateSpec
 
+log = logging.getLogger("orch.scheduler")
+
 if TYPE_CHECKING:  # annotations only: the workers' modules import torch
     from workers.evaluate import SnapshotEvaluation
     from workers.train import IterationResult
 
-log = logging.getLogger("orch.scheduler")
-
-HEARTBEAT_EVERY_S = 2.0
 MAX_ATTEMPTS = 3
 NODE_TIMEOUT_S = 5.0
-
-
-class Display(Protocol):
-    """What the scheduler reports as it goes; the attached CLI draws progress bars from it."""
-
-    def run_started(self, run_id: int, label: str, done: int, total: int) -> None: ...
-    def run_progress(self, run_id: int, done: int) -> None: ...
-    def run_ended(self, run_id: int, status: str) -> None: ...
-    def evaluations(self, done: int, total: int) -> None: ...
-    def message(self, text: str) -> None: ...
-
-
-class LogDisplay:
-    """Progress as log lines, for a detached scheduler."""
-
-    def run_started(self, run_id: int, label: str, done: int, total: int) -> None:
-        log.info("run %d (%s) started at iteration %d/%d", run_id, label, done, total)
-
-    def run_progress(self, run_id: int, done: int) -> None:
-        log.debug("run %d iteration %d", run_id, done)
-
-    def run_ended(self, run_id: int, status: str) -> None:
-        log.info("run %d %s", run_id, status)
-
-    def evaluations(self, done: int, total: int) -> None:
-        log.debug("evaluations %d/%d", done, total)
-
-    def message(self, text: str) -> None:
-        log.info("%s", text)
+IDLE_WAIT_S = 0.5
+"""with no job in flight but a hook with more work: how long a pass of the loop waits"""
 
 
 @dataclass
@@ -79,41 +59,15 @@ class TrainingJob:
 @dataclass
 class EvalJob:
     future: Future[list[SnapshotEvaluation]]
-    target_env_id: int
-    snapshot_ids: list[int]
+    batch: EvalBatch
 
+    @property
+    def target_env_id(self) -> int:
+        return self.batch.target_env_id
 
-@dataclass
-class Queue:
-    """(snapshot_id, uri) waiting for evaluation, per target env."""
-
-    by_target: dict[int, deque[tuple[int, str]]] = field(default_factory=lambda: defaultdict(deque))
-    names: dict[int, str] = field(default_factory=dict)
-
-    def add(self, snapshot_id: int, uri: str, target_id: int, target_name: str) -> None:
-        self.by_target[target_id].append((snapshot_id, uri))
-        self.names[target_id] = target_name
-
-    def __len__(self) -> int:
-        return sum(len(q) for q in self.by_target.values())
-
-    def batches(self, batch: int) -> int:
-        """How many `take(batch)` empty the queue."""
-        return sum(-(-len(q) // batch) for q in self.by_target.values())
-
-    def discard(self, snapshot_ids: frozenset[int]) -> None:
-        """Forget the snapshots `snapshot_ids` (their rows are gone)."""
-        for target_id, q in self.by_target.items():
-            self.by_target[target_id] = deque(item for item in q if item[0] not in snapshot_ids)
-
-    def take(self, batch: int) -> tuple[int, list[tuple[int, str]]] | None:
-        """The longest queue's first ``batch`` snapshots: fuller batches amortise env and model set-up."""
-        if not len(self):
-            return None
-        target_id = max(self.by_target, key=lambda t: len(self.by_target[t]))
-        q = self.by_target[target_id]
-        items = [q.popleft() for _ in range(min(batch, len(q)))]
-        return target_id, items
+    @property
+    def snapshot_ids(self) -> list[int]:
+        return [item.snapshot_id for item in self.batch.items]
 
 
 class Scheduler:
@@ -129,6 +83,7 @@ class Scheduler:
         train_cpus: int = 1,
         log_path: str | None = None,
         backend: Backend | None = None,
+        hooks: Sequence[SchedulerHook] = (),
     ) -> None:
         self.db = db
         self.settings = settings
@@ -139,6 +94,8 @@ class Scheduler:
         self.train_cpus = train_cpus
         self.backend: Backend = backend or RayBackend(settings.ray_address, train_cpus=train_cpus)
         self.recorder = Recorder(db, experiment, log_path=log_path)
+        self.hooks = list(hooks)
+        self.control = Control(self.recorder, picked_up=self._poll, stop_due=self._stop_due)
         self.training: dict[Future[list[IterationResult]], TrainingJob] = {}
         self.evaluating: dict[Future[list[SnapshotEvaluation]], EvalJob] = {}
         self.queue = Queue()
@@ -148,6 +105,9 @@ class Scheduler:
         self.evaluate = EvaluateSpec()
         self.cancelled = False
         self._last_beat = 0.0
+        self._last_run_id = 0
+        self._last_request_id = 0
+        self._stops_due = False
         self._evals_done = 0
         self._evals_total = 0
         self._evals_expected = 0
@@ -165,13 +125,21 @@ class Scheduler:
         self.pending_runs.extend(loaded.pending_runs)
         self.labels = dict(loaded.labels)
         self.targets = list(loaded.targets)
+        protocol = self._protocol()
         for sid, uri, tid, tname in loaded.pending_evaluations:
-            self.queue.add(sid, uri, tid, tname)
+            self.queue.add(sid, uri, tid, tname, protocol)
+        self._last_run_id = loaded.last_run_id
+        self._last_request_id = loaded.last_request_id
+        self._queue_requests(loaded.pending_requests)
         counts = self.recorder.eval_counts()
         self._evals_done = counts.done
         self._evals_total = counts.done + len(self.queue)
         self._evals_expected = counts.expected
         self._show_evaluations()
+
+    def _protocol(self) -> Budget:
+        e = self.evaluate
+        return Budget(e.episodes, e.steps_per_seed, e.deterministic, PROTOCOL)
 
     # --- main loop ------------------------------------------------------------------------------
     def run(self) -> str:
@@ -179,6 +147,17 @@ class Scheduler:
         self._load()
         if self.cancelled:
             return ExperimentStatus.CANCELLED.value
+        self.recorder.start_heartbeat()
+        try:
+            return self._run()
+        except LeaseLostError as exc:  # another scheduler has the experiment now: leave it all to it
+            self._stop_all(None)
+            self.display.message(f"stopping: {exc}")
+            raise
+        finally:
+            self.recorder.stop_heartbeat()
+
+    def _run(self) -> str:
         cpus = self.backend.start()
         limits = slot_limits(
             cpus,
@@ -192,22 +171,36 @@ class Scheduler:
             f"{len(self.queue)} evaluations queued, {cpus:g} CPUs"
         )
         try:
+            for hook in self.hooks:
+                hook.on_start(self.control)
             while True:
                 self._heartbeat()
                 if self.recorder.cancel_requested():
                     self._stop_all(RunStatus.CANCELLED)
                     return self._finish(ExperimentStatus.CANCELLED)
+                if self._stops_due:
+                    self._apply_stops()
+                for hook in self.hooks:
+                    hook.on_tick(self.control)
                 self._fill(limits)
                 futures: list[Future[object]] = [*self.training, *self.evaluating]
+                if not futures:  # a last look for work added from elsewhere before ending
+                    self._poll()
+                    self._apply_stops()
+                    self._fill(limits)
+                    futures = [*self.training, *self.evaluating]
                 if not futures:
-                    break
+                    if all(hook.finished() for hook in self.hooks):
+                        break
+                    time.sleep(IDLE_WAIT_S)
+                    continue
                 for fut in self.backend.wait(futures, timeout=1.0):
                     if fut in self.training:
                         self._on_training_result(self.training.pop(fut))  # type: ignore[call-overload]
                     else:
                         self._on_eval_result(self.evaluating.pop(fut))  # type: ignore[call-overload]
-        except KeyboardInterrupt:
-            self._stop_all(None)
+        except KeyboardInterrupt:  # runs in flight go back to pending: `orch resume` continues them
+            self._stop_all(RunStatus.PENDING)
             self.recorder.mark_stopped()
             raise
         finally:
@@ -288,9 +281,12 @@ class Scheduler:
             )
         node = self._node_quietly(job.node_ref)
         new_snaps = self.recorder.record_iterations(job.run_id, results, node)
+        for r in results:
+            log.info("%s", iteration_line(job.run_id, job.total_iterations, r))
+        protocol = self._protocol()
         for sid, uri in new_snaps:
             for tid, tname in self.targets:
-                self.queue.add(sid, uri, tid, tname)
+                self.queue.add(sid, uri, tid, tname, protocol)
         self._evals_total += len(new_snaps) * len(self.targets)
         self._show_evaluations()
         if finished:
@@ -325,53 +321,110 @@ class Scheduler:
             self.backend.kill(job.actor)
         self.recorder.end_run(job.run_id, status)
         self.display.run_ended(job.run_id, status.value)
+        self._run_ended(job.run_id, status)
+
+    def _run_ended(self, run_id: int, status: RunStatus) -> None:
+        for hook in self.hooks:
+            hook.on_run_ended(self.control, run_id, status.value)
 
     # --- evaluation -----------------------------------------------------------------------------
     def _submit_eval(self) -> None:
-        taken = self.queue.take(self.evaluate.batch)
-        if taken is None:
+        batch = self.queue.take(self.evaluate.batch)
+        if batch is None:
             return
-        target_id, items = taken
         from workers.evaluate import SnapshotToEvaluate
 
+        budget = batch.budget
         future = self.backend.submit_evaluation(
             self.settings.store_url,
-            [SnapshotToEvaluate(snapshot_id=sid, uri=uri) for sid, uri in items],
-            self.queue.names[target_id],
-            self.evaluate.episodes,
-            self.evaluate.steps_per_seed,
-            self.evaluate.deterministic,
+            [SnapshotToEvaluate(snapshot_id=item.snapshot_id, uri=item.uri) for item in batch.items],
+            batch.target,
+            budget.episodes,
+            budget.steps_per_seed,
+            budget.deterministic,
         )
-        self.evaluating[future] = EvalJob(future, target_id, [sid for sid, _ in items])
+        self.evaluating[future] = EvalJob(future, batch)
 
     def _on_eval_result(self, job: EvalJob) -> None:
+        batch = job.batch
         try:
             results = self.backend.result(job.future)
         except Exception as exc:
-            target = self.queue.names[job.target_env_id]
             self.display.message(
-                f"evaluation of snapshots {job.snapshot_ids} on {target} failed: {one_line_error(exc)}"
+                f"evaluation of snapshots {job.snapshot_ids} on {batch.target} failed: {one_line_error(exc)}"
             )
-            self._evals_failed += len(job.snapshot_ids)
+            self._evals_failed += len(batch.items)
             return
-        recorded = self.recorder.record_evaluations(job.target_env_id, results)
-        target = self.queue.names[job.target_env_id]
+        request_ids = {item.snapshot_id: item.request_id for item in batch.items}
+        recorded = self.recorder.record_evaluations(
+            batch.target_env_id, batch.target, batch.budget, results, request_ids
+        )
         for fault in recorded.faults:
-            self.display.message(f"evaluation on {target}: {fault}")
+            self.display.message(f"evaluation on {batch.target}: {fault}")
         self._evals_done += recorded.written
         self._evals_unloadable += recorded.failed
         self._show_evaluations()
+        for record in recorded.records:
+            for hook in self.hooks:
+                hook.on_evaluation(self.control, record)
+
+    def _queue_requests(self, requests: Sequence[RequestedEvaluation]) -> None:
+        for r in requests:
+            budget = Budget(r.episodes, r.steps_per_seed, r.deterministic, r.purpose)
+            self.queue.add(r.snapshot_id, r.uri, r.target_env_id, r.target, budget, r.request_id)
+            self._last_request_id = max(self._last_request_id, r.request_id)
+        self._evals_total += len(requests)
 
     def _show_evaluations(self) -> None:
         self.display.evaluations(self._evals_done, max(self._evals_total, self._evals_expected))
 
     # --- bookkeeping ----------------------------------------------------------------------------
     def _heartbeat(self) -> None:
+        """Every heartbeat (the recorder's thread beats): look for work added from elsewhere."""
+        if self.recorder.lost is not None:
+            raise self.recorder.lost
         now = time.monotonic()
         if now - self._last_beat < HEARTBEAT_EVERY_S:
             return
         self._last_beat = now
-        self.recorder.heartbeat()
+        self._poll()
+        self._stops_due = True
+
+    # --- work added while the scheduler runs (add_runs, request_evaluations, request_stop) --------
+    def _poll(self) -> None:
+        self._poll_runs()
+        self._poll_requests()
+
+    def _poll_runs(self) -> None:
+        new = self.recorder.new_runs(self._last_run_id)
+        if not new:
+            return
+        self._last_run_id = max(new)
+        known = set(self.pending_runs) | {job.run_id for job in self.training.values()}
+        self.pending_runs.extend(run_id for run_id in new if run_id not in known)
+        self.labels = self.recorder.labels()
+        self._evals_expected = self.recorder.eval_counts().expected
+
+    def _poll_requests(self) -> None:
+        self._queue_requests(self.recorder.new_requests(self._last_request_id))
+        self._show_evaluations()
+
+    def _stop_due(self) -> None:
+        self._stops_due = True
+
+    def _apply_stops(self) -> None:
+        """Stop the runs asked to stop: kill their actors (or drop them from the queue), mark them."""
+        self._stops_due = False
+        for stop in self.recorder.stop_requests():
+            for fut, job in list(self.training.items()):
+                if job.run_id == stop.run_id:
+                    del self.training[fut]
+                    self.backend.kill(job.actor)
+            if stop.run_id in self.pending_runs:
+                self.pending_runs.remove(stop.run_id)
+            self.recorder.end_run(stop.run_id, stop.status, error=stop.reason)
+            self.display.run_ended(stop.run_id, stop.status.value)
+            self._run_ended(stop.run_id, stop.status)
 
     def _stop_all(self, status: RunStatus | None) -> None:
         for job in self.training.values():
@@ -416,3 +469,23 @@ def one_line_error(exc: BaseException) -> str:
     """The last line of an error (Ray wraps the worker's traceback above it)."""
     text = str(exc).strip()
     return f"{type(exc).__name__}: {text.splitlines()[-1] if text else ''}"
+
+
+def iteration_line(run_id: int, total: int, result: IterationResult) -> str:
+    """One training iteration as a log line: its return, losses and speed (as SB3 prints them)."""
+    m = result.metrics
+    parts = [f"run {run_id} iteration {result.iteration}/{total}"]
+    if result.phase != "protagonist":
+        parts.append(f"({result.phase})")
+    for key, name, fmt in (
+        ("train_return", "return", ".1f"),
+        ("policy_loss", "policy_loss", ".4g"),
+        ("value_loss", "value_loss", ".4g"),
+        ("entropy", "entropy", ".3g"),
+        ("approx_kl", "approx_kl", ".3g"),
+        ("steps_per_s", "steps/s", ".0f"),
+    ):
+        value = m.get(key)
+        if isinstance(value, (int, float)):
+            parts.append(f"{name} {value:{fmt}}")
+    return " ".join(parts)

@@ -8,20 +8,26 @@ database comes back as frozen records.
 from __future__ import annotations
 
 import json
+import logging
 import os
 import socket
-from collections.abc import Callable, Iterator, Sequence
+import threading
+import time
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
-from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from sqlalchemy import delete, select
+from sqlalchemy import delete, func, select
 from sqlalchemy.orm import Session
 
+from db import lease
+from db.errors import DatabaseError
+from db.lease import HEARTBEAT_EVERY_S, LeaseHeldError, LeaseLostError
 from db.models import (
     TRAIN_METRIC_COLUMNS,
     Episode,
     Evaluation,
+    EvaluationRequest,
     EvaluationStatus,
     Experiment,
     ExperimentStatus,
@@ -33,81 +39,84 @@ from db.models import (
     TrainMetric,
     utcnow,
 )
-from db.queries import experiment_summaries, experiment_targets, pending_evaluations
+from db.queries import (
+    RequestedEvaluation,
+    experiment_summaries,
+    experiment_targets,
+    pending_evaluations,
+    pending_requests,
+)
 from db.session import Database
+from orchestrator.additions import Budget, insert_evaluation_requests, insert_runs, mark_stop, resolve_run
+from orchestrator.scheduler.hooks import EvaluationRecord
+from orchestrator.scheduler.records import (
+    EvalCounts,
+    LoadedExperiment,
+    RecordedEvaluations,
+    RunStart,
+    StopRequest,
+)
 from orchestrator.spec import EvaluateSpec, configuration_labels
 
 if TYPE_CHECKING:  # annotations only: the workers' modules import torch
     from workers.evaluate import SnapshotEvaluation
     from workers.train import IterationResult
 
-
-@dataclass(frozen=True)
-class LoadedExperiment:
-    """What a scheduler starts from."""
-
-    experiment_id: int
-    evaluate: EvaluateSpec
-    cancelled: bool
-    pending_runs: tuple[int, ...]
-    labels: dict[int, str]
-    targets: tuple[tuple[int, str], ...]
-    """(target_env_id, name) of the experiment's own targets"""
-    pending_evaluations: tuple[tuple[int, str, int, str], ...]
-    """(snapshot_id, uri, target_env_id, target_name) not yet evaluated"""
-
-
-@dataclass(frozen=True)
-class RunStart:
-    """A run about to be (re)started from its last protagonist snapshot."""
-
-    run_id: int
-    config: dict[str, object]
-    resume_uri: str | None
-    resumed_at: int
-    total_iterations: int
-    fallback_label: str
-    skipped: tuple[str, ...] = ()
-    """why each newer protagonist snapshot was passed over (it does not verify), newest first"""
-    dropped_snapshots: frozenset[int] = frozenset()
-    """snapshot rows removed with them (both roles, their evaluations too): training writes them again"""
-
-
-@dataclass(frozen=True)
-class RecordedEvaluations:
-    written: int
-    """evaluations recorded (whatever their status)"""
-    failed: int
-    """of which failed: the snapshot could not be loaded"""
-    faults: tuple[str, ...]
-    """one line per evaluation that is not ok: the snapshot and why"""
-
-
-@dataclass(frozen=True)
-class EvalCounts:
-    done: int
-    expected: int
+log = logging.getLogger("orch.scheduler")
 
 
 class Recorder:
+    """Writes for one scheduler, each while it holds the experiment's lease (db.lease).
+
+    `load` takes the lease; every later write transaction first confirms (and renews) it, so once
+    another scheduler has taken the experiment over, this one's writes are refused with LeaseLostError
+    (kept in `lost`) and nothing of them lands.
+    """
+
     def __init__(self, db: Database, experiment: str, *, log_path: str | None = None) -> None:
         self.db = db
         self.name = experiment
         self.log_path = log_path
         self.experiment_id = 0
+        self.token: int | None = None
+        """the lease's fencing token while this scheduler holds it"""
+        self.lost: LeaseLostError | None = None
         self._sched_id = 0
+        self._beat_stop = threading.Event()
+        self._beat_thread: threading.Thread | None = None
         self._notes: dict[int, str] = {}
         """per run: the snapshots it was resumed past, kept as its error once it finishes"""
 
     @contextmanager
     def _write(self) -> Iterator[Session]:
-        """One write transaction."""
+        """One write transaction, refused unless this scheduler still holds the lease."""
+        if self.lost is not None:
+            raise self.lost
         with self.db.session() as s:
+            if self.token is not None:
+                try:
+                    lease.confirm(s, self.experiment_id, self.token)
+                except LeaseLostError as exc:
+                    self.lost = exc
+                    raise
             yield s
 
     # --- the experiment -------------------------------------------------------------------------
     def load(self) -> LoadedExperiment:
-        """Mark the experiment running, its unfinished runs pending, and register this scheduler."""
+        """Take the experiment's lease, mark it running and its unfinished runs pending, and register
+        this scheduler. Raises LeaseHeldError if another live scheduler has it."""
+        for attempt in range(3):
+            try:
+                return self._load()
+            except LeaseHeldError:
+                raise
+            except DatabaseError:  # another scheduler took the lease in the same instant: look again
+                if attempt == 2:
+                    raise
+                time.sleep(0.2 * (attempt + 1))
+        raise AssertionError("unreachable")
+
+    def _load(self) -> LoadedExperiment:
         with self._write() as s:
             exp = s.scalar(select(Experiment).where(Experiment.name == self.name))
             if exp is None:
@@ -116,6 +125,7 @@ class Recorder:
             evaluate = EvaluateSpec.from_json(exp.evaluate_json)
             if exp.status == ExperimentStatus.CANCELLED:
                 return LoadedExperiment(exp.id, evaluate, True, (), {}, (), ())
+            token = lease.acquire(s, exp.id, self.name)
             exp.status = ExperimentStatus.RUNNING
             # runs left "running" by a scheduler that died are ours to restart
             pending = []
@@ -127,7 +137,11 @@ class Recorder:
                 run.status = RunStatus.PENDING
                 pending.append(run.id)
             proc = SchedulerProcess(
-                experiment_id=exp.id, host=socket.gethostname(), pid=os.getpid(), log_path=self.log_path
+                experiment_id=exp.id,
+                host=socket.gethostname(),
+                pid=os.getpid(),
+                process_start=lease.process_start(os.getpid()),
+                log_path=self.log_path,
             )
             s.add(proc)
             s.flush()
@@ -135,7 +149,27 @@ class Recorder:
             labels = self._labels(s)
             targets = tuple(experiment_targets(s, exp.id))
             evaluations = tuple(pending_evaluations(s, exp.id))
-        return LoadedExperiment(exp.id, evaluate, False, tuple(pending), labels, targets, evaluations)
+            requests = tuple(pending_requests(s, exp.id))
+            last_request = s.scalar(
+                select(func.max(EvaluationRequest.id)).where(EvaluationRequest.experiment_id == exp.id)
+            )
+        self.token = token
+        return LoadedExperiment(
+            exp.id,
+            evaluate,
+            False,
+            tuple(pending),
+            labels,
+            targets,
+            evaluations,
+            requests,
+            last_run_id=max(labels, default=0),
+            last_request_id=int(last_request or 0),
+        )
+
+    def labels(self) -> dict[int, str]:
+        with self.db.session() as s:
+            return self._labels(s)
 
     def _labels(self, s: Session) -> dict[int, str]:
         runs = list(s.scalars(select(Run).where(Run.experiment_id == self.experiment_id).order_by(Run.id)))
@@ -153,10 +187,33 @@ class Recorder:
         return status == ExperimentStatus.CANCELLED
 
     def heartbeat(self) -> None:
+        """Renew the lease and the heartbeat `orch status` shows."""
         with self._write() as s:
             proc = s.get(SchedulerProcess, self._sched_id)
             if proc is not None:
                 proc.heartbeat_at = utcnow()
+
+    def start_heartbeat(self) -> None:
+        """Beat every HEARTBEAT_EVERY_S from a thread, however long the event loop's passes take."""
+
+        def beat() -> None:
+            while not self._beat_stop.wait(HEARTBEAT_EVERY_S):
+                try:
+                    self.heartbeat()
+                except LeaseLostError:
+                    return
+                except DatabaseError as exc:  # a busy database: the next beat may get through
+                    log.warning("heartbeat: %s", exc)
+
+        self._beat_stop.clear()
+        self._beat_thread = threading.Thread(target=beat, name="orch-heartbeat", daemon=True)
+        self._beat_thread.start()
+
+    def stop_heartbeat(self) -> None:
+        self._beat_stop.set()
+        if self._beat_thread is not None:
+            self._beat_thread.join(timeout=10)
+            self._beat_thread = None
 
     def run_statuses(self) -> set[RunStatus]:
         with self.db.session() as s:
@@ -170,11 +227,16 @@ class Recorder:
         self.mark_stopped()
 
     def mark_stopped(self) -> None:
+        """Record that this scheduler stopped, and give the lease back."""
+        self.stop_heartbeat()
         with self._write() as s:
             proc = s.get(SchedulerProcess, self._sched_id)
             if proc is not None:
                 proc.stopped_at = utcnow()
                 proc.heartbeat_at = utcnow()
+            if self.token is not None:
+                lease.release(s, self.experiment_id, self.token)
+        self.token = None
 
     # --- runs -----------------------------------------------------------------------------------
     def start_run(
@@ -297,14 +359,73 @@ class Recorder:
             run.error = message[:2000]
             return run.attempts
 
-    def end_run(self, run_id: int, status: RunStatus) -> None:
+    def end_run(self, run_id: int, status: RunStatus, *, error: str | None = None) -> None:
         with self._write() as s:
             run = s.get(Run, run_id)
             assert run is not None
             if status == RunStatus.FINISHED:
                 run.error = self._notes.get(run_id)
+            elif error is not None:
+                run.error = error[:2000]
             run.status = status
             run.finished_at = utcnow()
+
+    # --- what others ask of the scheduler -------------------------------------------------------
+    def new_runs(self, after_id: int) -> list[int]:
+        """Pending runs added to the experiment since run `after_id` (by `add_runs`, from anywhere)."""
+        with self.db.session() as s:
+            return list(
+                s.scalars(
+                    select(Run.id)
+                    .where(
+                        Run.experiment_id == self.experiment_id,
+                        Run.status == RunStatus.PENDING,
+                        Run.id > after_id,
+                    )
+                    .order_by(Run.id)
+                )
+            )
+
+    def new_requests(self, after_id: int) -> list[RequestedEvaluation]:
+        with self.db.session() as s:
+            return pending_requests(s, self.experiment_id, after_id)
+
+    def stop_requests(self) -> list[StopRequest]:
+        """Runs asked to stop (`request_stop`) that have not ended yet."""
+        with self.db.session() as s:
+            rows = s.execute(
+                select(Run.id, Run.stop_status, Run.stop_reason).where(
+                    Run.experiment_id == self.experiment_id,
+                    Run.status.in_((RunStatus.PENDING, RunStatus.RUNNING)),
+                    Run.stop_status.is_not(None),
+                )
+            ).all()
+        return [StopRequest(int(i), RunStatus(st), reason) for i, st, reason in rows]
+
+    def add_runs(self, configs: Sequence[Mapping[str, object]]) -> list[int]:
+        with self._write() as s:
+            exp = s.get(Experiment, self.experiment_id)
+            assert exp is not None
+            return insert_runs(s, exp, [resolve_run(c, exp.source) for c in configs])
+
+    def request_evaluations(
+        self, snapshot_ids: Sequence[int], target_names: Sequence[str], budget: Budget
+    ) -> list[RequestedEvaluation]:
+        with self._write() as s:
+            exp = s.get(Experiment, self.experiment_id)
+            assert exp is not None
+            ids = insert_evaluation_requests(s, exp, snapshot_ids, target_names, budget)
+        wanted = set(ids)
+        return [r for r in self.new_requests(min(ids) - 1) if r.request_id in wanted] if ids else []
+
+    def request_stop(self, run_id: int, status: str, reason: str | None) -> bool:
+        with self._write() as s:
+            run = s.get(Run, run_id)
+            if run is None or run.experiment_id != self.experiment_id:
+                from orchestrator.errors import BadInputError
+
+                raise BadInputError(f"run {run_id} is not a run of experiment {self.name!r}")
+            return mark_stop(s, run_id, status, reason)
 
     def stop_runs(self, run_ids: Sequence[int], status: RunStatus) -> None:
         """Mark unfinished runs among `run_ids` with `status` (their jobs were stopped)."""
@@ -316,13 +437,20 @@ class Recorder:
 
     # --- evaluations ----------------------------------------------------------------------------
     def record_evaluations(
-        self, target_env_id: int, results: Sequence[SnapshotEvaluation]
+        self,
+        target_env_id: int,
+        target: str,
+        budget: Budget,
+        results: Sequence[SnapshotEvaluation],
+        request_ids: Mapping[int, int | None],
     ) -> RecordedEvaluations:
-        """Write a batch's evaluations and their episodes. A NaN or infinite return is stored as NULL
-        with the evaluation's status `non_finite`; a snapshot that could not be loaded gets a `failed`
-        evaluation with its error. Results for snapshots that are gone meanwhile are dropped."""
+        """Write a batch's new evaluations (one target, one budget) and their episodes. A NaN or
+        infinite return is stored as NULL with the evaluation's status `non_finite`; a snapshot that
+        could not be loaded gets a `failed` evaluation with its error. Results for snapshots that are
+        gone meanwhile are dropped."""
         written = failed = 0
         faults: list[str] = []
+        records: list[EvaluationRecord] = []
         with self._write() as s:
             for res in results:
                 snapshot = s.get(Snapshot, res.snapshot_id)
@@ -332,11 +460,15 @@ class Recorder:
                     select(Evaluation.id).where(
                         Evaluation.snapshot_id == res.snapshot_id,
                         Evaluation.target_env_id == target_env_id,
+                        Evaluation.purpose == budget.purpose,
+                        Evaluation.budget == budget.key,
                     )
                 )
                 if exists is not None:
                     continue
                 ev = evaluation_row(res, target_env_id)
+                ev.purpose, ev.budget = budget.purpose, budget.key
+                ev.request_id = request_ids.get(res.snapshot_id)
                 if ev.status == EvaluationStatus.FAILED:
                     ev.error = (
                         f"{ev.error}; `orch resume {self.name} --run {snapshot.run_id}` trains its run again"
@@ -358,7 +490,22 @@ class Recorder:
                     for e in res.episodes
                 )
                 written += 1
-        return RecordedEvaluations(written, failed, tuple(faults))
+                records.append(
+                    EvaluationRecord(
+                        evaluation_id=ev.id,
+                        snapshot_id=res.snapshot_id,
+                        run_id=snapshot.run_id,
+                        iteration=snapshot.iteration,
+                        target=target,
+                        purpose=budget.purpose,
+                        episodes=budget.episodes,
+                        steps_per_seed=budget.steps_per_seed,
+                        deterministic=budget.deterministic,
+                        mean_return=ev.mean_return,
+                        request_id=ev.request_id,
+                    )
+                )
+        return RecordedEvaluations(written, failed, tuple(faults), tuple(records))
 
 
 def _newest_verified_snapshot(

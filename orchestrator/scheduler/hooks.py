@@ -1,0 +1,103 @@
+"""Hooks: code the scheduler calls in its own process as it goes (a tuner adding trials, a pruner).
+
+A hook changes the experiment only through the `SchedulerControl` it is handed, whose calls the
+scheduler's recorder carries out, so the scheduler stays the only writer of the database (which SQLite
+needs). The scheduler keeps running while any hook says it has more work (`finished()` is False), even
+with no job in flight.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Protocol
+
+
+@dataclass(frozen=True)
+class EvaluationRecord:
+    """One evaluation, as committed."""
+
+    evaluation_id: int
+    snapshot_id: int
+    run_id: int
+    iteration: int
+    target: str
+    purpose: str
+    """"protocol" for the experiment's own evaluations, else the request's purpose ("validation", ...)"""
+    episodes: int
+    """the budget's episodes (seeded streams)"""
+    steps_per_seed: int
+    deterministic: bool
+    mean_return: float | None
+    request_id: int | None
+    """the evaluation request it answers; None for the experiment's own protocol"""
+
+
+class SchedulerControl(Protocol):
+    """What a hook may ask of the scheduler; each call is one transaction of the scheduler's recorder."""
+
+    @property
+    def experiment(self) -> str: ...
+
+    def add_runs(self, configs: Sequence[Mapping[str, object]]) -> list[int]:
+        """Add runs (training configs, missing keys at their defaults) to the experiment: their ids, in
+        order; a config already there gives its existing run. New runs are trained like the grid's."""
+        ...
+
+    def request_evaluations(
+        self,
+        snapshot_ids: Sequence[int],
+        target_names: Sequence[str],
+        *,
+        episodes: int,
+        steps_per_seed: int,
+        deterministic: bool = True,
+        purpose: str = "validation",
+    ) -> int:
+        """Evaluate snapshots on targets with this budget; how many (snapshot, target) were new."""
+        ...
+
+    def request_stop(self, run_id: int, status: str = "pruned", reason: str | None = None) -> bool:
+        """Stop a run at the scheduler's next tick and mark it `status`; False if it had ended."""
+        ...
+
+
+class SchedulerHook(Protocol):
+    def on_start(self, ctl: SchedulerControl) -> None:
+        """After the scheduler has loaded the experiment, before it starts any job."""
+        ...
+
+    def on_evaluation(self, ctl: SchedulerControl, record: EvaluationRecord) -> None:
+        """After an evaluation row (and its episodes) is committed."""
+        ...
+
+    def on_run_ended(self, ctl: SchedulerControl, run_id: int, status: str) -> None:
+        """After a run is marked finished, failed, pruned or cancelled."""
+        ...
+
+    def on_tick(self, ctl: SchedulerControl) -> None:
+        """Once per pass of the event loop (at least every second or so)."""
+        ...
+
+    def finished(self) -> bool:
+        """Whether the hook has no more work: the scheduler ends once every hook has and no job runs."""
+        ...
+
+
+class BaseHook:
+    """A hook that does nothing: subclass it and override what you need."""
+
+    def on_start(self, ctl: SchedulerControl) -> None:
+        pass
+
+    def on_evaluation(self, ctl: SchedulerControl, record: EvaluationRecord) -> None:
+        pass
+
+    def on_run_ended(self, ctl: SchedulerControl, run_id: int, status: str) -> None:
+        pass
+
+    def on_tick(self, ctl: SchedulerControl) -> None:
+        pass
+
+    def finished(self) -> bool:
+        return True

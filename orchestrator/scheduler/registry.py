@@ -1,0 +1,16 @@
+"""Which hooks an experiment's scheduler runs with: the one place a hook is registered.
+
+The detached (`python -m orchestrator.scheduler`) and the attached (`--wait`) scheduler both ask
+`hooks_for`. A module that provides a hook imports `orchestrator.scheduler.hooks` only (never the loop,
+the daemon or this module), so registering it here makes no import cycle.
+"""
+
+from __future__ import annotations
+
+from db.session import Database
+from orchestrator.scheduler.hooks import SchedulerHook
+
+
+def hooks_for(db: Database, experiment_name: str) -> list[SchedulerHook]:
+    """The hooks for this experiment's scheduler (none yet)."""
+    return []

@@ -1,0 +1,427 @@
+"""Tune files: a search space over training keys, validation and held-out targets, the study's settings.
+
+A tune file reads like a grid file with `search` in place of axes::
+
+    name: tune-quickstart
+    source: hopper
+    train: {algorithm: ppo, num_envs: 4, horizon: 512, total_timesteps: 10240, snapshot_every: 1}
+    search:
+      clip: {type: float, low: 0.01, high: 0.3, log: true}
+      batch_size: {type: int, low: 32, high: 128, step: 32}
+      algorithm: {type: categorical, choices: [ppo, rarl]}
+    validation: [{env: hopper, torso_mass: 5}]     # the surrogate validation task(s)
+    targets: [{env: hopper, torso_mass: [7, 8]}]   # held out: only the chosen snapshots see them
+    objective: {metric: best_snapshot, episodes: 4, steps_per_seed: 1000}
+    evaluate: {episodes: 32, steps_per_seed: 1000}  # the full protocol on the held-out targets
+    n_trials: 8
+    parallel: 2
+    sampler: {type: tpe, seed: 0}
+    pruner: {type: median, n_startup_trials: 2}
+
+Every error names the file and the key (`SpecError`); nothing is written before the whole file is valid.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from orchestrator.errors import SpecError
+from orchestrator.spec import (
+    ALGORITHMS,
+    NAME_RE,
+    RARL_ONLY_KEYS,
+    TRAIN_KEYS,
+    EvaluateSpec,
+    _check,
+    _expand_target,
+    _integer,
+    _number,
+    _parse_evaluate,
+    _target_name,
+    _train_values,
+    _unknown,
+)
+
+TOP_KEYS = {
+    "name",
+    "description",
+    "source",
+    "train",
+    "search",
+    "validation",
+    "targets",
+    "objective",
+    "evaluate",
+    "n_trials",
+    "parallel",
+    "sampler",
+    "pruner",
+}
+METRICS = ("best_snapshot", "threshold_area")
+SAMPLERS = ("tpe", "random")
+PRUNERS = ("median", "none")
+PARAM_TYPES = ("float", "int", "categorical")
+
+STRING_KEYS = frozenset(k for k, v in TRAIN_KEYS.items() if isinstance(v.default, str))
+INT_KEYS = frozenset(
+    k for k, v in TRAIN_KEYS.items() if isinstance(v.default, int) and not isinstance(v.default, bool)
+)
+"""the kind of each training key follows its default; a key without one (None) is a float"""
+
+
+@dataclass(frozen=True)
+class FloatParam:
+    name: str
+    low: float
+    high: float
+    log: bool = False
+
+
+@dataclass(frozen=True)
+class IntParam:
+    name: str
+    low: int
+    high: int
+    step: int = 1
+    log: bool = False
+
+
+@dataclass(frozen=True)
+class CategoricalParam:
+    name: str
+    choices: tuple[Any, ...]
+
+
+Param = FloatParam | IntParam | CategoricalParam
+
+
+@dataclass(frozen=True)
+class Objective:
+    """What a trial is scored by, on the mean over the validation targets of each snapshot's return.
+
+    best_snapshot: the best snapshot's validation return (its iteration is the trial's chosen snapshot).
+    threshold_area: the area of the validation curve above `threshold` (see analysis.threshold_area).
+    `episodes` and `steps_per_seed` are the validation budget per snapshot and validation target.
+    """
+
+    metric: str = "best_snapshot"
+    threshold: float | None = None
+    episodes: int = 4
+    steps_per_seed: int = 1000
+    deterministic: bool = True
+
+
+@dataclass(frozen=True)
+class TuneSpec:
+    path: str
+    name: str
+    source: str
+    spec_yaml: str
+    fixed: dict[str, Any]
+    """the training keys that every trial shares (defaults filled in, `source` included)"""
+    search: tuple[Param, ...]
+    validation: tuple[str, ...]
+    targets: tuple[str, ...]
+    """held-out targets"""
+    objective: Objective
+    evaluate: EvaluateSpec
+    """the full protocol the chosen snapshots are evaluated with on the held-out targets"""
+    n_trials: int
+    parallel: int = 1
+    sampler: str = "tpe"
+    sampler_seed: int = 0
+    pruner: str = "median"
+    pruner_startup_trials: int = 2
+    pruner_warmup_steps: int = 0
+    description: str = ""
+
+    def trial_config(self, params: Mapping[str, Any]) -> dict[str, Any]:
+        """A trial's resolved run config: the fixed keys, the sampled ones, RARL keys reset for PPO."""
+        config = dict(self.fixed)
+        config.update(params)
+        if config["algorithm"] == "ppo":
+            for k in RARL_ONLY_KEYS:
+                config[k] = TRAIN_KEYS[k].default
+        return config
+
+
+def load_tune(path: str | Path, *, available_algorithms: tuple[str, ...] | None = None) -> TuneSpec:
+    """Read and validate a tune file. Raises SpecError naming the file and the key."""
+    p = Path(path)
+    shown = str(path)
+    try:
+        text = p.read_text()
+    except FileNotFoundError:
+        raise SpecError(shown, None, "no such file", hint="check the path") from None
+    except IsADirectoryError:
+        raise SpecError(shown, None, "is a directory, not a tune file") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise SpecError(shown, None, f"cannot read: {exc}") from None
+    return parse_tune(text, shown, base_dir=p.parent, available_algorithms=available_algorithms)
+
+
+def parse_tune(
+    text: str,
+    path: str = "<tune>",
+    *,
+    base_dir: Path | None = None,
+    available_algorithms: tuple[str, ...] | None = None,
+) -> TuneSpec:
+    try:
+        raw = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        raise SpecError(path, None, f"malformed YAML{where}: {getattr(exc, 'problem', None) or ''}") from None
+    if not isinstance(raw, dict):
+        raise SpecError(path, None, "a tune file must be a mapping with name, search, validation, targets")
+    _unknown(raw, TOP_KEYS, path, "")
+    name = raw.get("name")
+    if not isinstance(name, str) or not NAME_RE.match(name):
+        raise SpecError(path, "name", f"must be 1-128 letters, digits, - or _ (got {name!r})")
+    description = raw.get("description") or ""
+    if not isinstance(description, str):
+        raise SpecError(path, "description", "must be a string")
+    source = _target_name(raw.get("source", "hopper"), path, "source")
+
+    train = raw.get("train") or {}
+    if not isinstance(train, dict):
+        raise SpecError(path, "train", "must be a mapping of training keys")
+    given = _train_values(train, path, "train")
+    for key, value in given.items():
+        if isinstance(value, list):
+            raise SpecError(path, f"train.{key}", "a tune file has no grid axes", hint="put it in `search`")
+    fixed: dict[str, Any] = {k: spec.default for k, spec in TRAIN_KEYS.items()}
+    fixed.update(given)
+    fixed["source"] = source
+
+    search = _parse_search(raw.get("search"), path, set(given))
+    _check_algorithms(fixed, search, path, available_algorithms)
+    _check_batch_size(fixed, search, path)
+
+    validation = _targets(raw.get("validation"), path, "validation", base_dir)
+    targets = _targets(raw.get("targets"), path, "targets", base_dir)
+    for i, t in enumerate(validation):
+        if t in targets:
+            raise SpecError(
+                path,
+                f"validation[{i}]",
+                f"{t!r} is also a held-out target",
+                hint="a validation target must not be one of `targets`",
+            )
+    evaluate_raw = raw.get("evaluate") or {}
+    if not isinstance(evaluate_raw, dict):
+        raise SpecError(path, "evaluate", "must be a mapping (episodes, steps_per_seed, ...)")
+    if "targets" in evaluate_raw:
+        raise SpecError(path, "evaluate.targets", "held-out targets go in the top-level `targets`")
+    evaluate = _parse_evaluate({**evaluate_raw, "targets": list(targets)}, source, path, base_dir)
+    objective = _parse_objective(raw.get("objective"), path)
+
+    n_trials = _check(_integer(1), raw.get("n_trials"), path, "n_trials") if "n_trials" in raw else None
+    if n_trials is None:
+        raise SpecError(path, "n_trials", "missing: how many trials the study runs in all")
+    parallel = _check(_integer(1), raw.get("parallel", 1), path, "parallel")
+    sampler, sampler_seed = _parse_sampler(raw.get("sampler"), path)
+    pruner, startup, warmup = _parse_pruner(raw.get("pruner"), path)
+    return TuneSpec(
+        path=path,
+        name=name,
+        source=source,
+        spec_yaml=text,
+        fixed=fixed,
+        search=search,
+        validation=validation,
+        targets=targets,
+        objective=objective,
+        evaluate=evaluate,
+        n_trials=n_trials,
+        parallel=parallel,
+        sampler=sampler,
+        sampler_seed=sampler_seed,
+        pruner=pruner,
+        pruner_startup_trials=startup,
+        pruner_warmup_steps=warmup,
+        description=description,
+    )
+
+
+def _parse_search(raw: Any, path: str, fixed_keys: set[str]) -> tuple[Param, ...]:
+    if not isinstance(raw, dict) or not raw:
+        raise SpecError(
+            path, "search", "must map training keys to ranges", hint="e.g. clip: {low: 0.01, high: 0.3}"
+        )
+    _unknown(raw, TRAIN_KEYS, path, "search.")
+    params: list[Param] = []
+    for key, entry in raw.items():
+        where = f"search.{key}"
+        if key in fixed_keys:
+            raise SpecError(path, where, "is also fixed in `train`", hint="keep it in one of the two")
+        if isinstance(entry, list):  # shorthand: a list is a categorical choice
+            entry = {"type": "categorical", "choices": entry}
+        if not isinstance(entry, dict):
+            raise SpecError(path, where, "must be a mapping: {low, high[, log, step]} or {choices: [...]}")
+        kind = entry.get("type") or ("categorical" if "choices" in entry else None)
+        if kind is None:
+            kind = "int" if key in INT_KEYS else "float"
+        if kind not in PARAM_TYPES:
+            raise SpecError(path, f"{where}.type", f"must be one of {', '.join(PARAM_TYPES)} (got {kind!r})")
+        params.append(_parse_param(key, kind, entry, path, where))
+    return tuple(params)
+
+
+def _parse_param(key: str, kind: str, entry: dict[str, Any], path: str, where: str) -> Param:
+    check = TRAIN_KEYS[key].check
+    if kind == "categorical":
+        _unknown(entry, {"type", "choices"}, path, f"{where}.")
+        choices = entry.get("choices")
+        if not isinstance(choices, list) or not choices:
+            raise SpecError(path, f"{where}.choices", "must be a non-empty list of values")
+        checked = [_check(check, v, path, f"{where}.choices[{i}]") for i, v in enumerate(choices)]
+        return CategoricalParam(key, tuple(dict.fromkeys(checked)))
+    if key in STRING_KEYS:
+        raise SpecError(path, f"{where}.type", f"{key} takes names: use choices: [...]")
+    if kind == "float" and key in INT_KEYS:
+        raise SpecError(path, f"{where}.type", f"{key} is an integer key: use type int")
+    allowed = {"type", "low", "high", "log"} | ({"step"} if kind == "int" else set())
+    _unknown(entry, allowed, path, f"{where}.")
+    for bound in ("low", "high"):
+        if bound not in entry:
+            raise SpecError(path, f"{where}.{bound}", "missing")
+    log = entry.get("log", False)
+    if not isinstance(log, bool):
+        raise SpecError(path, f"{where}.log", f"must be true or false (got {log!r})")
+    if kind == "int":
+        low = _check(_integer(), entry["low"], path, f"{where}.low")
+        high = _check(_integer(), entry["high"], path, f"{where}.high")
+    else:
+        low = _check(_number(), entry["low"], path, f"{where}.low")
+        high = _check(_number(), entry["high"], path, f"{where}.high")
+    if low > high:
+        raise SpecError(path, where, f"low > high ({low:g} > {high:g})")
+    if low == high:
+        raise SpecError(path, where, f"empty range (low = high = {low:g})", hint="fix the key in `train`")
+    if log and low <= 0:
+        raise SpecError(path, f"{where}.low", f"a log range needs low > 0 (got {low:g})")
+    _check(check, low, path, f"{where}.low")
+    _check(check, high, path, f"{where}.high")
+    if kind == "float":
+        return FloatParam(key, float(low), float(high), log)
+    step = _check(_integer(1), entry.get("step", 1), path, f"{where}.step")
+    if log and step != 1:
+        raise SpecError(path, f"{where}.step", "a log range of integers takes no step")
+    if step > high - low:
+        raise SpecError(path, f"{where}.step", f"larger than the range ({step} > {high - low})")
+    return IntParam(key, int(low), int(high), step, log)
+
+
+def _values(param: Param) -> list[Any]:
+    if isinstance(param, CategoricalParam):
+        return list(param.choices)
+    return [param.low, param.high]
+
+
+def _check_algorithms(
+    fixed: Mapping[str, Any], search: tuple[Param, ...], path: str, available: tuple[str, ...] | None
+) -> None:
+    allowed = available if available is not None else ALGORITHMS
+    algo = next((p for p in search if p.name == "algorithm"), None)
+    candidates = _values(algo) if algo is not None else [fixed["algorithm"]]
+    for a in candidates:
+        if a not in allowed:
+            raise SpecError(
+                path,
+                "search.algorithm" if algo is not None else "train.algorithm",
+                f"{a!r} is not available in this version",
+                hint=f"available: {', '.join(allowed)}",
+            )
+
+
+def _check_batch_size(fixed: Mapping[str, Any], search: tuple[Param, ...], path: str) -> None:
+    by_name = {p.name: p for p in search}
+    largest_batch = max(_values(by_name["batch_size"])) if "batch_size" in by_name else fixed["batch_size"]
+    smallest_horizon = min(_values(by_name["horizon"])) if "horizon" in by_name else fixed["horizon"]
+    if largest_batch > smallest_horizon:
+        key = "search.batch_size" if "batch_size" in by_name else "train.batch_size"
+        raise SpecError(path, key, f"must be <= horizon ({largest_batch} > {smallest_horizon})")
+
+
+def _targets(raw: Any, path: str, key: str, base_dir: Path | None) -> tuple[str, ...]:
+    if raw is None:
+        raise SpecError(path, key, "missing: a list of target envs")
+    if not isinstance(raw, list) or not raw:
+        raise SpecError(path, key, "must be a non-empty list of target envs")
+    names: list[str] = []
+    for i, entry in enumerate(raw):
+        names.extend(_expand_target(entry, path, f"{key}[{i}]", base_dir))
+    return tuple(dict.fromkeys(names))
+
+
+def _parse_objective(raw: Any, path: str) -> Objective:
+    if raw is None:
+        return Objective()
+    if isinstance(raw, str):
+        raw = {"metric": raw}
+    if not isinstance(raw, dict):
+        raise SpecError(path, "objective", f"must be {' or '.join(METRICS)}, or a mapping with `metric`")
+    _unknown(raw, {"metric", "threshold", "episodes", "steps_per_seed", "deterministic"}, path, "objective.")
+    metric = raw.get("metric", "best_snapshot")
+    if metric not in METRICS:
+        raise SpecError(path, "objective.metric", f"must be one of {', '.join(METRICS)} (got {metric!r})")
+    threshold = raw.get("threshold")
+    if threshold is not None:
+        threshold = _check(_number(), threshold, path, "objective.threshold")
+    if metric == "threshold_area" and threshold is None:
+        raise SpecError(path, "objective.threshold", "threshold_area needs a threshold (a return)")
+    deterministic = raw.get("deterministic", True)
+    if not isinstance(deterministic, bool):
+        raise SpecError(path, "objective.deterministic", f"must be true or false (got {deterministic!r})")
+    return Objective(
+        metric=metric,
+        threshold=threshold,
+        episodes=_check(_integer(1), raw.get("episodes", 4), path, "objective.episodes"),
+        steps_per_seed=_check(_integer(1), raw.get("steps_per_seed", 1000), path, "objective.steps_per_seed"),
+        deterministic=deterministic,
+    )
+
+
+def _parse_sampler(raw: Any, path: str) -> tuple[str, int]:
+    if raw is None:
+        return "tpe", 0
+    if isinstance(raw, str):
+        raw = {"type": raw}
+    if not isinstance(raw, dict):
+        raise SpecError(path, "sampler", f"must be one of {', '.join(SAMPLERS)} or {{type, seed}}")
+    _unknown(raw, {"type", "seed"}, path, "sampler.")
+    kind = raw.get("type", "tpe")
+    if kind not in SAMPLERS:
+        raise SpecError(path, "sampler.type", f"must be one of {', '.join(SAMPLERS)} (got {kind!r})")
+    return kind, _check(_integer(0), raw.get("seed", 0), path, "sampler.seed")
+
+
+def _parse_pruner(raw: Any, path: str) -> tuple[str, int, int]:
+    if raw is None:
+        return "median", 2, 0
+    if isinstance(raw, str):
+        raw = {"type": raw}
+    if not isinstance(raw, dict):
+        raise SpecError(path, "pruner", f"must be one of {', '.join(PRUNERS)} or {{type, n_startup_trials}}")
+    _unknown(raw, {"type", "n_startup_trials", "n_warmup_steps"}, path, "pruner.")
+    kind = raw.get("type", "median")
+    if kind not in PRUNERS:
+        raise SpecError(path, "pruner.type", f"must be one of {', '.join(PRUNERS)} (got {kind!r})")
+    startup = _check(_integer(0), raw.get("n_startup_trials", 2), path, "pruner.n_startup_trials")
+    warmup = _check(_integer(0), raw.get("n_warmup_steps", 0), path, "pruner.n_warmup_steps")
+    return kind, startup, warmup
+
+
+def param_label(value: Any) -> str:
+    """How a sampled value is shown: floats to 4 significant digits."""
+    if isinstance(value, float) and math.isfinite(value):
+        return f"{value:.4g}"
+    return str(value)

@@ -131,3 +131,10 @@ def test_an_unimplemented_algorithm_is_refused_when_the_caller_says_what_is_avai
     with pytest.raises(SpecError) as info:
         parse_tune(text, "t.yaml", available_algorithms=("ppo",))
     assert info.value.key == "search.algorithm"
+
+
+@pytest.mark.parametrize("name", ["tune-quickstart.yaml", "tune-hopper-heavy.yaml"])
+def test_the_shipped_tune_files_are_valid(name: str) -> None:
+    spec = load_tune(Path(__file__).parent.parent / "configs" / name)
+    assert spec.search and spec.validation and spec.targets
+    assert not set(spec.validation) & set(spec.targets)

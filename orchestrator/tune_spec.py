@@ -40,13 +40,40 @@ from orchestrator.spec import (
     EvaluateSpec,
     _check,
     _expand_target,
-    _integer,
-    _number,
     _parse_evaluate,
     _target_name,
     _train_values,
     _unknown,
 )
+
+
+def _integer(lo: int | None = None) -> Any:
+    def check(v: Any) -> int:
+        if isinstance(v, float) and v.is_integer():
+            v = int(v)
+        if isinstance(v, bool) or not isinstance(v, int):
+            raise ValueError(f"expected an integer, got {v!r}")
+        if lo is not None and v < lo:
+            raise ValueError(f"must be >= {lo} (got {v!r})")
+        return v
+
+    return check
+
+
+def _number() -> Any:
+    def check(v: Any) -> float:
+        if isinstance(v, bool) or not isinstance(v, int | float | str):
+            raise ValueError(f"expected a number, got {v!r}")
+        try:
+            x = float(v)
+        except ValueError:
+            raise ValueError(f"expected a number, got {v!r}") from None
+        if not math.isfinite(x):
+            raise ValueError(f"expected a finite number, got {v!r}")
+        return x
+
+    return check
+
 
 TOP_KEYS = {
     "name",
@@ -183,7 +210,7 @@ def parse_tune(
         raise SpecError(path, None, "a tune file must be a mapping with name, search, validation, targets")
     _unknown(raw, TOP_KEYS, path, "")
     name = raw.get("name")
-    if not isinstance(name, str) or not NAME_RE.match(name):
+    if not isinstance(name, str) or not NAME_RE.fullmatch(name):
         raise SpecError(path, "name", f"must be 1-128 letters, digits, - or _ (got {name!r})")
     description = raw.get("description") or ""
     if not isinstance(description, str):

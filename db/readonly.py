@@ -33,6 +33,7 @@ from sqlalchemy.engine import make_url
 from sqlalchemy.exc import SQLAlchemyError
 
 from db.errors import DatabaseError
+from db.session import driver_url
 
 
 class ReadOnlyViolation(DatabaseError):
@@ -243,6 +244,7 @@ def stream_readonly_query(
     """
     if not timeout_s > 0:
         raise QueryError(f"the timeout must be positive; got {timeout_s}")
+    url = driver_url(url)
     parsed = make_url(url)
     dialect = parsed.get_backend_name()
     check_query(query, dialect)
@@ -419,6 +421,29 @@ def _tables_hint(names: list[str]) -> str | None:
     return f"tables and views: {', '.join(names)}" if names else None
 
 
+_REFUSALS = (
+    "read-only",
+    "read only",
+    "permission denied",
+    "must be owner",
+    "must be superuser",
+    "multiple commands",
+)
+"""what the server says when it refuses a write (a read-only transaction or role, one statement)"""
+
+
+def _driver_errors() -> tuple[type[Exception], ...]:
+    """SQLAlchemy's errors and psycopg's own (raised by its cursor, used directly)."""
+    try:
+        import psycopg
+    except ImportError:
+        return (SQLAlchemyError,)
+    return (SQLAlchemyError, psycopg.Error)
+
+
+_DB_ERRORS = _driver_errors()
+
+
 @contextmanager
 def _server_stream(
     url: str, query: str, timeout_s: float
@@ -427,9 +452,9 @@ def _server_stream(
     options = _read_only_connect_args(url, timeout_s)
     engine = create_engine(url, connect_args=options)
 
-    def failure(exc: SQLAlchemyError, conn: Any) -> DatabaseError:
+    def failure(exc: Exception, conn: Any) -> DatabaseError:
         msg = str(getattr(exc, "orig", exc)).strip().splitlines()[0]
-        if "read-only" in msg or "read only" in msg:
+        if any(sign in msg for sign in _REFUSALS):
             return ReadOnlyViolation(f"refused: orch sql is read-only ({msg})")
         if "statement timeout" in msg:
             return QueryTimeout(
@@ -445,17 +470,23 @@ def _server_stream(
                     if parsed.get_backend_name() == "postgresql" and not options:
                         # drivers without libpq options: the timeout for this transaction only
                         conn.execute(text(f"SET LOCAL statement_timeout = {int(timeout_s * 1000)}"))
-                    # no bound parameters: a ':name' in the query is SQL, not a placeholder
-                    result = conn.exec_driver_sql(query)
-                    columns = list(result.keys())
-                except SQLAlchemyError as exc:
+                    if parsed.get_driver_name() == "psycopg":
+                        # the extended protocol: the server itself refuses a second statement
+                        result = conn.connection.driver_connection.cursor()
+                        result.execute(query, prepare=True)
+                        columns = [d.name for d in result.description or ()]
+                    else:
+                        # no bound parameters: a ':name' in the query is SQL, not a placeholder
+                        result = conn.exec_driver_sql(query)
+                        columns = list(result.keys())
+                except _DB_ERRORS as exc:
                     raise failure(exc, conn) from None
 
                 def rows() -> Iterator[tuple[Any, ...]]:
                     while True:
                         try:
                             batch = result.fetchmany(_FETCH)
-                        except SQLAlchemyError as exc:
+                        except _DB_ERRORS as exc:
                             raise failure(exc, conn) from None
                         if not batch:
                             return
@@ -496,3 +527,40 @@ def _read_only_connect_args(url: str, timeout_s: float = DEFAULT_TIMEOUT_S) -> d
             f"-c statement_timeout={int(timeout_s * 1000)}"
         }
     return {}
+
+
+def grant_reader(url: str, role: str, password: str) -> str:
+    """Create (or update) a Postgres role that can only read this database; returns its URL.
+
+    Its transactions default to read-only and it may SELECT every table and view, now and later
+    (default privileges of the role that owns them, i.e. the one in `url`).
+    """
+    url = driver_url(url)
+    parsed = make_url(url)
+    if parsed.get_backend_name() != "postgresql":
+        raise DatabaseError(
+            f"a reader role is a PostgreSQL feature, and {parsed.get_backend_name()} has none"
+        )
+    if not re.fullmatch(r"[a-z_][a-z0-9_]{0,62}", role):
+        raise DatabaseError(f"role name {role!r}: use lower-case letters, digits and _")
+    engine = create_engine(url, isolation_level="AUTOCOMMIT")
+    try:
+        with engine.connect() as conn:
+            database = conn.exec_driver_sql("SELECT current_database()").scalar_one()
+            exists = conn.execute(text("SELECT 1 FROM pg_roles WHERE rolname = :r"), {"r": role}).first()
+            verb = "ALTER" if exists else "CREATE"
+            quoted_password = "'" + password.replace("'", "''") + "'"
+            for statement in (
+                f"{verb} ROLE {role} LOGIN PASSWORD {quoted_password}",
+                f'GRANT CONNECT ON DATABASE "{database}" TO {role}',
+                f"GRANT USAGE ON SCHEMA public TO {role}",
+                f"GRANT SELECT ON ALL TABLES IN SCHEMA public TO {role}",
+                f"ALTER DEFAULT PRIVILEGES IN SCHEMA public GRANT SELECT ON TABLES TO {role}",
+                f"ALTER ROLE {role} SET default_transaction_read_only = on",
+            ):
+                conn.exec_driver_sql(statement)
+    except SQLAlchemyError as exc:
+        raise DatabaseError(f"cannot create reader role {role}: {exc}") from exc
+    finally:
+        engine.dispose()
+    return parsed.set(username=role, password=password).render_as_string(hide_password=False)

@@ -16,6 +16,14 @@ from db.models import (
 from db.session import Database
 
 
+@pytest.fixture
+def db(any_db_url: str) -> Database:
+    """This suite runs on SQLite and on PostgreSQL."""
+    database = Database(any_db_url)
+    yield database
+    database.dispose()
+
+
 def _experiment_with_snapshot(db: Database) -> tuple[int, int, int]:
     with db.session() as s:
         exp = Experiment(name="e", spec_yaml="name: e", source="hopper", evaluate_json="{}")
@@ -50,6 +58,8 @@ def _experiment_with_snapshot(db: Database) -> tuple[int, int, int]:
 
 
 def test_sqlite_uses_wal_and_a_busy_timeout(db: Database) -> None:
+    if db.engine.dialect.name != "sqlite":
+        pytest.skip("SQLite settings")
     with db.session() as s:
         assert s.execute(text("PRAGMA journal_mode")).scalar() == "wal"
         assert s.execute(text("PRAGMA busy_timeout")).scalar() >= 1000
@@ -166,7 +176,7 @@ def test_buffer_results_view_joins_everything(db: Database) -> None:
     assert {k: row[k] for k in expected} == expected
 
 
-def test_schema_creation_is_idempotent(tmp_path) -> None:
-    url = f"sqlite:///{tmp_path / 'x.db'}"
+def test_schema_creation_is_idempotent(any_db_url: str) -> None:
+    url = any_db_url
     Database(url).dispose()
     Database(url).dispose()

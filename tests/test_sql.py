@@ -25,6 +25,13 @@ def db_path(tmp_path: Path) -> Path:
     path = tmp_path / "data" / "orch.db"
     path.parent.mkdir()
     database = Database(f"sqlite:///{path}")
+    populate(database)
+    database.dispose()
+    return path
+
+
+def populate(database: Database) -> None:
+    """Two snapshots of one run, each evaluated with two episodes."""
     with database.session() as s:
         exp = Experiment(name="exp", spec_yaml="", source="hopper", evaluate_json="{}")
         s.add(exp)
@@ -52,8 +59,6 @@ def db_path(tmp_path: Path) -> Path:
             s.add_all(
                 [Episode(evaluation_id=ev.id, seed=i, episode=0, return_=9.0 + i, length=5) for i in (0, 1)]
             )
-    database.dispose()
-    return path
 
 
 def test_contents_sees_a_write(db_path: Path) -> None:

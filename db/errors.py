@@ -11,3 +11,11 @@ class DuplicateError(DatabaseError):
 
 class NotFoundError(DatabaseError):
     """A named experiment or row does not exist."""
+
+
+class SchemaVersionError(DatabaseError):
+    """The database's schema is at another revision than this orch's (`orch db upgrade` moves it on)."""
+
+    def __init__(self, message: str, *, hint: str) -> None:
+        super().__init__(message)
+        self.hint = hint

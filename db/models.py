@@ -86,6 +86,8 @@ class Experiment(Base):
     status: Mapped[ExperimentStatus] = mapped_column(
         _enum(ExperimentStatus, "experiment_status"), default=ExperimentStatus.PENDING
     )
+    provenance_json: Mapped[str | None] = mapped_column(Text, nullable=True)
+    """what submitted it: orch version and git commit, Python/torch/mujoco/ray versions, host"""
     runs: Mapped[list[Run]] = relationship(back_populates="experiment")
 
 

@@ -6,13 +6,12 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
 
-from sqlalchemy import create_engine, event, select, text
+from sqlalchemy import create_engine, event
 from sqlalchemy.engine import Engine, make_url
 from sqlalchemy.exc import IntegrityError, OperationalError, SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
 from db.errors import DatabaseError, DuplicateError
-from db.models import SCHEMA_VERSION, VIEWS, Base, SchemaInfo
 
 SQLITE_BUSY_TIMEOUT_MS = 30_000
 
@@ -81,23 +80,22 @@ class Database:
             session.close()
 
     def create_schema(self) -> None:
+        """Create an empty database at the newest schema revision; refuse one at an older revision."""
+        from db.migrate import ensure_current
+
         try:
-            Base.metadata.create_all(self.engine)
-            with self.engine.begin() as conn:
-                for view in VIEWS:
-                    if self.engine.dialect.name != "sqlite":
-                        view = view.replace("CREATE VIEW IF NOT EXISTS", "CREATE OR REPLACE VIEW")
-                    conn.execute(text(view))
+            ensure_current(self.engine, self.url)
         except SQLAlchemyError as exc:
             raise DatabaseError(f"cannot create schema in {self.url}: {_one_line(exc)}") from exc
-        with self.session() as s:
-            version = s.scalar(select(SchemaInfo.version))
-            if version is None:
-                s.add(SchemaInfo(version=SCHEMA_VERSION))
-            elif version != SCHEMA_VERSION:
-                raise DatabaseError(
-                    f"database {self.url} has schema version {version}, this orch expects {SCHEMA_VERSION}"
-                )
+
+    def upgrade(self) -> tuple[str | None, str]:
+        """Bring the schema to the newest revision: (revision before, revision after)."""
+        from db.migrate import upgrade
+
+        try:
+            return upgrade(self.engine)
+        except SQLAlchemyError as exc:
+            raise DatabaseError(f"cannot upgrade {self.url}: {_one_line(exc)}") from exc
 
     def dispose(self) -> None:
         self.engine.dispose()

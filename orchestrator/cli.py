@@ -10,6 +10,7 @@ import typer
 from orchestrator.commands.annotate import delete_command, note_command, tag_command
 from orchestrator.commands.common import OrchCommand, OrchGroup
 from orchestrator.commands.compare import compare_command
+from orchestrator.commands.db import db_app
 from orchestrator.commands.envs import envs_command
 from orchestrator.commands.experiments import cancel_command, resume_command, submit_command
 from orchestrator.commands.render import render_command
@@ -68,6 +69,7 @@ for _name, _command in (
     ("envs", envs_command),
 ):
     app.command(_name, cls=OrchCommand)(_command)
+app.add_typer(db_app, name="db")
 
 
 def main() -> None:

@@ -99,6 +99,8 @@ class ExperimentSummary:
     """evaluations done whose returns are not all finite (their mean_return is NULL)"""
     evaluations_failed: int = 0
     """evaluations that could not be done (a corrupt or missing snapshot); counted in done"""
+    provenance: dict[str, str | None] = field(default_factory=dict)
+    """what submitted it (orch version and commit, Python/torch/mujoco/ray versions, host)"""
 
     @property
     def effective_status(self) -> str:
@@ -150,6 +152,7 @@ class ExperimentSummary:
                 }
                 for r in self.run_details
             ],
+            "provenance": self.provenance,
         }
 
 
@@ -271,6 +274,7 @@ def experiment_summaries(
                 run_details=run_infos(session, exp.id) if with_runs else (),
                 evaluations_non_finite=by_eval_status.get(EvaluationStatus.NON_FINITE.value, 0),
                 evaluations_failed=by_eval_status.get(EvaluationStatus.FAILED.value, 0),
+                provenance=json.loads(exp.provenance_json or "{}"),
             )
         )
     return out

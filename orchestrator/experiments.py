@@ -28,6 +28,7 @@ from db.models import (
 from db.queries import get_experiment, pending_evaluations, pending_requests
 from db.session import Database
 from db.store import SnapshotStore
+from orchestrator import provenance
 from orchestrator.additions import Budget as Budget
 from orchestrator.additions import _add_pending_runs
 from orchestrator.additions import add_runs as add_runs
@@ -151,6 +152,7 @@ def record_grid(db: Database, grid: GridSpec) -> SubmitOutcome:
                 source=grid.source,
                 evaluate_json=grid.evaluate.to_json(),
                 status=ExperimentStatus.PENDING,
+                provenance_json=json.dumps(provenance.collect()),
             )
             s.add(exp)
             s.flush()

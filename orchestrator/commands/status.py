@@ -8,6 +8,7 @@ from typing import Any
 import typer
 from rich.console import Console
 
+from orchestrator import provenance
 from orchestrator.commands.common import (
     DbOption,
     existing_database,
@@ -122,6 +123,7 @@ def _print_runs(console: Console, x: Any, annotation: dict[str, Any]) -> None:
         title=f"runs of {x.name}",
         right=("run", "seed", "attempts"),
     )
+    console.print(f"submitted with {provenance.one_line(x.provenance)}", markup=False)
     for tag_line in _snapshot_tag_lines(annotation):
         console.print(tag_line, markup=False)
     for note in annotation.get("notes", []):

@@ -14,10 +14,11 @@ import struct
 import uuid
 from dataclasses import dataclass
 
-import fsspec
 import torch
 from safetensors.torch import load as load_safetensors
 from safetensors.torch import save as save_safetensors
+
+from db.objectfs import open_filesystem
 
 SUFFIX = ".safetensors"
 
@@ -35,6 +36,10 @@ class Role(enum.StrEnum):
 
 class StoreError(Exception):
     """A snapshot could not be written or read."""
+
+
+class StoreUnreachable(StoreError, ConnectionError):
+    """The store could not be reached for as long as the retries waited (ORCH_STORE_RETRY_S)."""
 
 
 class CorruptObjectError(StoreError):
@@ -56,11 +61,15 @@ def sha256_of_uri(uri: str) -> str:
 
 
 class SnapshotStore:
-    """Write-once object store; ``url`` is any fsspec URL (``file://./orch-store``, ``s3://bucket/x``)."""
+    """Write-once object store; ``url`` is any fsspec URL (``file://./orch-store``, ``s3://bucket/x``).
+
+    Remote stores (S3 and others) take their settings from the environment and retry while
+    unreachable (db/objectfs.py).
+    """
 
     def __init__(self, url: str) -> None:
         self.url = url.rstrip("/")
-        self._fs, root = fsspec.core.url_to_fs(self.url)
+        self._fs, root = open_filesystem(self.url)
         self._root = root.rstrip("/") or "/"
         self._protocol = self._fs.protocol if isinstance(self._fs.protocol, str) else self._fs.protocol[0]
 
@@ -105,12 +114,14 @@ class SnapshotStore:
 
     def get(self, uri: str) -> bytes:
         expected = sha256_of_uri(uri)
-        fs, path = fsspec.core.url_to_fs(uri)
+        fs, path = open_filesystem(uri)
         try:
             with fs.open(path, "rb") as f:
                 data = f.read()
         except FileNotFoundError as exc:
             raise StoreError(f"snapshot object missing: {uri}") from exc
+        except StoreUnreachable as exc:
+            raise StoreError(f"cannot read snapshot {uri}: {exc}") from exc
         actual = hashlib.sha256(data).hexdigest()
         if actual != expected:
             raise CorruptObjectError(

@@ -12,10 +12,12 @@ import glob
 import os
 import pwd
 import shutil
+import signal
 import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import uuid
 from collections.abc import Iterator
@@ -153,27 +155,103 @@ S3_ENV = {
 }
 
 
+class TcpProxy:
+    """Forwards 127.0.0.1:`port` to `upstream`; ``pause()`` refuses and drops connections, as an
+    unreachable server does, until ``resume()``."""
+
+    def __init__(self, port: int, upstream: int) -> None:
+        self.port = port
+        self.upstream = upstream
+        self._listener: socket.socket | None = None
+        self._conns: list[socket.socket] = []
+        self._lock = threading.Lock()
+
+    def resume(self) -> None:
+        listener = socket.socket()
+        listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        listener.bind(("127.0.0.1", self.port))
+        listener.listen(64)
+        self._listener = listener
+        threading.Thread(target=self._accept, args=(listener,), daemon=True).start()
+
+    def pause(self) -> None:
+        listener, self._listener = self._listener, None
+        if listener is not None:
+            with contextlib.suppress(OSError):
+                listener.shutdown(socket.SHUT_RDWR)
+            listener.close()
+        with self._lock:
+            conns, self._conns = self._conns, []
+        for conn in conns:
+            with contextlib.suppress(OSError):
+                conn.shutdown(socket.SHUT_RDWR)
+            conn.close()
+
+    def _accept(self, listener: socket.socket) -> None:
+        while True:
+            try:
+                client, _ = listener.accept()
+            except OSError:
+                return
+            try:
+                server = socket.create_connection(("127.0.0.1", self.upstream))
+            except OSError:
+                client.close()
+                continue
+            with self._lock:
+                self._conns += [client, server]
+            for a, b in ((client, server), (server, client)):
+                threading.Thread(target=self._pump, args=(a, b), daemon=True).start()
+
+    @staticmethod
+    def _pump(source: socket.socket, sink: socket.socket) -> None:
+        try:
+            while data := source.recv(65536):
+                sink.sendall(data)
+        except OSError:
+            pass
+        finally:
+            for s in (source, sink):
+                with contextlib.suppress(OSError):
+                    s.shutdown(socket.SHUT_RDWR)
+
+
 @dataclass
 class S3Server:
-    """moto's S3 server in a subprocess; ``stop()``/``start()`` take it away and bring it back."""
+    """moto's S3 server in a subprocess, reached through a proxy: ``stop()`` makes it unreachable (its
+    data kept) and ``start()`` brings it back, as a store that goes away for a while."""
 
     port: int
+    moto_port: int
     proc: subprocess.Popen | None = None
+    proxy: TcpProxy | None = None
 
     @property
     def endpoint(self) -> str:
         return f"http://127.0.0.1:{self.port}"
 
-    def start(self) -> None:
-        cmd = [sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(self.port)]
+    def launch(self) -> None:
+        cmd = [sys.executable, "-m", "moto.server", "-H", "127.0.0.1", "-p", str(self.moto_port)]
         self.proc = subprocess.Popen(
             cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env={**os.environ, **S3_ENV}
         )
-        if not wait_for_port(self.port, 60, self.proc):
-            self.stop()
+        if not wait_for_port(self.moto_port, 60, self.proc):
+            self.shutdown()
             raise RuntimeError("moto's S3 server did not start")
+        self.proxy = TcpProxy(self.port, self.moto_port)
+        self.proxy.resume()
 
     def stop(self) -> None:
+        assert self.proxy is not None
+        self.proxy.pause()
+
+    def start(self) -> None:
+        assert self.proxy is not None
+        self.proxy.resume()
+
+    def shutdown(self) -> None:
+        if self.proxy is not None:
+            self.proxy.pause()
         if self.proc is not None and self.proc.poll() is None:
             self.proc.terminate()
             try:
@@ -206,9 +284,101 @@ def s3_server() -> Iterator[S3Server]:
             __import__(module)
         except ImportError:
             unavailable(f"{module} is not installed (pip install 'moto[server]' s3fs)")
-    server = S3Server(port=free_port())
-    server.start()
+    server = S3Server(port=free_port(), moto_port=free_port())
+    server.launch()
     try:
         yield server
     finally:
-        server.stop()
+        server.shutdown()
+
+
+# --- a Ray cluster of several nodes on this machine -------------------------------------------------
+
+
+@dataclass
+class RayCluster:
+    """A head node and workers, each a `ray start --block` in its own process group and temp dir."""
+
+    address: str
+    temp_dirs: list[Path]
+    procs: list[subprocess.Popen]
+    node_ids: list[str]
+
+    def log_text(self) -> str:
+        """Everything the nodes' workers wrote to their logs."""
+        parts = []
+        for temp in self.temp_dirs:
+            for path in sorted(temp.glob("session_*/logs/worker-*")):
+                with contextlib.suppress(OSError):
+                    parts.append(path.read_text(errors="replace"))
+        return "\n".join(parts)
+
+
+def _ray_start(*args: str, temp_dir: Path, env: dict[str, str]) -> subprocess.Popen:
+    ray = shutil.which("ray") or str(Path(sys.executable).parent / "ray")
+    cmd = [ray, "start", "--block", "--disable-usage-stats", "--temp-dir", str(temp_dir), *args]
+    log = open(temp_dir.parent / f"{temp_dir.name}.log", "wb")
+    return subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True)
+
+
+def _alive_nodes(address: str, want: int, timeout_s: float) -> list[str]:
+    """The node ids once `want` nodes are alive (a helper process: this one stays no Ray driver)."""
+    code = (
+        "import ray, sys, time\n"
+        f"ray.init(address={address!r}, logging_level='ERROR', include_dashboard=False)\n"
+        f"deadline = time.monotonic() + {timeout_s}\n"
+        "while True:\n"
+        "    ids = sorted(n['NodeID'] for n in ray.nodes() if n['Alive'])\n"
+        f"    if len(ids) >= {want} or time.monotonic() > deadline: break\n"
+        "    time.sleep(0.5)\n"
+        "print(' '.join(ids))\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=timeout_s + 120, env=env
+    )
+    return out.stdout.split()
+
+
+def _stop(procs: list[subprocess.Popen]) -> None:
+    for proc in reversed(procs):
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGTERM)
+    for proc in reversed(procs):
+        try:
+            proc.wait(20)
+        except subprocess.TimeoutExpired:
+            pass
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)  # what the node started and left behind
+        proc.wait()
+
+
+@contextlib.contextmanager
+def ray_cluster(nodes: int = 2, cpus_per_node: int = 1) -> Iterator[RayCluster]:
+    """`nodes` Ray nodes on this machine, each with `cpus_per_node` CPUs and its own temp dir."""
+    if shutil.which("ray") is None and not (Path(sys.executable).parent / "ray").exists():
+        unavailable("the `ray` command is not installed")
+    base = Path(tempfile.mkdtemp(prefix="orch-ray-", dir="/tmp"))  # Ray's socket paths must stay short
+    env = {k: v for k, v in os.environ.items() if k != "RAY_ADDRESS"}
+    env.setdefault("RAY_worker_niceness", "0")
+    port = free_port()
+    address = f"127.0.0.1:{port}"
+    procs: list[subprocess.Popen] = []
+    temp_dirs = [base / f"node{i}" for i in range(nodes)]
+    try:
+        resources = ("--num-cpus", str(cpus_per_node), "--node-ip-address", "127.0.0.1")
+        head_args = ("--head", "--port", str(port), "--include-dashboard=false", *resources)
+        procs.append(_ray_start(*head_args, temp_dir=temp_dirs[0], env=env))
+        if not wait_for_port(port, 120, procs[0]):
+            raise RuntimeError(f"the Ray head did not start: {(base / 'node0.log').read_text()[-2000:]}")
+        for temp in temp_dirs[1:]:
+            procs.append(_ray_start(f"--address={address}", *resources, temp_dir=temp, env=env))
+        node_ids = _alive_nodes(address, nodes, 180)
+        if len(node_ids) < nodes:
+            logs = "".join((base / f"node{i}.log").read_text()[-1000:] for i in range(nodes))
+            raise RuntimeError(f"{len(node_ids)} of {nodes} Ray nodes came up: {logs}")
+        yield RayCluster(address=address, temp_dirs=temp_dirs, procs=procs, node_ids=node_ids)
+    finally:
+        _stop(procs)
+        shutil.rmtree(base, ignore_errors=True)

@@ -1,11 +1,34 @@
 from __future__ import annotations
 
-from pathlib import Path
-
 import pytest
 import torch
+from services import S3Server
 
+from db.objectfs import open_filesystem
 from db.store import CorruptObjectError, SnapshotStore, StoreError
+
+
+@pytest.fixture(params=["file", "s3"])
+def store(request: pytest.FixtureRequest, tmp_path, monkeypatch: pytest.MonkeyPatch) -> SnapshotStore:
+    """This suite runs on a local folder and on an S3 server (moto's, through ORCH_S3_ENDPOINT_URL)."""
+    if request.param == "file":
+        return SnapshotStore(f"file://{tmp_path / 'store'}")
+    s3: S3Server = request.getfixturevalue("s3")
+    monkeypatch.setenv("ORCH_S3_ENDPOINT_URL", s3.endpoint)
+    return SnapshotStore(f"s3://{s3.new_bucket()}/orch/store")
+
+
+def corrupt_object(uri: str) -> None:
+    """Flip the last byte of the object at `uri`, on whichever filesystem holds it."""
+    fs, path = open_filesystem(uri)
+    data = bytearray(fs.cat_file(path))
+    data[-1] ^= 0xFF
+    fs.pipe_file(path, bytes(data))
+
+
+def remove_object(uri: str) -> None:
+    fs, path = open_filesystem(uri)
+    fs.rm(path)
 
 
 def test_round_trip_keeps_tensors_and_metadata(store: SnapshotStore) -> None:
@@ -28,19 +51,16 @@ def test_objects_are_content_addressed_and_writes_idempotent(store: SnapshotStor
     assert a.bytes == len(b"same bytes")
 
 
-def test_corruption_is_detected_on_read(store: SnapshotStore, tmp_path: Path) -> None:
+def test_corruption_is_detected_on_read(store: SnapshotStore) -> None:
     obj = store.put_tensors({"w": torch.ones(8)}, {})
-    path = Path(obj.uri.removeprefix("file://"))
-    data = bytearray(path.read_bytes())
-    data[-1] ^= 0xFF
-    path.write_bytes(bytes(data))
+    corrupt_object(obj.uri)
     with pytest.raises(CorruptObjectError, match="corrupt"):
         store.get_tensors(obj.uri)
 
 
 def test_missing_object_is_a_store_error(store: SnapshotStore) -> None:
     obj = store.put(b"x")
-    Path(obj.uri.removeprefix("file://")).unlink()
+    remove_object(obj.uri)
     with pytest.raises(StoreError, match="missing"):
         store.get(obj.uri)
 

@@ -126,6 +126,8 @@ def _new_revision(message: str) -> None:
             )
         engine.dispose()
     path = str(getattr(script, "path", script))
+    lines = Path(path).read_text().splitlines(keepends=True)
+    Path(path).write_text("".join(x for x in lines if not x.lstrip().startswith("# ### ")))
     with contextlib.suppress(OSError):
         subprocess.run(["ruff", "format", "--quiet", path], check=False)
     print(f"wrote {path}: read it, tidy it, and run tests/test_migrations.py")

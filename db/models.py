@@ -241,6 +241,8 @@ class Evaluation(Base):
     request_id: Mapped[int | None] = mapped_column(
         ForeignKey("evaluation_requests.id", ondelete="SET NULL"), nullable=True
     )
+    node: Mapped[str | None] = mapped_column(String(256), nullable=True)
+    """where the evaluation job ran (workers.node.node_identity)"""
 
 
 class Episode(Base):

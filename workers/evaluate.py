@@ -18,6 +18,7 @@ one job per CPU (BENCHMARKS.md, Evaluation).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -34,6 +35,7 @@ from workers.algos.normalizer import RunningMeanStd, standardize
 from workers.algos.policy_spec import Supports, UnsupportedPolicyError
 from workers.envs import make as make_env
 from workers.fastenv import FastSpec, SliceBuffers, fast_spec, make_batch
+from workers.node import node_identity
 from workers.snapshot import load_policy
 
 STOCHASTIC_SEED = 0
@@ -70,6 +72,8 @@ class SnapshotEvaluation:
     error: str | None = None
     """why the snapshot could not be evaluated (then `episodes` is empty and the means are NaN); a
     NaN or infinite return of an evaluated snapshot is data, not an error"""
+    node: str | None = None
+    """where the job ran (``host/ray-node-id-prefix`` on Ray)"""
 
 
 def evaluate(
@@ -114,7 +118,8 @@ def evaluate(
                 results[i] = summarise(snapshots[i].snapshot_id, target, snapshot_rows)
     finally:
         torch.set_num_threads(threads)  # a caller that also trains keeps its threads
-    return [r for r in results if r is not None]
+    node = node_identity()
+    return [dataclasses.replace(r, node=node) for r in results if r is not None]
 
 
 def unevaluated(snapshot: SnapshotToEvaluate, target: str, exc: Exception) -> SnapshotEvaluation:

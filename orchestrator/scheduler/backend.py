@@ -204,11 +204,12 @@ def _ray_remote_classes(train_cpus: int, eval_cpus: int) -> tuple[Any, Any]:
     import ray
 
     from workers.evaluate import evaluate
+    from workers.node import node_identity
     from workers.train import Trainer
 
     class TrainerActor(Trainer):  # type: ignore[misc]
         def node(self) -> str:
-            return socket.gethostname()
+            return node_identity()
 
         def pid(self) -> int:
             return os.getpid()

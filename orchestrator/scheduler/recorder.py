@@ -536,6 +536,7 @@ def evaluation_row(res: SnapshotEvaluation, target_env_id: int) -> Evaluation:
         std_return=std,
         mean_length=length,
         status=EvaluationStatus.OK,
+        node=res.node,
     )
     if res.error is not None:
         ev.status, ev.error = EvaluationStatus.FAILED, res.error[:2000]

@@ -12,8 +12,10 @@ Layers, each enough on its own for the common cases, together for the tricky one
    everything else (writes through `WITH ... DELETE`, TEMP tables, ATTACH - which `VACUUM INTO` uses -,
    pragma assignments, transactions) is denied before it runs.
 3. Postgres and others: the session defaults to read-only transactions and the query runs in a
-   `READ ONLY` transaction that is rolled back; functions that escape the transaction are refused by
-   name. For a shared server, also give `orch sql` a role that can only SELECT (docs/queries.md).
+   `READ ONLY` transaction that is rolled back; with psycopg it is sent by the extended protocol, so
+   the server itself refuses a second statement; functions that escape the transaction are refused by
+   name. For a shared server, also give `orch sql` a role that can only SELECT (`grant_reader`,
+   `orch db grant-reader`; docs/queries.md).
 """
 
 from __future__ import annotations

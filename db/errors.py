@@ -5,6 +5,10 @@ class DatabaseError(Exception):
     """The database could not do what was asked (unreachable, locked, schema mismatch)."""
 
 
+class DatabaseUnavailable(DatabaseError):
+    """The database server could not be reached or dropped the connection; trying again may work."""
+
+
 class DuplicateError(DatabaseError):
     """A row that must be unique already exists (a snapshot or evaluation recorded twice)."""
 

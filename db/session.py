@@ -2,18 +2,28 @@
 
 from __future__ import annotations
 
+import functools
+import logging
+import os
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import Any
+from typing import Any, TypeVar
 
 from sqlalchemy import create_engine, event
 from sqlalchemy.engine import Engine, make_url
-from sqlalchemy.exc import IntegrityError, OperationalError, SQLAlchemyError
+from sqlalchemy.exc import DBAPIError, IntegrityError, InterfaceError, OperationalError, SQLAlchemyError
 from sqlalchemy.orm import Session, sessionmaker
 
-from db.errors import DatabaseError, DuplicateError
+from db.errors import DatabaseError, DatabaseUnavailable, DuplicateError
 
 SQLITE_BUSY_TIMEOUT_MS = 30_000
+RETRY_ENV = "ORCH_DB_RETRY_S"
+DEFAULT_RETRY_S = 120.0
+"""how long `reconnecting` callers wait for a database server that went away"""
+
+log = logging.getLogger("orch.db")
+T = TypeVar("T")
 
 
 def _sqlite_pragmas(dbapi_conn: Any, _record: Any) -> None:
@@ -67,9 +77,10 @@ class Database:
         except IntegrityError as exc:
             session.rollback()
             raise DuplicateError(_one_line(exc)) from exc
-        except OperationalError as exc:
-            session.rollback()
-            raise DatabaseError(f"database {self.url}: {_one_line(exc)}") from exc
+        except (OperationalError, InterfaceError) as exc:
+            _rollback_quietly(session)
+            error = DatabaseUnavailable if _connection_lost(exc) else DatabaseError
+            raise error(f"database {self.url}: {_one_line(exc)}") from exc
         except SQLAlchemyError as exc:
             session.rollback()
             raise DatabaseError(_one_line(exc)) from exc
@@ -99,6 +110,62 @@ class Database:
 
     def dispose(self) -> None:
         self.engine.dispose()
+
+
+def reconnecting(obj: T, patience_s: float | None = None) -> T:
+    """`obj`, with each method call retried whole while the database is unavailable (a server restart).
+
+    For objects whose methods are each one idempotent transaction (the scheduler's recorder): a
+    call that failed was rolled back, so running it again writes it once. Waits up to `patience_s`
+    (default ``ORCH_DB_RETRY_S`` or 120 s), backing off from 0.5 s to 10 s.
+    """
+    patience = patience_s if patience_s is not None else float(os.environ.get(RETRY_ENV) or DEFAULT_RETRY_S)
+    return _Reconnecting(obj, patience)  # type: ignore[return-value]
+
+
+class _Reconnecting:
+    def __init__(self, obj: Any, patience_s: float) -> None:
+        self._obj = obj
+        self._patience_s = patience_s
+
+    def __getattr__(self, name: str) -> Any:
+        attr = getattr(self._obj, name)
+        if not callable(attr):
+            return attr
+
+        @functools.wraps(attr)
+        def call(*args: Any, **kwargs: Any) -> Any:
+            deadline = time.monotonic() + self._patience_s
+            delay = 0.5
+            while True:
+                try:
+                    return attr(*args, **kwargs)
+                except DatabaseUnavailable as exc:
+                    if time.monotonic() + delay > deadline:
+                        raise
+                    log.warning("database unavailable (%s); retrying %s in %.1fs", exc, name, delay)
+                    time.sleep(delay)
+                    delay = min(delay * 2, 10.0)
+
+        return call
+
+
+def _connection_lost(exc: DBAPIError) -> bool:
+    """Whether the server could not be reached or dropped the connection (not a bad statement)."""
+    if exc.connection_invalidated or isinstance(exc, InterfaceError):
+        return True
+    module = type(exc.orig).__module__
+    if module.startswith("sqlite3"):
+        return "locked" in str(exc.orig) or "busy" in str(exc.orig)
+    # psycopg's OperationalError: connection refused, closed or terminated, a serialization failure
+    return module.split(".")[0] in ("psycopg", "psycopg2")
+
+
+def _rollback_quietly(session: Session) -> None:
+    try:
+        session.rollback()
+    except SQLAlchemyError:  # the connection is gone: nothing to roll back
+        pass
 
 
 def _one_line(exc: SQLAlchemyError) -> str:

@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING
 from db.lease import HEARTBEAT_EVERY_S, LeaseLostError
 from db.models import PROTOCOL, ExperimentStatus, RunStatus
 from db.queries import RequestedEvaluation
-from db.session import Database
+from db.session import Database, reconnecting
 from orchestrator.additions import Budget
 from orchestrator.scheduler.backend import Backend, Future, RayBackend, TrainerHandle
 from orchestrator.scheduler.control import Control
@@ -93,7 +93,7 @@ class Scheduler:
         self.max_eval_jobs = max_eval_jobs
         self.train_cpus = train_cpus
         self.backend: Backend = backend or RayBackend(settings.ray_address, train_cpus=train_cpus)
-        self.recorder = Recorder(db, experiment, log_path=log_path)
+        self.recorder = reconnecting(Recorder(db, experiment, log_path=log_path))  # survives a DB restart
         self.hooks = list(hooks)
         self.control = Control(self.recorder, picked_up=self._poll, stop_due=self._stop_due)
         self.training: dict[Future[list[IterationResult]], TrainingJob] = {}

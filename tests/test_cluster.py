@@ -90,7 +90,7 @@ def test_a_grid_trains_and_evaluates_on_both_nodes_with_postgres_and_s3(
     monkeypatch.setenv("ORCH_S3_ENDPOINT_URL", s3.endpoint)  # the nodes inherit it (and S3_ENV)
     with ray_cluster(nodes=2, cpus_per_node=1) as cluster:
         done = threading.Event()
-        outage = threading.Thread(target=_store_outage, args=(db_url, s3, done, 8.0), daemon=True)
+        outage = threading.Thread(target=_store_outage, args=(db_url, s3, done, 15.0), daemon=True)
         outage.start()
         try:
             submit = subprocess.run(

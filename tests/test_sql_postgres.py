@@ -182,3 +182,23 @@ def test_a_failing_query_is_one_line_exit_2_with_the_tables_as_hint(pg_url: str)
     assert {"runs", "buffer_results"} <= set(hint.removeprefix("hint: tables and views: ").split(", "))
     with pytest.raises(QueryError):
         run_readonly_query(pg_url, "SELECT no_such_function()")
+
+
+def test_orch_db_grant_reader_prints_a_url_that_can_only_read(pg_url: str) -> None:
+    result = CliRunner().invoke(
+        app, ["db", "grant-reader", "orch_cli_reader", "--password", "pw", "--db", pg_url]
+    )
+    assert result.exit_code == 0, result.output
+    (url,) = result.stdout.split()
+    assert url.startswith("postgresql+psycopg://orch_cli_reader:***@") and "pw" not in url
+    reader = url.replace(":***@", ":pw@")
+    assert (
+        orch_sql(reader, "SELECT count(*) AS n FROM runs", "--json").stdout.strip()
+        == '[\n  {\n    "n": 1\n  }\n]'
+    )
+    with psycopg.connect(reader.replace("+psycopg", "")) as conn, pytest.raises(psycopg.Error):
+        conn.execute("DELETE FROM episodes")
+    sqlite = CliRunner().invoke(
+        app, ["db", "grant-reader", "x", "--password", "pw", "--db", "sqlite:///x.db"]
+    )
+    assert sqlite.exit_code == 1 and "PostgreSQL" in sqlite.stderr

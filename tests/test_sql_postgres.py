@@ -192,10 +192,7 @@ def test_orch_db_grant_reader_prints_a_url_that_can_only_read(pg_url: str) -> No
     (url,) = result.stdout.split()
     assert url.startswith("postgresql+psycopg://orch_cli_reader:***@") and "pw" not in url
     reader = url.replace(":***@", ":pw@")
-    assert (
-        orch_sql(reader, "SELECT count(*) AS n FROM runs", "--json").stdout.strip()
-        == '[\n  {\n    "n": 1\n  }\n]'
-    )
+    assert json.loads(orch_sql(reader, "SELECT count(*) AS n FROM runs", "--json").stdout) == [{"n": 1}]
     with psycopg.connect(reader.replace("+psycopg", "")) as conn, pytest.raises(psycopg.Error):
         conn.execute("DELETE FROM episodes")
     sqlite = CliRunner().invoke(

@@ -31,6 +31,17 @@ def remove_object(uri: str) -> None:
     fs.rm(path)
 
 
+def read_object(uri: str) -> bytes:
+    fs, path = open_filesystem(uri)
+    return bytes(fs.cat_file(path))
+
+
+def write_object(uri: str, data: bytes) -> None:
+    """Replace the object's bytes behind the store's back."""
+    fs, path = open_filesystem(uri)
+    fs.pipe_file(path, data)
+
+
 def test_round_trip_keeps_tensors_and_metadata(store: SnapshotStore) -> None:
     tensors = {"policy.w": torch.randn(3, 4), "obs_rms.count": torch.tensor([5.0], dtype=torch.float64)}
     obj = store.put_tensors(tensors, {"iteration": "7"})
@@ -87,22 +98,21 @@ def test_loading_never_unpickles(store: SnapshotStore) -> None:
 
 def test_put_heals_an_object_whose_bytes_no_longer_match_its_name(store: SnapshotStore) -> None:
     obj = store.put_tensors({"w": torch.ones(8)}, {"k": "v"})
-    path = Path(obj.uri.removeprefix("file://"))
-    good = path.read_bytes()
-    path.write_bytes(good[:-1] + bytes([good[-1] ^ 0xFF]))
+    good = read_object(obj.uri)
+    write_object(obj.uri, good[:-1] + bytes([good[-1] ^ 0xFF]))
     assert store.verify(obj.uri) is not None
 
     again = store.put_tensors({"w": torch.ones(8)}, {"k": "v"})
 
     assert again == obj
-    assert path.read_bytes() == good
+    assert read_object(obj.uri) == good
     assert store.verify(obj.uri) is None
     assert store.get_tensors(obj.uri)[1] == {"k": "v"}
 
 
 def test_put_heals_a_truncated_object(store: SnapshotStore) -> None:
     obj = store.put(b"some snapshot bytes")
-    Path(obj.uri.removeprefix("file://")).write_bytes(b"")
+    write_object(obj.uri, b"")
     store.put(b"some snapshot bytes")
     assert store.get(obj.uri) == b"some snapshot bytes"
 
@@ -110,9 +120,8 @@ def test_put_heals_a_truncated_object(store: SnapshotStore) -> None:
 def test_verify_says_why_an_object_does_not_verify(store: SnapshotStore) -> None:
     obj = store.put(b"bytes")
     assert store.verify(obj.uri) is None
-    path = Path(obj.uri.removeprefix("file://"))
-    path.write_bytes(b"other")
+    write_object(obj.uri, b"other")
     assert "corrupt" in (store.verify(obj.uri) or "")
-    path.unlink()
+    remove_object(obj.uri)
     assert "missing" in (store.verify(obj.uri) or "")
     assert "not a snapshot object" in (store.verify("file:///etc/passwd") or "")

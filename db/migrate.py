@@ -82,6 +82,14 @@ def ensure_current(engine: Engine, url: str) -> None:
     check_revision(revision, url)
 
 
+def check_current(engine: Engine, url: str) -> None:
+    """Refuse a database at another revision than head; an empty one passes (nothing is created)."""
+    with engine.connect() as conn:
+        revision = current_revision(conn)
+    if revision is not None:
+        check_revision(revision, url)
+
+
 def check_revision(revision: str, url: str) -> None:
     head = head_revision()
     if revision == head:

@@ -58,7 +58,8 @@ def make_engine(url: str) -> Engine:
 class Database:
     """One results database. ``session()`` is the only way in: it commits, or rolls back and maps errors."""
 
-    def __init__(self, url: str, *, create: bool = True) -> None:
+    def __init__(self, url: str, *, create: bool = True, check: bool = True) -> None:
+        """`create`: make an empty database at the newest schema; `check`: refuse one at another revision."""
         self.url = url
         try:
             self.engine = make_engine(url)
@@ -67,6 +68,8 @@ class Database:
         self._sessions = sessionmaker(self.engine, expire_on_commit=False)
         if create:
             self.create_schema()
+        elif check:
+            self.check_schema()
 
     @contextmanager
     def session(self) -> Iterator[Session]:
@@ -98,6 +101,18 @@ class Database:
             ensure_current(self.engine, self.url)
         except SQLAlchemyError as exc:
             raise DatabaseError(f"cannot create schema in {self.url}: {_one_line(exc)}") from exc
+
+    def check_schema(self) -> None:
+        """Refuse a database at another schema revision than this orch's; create nothing."""
+        from db.migrate import check_current
+
+        parsed = make_url(driver_url(self.url))
+        if parsed.get_backend_name() == "sqlite" and not _sqlite_file_exists(parsed.database):
+            return
+        try:
+            check_current(self.engine, self.url)
+        except SQLAlchemyError:  # unreachable or not a database yet: the first session says so
+            return
 
     def upgrade(self) -> tuple[str | None, str]:
         """Bring the schema to the newest revision: (revision before, revision after)."""
@@ -148,6 +163,10 @@ class _Reconnecting:
                     delay = min(delay * 2, 10.0)
 
         return call
+
+
+def _sqlite_file_exists(database: str | None) -> bool:
+    return bool(database) and database != ":memory:" and os.path.exists(database)
 
 
 def _connection_lost(exc: DBAPIError) -> bool:

@@ -132,7 +132,7 @@ class SnapshotStore:
     def delete(self, uri: str) -> bool:
         """Remove one object; False if it was not there. Callers check no snapshot row still names it."""
         sha256_of_uri(uri)
-        fs, path = fsspec.core.url_to_fs(uri)
+        fs, path = open_filesystem(uri)
         try:
             fs.rm(path)
         except FileNotFoundError:

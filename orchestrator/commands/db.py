@@ -16,7 +16,7 @@ def upgrade_command(db: str | None = DbOption) -> None:
     from db.session import Database
 
     settings = settings_from(db)
-    database = Database(settings.db_url, create=False)
+    database = Database(settings.db_url, create=False, check=False)
     try:
         before, after = database.upgrade()
     finally:

@@ -38,12 +38,32 @@ train:
   snapshot_every: 1
 evaluate:
   episodes: 2
-  steps_per_seed: 40
+  steps_per_seed: 1000
+  batch: 1
   targets:
     - hopper
     - {env: hopper, torso_mass: 6}
 """
 RUNS, ITERATIONS, TARGETS = 2, 6, 2  # 768 steps / (2 envs x 64)
+
+# `orch submit --wait` as a script, with both runs training at once (by default one CPU of the two
+# is left to evaluation, and both runs could train one after the other on the same node)
+DRIVER = """
+import sys
+from db.session import Database
+from orchestrator.experiments import record_grid
+from orchestrator.scheduler import Scheduler
+from orchestrator.settings import Settings
+from orchestrator.spec import load_grid
+
+settings = Settings.resolve()
+db = Database(settings.db_url)
+grid = load_grid(sys.argv[1])
+record_grid(db, grid)
+status = Scheduler(db, settings, grid.name, train_cpus=1, max_training_jobs=2).run()
+print("scheduler:", status)
+sys.exit(0 if status == "finished" else 1)
+"""
 
 
 def _rows(db_url: str, sql: str) -> list[tuple]:
@@ -94,8 +114,7 @@ def test_a_grid_trains_and_evaluates_on_both_nodes_with_postgres_and_s3(
         outage.start()
         try:
             submit = subprocess.run(
-                [sys.executable, "-m", "orchestrator.cli", "submit", str(tmp_path / "grid.yaml"), "--wait",
-                 "--train-cpus", "1"],
+                [sys.executable, "-c", DRIVER, str(tmp_path / "grid.yaml")],
                 env={**env, "RAY_ADDRESS": cluster.address}, cwd=tmp_path, capture_output=True, text=True,
                 timeout=900,
             )  # fmt: skip

@@ -54,9 +54,10 @@ def test_an_experiment_records_its_provenance_and_status_shows_it(workdir: Path)
 
     result = CliRunner().invoke(app, ["status", "prov"])
     assert result.exit_code == 0, result.output
-    (line,) = [x for x in result.stdout.splitlines() if x.startswith("submitted with")]
-    assert head.stdout.strip()[:12] in line and f"torch {recorded['torch']}" in line
-    assert line.endswith(f"on {socket.gethostname()}")
+    flat = " ".join(result.stdout.split())  # the line wraps at the terminal's width
+    line = flat[flat.index("submitted with") :]
+    assert line.startswith(f"submitted with orch {recorded['orch']} (commit {head.stdout.strip()[:12]}")
+    assert f"torch {recorded['torch']}" in line and f"on {socket.gethostname()}" in line
     as_json = CliRunner().invoke(app, ["status", "prov", "--json"])
     assert json.loads(as_json.stdout)["provenance"] == recorded
 

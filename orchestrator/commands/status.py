@@ -123,7 +123,7 @@ def _print_runs(console: Console, x: Any, annotation: dict[str, Any]) -> None:
         title=f"runs of {x.name}",
         right=("run", "seed", "attempts"),
     )
-    console.print(f"submitted with {provenance.one_line(x.provenance)}", markup=False)
+    console.print(f"submitted with {provenance.one_line(x.provenance)}", markup=False, soft_wrap=False)
     for tag_line in _snapshot_tag_lines(annotation):
         console.print(tag_line, markup=False)
     for note in annotation.get("notes", []):

@@ -83,14 +83,20 @@ def retrying(fn: Callable[[], T], what: str, patience_s: float) -> T:
             if not is_transient(exc):
                 raise
             if time.monotonic() + delay > deadline:
-                from db.store import StoreUnreachable
-
                 raise StoreUnreachable(f"store unreachable for {patience_s:g}s ({what}): {exc}") from exc
             log.warning(
                 "store unreachable (%s: %s); retrying %s in %.1fs", type(exc).__name__, exc, what, delay
             )
             time.sleep(delay * random.uniform(0.8, 1.2))
             delay = min(delay * 2, 15.0)
+
+
+class StoreError(Exception):
+    """A snapshot could not be written or read (db.store re-exports it)."""
+
+
+class StoreUnreachable(StoreError, ConnectionError):
+    """The store could not be reached for as long as the retries waited (ORCH_STORE_RETRY_S)."""
 
 
 class RetryingFileSystem:

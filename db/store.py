@@ -18,7 +18,7 @@ import torch
 from safetensors.torch import load as load_safetensors
 from safetensors.torch import save as save_safetensors
 
-from db.objectfs import open_filesystem
+from db.objectfs import StoreError, StoreUnreachable, open_filesystem
 
 SUFFIX = ".safetensors"
 
@@ -32,14 +32,6 @@ class Role(enum.StrEnum):
 
     PROTAGONIST = "protagonist"
     ADVERSARY = "adversary"
-
-
-class StoreError(Exception):
-    """A snapshot could not be written or read."""
-
-
-class StoreUnreachable(StoreError, ConnectionError):
-    """The store could not be reached for as long as the retries waited (ORCH_STORE_RETRY_S)."""
 
 
 class CorruptObjectError(StoreError):

@@ -2,7 +2,7 @@
 
 A new database is created from the models at the newest revision (head) and stamped with it; an
 existing one must be at head, or it is refused with the hint to run `orch db upgrade`. A database made
-before migrations existed (a ``schema_info`` table, no ``alembic_version``) is at the baseline revision.
+before migrations existed (a ``schema_info`` table, no revision table) is at the baseline revision.
 
 Adding a column: change db/models.py, then ``python -m db.migrate revision -m "what it adds"`` writes a
 revision script chained on head with the difference (check and tidy it); tests/test_migrations.py fails
@@ -17,6 +17,7 @@ import functools
 import subprocess
 import tempfile
 from pathlib import Path
+from typing import Any
 
 from alembic import command
 from alembic.config import Config
@@ -26,12 +27,24 @@ from sqlalchemy import inspect, text
 from sqlalchemy.engine import Connection, Engine
 
 from db.errors import SchemaVersionError
-from db.models import BUFFER_RESULTS_VIEW, SCHEMA_VERSION, Base, SchemaInfo
+from db.models import SCHEMA_VERSION, VIEWS, Base, SchemaInfo
 
 MIGRATIONS = Path(__file__).parent / "migrations"
 BASELINE = "0001"
 """the revision of the schema as it was when migrations began"""
 UPGRADE_HINT = "run `orch db upgrade` (with the same --db / ORCH_DB_URL) after backing the database up"
+
+
+VERSION_TABLE = "orch_schema_revision"
+"""orch's own revision table: Optuna's storage, in the same database, keeps its own `alembic_version`"""
+
+
+def only_orch_tables(obj: Any, name: str | None, type_: str, reflected: bool, compare_to: Any) -> bool:
+    """Autogenerate compares orch's tables only (Optuna's live beside them)."""
+    return not (type_ == "table" and reflected and compare_to is None)
+
+
+CONTEXT_OPTS: dict[str, Any] = {"version_table": VERSION_TABLE, "include_object": only_orch_tables}
 
 
 def alembic_config(connection: Connection | None = None) -> Config:
@@ -54,7 +67,7 @@ def known_revisions() -> set[str]:
 
 def current_revision(conn: Connection) -> str | None:
     """The database's revision: None for an empty database, BASELINE for one made before migrations."""
-    revision = MigrationContext.configure(conn).get_current_revision()
+    revision = MigrationContext.configure(conn, opts=CONTEXT_OPTS).get_current_revision()
     if revision is None and inspect(conn).has_table(SchemaInfo.__tablename__):
         return BASELINE
     return revision
@@ -63,13 +76,15 @@ def current_revision(conn: Connection) -> str | None:
 def create_at_head(conn: Connection) -> None:
     """Today's schema from the models, stamped with the head revision (no revision runs)."""
     Base.metadata.create_all(conn)
-    view = BUFFER_RESULTS_VIEW
-    if conn.dialect.name != "sqlite":
-        view = view.replace("CREATE VIEW IF NOT EXISTS", "CREATE OR REPLACE VIEW")
-    conn.execute(text(view))
+    for view in VIEWS:
+        if conn.dialect.name != "sqlite":
+            view = view.replace("CREATE VIEW IF NOT EXISTS", "CREATE OR REPLACE VIEW")
+        conn.execute(text(view))
     if conn.execute(text("SELECT count(*) FROM schema_info")).scalar() == 0:
         conn.execute(SchemaInfo.__table__.insert().values(version=SCHEMA_VERSION))
-    MigrationContext.configure(conn).stamp(ScriptDirectory.from_config(alembic_config()), head_revision())
+    MigrationContext.configure(conn, opts=CONTEXT_OPTS).stamp(
+        ScriptDirectory.from_config(alembic_config()), head_revision()
+    )
 
 
 def ensure_current(engine: Engine, url: str) -> None:
@@ -111,10 +126,13 @@ def upgrade(engine: Engine, target: str = "head") -> tuple[str | None, str]:
         if before is None and target == "head":
             create_at_head(conn)
             return None, head_revision()
-        if before == BASELINE and MigrationContext.configure(conn).get_current_revision() is None:
+        if (
+            before == BASELINE
+            and MigrationContext.configure(conn, opts=CONTEXT_OPTS).get_current_revision() is None
+        ):
             command.stamp(alembic_config(conn), BASELINE)
         command.upgrade(alembic_config(conn), target)
-        after = MigrationContext.configure(conn).get_current_revision()
+        after = MigrationContext.configure(conn, opts=CONTEXT_OPTS).get_current_revision()
     assert after is not None
     return before, after
 

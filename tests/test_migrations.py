@@ -12,7 +12,7 @@ from sqlalchemy import create_engine, inspect, select, text
 from typer.testing import CliRunner
 
 from db.errors import SchemaVersionError
-from db.migrate import BASELINE, alembic_config, current_revision, head_revision
+from db.migrate import BASELINE, CONTEXT_OPTS, VERSION_TABLE, alembic_config, current_revision, head_revision
 from db.models import Base, Experiment
 from db.session import Database
 from orchestrator.cli import app
@@ -61,7 +61,9 @@ def test_the_revisions_build_the_models_schema(any_db_url: str, tmp_path) -> Non
     _upgrade_to(any_db_url, "head")
     engine = create_engine(any_db_url)
     with engine.connect() as conn:
-        diff = compare_metadata(MigrationContext.configure(conn, opts={"compare_type": True}), Base.metadata)
+        diff = compare_metadata(
+            MigrationContext.configure(conn, opts={"compare_type": True, **CONTEXT_OPTS}), Base.metadata
+        )
     engine.dispose()
     assert diff == [], f"the models and db/migrations/versions disagree: {diff}"
     if any_db_url.startswith("sqlite"):
@@ -113,7 +115,7 @@ def test_a_database_from_before_migrations_is_the_baseline(any_db_url: str) -> N
     _upgrade_to(any_db_url, BASELINE)
     engine = create_engine(any_db_url)
     with engine.begin() as conn:
-        conn.execute(text("DROP TABLE alembic_version"))
+        conn.execute(text(f"DROP TABLE {VERSION_TABLE}"))
     engine.dispose()
     with pytest.raises(SchemaVersionError, match=f"revision {BASELINE}"):
         Database(any_db_url)
@@ -125,7 +127,7 @@ def test_a_database_newer_than_this_orch_is_refused(any_db_url: str) -> None:
     Database(any_db_url).dispose()
     engine = create_engine(any_db_url)
     with engine.begin() as conn:
-        conn.execute(text("UPDATE alembic_version SET version_num = '9999'"))
+        conn.execute(text(f"UPDATE {VERSION_TABLE} SET version_num = '9999'"))
     engine.dispose()
     with pytest.raises(SchemaVersionError, match="newer than this orch"):
         Database(any_db_url)
@@ -137,3 +139,21 @@ def test_upgrade_creates_an_empty_database(tmp_path) -> None:
     assert result.exit_code == 0, result.output
     assert f"(empty) → {head_revision()}" in result.stdout
     Database(url).dispose()
+
+
+def test_an_optuna_study_in_the_same_database_leaves_both_working(tmp_path) -> None:
+    """Optuna's storage keeps its own `alembic_version`; orch's revisions live in their own table."""
+    import optuna
+
+    url = f"sqlite:///{tmp_path / 'orch.db'}"
+    Database(url).dispose()
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    study = optuna.create_study(study_name="s", storage=url)
+    study.optimize(lambda trial: trial.suggest_float("x", 0, 1), n_trials=2)
+    Database(url).dispose()  # orch still finds its own revision at head
+    assert len(optuna.load_study(study_name="s", storage=url).trials) == 2
+    engine = create_engine(url)
+    with engine.connect() as conn:
+        assert current_revision(conn) == head_revision()
+        assert compare_metadata(MigrationContext.configure(conn, opts=CONTEXT_OPTS), Base.metadata) == []
+    engine.dispose()

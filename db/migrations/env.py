@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from alembic import context
 
+from db.migrate import VERSION_TABLE, only_orch_tables
 from db.models import Base
 
 connection = context.config.attributes["connection"]
@@ -12,6 +13,8 @@ context.configure(
     target_metadata=Base.metadata,
     render_as_batch=connection.dialect.name == "sqlite",  # SQLite alters a table by copying it
     compare_type=True,
+    version_table=VERSION_TABLE,
+    include_object=only_orch_tables,
 )
 with context.begin_transaction():
     context.run_migrations()

@@ -86,6 +86,8 @@ class Experiment(Base):
     status: Mapped[ExperimentStatus] = mapped_column(
         _enum(ExperimentStatus, "experiment_status"), default=ExperimentStatus.PENDING
     )
+    provenance_json: Mapped[str | None] = mapped_column(Text, nullable=True)
+    """what submitted it: orch version and git commit, Python/torch/mujoco/ray versions, host"""
     runs: Mapped[list[Run]] = relationship(back_populates="experiment")
 
 
@@ -239,6 +241,8 @@ class Evaluation(Base):
     request_id: Mapped[int | None] = mapped_column(
         ForeignKey("evaluation_requests.id", ondelete="SET NULL"), nullable=True
     )
+    node: Mapped[str | None] = mapped_column(String(256), nullable=True)
+    """where the evaluation job ran (workers.node.node_identity)"""
 
 
 class Episode(Base):

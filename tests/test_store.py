@@ -1,11 +1,45 @@
 from __future__ import annotations
 
-from pathlib import Path
-
 import pytest
 import torch
+from services import S3Server
 
+from db.objectfs import open_filesystem
 from db.store import CorruptObjectError, SnapshotStore, StoreError
+
+
+@pytest.fixture(params=["file", "s3"])
+def store(request: pytest.FixtureRequest, tmp_path, monkeypatch: pytest.MonkeyPatch) -> SnapshotStore:
+    """This suite runs on a local folder and on an S3 server (moto's, through ORCH_S3_ENDPOINT_URL)."""
+    if request.param == "file":
+        return SnapshotStore(f"file://{tmp_path / 'store'}")
+    s3: S3Server = request.getfixturevalue("s3")
+    monkeypatch.setenv("ORCH_S3_ENDPOINT_URL", s3.endpoint)
+    return SnapshotStore(f"s3://{s3.new_bucket()}/orch/store")
+
+
+def corrupt_object(uri: str) -> None:
+    """Flip the last byte of the object at `uri`, on whichever filesystem holds it."""
+    fs, path = open_filesystem(uri)
+    data = bytearray(fs.cat_file(path))
+    data[-1] ^= 0xFF
+    fs.pipe_file(path, bytes(data))
+
+
+def remove_object(uri: str) -> None:
+    fs, path = open_filesystem(uri)
+    fs.rm(path)
+
+
+def read_object(uri: str) -> bytes:
+    fs, path = open_filesystem(uri)
+    return bytes(fs.cat_file(path))
+
+
+def write_object(uri: str, data: bytes) -> None:
+    """Replace the object's bytes behind the store's back."""
+    fs, path = open_filesystem(uri)
+    fs.pipe_file(path, data)
 
 
 def test_round_trip_keeps_tensors_and_metadata(store: SnapshotStore) -> None:
@@ -28,19 +62,16 @@ def test_objects_are_content_addressed_and_writes_idempotent(store: SnapshotStor
     assert a.bytes == len(b"same bytes")
 
 
-def test_corruption_is_detected_on_read(store: SnapshotStore, tmp_path: Path) -> None:
+def test_corruption_is_detected_on_read(store: SnapshotStore) -> None:
     obj = store.put_tensors({"w": torch.ones(8)}, {})
-    path = Path(obj.uri.removeprefix("file://"))
-    data = bytearray(path.read_bytes())
-    data[-1] ^= 0xFF
-    path.write_bytes(bytes(data))
+    corrupt_object(obj.uri)
     with pytest.raises(CorruptObjectError, match="corrupt"):
         store.get_tensors(obj.uri)
 
 
 def test_missing_object_is_a_store_error(store: SnapshotStore) -> None:
     obj = store.put(b"x")
-    Path(obj.uri.removeprefix("file://")).unlink()
+    remove_object(obj.uri)
     with pytest.raises(StoreError, match="missing"):
         store.get(obj.uri)
 
@@ -67,22 +98,21 @@ def test_loading_never_unpickles(store: SnapshotStore) -> None:
 
 def test_put_heals_an_object_whose_bytes_no_longer_match_its_name(store: SnapshotStore) -> None:
     obj = store.put_tensors({"w": torch.ones(8)}, {"k": "v"})
-    path = Path(obj.uri.removeprefix("file://"))
-    good = path.read_bytes()
-    path.write_bytes(good[:-1] + bytes([good[-1] ^ 0xFF]))
+    good = read_object(obj.uri)
+    write_object(obj.uri, good[:-1] + bytes([good[-1] ^ 0xFF]))
     assert store.verify(obj.uri) is not None
 
     again = store.put_tensors({"w": torch.ones(8)}, {"k": "v"})
 
     assert again == obj
-    assert path.read_bytes() == good
+    assert read_object(obj.uri) == good
     assert store.verify(obj.uri) is None
     assert store.get_tensors(obj.uri)[1] == {"k": "v"}
 
 
 def test_put_heals_a_truncated_object(store: SnapshotStore) -> None:
     obj = store.put(b"some snapshot bytes")
-    Path(obj.uri.removeprefix("file://")).write_bytes(b"")
+    write_object(obj.uri, b"")
     store.put(b"some snapshot bytes")
     assert store.get(obj.uri) == b"some snapshot bytes"
 
@@ -90,9 +120,8 @@ def test_put_heals_a_truncated_object(store: SnapshotStore) -> None:
 def test_verify_says_why_an_object_does_not_verify(store: SnapshotStore) -> None:
     obj = store.put(b"bytes")
     assert store.verify(obj.uri) is None
-    path = Path(obj.uri.removeprefix("file://"))
-    path.write_bytes(b"other")
+    write_object(obj.uri, b"other")
     assert "corrupt" in (store.verify(obj.uri) or "")
-    path.unlink()
+    remove_object(obj.uri)
     assert "missing" in (store.verify(obj.uri) or "")
     assert "not a snapshot object" in (store.verify("file:///etc/passwd") or "")

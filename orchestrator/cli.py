@@ -15,6 +15,7 @@ from orchestrator.commands.envs import envs_command
 from orchestrator.commands.experiments import cancel_command, resume_command, submit_command
 from orchestrator.commands.render import render_command
 from orchestrator.commands.report import report_command
+from orchestrator.commands.select import select_command
 from orchestrator.commands.sql import sql_command
 from orchestrator.commands.status import status_command
 
@@ -66,6 +67,7 @@ for _name, _command in (
     ("tag", tag_command),
     ("note", note_command),
     ("delete", delete_command),
+    ("select", select_command),
     ("envs", envs_command),
 ):
     app.command(_name, cls=OrchCommand)(_command)

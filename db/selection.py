@@ -1,0 +1,104 @@
+"""Read models for choosing snapshots: every protagonist snapshot of an experiment with its returns."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from db.models import Evaluation, Role, Run, Snapshot, TargetEnv
+from db.queries import get_experiment
+
+
+@dataclass(frozen=True)
+class SelectionRun:
+    id: int
+    seed: int
+    status: str
+    config: dict[str, object]
+
+
+@dataclass(frozen=True)
+class SnapshotReturns:
+    """One protagonist snapshot and its mean return on each target it was evaluated on."""
+
+    snapshot_id: int
+    run_id: int
+    iteration: int
+    train_return: float | None
+    returns: dict[str, float]
+    """target name -> mean return"""
+    episodes: dict[str, int]
+    """target name -> episodes behind that mean"""
+
+
+@dataclass(frozen=True)
+class SelectionBuffer:
+    experiment: str
+    source: str
+    evaluate_json: str
+    runs: tuple[SelectionRun, ...]
+    snapshots: tuple[SnapshotReturns, ...]
+    """ordered by run, then iteration"""
+
+
+def known_targets(session: Session) -> tuple[str, ...]:
+    return tuple(session.scalars(select(TargetEnv.name).order_by(TargetEnv.name)))
+
+
+def selection_buffer(
+    session: Session, name: str, targets: Sequence[str], *, purpose: str | None = None
+) -> SelectionBuffer:
+    """Experiment `name`'s snapshots with their returns on `targets` (a target not evaluated is absent).
+
+    `purpose` keeps only evaluations made for it (e.g. "validation") where the schema records one.
+    Raises NotFoundError for an unknown experiment.
+    """
+    exp = get_experiment(session, name)
+    runs = tuple(
+        SelectionRun(id=r.id, seed=r.seed, status=r.status.value, config=json.loads(r.config_json))
+        for r in session.scalars(select(Run).where(Run.experiment_id == exp.id).order_by(Run.id))
+    )
+    snaps = session.execute(
+        select(Snapshot.id, Snapshot.run_id, Snapshot.iteration, Snapshot.train_return)
+        .join(Run, Run.id == Snapshot.run_id)
+        .where(Run.experiment_id == exp.id, Snapshot.role == Role.PROTAGONIST)
+        .order_by(Snapshot.run_id, Snapshot.iteration)
+    ).all()
+    returns: dict[int, dict[str, float]] = {int(sid): {} for sid, *_ in snaps}
+    episodes: dict[int, dict[str, int]] = {int(sid): {} for sid, *_ in snaps}
+    if targets:
+        stmt = (
+            select(Evaluation.snapshot_id, TargetEnv.name, Evaluation.mean_return, Evaluation.episodes)
+            .join(TargetEnv, TargetEnv.id == Evaluation.target_env_id)
+            .join(Snapshot, Snapshot.id == Evaluation.snapshot_id)
+            .join(Run, Run.id == Snapshot.run_id)
+            .where(Run.experiment_id == exp.id, TargetEnv.name.in_(list(targets)))
+        )
+        purpose_column = getattr(Evaluation, "purpose", None)
+        if purpose is not None and purpose_column is not None:
+            stmt = stmt.where(purpose_column == purpose)
+        for sid, target, mean, n in session.execute(stmt):
+            if int(sid) in returns:
+                returns[int(sid)][str(target)] = float(mean)
+                episodes[int(sid)][str(target)] = int(n)
+    return SelectionBuffer(
+        experiment=exp.name,
+        source=exp.source,
+        evaluate_json=exp.evaluate_json,
+        runs=runs,
+        snapshots=tuple(
+            SnapshotReturns(
+                snapshot_id=int(sid),
+                run_id=int(run_id),
+                iteration=int(iteration),
+                train_return=None if train_return is None else float(train_return),
+                returns=returns[int(sid)],
+                episodes=episodes[int(sid)],
+            )
+            for sid, run_id, iteration, train_return in snaps
+        ),
+    )

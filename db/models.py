@@ -322,6 +322,36 @@ class Note(Base):
 
 Index("ix_tags_experiment", Tag.experiment_id)
 Index("ix_notes_experiment", Note.experiment_id)
+
+
+class TuningStudy(Base):
+    """An experiment whose runs are the trials of an Optuna study (kept in Optuna's own tables)."""
+
+    __tablename__ = "tuning_studies"
+    experiment_id: Mapped[int] = mapped_column(
+        ForeignKey("experiments.id", ondelete="CASCADE"), primary_key=True
+    )
+    study_name: Mapped[str] = mapped_column(String(128), unique=True)
+    spec_yaml: Mapped[str] = mapped_column(Text)
+    """the tune file"""
+    created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
+    finished_at: Mapped[datetime | None] = mapped_column(DateTime, nullable=True)
+    chosen_run_id: Mapped[int | None] = mapped_column(ForeignKey("runs.id"), nullable=True)
+    chosen_iteration: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    """the chosen configuration's run and its snapshot chosen on validation"""
+
+
+class TuningTrial(Base):
+    """Which run trains a trial (two trials that sample the same configuration share its run)."""
+
+    __tablename__ = "tuning_trials"
+    experiment_id: Mapped[int] = mapped_column(
+        ForeignKey("experiments.id", ondelete="CASCADE"), primary_key=True
+    )
+    trial_number: Mapped[int] = mapped_column(Integer, primary_key=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"))
+
+
 Index("ix_runs_experiment_status", Run.experiment_id, Run.status)
 Index("ix_snapshots_run", Snapshot.run_id)
 Index("ix_evaluations_target", Evaluation.target_env_id)

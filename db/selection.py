@@ -49,6 +49,43 @@ def known_targets(session: Session) -> tuple[str, ...]:
     return tuple(session.scalars(select(TargetEnv.name).order_by(TargetEnv.name)))
 
 
+def run_snapshot_returns(
+    session: Session, run_ids: Sequence[int], targets: Sequence[str]
+) -> dict[int, list[SnapshotReturns]]:
+    """run id -> its protagonist snapshots (by iteration) with their returns on `targets`."""
+    if not run_ids:
+        return {}
+    snaps = session.execute(
+        select(Snapshot.id, Snapshot.run_id, Snapshot.iteration, Snapshot.train_return)
+        .where(Snapshot.run_id.in_(list(run_ids)), Snapshot.role == Role.PROTAGONIST)
+        .order_by(Snapshot.run_id, Snapshot.iteration)
+    ).all()
+    returns: dict[int, dict[str, float]] = {int(sid): {} for sid, *_ in snaps}
+    episodes: dict[int, dict[str, int]] = {int(sid): {} for sid, *_ in snaps}
+    if targets and snaps:
+        for sid, target, mean, n in session.execute(
+            select(Evaluation.snapshot_id, TargetEnv.name, Evaluation.mean_return, Evaluation.episodes)
+            .join(TargetEnv, TargetEnv.id == Evaluation.target_env_id)
+            .join(Snapshot, Snapshot.id == Evaluation.snapshot_id)
+            .where(Snapshot.run_id.in_(list(run_ids)), TargetEnv.name.in_(list(targets)))
+        ):
+            returns[int(sid)][str(target)] = float(mean)
+            episodes[int(sid)][str(target)] = int(n)
+    out: dict[int, list[SnapshotReturns]] = {int(r): [] for r in run_ids}
+    for sid, run_id, iteration, train_return in snaps:
+        out[int(run_id)].append(
+            SnapshotReturns(
+                snapshot_id=int(sid),
+                run_id=int(run_id),
+                iteration=int(iteration),
+                train_return=None if train_return is None else float(train_return),
+                returns=returns[int(sid)],
+                episodes=episodes[int(sid)],
+            )
+        )
+    return out
+
+
 def selection_buffer(
     session: Session, name: str, targets: Sequence[str], *, purpose: str | None = None
 ) -> SelectionBuffer:

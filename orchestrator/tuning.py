@@ -1,0 +1,397 @@
+"""Tuning: an Optuna study whose trials are runs of one experiment, driven from inside its scheduler.
+
+The study lives in the experiment's database through Optuna's RDB storage (`optuna-dashboard
+ORCH_DB_URL` shows it). A tuning experiment evaluates every snapshot on the *validation* targets with
+the validation budget (that is its evaluation protocol); the held-out targets see only the snapshots
+chosen at the end. The `Tuner` is a scheduler hook: the scheduler calls it in its own process, so with
+SQLite the scheduler stays the only writer.
+
+Ask-and-tell: the tuner asks the study for a trial, adds its configuration as a run (`add_runs`),
+reports each snapshot's validation return as the trial's intermediate value at step = iteration,
+stops the run when the pruner says so (`request_stop`), and tells the study the objective when the run
+has finished and every snapshot is validated. The snapshot iteration is part of what is chosen: a
+trial's `best_iteration` user attribute. Everything the tuner knows is in the database, so a restarted
+scheduler continues the study: a trial is never asked twice, and `n_trials` counts all trials ever asked.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from sqlalchemy import select
+
+from db.models import Experiment, Run, RunStatus, TuningStudy, TuningTrial, utcnow
+from db.selection import SnapshotReturns, run_snapshot_returns
+from db.session import Database
+from orchestrator.errors import SpecError
+from orchestrator.selection import choose, validation_score
+from orchestrator.spec import EvaluateSpec, GridSpec, run_key
+from orchestrator.tune_spec import CategoricalParam, FloatParam, IntParam, TuneSpec, parse_tune
+
+log = logging.getLogger("orch.tuning")
+
+HELDOUT = "heldout"
+"""the purpose of the evaluations of the chosen snapshots on the held-out targets"""
+SYNC_EVERY_S = 2.0
+
+
+def _optuna() -> Any:
+    import optuna
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    return optuna
+
+
+def storage_for(db_url: str) -> Any:
+    """Optuna's RDB storage on the experiment database (its tables sit beside ours)."""
+    optuna = _optuna()
+    kwargs: dict[str, Any] = {}
+    if db_url.startswith("sqlite"):
+        kwargs = {"connect_args": {"timeout": 30}}
+    return optuna.storages.RDBStorage(db_url, engine_kwargs=kwargs)
+
+
+def open_study(spec: TuneSpec, storage: Any) -> Any:
+    """The study (created if new) with the sampler and pruner the tune file asks for."""
+    optuna = _optuna()
+    if spec.sampler == "tpe":
+        sampler = optuna.samplers.TPESampler(seed=spec.sampler_seed)
+    else:
+        sampler = optuna.samplers.RandomSampler(seed=spec.sampler_seed)
+    if spec.pruner == "median":
+        pruner = optuna.pruners.MedianPruner(
+            n_startup_trials=spec.pruner_startup_trials, n_warmup_steps=spec.pruner_warmup_steps
+        )
+    else:
+        pruner = optuna.pruners.NopPruner()
+    return optuna.create_study(
+        study_name=spec.name,
+        storage=storage,
+        direction="maximize",
+        sampler=sampler,
+        pruner=pruner,
+        load_if_exists=True,
+    )
+
+
+def suggest(trial: Any, spec: TuneSpec) -> dict[str, Any]:
+    """A trial's sampled training keys."""
+    params: dict[str, Any] = {}
+    for p in spec.search:
+        if isinstance(p, FloatParam):
+            params[p.name] = trial.suggest_float(p.name, p.low, p.high, log=p.log)
+        elif isinstance(p, IntParam):
+            params[p.name] = trial.suggest_int(p.name, p.low, p.high, step=p.step, log=p.log)
+        elif isinstance(p, CategoricalParam):
+            params[p.name] = trial.suggest_categorical(p.name, list(p.choices))
+    return params
+
+
+def validation_protocol(spec: TuneSpec) -> EvaluateSpec:
+    """What every snapshot of a tuning experiment is evaluated with: the validation targets and budget."""
+    o = spec.objective
+    return EvaluateSpec(
+        episodes=o.episodes,
+        steps_per_seed=o.steps_per_seed,
+        deterministic=o.deterministic,
+        targets=spec.validation,
+        threshold=o.threshold,
+        batch=spec.evaluate.batch,
+    )
+
+
+@dataclass(frozen=True)
+class TuneOutcome:
+    experiment: str
+    created: bool
+    trials: int
+
+
+def record_tune(db: Database, spec: TuneSpec) -> TuneOutcome:
+    """Record the tuning experiment (no runs yet: the tuner adds them) and create its study."""
+    from orchestrator.experiments import record_grid
+
+    with db.session() as s:
+        exp = s.scalar(select(Experiment).where(Experiment.name == spec.name))
+        study = None if exp is None else s.get(TuningStudy, exp.id)
+        if exp is not None and study is None:
+            raise SpecError(spec.path, "name", f"experiment {spec.name!r} exists and is not a study")
+        if study is not None and study.spec_yaml != spec.spec_yaml:
+            raise SpecError(
+                spec.path,
+                "name",
+                f"study {spec.name!r} exists with another tune file",
+                hint=f"use a new name, or `orch resume {spec.name}` to continue it",
+            )
+    grid = GridSpec(
+        path=spec.path,
+        name=spec.name,
+        source=spec.source,
+        spec_yaml=spec.spec_yaml,
+        runs=(),
+        evaluate=validation_protocol(spec),
+        description=spec.description,
+    )
+    outcome = record_grid(db, grid)
+    with db.session() as s:
+        exp_id = s.scalar(select(Experiment.id).where(Experiment.name == spec.name))
+        assert exp_id is not None
+        if s.get(TuningStudy, exp_id) is None:
+            s.add(TuningStudy(experiment_id=exp_id, study_name=spec.name, spec_yaml=spec.spec_yaml))
+    study = open_study(spec, storage_for(db.url))
+    return TuneOutcome(spec.name, outcome.created, len(study.trials))
+
+
+def load_study_spec(db: Database, experiment: str) -> TuneSpec | None:
+    """The tune file of a tuning experiment, None for an experiment that is not a study."""
+    with db.session() as s:
+        row = s.execute(
+            select(TuningStudy.spec_yaml)
+            .join(Experiment, Experiment.id == TuningStudy.experiment_id)
+            .where(Experiment.name == experiment)
+        ).first()
+    return None if row is None else parse_tune(row[0], f"<study {experiment}>")
+
+
+def trial_value(snaps: list[SnapshotReturns], spec: TuneSpec) -> tuple[float, int] | None:
+    """(objective, chosen iteration) from a run's validated snapshots; None if none is validated."""
+    its, vals = _validated(snaps, spec)
+    if not its:
+        return None
+    by = "best" if spec.objective.metric == "best_snapshot" else "threshold_area"
+    best = choose(vals)
+    assert best is not None
+    return validation_score(its, vals, by, spec.objective.threshold), its[best]
+
+
+def _validated(snaps: list[SnapshotReturns], spec: TuneSpec) -> tuple[list[int], list[float]]:
+    """Iterations and validation returns (mean over the validation targets) of the validated snapshots."""
+    its, vals = [], []
+    for x in snaps:
+        if all(t in x.returns for t in spec.validation):
+            its.append(x.iteration)
+            vals.append(sum(x.returns[t] for t in spec.validation) / len(spec.validation))
+    return its, vals
+
+
+class Tuner:
+    """The scheduler hook that runs a study. See the module docstring."""
+
+    def __init__(self, db: Database, experiment: str, spec: TuneSpec) -> None:
+        self.db = db
+        self.name = experiment
+        self.spec = spec
+        self.storage = storage_for(db.url)
+        self.study = open_study(spec, self.storage)
+        self.study_id = self.storage.get_study_id_from_name(spec.name)
+        with db.session() as s:
+            exp_id = s.scalar(select(Experiment.id).where(Experiment.name == experiment))
+            assert exp_id is not None
+            self.experiment_id = int(exp_id)
+        self._done = False
+        self._requested_heldout = False
+        self._last_sync = 0.0
+
+    # --- the hook protocol ----------------------------------------------------------------------
+    def on_start(self, ctl: Any) -> None:
+        self._requested_heldout = False
+        self.sync(ctl)
+
+    def on_evaluation(self, ctl: Any, record: Any) -> None:
+        self.sync(ctl)
+
+    def on_run_ended(self, ctl: Any, run_id: int, status: Any) -> None:
+        self.sync(ctl)
+
+    def on_tick(self, ctl: Any) -> None:
+        if time.monotonic() - self._last_sync >= SYNC_EVERY_S:
+            self.sync(ctl)
+
+    def finished(self) -> bool:
+        return self._done
+
+    # --- the work -------------------------------------------------------------------------------
+    def sync(self, ctl: Any) -> None:
+        """Bring the study up to date with the database, then ask for trials while there is room."""
+        self._last_sync = time.monotonic()
+        if self._done:
+            return
+        for _ in range(self.spec.n_trials + 1):  # a new trial may reuse a finished run: advance it too
+            mapping = self._advance_all(ctl)
+            if not self._fill(ctl, mapping):
+                break
+        self._finish_if_done(ctl, self._mapping())
+
+    def _advance_all(self, ctl: Any) -> dict[int, int]:
+        optuna = _optuna()
+        running = optuna.trial.TrialState.RUNNING
+        trials = self.study.get_trials(deepcopy=False)
+        mapping = self._mapping()
+        for t in trials:
+            if t.state == running and t.number not in mapping:  # asked, but the run was not recorded
+                mapping[t.number] = self._run_for(ctl, t.number, t.params)
+        live = [t for t in trials if t.state == running]
+        runs = self._runs({mapping[t.number] for t in live})
+        returns = self._returns(list(runs))
+        for t in live:
+            self._advance(ctl, t, mapping[t.number], runs, returns)
+        return mapping
+
+    def _advance(self, ctl: Any, t: Any, run_id: int, runs: dict[int, RunStatus], returns: Any) -> None:
+        optuna = _optuna()
+        status = runs.get(run_id)
+        snaps = returns.get(run_id, [])
+        its, vals = _validated(snaps, self.spec)
+        trial = optuna.trial.Trial(self.study, self._trial_id(t.number))
+        reported = False
+        for it, value in zip(its, vals, strict=True):
+            if it not in t.intermediate_values and math.isfinite(value):
+                trial.report(value, step=it)
+                reported = True
+        if status in (RunStatus.FAILED, RunStatus.CANCELLED):
+            self.study.tell(t.number, state=optuna.trial.TrialState.FAIL)
+            return
+        if status == _pruned_status() or (reported and status != RunStatus.FINISHED and trial.should_prune()):
+            if status not in (RunStatus.FINISHED, _pruned_status()):
+                ctl.request_stop(run_id, status="pruned", reason=f"trial {t.number} pruned by its validation")
+            self.study.tell(t.number, state=optuna.trial.TrialState.PRUNED)
+            log.info("trial %d (run %d) pruned", t.number, run_id)
+            return
+        if status == RunStatus.FINISHED and snaps and len(its) == len(snaps):
+            result = trial_value(snaps, self.spec)
+            assert result is not None
+            value, iteration = result
+            self.storage.set_trial_user_attr(self._trial_id(t.number), "best_iteration", iteration)
+            self.storage.set_trial_user_attr(self._trial_id(t.number), "run_id", run_id)
+            self.study.tell(t.number, value)
+            log.info("trial %d (run %d): %.4g at iteration %d", t.number, run_id, value, iteration)
+
+    def _fill(self, ctl: Any, mapping: dict[int, int]) -> bool:
+        """Ask for trials while fewer than `parallel` runs train; whether any was asked."""
+        optuna = _optuna()
+        asked = False
+        while True:
+            trials = _asked(self.study)
+            if len(trials) >= self.spec.n_trials:
+                return asked
+            live_runs = {mapping[t.number] for t in trials if t.state == optuna.trial.TrialState.RUNNING}
+            statuses = self._runs(live_runs)
+            active = [r for r, s in statuses.items() if s in (RunStatus.PENDING, RunStatus.RUNNING)]
+            if len(active) >= self.spec.parallel:
+                return asked
+            trial = self.study.ask()
+            asked = True
+            params = suggest(trial, self.spec)
+            mapping[trial.number] = self._run_for(ctl, trial.number, params)
+            log.info("trial %d: %s", trial.number, json.dumps(params, default=str))
+
+    def _run_for(self, ctl: Any, number: int, params: Mapping[str, Any]) -> int:
+        """The run of trial `number`: the run of its configuration, added if there is none yet."""
+        config = self.spec.trial_config(params)
+        key = run_key(config)
+        with self.db.session() as s:
+            run_id = s.scalar(select(Run.id).where(Run.experiment_id == self.experiment_id, Run.key == key))
+        if run_id is None:
+            run_id = ctl.add_runs([config])[0]
+        with self.db.session() as s:
+            if s.get(TuningTrial, (self.experiment_id, number)) is None:
+                s.add(TuningTrial(experiment_id=self.experiment_id, trial_number=number, run_id=int(run_id)))
+        return int(run_id)
+
+    def _finish_if_done(self, ctl: Any, mapping: dict[int, int]) -> None:
+        optuna = _optuna()
+        trials = _asked(self.study)
+        if len(trials) < self.spec.n_trials or any(
+            t.state == optuna.trial.TrialState.RUNNING for t in trials
+        ):
+            return
+        complete = [t for t in trials if t.state == optuna.trial.TrialState.COMPLETE]
+        if not complete:
+            log.warning("study %s: no trial completed (all pruned or failed); nothing to choose", self.name)
+            self._mark_finished(None, None)
+            return
+        best = max(complete, key=lambda t: (t.value, -t.number))
+        best_run = mapping[best.number]
+        snaps = self._returns([mapping[t.number] for t in complete], self.spec.targets)
+        wanted: set[int] = set()
+        for t in complete:
+            by_it = {x.iteration: x for x in snaps.get(mapping[t.number], [])}
+            chosen = by_it.get(int(t.user_attrs.get("best_iteration", -1)))
+            if chosen is not None:
+                wanted.add(chosen.snapshot_id)
+        best_snaps = snaps.get(best_run, [])
+        if best_snaps:
+            wanted.add(best_snaps[-1].snapshot_id)  # its last snapshot
+            with_train = [x for x in best_snaps if x.train_return is not None]
+            if with_train:  # and the one best on the source env (its training return)
+                wanted.add(max(with_train, key=lambda x: x.train_return or 0.0).snapshot_id)
+        by_id = {x.snapshot_id: x for xs in snaps.values() for x in xs}
+        missing = [
+            sid for sid in sorted(wanted) if any(t not in by_id[sid].returns for t in self.spec.targets)
+        ]
+        if missing:
+            if not self._requested_heldout:
+                e = self.spec.evaluate
+                ctl.request_evaluations(
+                    missing,
+                    list(self.spec.targets),
+                    episodes=e.episodes,
+                    steps_per_seed=e.steps_per_seed,
+                    deterministic=e.deterministic,
+                    purpose=HELDOUT,
+                )
+                self._requested_heldout = True
+                log.info("study %s: %d chosen snapshots go to the held-out targets", self.name, len(missing))
+            return
+        self._mark_finished(best_run, int(best.user_attrs.get("best_iteration", -1)))
+
+    def _mark_finished(self, run_id: int | None, iteration: int | None) -> None:
+        with self.db.session() as s:
+            row = s.get(TuningStudy, self.experiment_id)
+            assert row is not None
+            row.chosen_run_id = run_id
+            row.chosen_iteration = iteration
+            row.finished_at = utcnow()
+        self._done = True
+
+    # --- reading --------------------------------------------------------------------------------
+    def _trial_id(self, number: int) -> int:
+        return int(self.storage.get_trial_id_from_study_id_trial_number(self.study_id, number))
+
+    def _mapping(self) -> dict[int, int]:
+        with self.db.session() as s:
+            rows = s.execute(
+                select(TuningTrial.trial_number, TuningTrial.run_id).where(
+                    TuningTrial.experiment_id == self.experiment_id
+                )
+            ).all()
+        return {int(n): int(r) for n, r in rows}
+
+    def _runs(self, run_ids: set[int]) -> dict[int, RunStatus]:
+        if not run_ids:
+            return {}
+        with self.db.session() as s:
+            rows = s.execute(select(Run.id, Run.status).where(Run.id.in_(list(run_ids)))).all()
+        return {int(i): RunStatus(st) for i, st in rows}
+
+    def _returns(self, run_ids: list[int], targets: tuple[str, ...] | None = None) -> Any:
+        names = tuple(self.spec.validation) + tuple(targets or ())
+        with self.db.session() as s:
+            return run_snapshot_returns(s, run_ids, names)
+
+
+def _asked(study: Any) -> list[Any]:
+    """The trials asked so far (enqueued ones wait to be asked and do not count yet)."""
+    optuna = _optuna()
+    return [t for t in study.get_trials(deepcopy=False) if t.state != optuna.trial.TrialState.WAITING]
+
+
+def _pruned_status() -> RunStatus | None:
+    """RunStatus.PRUNED where the schema has it (a run stopped by its study's pruner)."""
+    return getattr(RunStatus, "PRUNED", None)

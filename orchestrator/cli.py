@@ -18,6 +18,7 @@ from orchestrator.commands.report import report_command
 from orchestrator.commands.select import select_command
 from orchestrator.commands.sql import sql_command
 from orchestrator.commands.status import status_command
+from orchestrator.commands.tune import tune_command
 
 app = typer.Typer(
     name="orch",
@@ -68,6 +69,7 @@ for _name, _command in (
     ("note", note_command),
     ("delete", delete_command),
     ("select", select_command),
+    ("tune", tune_command),
     ("envs", envs_command),
 ):
     app.command(_name, cls=OrchCommand)(_command)

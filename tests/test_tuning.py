@@ -277,3 +277,39 @@ def test_the_tuning_experiment_evaluates_on_the_validation_targets_with_the_vali
         and evaluate["episodes"] == 2
         and evaluate["steps_per_seed"] == 100
     )
+
+
+def test_status_shows_the_study(db: Database) -> None:
+    from typer.testing import CliRunner
+
+    from orchestrator.cli import app
+
+    _, sched = start(db, TUNE.replace("pruner: {type: median, n_startup_trials: 2}", "pruner: none"))
+    sched.run()
+    result = CliRunner().invoke(app, ["status", "study", "--db", db.url], env={"COLUMNS": "250"})
+    assert result.exit_code == 0, result.output
+    assert (
+        "study study: 4/4 trials done (4 complete, 0 pruned, 0 failed), 0 running; best 600" in result.stdout
+    )
+    data = json.loads(CliRunner().invoke(app, ["status", "study", "--json", "--db", db.url]).stdout)
+    assert data["study"]["complete"] == 4 and data["study"]["best_value"] == 600.0
+    assert data["study"]["best_params"] == {"entropy_coef": 0.01} and data["study"]["finished"] is True
+
+
+@pytest.mark.parametrize(
+    ("old", "new", "key"),
+    [
+        ("n_trials: 4", "n_trials: 0", "n_trials"),
+        ("[{env: hopper, torso_mass: 5}]", "[{env: hopper, torso_mass: 7}]", "validation[0]"),
+    ],
+)
+def test_a_bad_tune_file_exits_2_and_writes_nothing(workdir: Path, old: str, new: str, key: str) -> None:
+    from typer.testing import CliRunner
+
+    from orchestrator.cli import app
+
+    (workdir / "bad.yaml").write_text(TUNE.replace(old, new))
+    result = CliRunner().invoke(app, ["tune", "bad.yaml"])
+    assert result.exit_code == 2, result.output
+    assert f"bad.yaml: {key}: " in result.stderr
+    assert not (workdir / "orch.db").exists() and not (workdir / "orch-logs").exists()

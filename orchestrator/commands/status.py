@@ -52,10 +52,20 @@ def status_command(
         with naming_experiment(database, settings, experiment or ""), database.session() as s:
             summaries = experiment_summaries(s, experiment, with_runs=experiment is not None)
         annotations = _annotations(database, [x.id for x in summaries])
+        from orchestrator.tuning import study_summaries
+
+        studies = study_summaries(database, [x.name for x in summaries])
     finally:
         database.dispose()
     if json_output:
-        data = [{**x.to_dict(), **annotations.get(x.id, {"tags": [], "notes": []})} for x in summaries]
+        data = [
+            {
+                **x.to_dict(),
+                **annotations.get(x.id, {"tags": [], "notes": []}),
+                **({"study": studies[x.name].to_dict()} if x.name in studies else {}),
+            }
+            for x in summaries
+        ]
         print_json(data[0] if experiment is not None else data)
         return
     console = out_console()
@@ -67,6 +77,8 @@ def status_command(
     _print_summaries(console, settings.db_url, summaries, annotations)
     if experiment is not None:
         _print_runs(console, summaries[0], annotations.get(summaries[0].id, {}))
+    for study in studies.values():
+        console.print(study.line(), markup=False)
     for x in summaries:
         if status_text(x) == "interrupted":
             console.print(f"{x.name} was interrupted: `orch resume {x.name}` continues it", markup=False)

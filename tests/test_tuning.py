@@ -313,3 +313,33 @@ def test_a_bad_tune_file_exits_2_and_writes_nothing(workdir: Path, old: str, new
     assert result.exit_code == 2, result.output
     assert f"bad.yaml: {key}: " in result.stderr
     assert not (workdir / "orch.db").exists() and not (workdir / "orch-logs").exists()
+
+
+def test_the_report_data_of_a_study(db: Database) -> None:
+    from orchestrator.tuning_report import (
+        chosen_html,
+        history_figure,
+        importance_figure,
+        study_data,
+        trials_figure,
+        validation_vs_target_figure,
+    )
+
+    tuner, sched = start(db, TUNE.replace("pruner: {type: median, n_startup_trials: 2}", "pruner: none"))
+    for value in (0.0, 0.01, 0.5, 0.01):
+        tuner.study.enqueue_trial({"entropy_coef": value})
+    sched.run()
+    data = study_data(db, "study")
+    assert data is not None and [t.number for t in data.trials] == [0, 1, 2, 3]
+    assert data.best is not None and data.best.params == {"entropy_coef": 0.01}
+    assert data.trials[0].intermediate == {it: 100.0 * it for it in range(1, 5)}
+    assert set(data.importances) == {"entropy_coef"}
+    # the scripted held-out return of a snapshot is its id: the correlation is over the trials that have one
+    assert all(t.heldout is not None for t in data.trials)
+    assert data.correlation().n == 4
+    assert set(data.chosen_returns) >= {"chosen", "last"}
+    assert data.chosen_returns["chosen"]["iteration"] == 4.0
+    assert len(trials_figure(data).data) == 4 and len(history_figure(data).data) == 2
+    assert importance_figure(data) is not None and validation_vs_target_figure(data) is not None
+    assert "trial 1" in chosen_html(data) and "entropy_coef=0.01" in chosen_html(data)
+    assert study_data(db, "no-such-study") is None

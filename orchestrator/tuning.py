@@ -32,7 +32,7 @@ from db.session import Database
 from orchestrator.errors import SpecError
 from orchestrator.selection import choose, validation_score
 from orchestrator.spec import EvaluateSpec, GridSpec, run_key
-from orchestrator.tune_spec import CategoricalParam, FloatParam, IntParam, TuneSpec, param_label, parse_tune
+from orchestrator.tune_spec import CategoricalParam, FloatParam, IntParam, TuneSpec, parse_tune
 
 log = logging.getLogger("orch.tuning")
 
@@ -41,7 +41,7 @@ HELDOUT = "heldout"
 SYNC_EVERY_S = 2.0
 
 
-def _optuna() -> Any:
+def import_optuna() -> Any:
     import optuna
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
@@ -50,7 +50,7 @@ def _optuna() -> Any:
 
 def storage_for(db_url: str) -> Any:
     """Optuna's RDB storage on the experiment database (its tables sit beside ours)."""
-    optuna = _optuna()
+    optuna = import_optuna()
     kwargs: dict[str, Any] = {}
     if db_url.startswith("sqlite"):
         kwargs = {"connect_args": {"timeout": 30}}
@@ -59,7 +59,7 @@ def storage_for(db_url: str) -> Any:
 
 def open_study(spec: TuneSpec, storage: Any) -> Any:
     """The study (created if new) with the sampler and pruner the tune file asks for."""
-    optuna = _optuna()
+    optuna = import_optuna()
     if spec.sampler == "tpe":
         sampler = optuna.samplers.TPESampler(seed=spec.sampler_seed)
     else:
@@ -229,7 +229,7 @@ class Tuner:
         self._finish_if_done(ctl, self._mapping())
 
     def _advance_all(self, ctl: Any) -> dict[int, int]:
-        optuna = _optuna()
+        optuna = import_optuna()
         running = optuna.trial.TrialState.RUNNING
         trials = self.study.get_trials(deepcopy=False)
         mapping = self._mapping()
@@ -244,7 +244,7 @@ class Tuner:
         return mapping
 
     def _advance(self, ctl: Any, t: Any, run_id: int, runs: dict[int, RunStatus], returns: Any) -> None:
-        optuna = _optuna()
+        optuna = import_optuna()
         status = runs.get(run_id)
         snaps = returns.get(run_id, [])
         its, vals = _validated(snaps, self.spec)
@@ -274,7 +274,7 @@ class Tuner:
 
     def _fill(self, ctl: Any, mapping: dict[int, int]) -> bool:
         """Ask for trials while fewer than `parallel` runs train; whether any was asked."""
-        optuna = _optuna()
+        optuna = import_optuna()
         asked = False
         while True:
             trials = _asked(self.study)
@@ -305,7 +305,7 @@ class Tuner:
         return int(run_id)
 
     def _finish_if_done(self, ctl: Any, mapping: dict[int, int]) -> None:
-        optuna = _optuna()
+        optuna = import_optuna()
         trials = _asked(self.study)
         if len(trials) < self.spec.n_trials or any(
             t.state == optuna.trial.TrialState.RUNNING for t in trials
@@ -388,7 +388,7 @@ class Tuner:
 
 def _asked(study: Any) -> list[Any]:
     """The trials asked so far (enqueued ones wait to be asked and do not count yet)."""
-    optuna = _optuna()
+    optuna = import_optuna()
     return [t for t in study.get_trials(deepcopy=False) if t.state != optuna.trial.TrialState.WAITING]
 
 
@@ -401,86 +401,3 @@ def tuner_for(db: Database, experiment: str) -> Tuner | None:
     """The hook a tuning experiment's scheduler runs; None for an experiment that is not a study."""
     spec = load_study_spec(db, experiment)
     return None if spec is None else Tuner(db, experiment, spec)
-
-
-@dataclass(frozen=True)
-class StudySummary:
-    name: str
-    n_trials: int
-    complete: int
-    running: int
-    pruned: int
-    failed: int
-    best_value: float | None
-    best_trial: int | None
-    best_iteration: int | None
-    best_params: dict[str, Any]
-    finished: bool
-
-    def to_dict(self) -> dict[str, object]:
-        return dict(self.__dict__)
-
-    def line(self) -> str:
-        best = (
-            "no trial complete yet"
-            if self.best_value is None
-            else f"best {self.best_value:.4g} (trial {self.best_trial}, iteration {self.best_iteration}: "
-            + ", ".join(f"{k}={param_label(v)}" for k, v in self.best_params.items())
-            + ")"
-        )
-        return (
-            f"study {self.name}: {self.complete + self.pruned + self.failed}/{self.n_trials} trials done "
-            f"({self.complete} complete, {self.pruned} pruned, {self.failed} failed), "
-            f"{self.running} running; "
-            f"{best}" + ("; finished" if self.finished else "")
-        )
-
-
-def study_summary(db: Database, experiment: str) -> StudySummary | None:
-    """Trials by state and the best so far, read from the study's storage; None if not a study."""
-    with db.session() as s:
-        row = s.execute(
-            select(TuningStudy.spec_yaml, TuningStudy.finished_at)
-            .join(Experiment, Experiment.id == TuningStudy.experiment_id)
-            .where(Experiment.name == experiment)
-        ).first()
-    if row is None:
-        return None
-    spec = parse_tune(row[0], f"<study {experiment}>")
-    optuna = _optuna()
-    state = optuna.trial.TrialState
-    trials = optuna.load_study(study_name=spec.name, storage=storage_for(db.url)).get_trials(deepcopy=False)
-    complete = [t for t in trials if t.state == state.COMPLETE]
-    best = max(complete, key=lambda t: (t.value, -t.number)) if complete else None
-    return StudySummary(
-        name=spec.name,
-        n_trials=spec.n_trials,
-        complete=len(complete),
-        running=sum(t.state == state.RUNNING for t in trials),
-        pruned=sum(t.state == state.PRUNED for t in trials),
-        failed=sum(t.state == state.FAIL for t in trials),
-        best_value=None if best is None else float(best.value),
-        best_trial=None if best is None else best.number,
-        best_iteration=None if best is None else best.user_attrs.get("best_iteration"),
-        best_params={} if best is None else dict(best.params),
-        finished=row[1] is not None,
-    )
-
-
-def study_summaries(db: Database, experiments: list[str]) -> dict[str, StudySummary]:
-    """The studies among `experiments` (optuna is imported only if there is one)."""
-    with db.session() as s:
-        names = set(
-            s.scalars(
-                select(Experiment.name)
-                .join(TuningStudy, TuningStudy.experiment_id == Experiment.id)
-                .where(Experiment.name.in_(experiments))
-            )
-        )
-    out = {}
-    for name in experiments:
-        if name in names:
-            summary = study_summary(db, name)
-            if summary is not None:
-                out[name] = summary
-    return out

@@ -82,9 +82,9 @@ def study_data(db: Database, experiment: str) -> StudyData | None:
             ).all()
         )
     spec = parse_tune(study_row.spec_yaml, f"<study {experiment}>")
-    from orchestrator.tuning import _optuna, storage_for
+    from orchestrator.tuning import import_optuna, storage_for
 
-    optuna = _optuna()
+    optuna = import_optuna()
     study = optuna.load_study(study_name=spec.name, storage=storage_for(db.url))
     frozen = [t for t in study.get_trials(deepcopy=False) if t.state.name != "WAITING"]
     with db.session() as s:

@@ -294,7 +294,9 @@ def resume_command(
             console.print(f"run {run_id}: dropped {why}")
         console.print(f"run {run_id}: trains again after iteration {retrain.from_iteration}")
     runs, evals = prepare_resume(database, experiment)
-    if runs == 0 and evals == 0:
+    from orchestrator.tuning_status import resume_study
+
+    if runs == 0 and evals == 0 and not resume_study(database, experiment):
         console.print(f"experiment {experiment}: nothing left to do")
         return
     console.print(

@@ -52,7 +52,7 @@ def status_command(
         with naming_experiment(database, settings, experiment or ""), database.session() as s:
             summaries = experiment_summaries(s, experiment, with_runs=experiment is not None)
         annotations = _annotations(database, [x.id for x in summaries])
-        from orchestrator.tuning import study_summaries
+        from orchestrator.tuning_status import study_summaries
 
         studies = study_summaries(database, [x.name for x in summaries])
     finally:

@@ -31,7 +31,8 @@ def tune_command(
     from db.session import Database
     from orchestrator.commands.experiments import _available_algorithms, _start_scheduler
     from orchestrator.tune_spec import load_tune
-    from orchestrator.tuning import record_tune, study_summary
+    from orchestrator.tuning import record_tune
+    from orchestrator.tuning_status import study_summary
 
     spec = load_tune(tune_file, available_algorithms=_available_algorithms())
     settings = settings_from(db, store)

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from db.models import Evaluation, Role, Run, Snapshot, TargetEnv
+from db.models import PROTOCOL, Evaluation, Role, Run, Snapshot, TargetEnv
 from db.queries import get_experiment
 
 
@@ -50,9 +50,10 @@ def known_targets(session: Session) -> tuple[str, ...]:
 
 
 def run_snapshot_returns(
-    session: Session, run_ids: Sequence[int], targets: Sequence[str]
+    session: Session, run_ids: Sequence[int], targets: Sequence[str], *, purpose: str = PROTOCOL
 ) -> dict[int, list[SnapshotReturns]]:
-    """run id -> its protagonist snapshots (by iteration) with their returns on `targets`."""
+    """run id -> its protagonist snapshots (by iteration) with their returns on `targets` (evaluations
+    made for `purpose`: the experiment's own protocol by default)."""
     if not run_ids:
         return {}
     snaps = session.execute(
@@ -67,7 +68,11 @@ def run_snapshot_returns(
             select(Evaluation.snapshot_id, TargetEnv.name, Evaluation.mean_return, Evaluation.episodes)
             .join(TargetEnv, TargetEnv.id == Evaluation.target_env_id)
             .join(Snapshot, Snapshot.id == Evaluation.snapshot_id)
-            .where(Snapshot.run_id.in_(list(run_ids)), TargetEnv.name.in_(list(targets)))
+            .where(
+                Snapshot.run_id.in_(list(run_ids)),
+                TargetEnv.name.in_(list(targets)),
+                Evaluation.purpose == purpose,
+            )
         ):
             returns[int(sid)][str(target)] = float(mean)
             episodes[int(sid)][str(target)] = int(n)
@@ -87,12 +92,18 @@ def run_snapshot_returns(
 
 
 def selection_buffer(
-    session: Session, name: str, targets: Sequence[str], *, purpose: str | None = None
+    session: Session,
+    name: str,
+    targets: Sequence[str],
+    *,
+    purposes: Sequence[str] = (PROTOCOL,),
+    budget: str | None = None,
 ) -> SelectionBuffer:
     """Experiment `name`'s snapshots with their returns on `targets` (a target not evaluated is absent).
 
-    `purpose` keeps only evaluations made for it (e.g. "validation") where the schema records one.
-    Raises NotFoundError for an unknown experiment.
+    Only evaluations made for one of `purposes` count, the first that has one winning; those that are
+    not the experiment's own protocol must have been made with `budget` (evaluations.budget) when it is
+    given. Raises NotFoundError for an unknown experiment.
     """
     exp = get_experiment(session, name)
     runs = tuple(
@@ -107,19 +118,33 @@ def selection_buffer(
     ).all()
     returns: dict[int, dict[str, float]] = {int(sid): {} for sid, *_ in snaps}
     episodes: dict[int, dict[str, int]] = {int(sid): {} for sid, *_ in snaps}
+    rank: dict[tuple[int, str], int] = {}
     if targets:
         stmt = (
-            select(Evaluation.snapshot_id, TargetEnv.name, Evaluation.mean_return, Evaluation.episodes)
+            select(
+                Evaluation.snapshot_id,
+                TargetEnv.name,
+                Evaluation.mean_return,
+                Evaluation.episodes,
+                Evaluation.purpose,
+                Evaluation.budget,
+            )
             .join(TargetEnv, TargetEnv.id == Evaluation.target_env_id)
             .join(Snapshot, Snapshot.id == Evaluation.snapshot_id)
             .join(Run, Run.id == Snapshot.run_id)
-            .where(Run.experiment_id == exp.id, TargetEnv.name.in_(list(targets)))
+            .where(
+                Run.experiment_id == exp.id,
+                TargetEnv.name.in_(list(targets)),
+                Evaluation.purpose.in_(list(purposes)),
+            )
         )
-        purpose_column = getattr(Evaluation, "purpose", None)
-        if purpose is not None and purpose_column is not None:
-            stmt = stmt.where(purpose_column == purpose)
-        for sid, target, mean, n in session.execute(stmt):
-            if int(sid) in returns:
+        order = {p: i for i, p in enumerate(purposes)}
+        for sid, target, mean, n, purpose, made_with in session.execute(stmt):
+            if purpose != PROTOCOL and budget is not None and made_with != budget:
+                continue
+            key = (int(sid), str(target))
+            if int(sid) in returns and order[purpose] < rank.get(key, len(order)):
+                rank[key] = order[purpose]
                 returns[int(sid)][str(target)] = float(mean)
                 episodes[int(sid)][str(target)] = int(n)
     return SelectionBuffer(

@@ -26,18 +26,17 @@ from typing import Any
 
 from sqlalchemy import select
 
-from db.models import Experiment, Run, RunStatus, TuningStudy, TuningTrial, utcnow
+from db.models import PROTOCOL, Experiment, Run, RunStatus, TuningStudy, TuningTrial, utcnow
 from db.selection import SnapshotReturns, run_snapshot_returns
 from db.session import Database
 from orchestrator.errors import SpecError
+from orchestrator.selecting_jobs import HELDOUT
 from orchestrator.selection import choose, validation_score
 from orchestrator.spec import EvaluateSpec, GridSpec, run_key
 from orchestrator.tune_spec import CategoricalParam, FloatParam, IntParam, TuneSpec, parse_tune
 
 log = logging.getLogger("orch.tuning")
 
-HELDOUT = "heldout"
-"""the purpose of the evaluations of the chosen snapshots on the held-out targets"""
 SYNC_EVERY_S = 2.0
 
 
@@ -257,8 +256,8 @@ class Tuner:
         if status in (RunStatus.FAILED, RunStatus.CANCELLED):
             self.study.tell(t.number, state=optuna.trial.TrialState.FAIL)
             return
-        if status == _pruned_status() or (reported and status != RunStatus.FINISHED and trial.should_prune()):
-            if status not in (RunStatus.FINISHED, _pruned_status()):
+        if status == RunStatus.PRUNED or (reported and status != RunStatus.FINISHED and trial.should_prune()):
+            if status not in (RunStatus.FINISHED, RunStatus.PRUNED):
                 ctl.request_stop(run_id, status="pruned", reason=f"trial {t.number} pruned by its validation")
             self.study.tell(t.number, state=optuna.trial.TrialState.PRUNED)
             log.info("trial %d (run %d) pruned", t.number, run_id)
@@ -318,7 +317,7 @@ class Tuner:
             return
         best = max(complete, key=lambda t: (t.value, -t.number))
         best_run = mapping[best.number]
-        snaps = self._returns([mapping[t.number] for t in complete], self.spec.targets)
+        snaps = self._returns([mapping[t.number] for t in complete], heldout=True)
         wanted: set[int] = set()
         for t in complete:
             by_it = {x.iteration: x for x in snaps.get(mapping[t.number], [])}
@@ -380,21 +379,19 @@ class Tuner:
             rows = s.execute(select(Run.id, Run.status).where(Run.id.in_(list(run_ids)))).all()
         return {int(i): RunStatus(st) for i, st in rows}
 
-    def _returns(self, run_ids: list[int], targets: tuple[str, ...] | None = None) -> Any:
-        names = tuple(self.spec.validation) + tuple(targets or ())
+    def _returns(self, run_ids: list[int], heldout: bool = False) -> Any:
+        """Snapshots of the runs with their validation returns (the experiment's own protocol), or
+        with their held-out returns (the evaluations this tuner requested)."""
         with self.db.session() as s:
-            return run_snapshot_returns(s, run_ids, names)
+            if heldout:
+                return run_snapshot_returns(s, run_ids, self.spec.targets, purpose=HELDOUT)
+            return run_snapshot_returns(s, run_ids, self.spec.validation, purpose=PROTOCOL)
 
 
 def _asked(study: Any) -> list[Any]:
     """The trials asked so far (enqueued ones wait to be asked and do not count yet)."""
     optuna = import_optuna()
     return [t for t in study.get_trials(deepcopy=False) if t.state != optuna.trial.TrialState.WAITING]
-
-
-def _pruned_status() -> RunStatus | None:
-    """RunStatus.PRUNED where the schema has it (a run stopped by its study's pruner)."""
-    return getattr(RunStatus, "PRUNED", None)
 
 
 def tuner_for(db: Database, experiment: str) -> Tuner | None:

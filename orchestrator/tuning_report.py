@@ -16,6 +16,7 @@ from db.models import Experiment, TuningStudy, TuningTrial
 from db.selection import run_snapshot_returns
 from db.session import Database
 from orchestrator.analysis import Correlation, rank_correlation
+from orchestrator.selecting_jobs import HELDOUT
 from orchestrator.tune_spec import param_label, parse_tune
 
 TEMPLATE = "plotly_white"
@@ -88,7 +89,7 @@ def study_data(db: Database, experiment: str) -> StudyData | None:
     study = optuna.load_study(study_name=spec.name, storage=storage_for(db.url))
     frozen = [t for t in study.get_trials(deepcopy=False) if t.state.name != "WAITING"]
     with db.session() as s:
-        returns = run_snapshot_returns(s, sorted(set(mapping.values())), spec.targets)
+        returns = run_snapshot_returns(s, sorted(set(mapping.values())), spec.targets, purpose=HELDOUT)
 
     def heldout(run_id: int | None, iteration: int | None) -> float | None:
         for x in returns.get(run_id or -1, []):

@@ -24,6 +24,7 @@ from db.selection import selection_buffer
 from db.session import Database
 from orchestrator.cli import app
 from orchestrator.selecting import build_selection
+from orchestrator.selecting_jobs import Budgets, buffers
 from orchestrator.spec import EvaluateSpec
 
 SOURCE, HEAVY, HEAVIER, VALIDATION = (
@@ -41,6 +42,7 @@ BASE = {
     0.2: ((200, 300, 400, 500, 600), (100, 200, 300, 400, 500), (150, 250, 350, 450, 550)),
 }
 SEEDS = {0.01: (0, 1), 0.2: (0,)}
+BUDGETS = Budgets.of(EvaluateSpec(episodes=8), episodes=2)
 
 
 def returns(clip: float, seed: int) -> dict[str, tuple[float, ...]]:
@@ -104,6 +106,8 @@ def build_buffer(database: Database, *, validation_evaluated: bool = True) -> No
                             Evaluation(
                                 snapshot_id=snap.id,
                                 target_env_id=env[t].id,
+                                purpose="validation" if t == VALIDATION else "protocol",
+                                budget="e2-s2048-det" if t == VALIDATION else "",
                                 episodes=2 if t == VALIDATION else 8,
                                 mean_return=r[t][k],
                                 std_return=1.0,
@@ -119,9 +123,7 @@ def buffer_db(db: Database) -> Database:
 
 
 def selection(database: Database, targets=(HEAVY,), by: str = "best"):  # type: ignore[no-untyped-def]
-    with database.session() as s:
-        full = selection_buffer(s, "buf", (*targets, SOURCE))
-        val = selection_buffer(s, "buf", (VALIDATION,), purpose="validation")
+    full, val = buffers(database, "buf", (VALIDATION,), targets, BUDGETS)
     return build_selection(full, val, (VALIDATION,), targets, by=by, threshold=300.0)
 
 
@@ -182,7 +184,7 @@ def test_without_a_source_evaluation_the_training_return_ranks_the_source(db: Da
     build_buffer(db)
     with db.session() as s:
         full = selection_buffer(s, "buf", (HEAVY,))  # the source env left out
-        val = selection_buffer(s, "buf", (VALIDATION,))
+        val = selection_buffer(s, "buf", (VALIDATION,), purposes=("validation",))
     report = build_selection(full, val, (VALIDATION,), (HEAVY,))
     assert report.source_from == "train_return"
     # train_return is -iteration: the earliest snapshot is "best on the source"
@@ -194,7 +196,10 @@ def run_cli(args: list[str], database: Database) -> object:
 
 
 def test_the_command_prints_the_table_and_json(buffer_db: Database) -> None:
-    result = run_cli(["select", "buf", "--validation", VALIDATION, "--targets", HEAVY, "--json"], buffer_db)
+    result = run_cli(
+        ["select", "buf", "--validation", VALIDATION, "--targets", HEAVY, "--episodes", "2", "--json"],
+        buffer_db,
+    )
     assert result.exit_code == 0, result.output
     data = json.loads(result.stdout)
     row = next(r for r in data["configurations"] if r["label"] == "ppo clip=0.01")
@@ -205,7 +210,9 @@ def test_the_command_prints_the_table_and_json(buffer_db: Database) -> None:
         "oracle": False,
     }
     assert row["picks"]["oracle"]["oracle"] is True
-    table = run_cli(["select", "buf", "--validation", VALIDATION, "--targets", HEAVY], buffer_db)
+    table = run_cli(
+        ["select", "buf", "--validation", VALIDATION, "--targets", HEAVY, "--episodes", "2"], buffer_db
+    )
     assert table.exit_code == 0, table.output
     assert "oracle" in table.stdout and "ppo clip=0.01" in table.stdout and "30: 950 (300)" in table.stdout
 

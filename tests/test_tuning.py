@@ -83,7 +83,7 @@ class ScriptedScheduler:
     def request_stop(self, run_id: int, status: str = "pruned", reason: str = "") -> None:
         self.stopped.append(run_id)
         with self.db.session() as s:
-            s.get(Run, run_id).status = RunStatus.CANCELLED
+            s.get(Run, run_id).status = RunStatus.PRUNED
 
     def request_evaluations(self, snapshot_ids, target_names, **kw) -> int:  # type: ignore[no-untyped-def]
         self.heldout_requests.append((list(snapshot_ids), list(target_names), kw))
@@ -99,6 +99,8 @@ class ScriptedScheduler:
                         Evaluation(
                             snapshot_id=sid,
                             target_env_id=env.id,
+                            purpose=kw["purpose"],
+                            budget=f"e{kw['episodes']}-s{kw['steps_per_seed']}-det",
                             episodes=kw["episodes"],
                             mean_return=float(sid),
                             std_return=0.0,

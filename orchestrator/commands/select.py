@@ -104,32 +104,18 @@ def select_command(
             hint="add evaluate.threshold to its grid and submit it again, or use --by best",
         )
 
-    from orchestrator.selecting_jobs import ensure_evaluations
+    from orchestrator.selecting_jobs import Budgets, buffers, ensure_evaluations
 
+    budgets = Budgets.of(protocol, episodes)
     ensure_evaluations(
-        database,
-        settings,
-        experiment,
-        validation_names,
-        target_names,
-        episodes=episodes,
-        protocol=protocol,
-        quiet=json_output,
+        database, settings, experiment, validation_names, target_names, budgets, quiet=json_output
     )
-    with database.session() as s:
-        full = selection_buffer(s, experiment, (*target_names, _source(s, experiment)))
-        val = selection_buffer(s, experiment, validation_names, purpose="validation")
+    full, val = buffers(database, experiment, validation_names, target_names, budgets)
     report = build_selection(full, val, validation_names, target_names, by=by, threshold=threshold)
     if json_output:
         print_json(report.to_dict())
         return
     _print(report)
-
-
-def _source(session, experiment: str) -> str:  # type: ignore[no-untyped-def]
-    from db.queries import get_experiment
-
-    return get_experiment(session, experiment).source
 
 
 def _fmt(x: float) -> str:

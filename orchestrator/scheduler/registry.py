@@ -12,5 +12,7 @@ from orchestrator.scheduler.hooks import SchedulerHook
 
 
 def hooks_for(db: Database, experiment_name: str) -> list[SchedulerHook]:
-    """The hooks for this experiment's scheduler (none yet)."""
-    return []
+    """The hooks for this experiment's scheduler: a study's tuner (orchestrator.tuning)."""
+    from orchestrator.tuning import tuner_for
+
+    return [hook for hook in (tuner_for(db, experiment_name),) if hook is not None]

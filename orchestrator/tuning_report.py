@@ -259,3 +259,52 @@ def chosen_html(data: StudyData) -> str:
         f"{best.value:.4g} on {html.escape(', '.join(data.validation))}; chosen snapshot: iteration "
         f"{best.best_iteration}.</p>{table}"
     )
+
+
+# ------------------------------------------------------------------------------------ the section
+
+STUDY_EXTRA = "study"
+"""Page.extras key of the StudyData the tuning section shows"""
+
+
+def _section(page: Any) -> str | None:
+    from orchestrator.report.page import heading
+
+    data = page.extras.get(STUDY_EXTRA)
+    if not isinstance(data, StudyData):
+        return None
+    c = data.correlation()
+    rho = "–" if not math.isfinite(c.rho) else f"{c.rho:+.2f}"
+    done = sum(t.state in ("COMPLETE", "PRUNED", "FAIL") for t in data.trials)
+    return "".join(
+        [
+            heading("tuning", f"Tuning: study {data.name}"),
+            f"<p>{done} trials done of {len(data.trials)} asked; validation on "
+            f"{html.escape(', '.join(data.validation))}, held out: {html.escape(', '.join(data.targets))}. "
+            f"Rank correlation of the trials' validation objective and their chosen snapshot's held-out "
+            f"return: ρ = {rho} over {c.n} trials.</p>",
+            chosen_html(data),
+            "<div class='grid'>",
+            page.add(history_figure(data)),
+            page.add(trials_figure(data)),
+            page.add(importance_figure(data)),
+            page.add(validation_vs_target_figure(data)),
+            "</div>",
+        ]
+    )
+
+
+def with_tuning(
+    db: Database, experiments: list[str], sections: Any, extras: dict[str, object] | None
+) -> tuple[Any, dict[str, object] | None]:
+    """The report's sections and extras with the tuning section added when the (one) experiment is a
+    study; unchanged otherwise."""
+    if len(experiments) != 1:
+        return sections, extras
+    data = study_data(db, experiments[0])
+    if data is None:
+        return sections, extras
+    from orchestrator.report.page import DEFAULT_SECTIONS, Section, add_section
+
+    section = Section("tuning", "tuning", _section)
+    return add_section(sections or DEFAULT_SECTIONS, section), {**(extras or {}), STUDY_EXTRA: data}

@@ -38,6 +38,9 @@ from orchestrator.tune_spec import CategoricalParam, FloatParam, IntParam, TuneS
 log = logging.getLogger("orch.tuning")
 
 SYNC_EVERY_S = 2.0
+STALL_S = 600.0
+"""how long a finished run may wait for its last validation results (or the study for its held-out ones)
+before the tuner goes on with what it has: an evaluation that failed is not waited for forever"""
 
 
 def import_optuna() -> Any:
@@ -196,6 +199,8 @@ class Tuner:
         self._done = False
         self._requested_heldout = False
         self._last_sync = 0.0
+        self._waiting_since: dict[object, float] = {}
+        """when the tuner began waiting for a finished run's validations (by run id) or the held-out"""
 
     # --- the hook protocol ----------------------------------------------------------------------
     def on_start(self, ctl: Any) -> None:
@@ -253,7 +258,7 @@ class Tuner:
             if it not in t.intermediate_values and math.isfinite(value):
                 trial.report(value, step=it)
                 reported = True
-        if status in (RunStatus.FAILED, RunStatus.CANCELLED):
+        if status == RunStatus.FAILED:  # a cancelled run is resumed with its experiment: its trial waits
             self.study.tell(t.number, state=optuna.trial.TrialState.FAIL)
             return
         if status == RunStatus.PRUNED or (reported and status != RunStatus.FINISHED and trial.should_prune()):
@@ -262,7 +267,7 @@ class Tuner:
             self.study.tell(t.number, state=optuna.trial.TrialState.PRUNED)
             log.info("trial %d (run %d) pruned", t.number, run_id)
             return
-        if status == RunStatus.FINISHED and snaps and len(its) == len(snaps):
+        if status == RunStatus.FINISHED and snaps and (len(its) == len(snaps) or self._stalled(run_id, its)):
             result = trial_value(snaps, self.spec)
             assert result is not None
             value, iteration = result
@@ -334,7 +339,7 @@ class Tuner:
         missing = [
             sid for sid in sorted(wanted) if any(t not in by_id[sid].returns for t in self.spec.targets)
         ]
-        if missing:
+        if missing and not self._stalled(HELDOUT, []):
             if not self._requested_heldout:
                 e = self.spec.evaluate
                 ctl.request_evaluations(
@@ -358,6 +363,16 @@ class Tuner:
             row.chosen_iteration = iteration
             row.finished_at = utcnow()
         self._done = True
+
+    def _stalled(self, key: object, have: list[int]) -> bool:
+        """Whether waiting on `key` has lasted STALL_S (then go on with what there is, if anything)."""
+        since = self._waiting_since.setdefault(key, time.monotonic())
+        if time.monotonic() - since < STALL_S or (key != HELDOUT and not have):
+            return False
+        log.warning(
+            "study %s: %s waited %.0f s for evaluations; going on without them", self.name, key, STALL_S
+        )
+        return True
 
     # --- reading --------------------------------------------------------------------------------
     def _trial_id(self, number: int) -> int:

@@ -75,3 +75,43 @@ def test_a_tiny_study_completes_its_trials_through_the_scheduler(workdir: Path) 
     assert (run_of[best.number], best.user_attrs["best_iteration"], 2) in heldout
     assert len(heldout) <= 3 + 2
     db.dispose()
+
+
+def test_a_trial_made_poor_on_validation_is_pruned_and_its_run_stopped(workdir: Path) -> None:
+    from workers.evaluate import EpisodeResult, SnapshotEvaluation
+
+    settings = Settings.resolve()
+    db = Database(settings.db_url)
+    text_ = TUNE.replace("total_timesteps: 128", "total_timesteps: 384").replace("parallel: 2", "parallel: 1")
+    text_ = text_.replace("pruner: none", "pruner: {type: median, n_startup_trials: 2}")
+    record_tune(db, parse_tune(text_, "tiny.yaml"))
+
+    def scripted(store_url, snapshots, target, episodes, steps_per_seed, deterministic):  # type: ignore[no-untyped-def]
+        """Validation return 100 x iteration, except clip 0.3's, which is made poor."""
+        out = []
+        for snap in snapshots:
+            ((clip, iteration),) = rows(
+                db,
+                "SELECT json_extract(r.config_json, '$.clip'), s.iteration FROM snapshots s "
+                f"JOIN runs r ON r.id = s.run_id WHERE s.id = {snap.snapshot_id}",
+            )
+            value = 1.0 if clip == 0.3 else 100.0 * iteration
+            episode = EpisodeResult(seed=0, episode=0, return_=value, length=10, complete=True)
+            out.append(SnapshotEvaluation(snap.snapshot_id, target, (episode,), value, 0.0, 10.0))
+        return out
+
+    hooks = hooks_for(db, "tiny")
+    for clip in (0.1, 0.2, 0.3):
+        hooks[0].study.enqueue_trial({"clip": clip})
+    backend = InProcessBackend(evaluate_fn=scripted)
+    assert Scheduler(db, settings, "tiny", display=Quiet(), backend=backend, hooks=hooks).run() == "finished"
+    study = optuna.load_study(study_name="tiny", storage=settings.db_url)
+    state = optuna.trial.TrialState
+    assert [t.state for t in study.trials] == [state.COMPLETE, state.COMPLETE, state.PRUNED]
+    assert study.trials[0].intermediate_values == {it: 100.0 * it for it in range(1, 7)}  # 6 iterations
+    run_of = dict(rows(db, "SELECT trial_number, run_id FROM tuning_trials"))
+    ((status, done, total),) = rows(
+        db, f"SELECT status, iterations_done, total_iterations FROM runs WHERE id = {run_of[2]}"
+    )
+    assert status == "pruned" and done < total  # its job was stopped early
+    db.dispose()

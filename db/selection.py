@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -30,7 +31,7 @@ class SnapshotReturns:
     iteration: int
     train_return: float | None
     returns: dict[str, float]
-    """target name -> mean return"""
+    """target name -> mean return (nan for an evaluation without one: failed, or not finite)"""
     episodes: dict[str, int]
     """target name -> episodes behind that mean"""
 
@@ -74,7 +75,7 @@ def run_snapshot_returns(
                 Evaluation.purpose == purpose,
             )
         ):
-            returns[int(sid)][str(target)] = float(mean)
+            returns[int(sid)][str(target)] = math.nan if mean is None else float(mean)
             episodes[int(sid)][str(target)] = int(n)
     out: dict[int, list[SnapshotReturns]] = {int(r): [] for r in run_ids}
     for sid, run_id, iteration, train_return in snaps:
@@ -145,7 +146,7 @@ def selection_buffer(
             key = (int(sid), str(target))
             if int(sid) in returns and order[purpose] < rank.get(key, len(order)):
                 rank[key] = order[purpose]
-                returns[int(sid)][str(target)] = float(mean)
+                returns[int(sid)][str(target)] = math.nan if mean is None else float(mean)
                 episodes[int(sid)][str(target)] = int(n)
     return SelectionBuffer(
         experiment=exp.name,

@@ -162,13 +162,14 @@ def load_study_spec(db: Database, experiment: str) -> TuneSpec | None:
 
 
 def trial_value(snaps: list[SnapshotReturns], spec: TuneSpec) -> tuple[float, int] | None:
-    """(objective, chosen iteration) from a run's validated snapshots; None if none is validated."""
+    """(objective, chosen iteration) from a run's validated snapshots; None if none has a finite value."""
     its, vals = _validated(snaps, spec)
     if not its:
         return None
     by = "best" if spec.objective.metric == "best_snapshot" else "threshold_area"
     best = choose(vals)
-    assert best is not None
+    if best is None:  # every validation return is nan (failed or not finite)
+        return None
     return validation_score(its, vals, by, spec.objective.threshold), its[best]
 
 
@@ -269,7 +270,9 @@ class Tuner:
             return
         if status == RunStatus.FINISHED and snaps and (len(its) == len(snaps) or self._stalled(run_id, its)):
             result = trial_value(snaps, self.spec)
-            assert result is not None
+            if result is None:  # no snapshot with a finite validation return
+                self.study.tell(t.number, state=optuna.trial.TrialState.FAIL)
+                return
             value, iteration = result
             self.storage.set_trial_user_attr(self._trial_id(t.number), "best_iteration", iteration)
             self.storage.set_trial_user_attr(self._trial_id(t.number), "run_id", run_id)

@@ -345,3 +345,17 @@ def test_the_report_data_of_a_study(db: Database) -> None:
     assert importance_figure(data) is not None and validation_vs_target_figure(data) is not None
     assert "trial 1" in chosen_html(data) and "entropy_coef=0.01" in chosen_html(data)
     assert study_data(db, "no-such-study") is None
+
+
+def test_a_trial_value_ignores_snapshots_without_a_finite_validation_return() -> None:
+    from db.selection import SnapshotReturns
+    from orchestrator.tuning import trial_value
+
+    spec = parse_tune(TUNE, "study.yaml")
+
+    def snap(it: int, value: float) -> SnapshotReturns:
+        return SnapshotReturns(it, 1, it, None, {VALIDATION: value}, {VALIDATION: 2})
+
+    assert trial_value([snap(1, 5.0), snap(2, float("nan")), snap(3, 7.0)], spec) == (7.0, 3)
+    assert trial_value([snap(1, float("nan"))], spec) is None
+    assert trial_value([], spec) is None

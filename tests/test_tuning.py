@@ -359,3 +359,21 @@ def test_a_trial_value_ignores_snapshots_without_a_finite_validation_return() ->
     assert trial_value([snap(1, 5.0), snap(2, float("nan")), snap(3, 7.0)], spec) == (7.0, 3)
     assert trial_value([snap(1, float("nan"))], spec) is None
     assert trial_value([], spec) is None
+
+
+def test_the_report_of_a_study_has_its_tuning_section(db: Database, tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from orchestrator.cli import app
+
+    tuner, sched = start(db, TUNE.replace("pruner: {type: median, n_startup_trials: 2}", "pruner: none"))
+    for value in (0.0, 0.01, 0.5, 0.01):
+        tuner.study.enqueue_trial({"entropy_coef": value})
+    sched.run()
+    out = tmp_path / "r.html"
+    result = CliRunner().invoke(app, ["report", "study", "-o", str(out), "--db", db.url])
+    assert result.exit_code == 0, result.output
+    page = out.read_text()
+    assert "id='tuning'" in page and "Tuning: study study" in page
+    assert "Parameter importances" in page and "Validation vs held-out return per trial" in page
+    assert "Chosen configuration: trial 1" in page

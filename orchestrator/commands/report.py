@@ -81,21 +81,24 @@ def report_command(
     )
     settings = settings_from(db, store)
     database = existing_database(settings)
+    sections, extras = None, None
     try:
         loaded = []
         for name in experiments:
             with naming_experiment(database, settings, name), database.session() as s:
                 loaded.append(experiment_results(s, name))
         results = combine(loaded)
+        from orchestrator.tuning_report import with_tuning
+
+        sections, extras = with_tuning(database, experiments, sections, extras)
     finally:
         database.dispose()
-    sections, extras = None, None
     if videos:
         from orchestrator.report import DEFAULT_SECTIONS, add_section
         from orchestrator.report.videos import VIDEO_SECTION, best_snapshot_videos
 
-        sections = add_section(DEFAULT_SECTIONS, VIDEO_SECTION, before="transfer")
-        extras = {"videos": best_snapshot_videos(results, settings.store_url)}
+        sections = add_section(sections or DEFAULT_SECTIONS, VIDEO_SECTION, before="transfer")
+        extras = {**(extras or {}), "videos": best_snapshot_videos(results, settings.store_url)}
     kwargs = {"sections": sections} if sections is not None else {}
     page = build_report(
         results, threshold=threshold, reps=reps, x=x, table_options=options, extras=extras, **kwargs

@@ -90,9 +90,9 @@ def ensure_evaluations(
                     purpose=budget.purpose,
                 )
     if not _complete(database, experiment, validation, targets, budgets):
-        if _live(database, experiment):
+        if scheduler_alive(database, experiment):
             while not _complete(database, experiment, validation, targets, budgets):
-                if not _live(database, experiment):
+                if not scheduler_alive(database, experiment):
                     break
                 time.sleep(POLL_S)
         else:
@@ -116,7 +116,8 @@ def _complete(
     return not any(missing(val, validation).values()) and not any(missing(full, targets).values())
 
 
-def _live(database: Database, experiment: str) -> bool:
+def scheduler_alive(database: Database, experiment: str) -> bool:
+    """Whether a live scheduler holds the experiment's lease."""
     from db.lease import holder
     from db.queries import get_experiment
 

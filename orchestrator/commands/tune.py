@@ -54,4 +54,10 @@ def tune_command(
         if not json_output:
             console.print(f"the study is finished; `orch status {spec.name}` shows its result")
         return
+    from orchestrator.selecting_jobs import scheduler_alive
+
+    if not outcome.created and scheduler_alive(database, spec.name):
+        if not json_output:
+            console.print(f"its scheduler is working on it; `orch status {spec.name}` shows its progress")
+        return
     _start_scheduler(database, settings, spec.name, wait=wait, quiet=json_output, train_cpus=train_cpus)

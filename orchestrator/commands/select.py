@@ -10,6 +10,7 @@ from rich.table import Table
 from orchestrator.commands.common import (
     DbOption,
     StoreOption,
+    existing_database,
     out_console,
     print_json,
     settings_from,
@@ -72,7 +73,6 @@ def select_command(
     held-out targets: the pick's return, the last and the source-best snapshot's, the oracle's, regrets."""
     from db.queries import experiment_summaries
     from db.selection import selection_buffer
-    from db.session import Database
     from orchestrator.selecting import build_selection
     from orchestrator.selection import BY
     from orchestrator.spec import EvaluateSpec
@@ -87,7 +87,7 @@ def select_command(
                 f"--validation {v} is also a held-out target", hint="validation and held-out targets differ"
             )
     settings = settings_from(db, store)
-    database = Database(settings.db_url)
+    database = existing_database(settings)
     with database.session() as s:
         names = [x.name for x in experiment_summaries(s)]
     if experiment not in names:

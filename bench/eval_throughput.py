@@ -1,4 +1,4 @@
-"""Evaluation throughput against raw MuJoCo stepping on all cores (DESIGN.md §4).
+"""Evaluation throughput against raw MuJoCo stepping on all cores (the targets are in BENCHMARKS.md).
 
     python bench/eval_throughput.py              # 20 Hopper snapshots x 32 seeds x 2048 steps (~4 min)
     python bench/eval_throughput.py --quick      # 256 steps per seed: about a minute

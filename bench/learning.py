@@ -1,4 +1,4 @@
-"""Does orch's PPO learn? Hopper for 1M env steps, two seeds, two configurations (DESIGN.md §4).
+"""Does orch's PPO learn? Hopper for 1M env steps, two seeds, two configurations.
 
     python bench/learning.py                    # both configs, seeds 0 1, 1M steps (hours on 2 cores)
     python bench/learning.py --quick            # a minute: checks the script, not the learning

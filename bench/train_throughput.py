@@ -1,4 +1,4 @@
-"""Training throughput against the physical limit and against Stable-Baselines3 (DESIGN.md §4).
+"""Training throughput against the physical limit and against Stable-Baselines3.
 
     python bench/train_throughput.py            # the record: ~3-5 minutes on 2 cores
     python bench/train_throughput.py --quick    # ~1 minute: checks the script, figures not for the record

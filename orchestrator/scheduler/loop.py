@@ -167,8 +167,8 @@ class Scheduler:
             max_eval_jobs=self.max_eval_jobs,
         )
         self.display.message(
-            f"scheduler pid {os.getpid()} on {socket.gethostname()}: {len(self.pending_runs)} runs to train, "
-            f"{len(self.queue)} evaluations queued, {cpus:g} CPUs"
+            f"scheduler pid {os.getpid()} on {socket.gethostname()}: runs to train {len(self.pending_runs)}, "
+            f"evaluations queued {len(self.queue)}, CPUs {cpus:g}"
         )
         try:
             for hook in self.hooks:

@@ -56,6 +56,7 @@ from orchestrator.scheduler.records import (
     RunStart,
     StopRequest,
 )
+from orchestrator.scheduler.rows import evaluation_row, finite, newest_verified_snapshot
 from orchestrator.spec import EvaluateSpec, configuration_labels
 
 if TYPE_CHECKING:  # annotations only: the workers' modules import torch
@@ -253,7 +254,7 @@ class Recorder:
             assert run is not None
             if run.status == RunStatus.CANCELLED:
                 return RunStatus.CANCELLED
-            last, skipped = _newest_verified_snapshot(s, run_id, verify or (lambda uri: None))
+            last, skipped = newest_verified_snapshot(s, run_id, verify or (lambda uri: None))
             resumed_at = last.iteration if last is not None else 0
             dropped: frozenset[int] = frozenset()
             if skipped:
@@ -311,7 +312,7 @@ class Recorder:
                         TrainMetric.phase == phase,
                     )
                 )
-                known = {k: _finite(r.metrics.get(k)) for k in TRAIN_METRIC_COLUMNS}
+                known = {k: finite(r.metrics.get(k)) for k in TRAIN_METRIC_COLUMNS}
                 extra = {k: v for k, v in r.metrics.items() if k not in TRAIN_METRIC_COLUMNS and k != "phase"}
                 s.add(
                     TrainMetric(
@@ -319,7 +320,7 @@ class Recorder:
                         iteration=r.iteration,
                         phase=phase,
                         timesteps=r.timesteps,
-                        extra_json=json.dumps({k: _finite(v) for k, v in extra.items()}) if extra else None,
+                        extra_json=json.dumps({k: finite(v) for k, v in extra.items()}) if extra else None,
                         **known,
                     )
                 )
@@ -338,7 +339,7 @@ class Recorder:
                         role=Role(snap.role),
                         iteration=snap.iteration,
                         timesteps=snap.timesteps,
-                        train_return=_finite(snap.train_return),
+                        train_return=finite(snap.train_return),
                         uri=snap.uri,
                         sha256=snap.sha256,
                         bytes=snap.bytes,
@@ -483,7 +484,7 @@ class Recorder:
                         evaluation_id=ev.id,
                         seed=e.seed,
                         episode=e.episode,
-                        return_=_finite(e.return_),
+                        return_=finite(e.return_),
                         length=int(e.length),
                         complete=bool(e.complete),
                     )
@@ -506,59 +507,3 @@ class Recorder:
                     )
                 )
         return RecordedEvaluations(written, failed, tuple(faults), tuple(records))
-
-
-def _newest_verified_snapshot(
-    s: Session, run_id: int, verify: Callable[[str], str | None]
-) -> tuple[Snapshot | None, list[str]]:
-    """The run's newest protagonist snapshot whose object verifies, and why each newer one does not."""
-    skipped: list[str] = []
-    for snap in s.scalars(
-        select(Snapshot)
-        .where(Snapshot.run_id == run_id, Snapshot.role == Role.PROTAGONIST)
-        .order_by(Snapshot.iteration.desc())
-    ):
-        why = verify(snap.uri)
-        if why is None:
-            return snap, skipped
-        skipped.append(f"iteration {snap.iteration}, sha256 {snap.sha256[:12]}: {why}")
-    return None, skipped
-
-
-def evaluation_row(res: SnapshotEvaluation, target_env_id: int) -> Evaluation:
-    """The `evaluations` row of a worker's result: NaN and inf become NULL, and the status says why."""
-    mean, std, length = _finite(res.mean_return), _finite(res.std_return), _finite(res.mean_length)
-    ev = Evaluation(
-        snapshot_id=res.snapshot_id,
-        target_env_id=target_env_id,
-        episodes=len(res.episodes),
-        mean_return=mean,
-        std_return=std,
-        mean_length=length,
-        status=EvaluationStatus.OK,
-        node=res.node,
-    )
-    if res.error is not None:
-        ev.status, ev.error = EvaluationStatus.FAILED, res.error[:2000]
-    elif mean is None or std is None:
-        returns = [e.return_ for e in res.episodes]
-        bad = [r for r in returns if _finite(r) is None]
-        nan = sum(1 for r in bad if r != r)
-        ev.status = EvaluationStatus.NON_FINITE
-        ev.error = (
-            f"{len(bad)} of {len(returns)} episode returns are not finite "
-            f"({nan} NaN, {len(bad) - nan} infinite)"
-            if bad
-            else f"the mean or std of the returns overflows (mean {res.mean_return}, std {res.std_return})"
-        )
-    return ev
-
-
-def _finite(value: object) -> float | None:
-    if value is None:
-        return None
-    try:
-        x = float(value)  # type: ignore[arg-type]
-    except (TypeError, ValueError):
-        return None
-    return x if x == x and x not in (float("inf"), float("-inf")) else None

@@ -248,7 +248,9 @@ def test_detached_scheduler_survives_its_terminal_and_resume_after_a_crash(workd
     os.kill(first["scheduler"]["pid"], signal.SIGKILL)  # the scheduler crashes mid-experiment
     _wait_for(lambda: not _pid_alive(first["scheduler"]["pid"]))
     resumed = _orch("resume", "detached", "--wait")
-    assert re.search(r"\b[12] runs? to continue", resumed.stdout)
+    # the runs still training when it died, or (if both had ended) the evaluations it had left
+    left = re.search(r"\b(\d+) runs? to continue, (\d+) evaluations? to do", resumed.stdout)
+    assert left is not None and int(left[1]) + int(left[2]) > 0, resumed.stdout
     final = _status("detached")
     assert final["status"] == "finished"
     assert final["runs_by_status"] == {"finished": 2}

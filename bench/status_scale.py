@@ -164,7 +164,7 @@ def _experiment(
     )
     conn.executemany(
         "INSERT INTO evaluations (id, snapshot_id, target_env_id, episodes, mean_return, std_return, "
-        "mean_length, created_at) VALUES (?, ?, ?, ?, 100.0, 10.0, 1000.0, ?)",
+        "mean_length, status, created_at) VALUES (?, ?, ?, ?, 100.0, 10.0, 1000.0, 'ok', ?)",
         evals,
     )
     conn.executemany(

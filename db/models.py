@@ -20,7 +20,7 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
-from db.store import Role as Role  # defined with the store, which the workers may import
+from db.roles import Role as Role
 
 SCHEMA_VERSION = 2
 

@@ -6,7 +6,6 @@ bytes, so a retried write is harmless and a read verifies what it got.
 
 from __future__ import annotations
 
-import enum
 import hashlib
 import json
 import posixpath
@@ -19,19 +18,9 @@ from safetensors.torch import load as load_safetensors
 from safetensors.torch import save as save_safetensors
 
 from db.objectfs import StoreError, StoreUnreachable, open_filesystem
+from db.roles import Role as Role  # the workers import it from here, the one part of db they may import
 
 SUFFIX = ".safetensors"
-
-
-class Role(enum.StrEnum):
-    """Whose policy a snapshot holds (and whose update a training phase is).
-
-    Defined here, with the store, because it is the one part of `db` the workers import: the
-    workers write snapshots per role, the database records them (`db.models` uses this type).
-    """
-
-    PROTAGONIST = "protagonist"
-    ADVERSARY = "adversary"
 
 
 class CorruptObjectError(StoreError):

@@ -458,3 +458,28 @@ def test_delete_asks_first_and_keeps_objects_other_experiments_use(project: Path
     db.dispose()
     assert orch("delete", "honest", "--yes").exit_code == 0
     assert _objects(project) == set()
+
+
+def test_json_is_indented_for_people_and_compact_when_large(capsys, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    from orchestrator.commands import common
+
+    common.print_json({"runs": [1, 2]})
+    small = capsys.readouterr().out
+    assert small.count("\n") > 1 and json.loads(small) == {"runs": [1, 2]}
+    monkeypatch.setattr(common, "COMPACT_JSON_BYTES", 10)
+    common.print_json({"runs": list(range(100))})
+    large = capsys.readouterr().out
+    assert large.count("\n") == 1 and json.loads(large) == {"runs": list(range(100))}
+
+
+def test_status_loads_neither_torch_nor_the_tuning_modules() -> None:
+    """`orch status` answers in about a second: its imports stay off torch, Optuna and SciPy."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys; import db.models, db.queries, orchestrator.commands.status; "
+        "print(sorted(m for m in ('torch', 'optuna', 'scipy') if m in sys.modules))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"

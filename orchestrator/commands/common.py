@@ -116,8 +116,15 @@ def naming_experiment(database: Database, settings: Settings, name: str) -> Iter
         raise unknown_experiment(database, settings, name) from None
 
 
+COMPACT_JSON_BYTES = 1_000_000
+"""past this size JSON output is written compact: the indented form needs Python's slow pure-Python encoder"""
+
+
 def print_json(data: Any) -> None:
-    sys.stdout.write(json.dumps(data, indent=2, default=str) + "\n")
+    text = json.dumps(data, default=str)
+    if len(text) <= COMPACT_JSON_BYTES:
+        text = json.dumps(data, indent=2, default=str)
+    sys.stdout.write(text + "\n")
 
 
 class _PlainFlags:

@@ -52,9 +52,7 @@ def status_command(
         with naming_experiment(database, settings, experiment or ""), database.session() as s:
             summaries = experiment_summaries(s, experiment, with_runs=experiment is not None)
         annotations = _annotations(database, [x.id for x in summaries])
-        from orchestrator.tuning_status import study_summaries
-
-        studies = study_summaries(database, [x.name for x in summaries])
+        studies = _studies(database, [x.name for x in summaries])
     finally:
         database.dispose()
     if json_output:
@@ -82,6 +80,20 @@ def status_command(
     for x in summaries:
         if status_text(x) == "interrupted":
             console.print(f"{x.name} was interrupted: `orch resume {x.name}` continues it", markup=False)
+
+
+def _studies(database, names: list[str]) -> dict[str, Any]:  # type: ignore[no-untyped-def]
+    """The studies among the experiments; the tuning modules (optuna, scipy) load only if there is one."""
+    from sqlalchemy import select
+
+    from db.models import TuningStudy
+
+    with database.session() as s:
+        if s.scalar(select(TuningStudy.experiment_id).limit(1)) is None:
+            return {}
+    from orchestrator.tuning_status import study_summaries
+
+    return study_summaries(database, names)
 
 
 def _print_summaries(

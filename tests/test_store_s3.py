@@ -13,8 +13,9 @@ from services import S3Server
 from db.objectfs import is_transient, storage_options
 from db.store import SnapshotStore, StoreError
 
-OUTAGE_S = 12.0
-"""longer than botocore's own retries of a refused connection (about 5 s), so ours must wait"""
+OUTAGE_S = 25.0
+"""longer than the libraries' own retries of a refused connection (botocore's and s3fs's together took
+up to ~12 s here), so that ours must wait"""
 
 
 @pytest.fixture

@@ -8,14 +8,24 @@ of that snapshot on a fixed target. The runs go through the paths training uses:
 stepping, the hand-written update with the critic's steps in an env process, SC-RARL's update of a
 policy alone, and the autograd update. A change that moves any bit of any of these fails here; a
 change meant to alter the numbers must say so and re-record them.
+
+The bits depend on the platform as well as on the code (MuJoCo's and numpy's arithmetic, torch's
+CPU kernels), so the hashes are recorded per platform fingerprint. On a platform with no record
+the test trains twice and requires the two to agree to the bit, and prints the hashes to record
+(`pytest -s`).
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import platform
+from collections.abc import Callable
+from functools import cache
 from pathlib import Path
 
+import mujoco
+import numpy
 import pytest
 import torch
 
@@ -30,13 +40,49 @@ RARL = TrainConfig(**SHORT, algorithm="rarl", total_timesteps=3 * 2 * 16 * 64)
 SC_RARL = TrainConfig(**SHORT, algorithm="sc-rarl", total_timesteps=3 * 2 * 16 * 64, curriculum="last_t")
 TIMES = ("steps_per_s", "rollout_s", "update_s")
 
-RECORDED = {  # at c16c4c4, on Linux x86-64 with torch as installed
-    "ppo": "9edb3b583729a00f88598bd570950f7e37562ab0ec581e0afa6287a3421566d6",
-    "ppo-autograd": "65740810d7134daf5d75dfab622fd3610db2a5fb71366c77d12a79a4087c0034",
-    "rarl": "6cb65aac3456d99a5100d22f8ff5c3552c97c3882c6bb57cf617dc4fb041397e",
-    "sc-rarl": "56773734d1a432e3873871fbb857bb8138a363228f6d0493ba779ecefeb27dd6",
-    "evaluation": "6ff18b88de5a8f411d975cdde79e804e8bfc10f1f9c169126e6f24f977f6b9e5",
+RECORDED: dict[str, dict[str, str]] = {
+    # recorded at c16c4c4's numbers, re-recorded when MuJoCo 4.2 moved them
+    "AMD EPYC, x86_64, AVX2, torch 2.13.0+cpu, numpy 2.4, mujoco 4.2": {
+        "ppo": "f4527543cb2806fcad6bcef9198eaf803e66e2cb2bcb66eea37c33caa4eb6033",
+        "ppo-autograd": "6f5bb3f98066412552091cd98ed1e024d58f5ba887917913cecdf36664c1b320",
+        "rarl": "a7407833baad9a32a9ce155aad34586700834836ff60ab69be17b91a6117465b",
+        "sc-rarl": "5f5256e5042a35599ca19d26e6b0218812135d10ba24bab842705c7a46311d66",
+        "evaluation": "76fbf5ae076158af3bb2d712fe06379662ea2c39698a6a705816dffcc1f4c02b",
+    },
 }
+
+
+def _minor(version: str) -> str:
+    return ".".join(version.split(".")[:2])
+
+
+@cache
+def platform_fingerprint() -> str:
+    """What the recorded bits depend on besides the code: CPU, its vector unit as torch uses it,
+    and the versions of torch, numpy and MuJoCo."""
+    cpu = platform.processor() or platform.machine()
+    try:
+        names = [ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
+                 if ln.startswith("model name")]  # fmt: skip
+        cpu = names[0] if names else cpu
+    except OSError:
+        pass
+    return ", ".join((
+        cpu, platform.machine(), torch.backends.cpu.get_cpu_capability(), f"torch {torch.__version__}",
+        f"numpy {_minor(numpy.__version__)}", f"mujoco {_minor(mujoco.__version__)}",
+    ))  # fmt: skip
+
+
+def check(compute: Callable[[int], dict[str, str]]) -> None:
+    """`compute(attempt)` gives named hashes: each equal to this platform's record or, where there is
+    none, to a second computation's (and printed, to be recorded)."""
+    digests = compute(0)
+    recorded = RECORDED.get(platform_fingerprint(), {})
+    if all(name in recorded for name in digests):
+        assert digests == {name: recorded[name] for name in digests}, platform_fingerprint()
+        return
+    print(f"\nnot recorded for {platform_fingerprint()!r}: {digests}")
+    assert compute(1) == digests, f"two identical runs differ on {platform_fingerprint()}"
 
 
 def state_hash(
@@ -75,20 +121,27 @@ def two_env_processes(monkeypatch: pytest.MonkeyPatch) -> None:
 
 @pytest.mark.usefixtures("two_env_processes")
 def test_ppo_training_and_evaluation_are_unchanged(tmp_path: Path) -> None:
-    store_url = f"file://{tmp_path / 'store'}"
-    digest, uri = run(PPO, store_url)
-    evaluation = evaluate(store_url, [SnapshotToEvaluate(1, uri)], "hopper?torso_mass=6", 3, 300)
-    rows = [(e.seed, e.episode, e.return_.hex(), e.length, e.complete) for e in evaluation[0].episodes]
-    assert digest == RECORDED["ppo"]
-    assert hashlib.sha256(repr(rows).encode()).hexdigest() == RECORDED["evaluation"]
+    def ppo_and_evaluation(attempt: int) -> dict[str, str]:
+        store_url = f"file://{tmp_path / str(attempt) / 'store'}"
+        digest, uri = run(PPO, store_url)
+        evaluation = evaluate(store_url, [SnapshotToEvaluate(1, uri)], "hopper?torso_mass=6", 3, 300)
+        rows = [(e.seed, e.episode, e.return_.hex(), e.length, e.complete) for e in evaluation[0].episodes]
+        return {"ppo": digest, "evaluation": hashlib.sha256(repr(rows).encode()).hexdigest()}
+
+    check(ppo_and_evaluation)
 
 
 @pytest.mark.usefixtures("two_env_processes")
 def test_ppo_training_by_autograd_is_unchanged(tmp_path: Path) -> None:
-    assert run(PPO, f"file://{tmp_path / 'store'}", backend="autograd")[0] == RECORDED["ppo-autograd"]
+    check(lambda n: {"ppo-autograd": run(PPO, f"file://{tmp_path / str(n)}", backend="autograd")[0]})
 
 
 @pytest.mark.usefixtures("two_env_processes")
 @pytest.mark.parametrize("config", [RARL, SC_RARL], ids=lambda c: c.algorithm)
 def test_rarl_training_is_unchanged(tmp_path: Path, config: TrainConfig) -> None:
-    assert run(config, f"file://{tmp_path / 'store'}")[0] == RECORDED[config.algorithm]
+    check(lambda n: {config.algorithm: run(config, f"file://{tmp_path / str(n)}")[0]})
+
+
+def test_the_fingerprint_names_cpu_vector_unit_and_versions() -> None:
+    parts = platform_fingerprint().split(", ")
+    assert len(parts) == 6 and parts[3].startswith("torch ") and parts[5].startswith("mujoco ")

@@ -67,7 +67,8 @@ def _change_waist(spec: mujoco.MjSpec, morphology: str) -> float:
         shift = WAIST_SEGMENT
         extra = torso.add_geom()
         for attr in _GEOM_ATTRS:
-            setattr(extra, attr, getattr(uwaist, attr))
+            if hasattr(uwaist, attr):  # MuJoCo 4.2 dropped solmix from MjsGeom
+                setattr(extra, attr, getattr(uwaist, attr))
         extra.name = "uwaist2"
         fromto = np.array(uwaist.fromto, dtype=float)
         fromto[[2, 5]] -= WAIST_SEGMENT

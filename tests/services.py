@@ -167,6 +167,8 @@ class TcpProxy:
         self._lock = threading.Lock()
 
     def resume(self) -> None:
+        if self._listener is not None:
+            return
         listener = socket.socket()
         listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         listener.bind(("127.0.0.1", self.port))

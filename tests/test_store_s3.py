@@ -24,11 +24,12 @@ def s3_store(s3: S3Server, monkeypatch: pytest.MonkeyPatch) -> SnapshotStore:
     return SnapshotStore(f"s3://{s3.new_bucket()}/prefix")
 
 
-def _back_after(s3: S3Server, seconds: float) -> threading.Thread:
+def _back_after(s3: S3Server, seconds: float) -> threading.Timer:
     s3.stop()
-    thread = threading.Thread(target=lambda: (time.sleep(seconds), s3.start()), daemon=True)
-    thread.start()
-    return thread
+    timer = threading.Timer(seconds, s3.start)
+    timer.daemon = True
+    timer.start()
+    return timer
 
 
 def test_store_calls_wait_for_the_server_and_succeed(
@@ -62,8 +63,9 @@ def test_an_unreachable_store_gives_up_after_its_patience(
         with pytest.raises(StoreError, match="unreachable"):
             impatient.get(obj.uri)
     finally:
+        back.cancel()  # or it brings the server back again, in a later test
+        back.join()
         s3.start()
-        back.join(0)
 
 
 def test_a_missing_object_is_not_retried(s3_store: SnapshotStore) -> None:

@@ -303,6 +303,26 @@ class RayCluster:
     temp_dirs: list[Path]
     procs: list[subprocess.Popen]
     node_ids: list[str]
+    dashboard: str | None = None
+    """the job server's URL (`ray job submit --address`), where the head runs its dashboard"""
+
+    def raylets(self) -> dict[str, tuple[int, int]]:
+        """Each live node's (index in `temp_dirs`, raylet pid), by node id: the head is index 0.
+
+        Read from the raylets' command lines (`--node_id=`, `--session_dir=` under the node's temp dir).
+        """
+        found = {}
+        for cmdline_file in Path("/proc").glob("[0-9]*/cmdline"):
+            with contextlib.suppress(OSError):
+                args = cmdline_file.read_bytes().decode(errors="replace").split("\0")
+                if not args or Path(args[0]).name != "raylet":
+                    continue
+                flags = dict(a[2:].split("=", 1) for a in args if a.startswith("--") and "=" in a)
+                session = Path(flags.get("session_dir", "/"))
+                for index, temp in enumerate(self.temp_dirs):
+                    if session.is_relative_to(temp) and "node_id" in flags:
+                        found[flags["node_id"]] = (index, int(cmdline_file.parent.name))
+        return found
 
     def log_text(self) -> str:
         """Everything the nodes' workers wrote to their logs."""
@@ -355,8 +375,11 @@ def _stop(procs: list[subprocess.Popen]) -> None:
 
 
 @contextlib.contextmanager
-def ray_cluster(nodes: int = 2, cpus_per_node: int = 1) -> Iterator[RayCluster]:
-    """`nodes` Ray nodes on this machine, each with `cpus_per_node` CPUs and its own temp dir."""
+def ray_cluster(
+    nodes: int = 2, cpus_per_node: int = 1, *, head_cpus: int | None = None, dashboard: bool = False
+) -> Iterator[RayCluster]:
+    """`nodes` Ray nodes on this machine, each with `cpus_per_node` CPUs (the head `head_cpus` if given)
+    and its own temp dir; with `dashboard`, the head runs Ray's dashboard and job server."""
     if shutil.which("ray") is None and not (Path(sys.executable).parent / "ray").exists():
         unavailable("the `ray` command is not installed")
     base = Path(tempfile.mkdtemp(prefix="orch-ray-", dir="/tmp"))  # Ray's socket paths must stay short
@@ -367,18 +390,41 @@ def ray_cluster(nodes: int = 2, cpus_per_node: int = 1) -> Iterator[RayCluster]:
     procs: list[subprocess.Popen] = []
     temp_dirs = [base / f"node{i}" for i in range(nodes)]
     try:
-        resources = ("--num-cpus", str(cpus_per_node), "--node-ip-address", "127.0.0.1")
-        head_args = ("--head", "--port", str(port), "--include-dashboard=false", *resources)
+
+        def resources(cpus: int) -> tuple[str, ...]:
+            # the agent's port is fixed by default: another cluster on this machine may hold it
+            own_ports = ("--dashboard-agent-listen-port", str(free_port()))
+            return ("--num-cpus", str(cpus), "--node-ip-address", "127.0.0.1", *own_ports)
+
+        head_cpus = cpus_per_node if head_cpus is None else head_cpus
+        head_args = ["--head", "--port", str(port), *resources(head_cpus)]
+        head_args += ["--ray-client-server-port", str(free_port())]
+        dashboard_port = free_port()
+        if dashboard:
+            head_args += ["--include-dashboard=true", "--dashboard-host", "127.0.0.1"]
+            head_args += ["--dashboard-port", str(dashboard_port)]
+        else:
+            head_args.append("--include-dashboard=false")
         procs.append(_ray_start(*head_args, temp_dir=temp_dirs[0], env=env))
         if not wait_for_port(port, 120, procs[0]):
             raise RuntimeError(f"the Ray head did not start: {(base / 'node0.log').read_text()[-2000:]}")
+        if dashboard and not wait_for_port(dashboard_port, 180, procs[0]):
+            raise RuntimeError(f"Ray's dashboard did not start: {(base / 'node0.log').read_text()[-2000:]}")
         for temp in temp_dirs[1:]:
-            procs.append(_ray_start(f"--address={address}", *resources, temp_dir=temp, env=env))
+            procs.append(
+                _ray_start(f"--address={address}", *resources(cpus_per_node), temp_dir=temp, env=env)
+            )
         node_ids = _alive_nodes(address, nodes, 180)
         if len(node_ids) < nodes:
             logs = "".join((base / f"node{i}.log").read_text()[-1000:] for i in range(nodes))
             raise RuntimeError(f"{len(node_ids)} of {nodes} Ray nodes came up: {logs}")
-        yield RayCluster(address=address, temp_dirs=temp_dirs, procs=procs, node_ids=node_ids)
+        yield RayCluster(
+            address=address,
+            temp_dirs=temp_dirs,
+            procs=procs,
+            node_ids=node_ids,
+            dashboard=f"http://127.0.0.1:{dashboard_port}" if dashboard else None,
+        )
     finally:
         _stop(procs)
         shutil.rmtree(base, ignore_errors=True)

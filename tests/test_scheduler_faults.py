@@ -225,3 +225,47 @@ def test_a_diverging_run_fails_at_once_and_the_rest_of_the_grid_goes_on(
     assert rows(db, "SELECT count(*) FROM evaluations") == [(4,)], "seed 0's snapshots are all evaluated"
     assert any("not retried" in line for line in display.lines)
     assert rows(db, "SELECT count(*) FROM snapshots") == [(2,)], "no snapshot of the diverged run"
+
+
+class VanishingBackend(InProcessBackend):
+    """A backend that goes away once its first iteration is done: afterwards nothing completes (as
+    `ray.wait` only times out once Ray is stopped under its driver) and the liveness check fails."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.gone = False
+        self.checks = 0
+
+    def wait(self, futures, timeout):  # type: ignore[no-untyped-def]
+        if self.gone:
+            return []
+        ready = super().wait(futures, timeout)
+        self.gone = True
+        return ready
+
+    def alive(self) -> bool:
+        self.checks += 1
+        return not self.gone
+
+
+def test_a_backend_that_dies_stops_the_scheduler_as_interrupted(setup: tuple[Database, Settings]) -> None:
+    from orchestrator.scheduler.backend import BackendDeadError
+
+    db, settings = setup
+    backend = VanishingBackend()
+    display = Messages()
+    scheduler = Scheduler(db, settings, "faults", display=display, backend=backend)
+    scheduler.liveness.dead_after_s = 0.1  # two failed checks, a heartbeat apart
+    with pytest.raises(BackendDeadError, match="has not answered"):
+        scheduler.run()
+    assert backend.checks >= 2
+    assert {s for (s,) in rows(db, "SELECT status FROM runs")} == {"pending"}, "runs go back to pending"
+    with db.session() as s:
+        summary = experiment_summaries(s, "faults")[0]
+    assert summary.scheduler is not None and not summary.scheduler.alive
+    assert summary.effective_status == "interrupted"
+    assert any("orch resume faults" in line for line in display.lines)
+
+    assert run(db, settings, InProcessBackend()) == "finished"  # a resume loses nothing
+    assert rows(db, "SELECT count(*), count(DISTINCT run_id || '-' || iteration) FROM snapshots") == [(4, 4)]
+    assert rows(db, "SELECT count(*) FROM evaluations") == [(8,)]

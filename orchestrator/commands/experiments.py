@@ -28,6 +28,13 @@ TrainCpusOption = typer.Option(
     min=1,
     help="CPUs per training job: its envs step in that many processes (evaluation jobs take 1 each).",
 )
+AddressOption = typer.Option(
+    None,
+    "--address",
+    help="Run the scheduler on this Ray cluster as a Ray job: its job server (dashboard) address, "
+    "http://HEAD:8265 or HEAD:8265, as `ray job submit --address` takes it.",
+    show_default=False,
+)
 
 
 def _database(settings: Settings):  # type: ignore[no-untyped-def]
@@ -53,6 +60,7 @@ def submit_command(
     ),
     json_output: bool = typer.Option(False, "--json", help="Print the outcome as JSON."),
     train_cpus: int = TrainCpusOption,
+    address: str | None = AddressOption,
     db: str | None = DbOption,
     store: str | None = StoreOption,
 ) -> None:
@@ -65,25 +73,25 @@ def submit_command(
     if dry_run:
         _dry_run(spec, settings, notes, json_output=json_output)
         return
+    cluster = _cluster(address, settings, wait=wait)  # before anything is written
 
     from orchestrator.experiments import record_grid
 
     database = _database(settings)
     outcome = record_grid(database, spec)
     console = out_console()
-    if json_output:
-        print_json(
-            {
-                "experiment": outcome.experiment,
-                "database": settings.db_url,
-                "created": outcome.created,
-                "new_runs": outcome.new_runs,
-                "existing_runs": outcome.existing_runs,
-                "new_targets": outcome.new_targets,
-                "notes": notes,
-            }
-        )
-    else:
+    summary = {
+        "experiment": outcome.experiment,
+        "database": settings.db_url,
+        "created": outcome.created,
+        "new_runs": outcome.new_runs,
+        "existing_runs": outcome.existing_runs,
+        "new_targets": outcome.new_targets,
+        "notes": notes,
+    }
+    if json_output and (cluster is None or not outcome.changed):
+        print_json(summary)
+    elif not json_output:
         for note in notes:
             console.print(note, markup=False)
         if outcome.created:
@@ -105,7 +113,11 @@ def submit_command(
         if not json_output:
             _say_whats_next(database, settings, spec.name)
         return
-    _start_scheduler(database, settings, spec.name, wait=wait, quiet=json_output, train_cpus=train_cpus)
+    job = _start_scheduler(
+        database, settings, spec.name, wait=wait, quiet=json_output, train_cpus=train_cpus, cluster=cluster
+    )
+    if json_output and job is not None:  # the JSON waits for the job's id
+        print_json({**summary, "ray_job": {"id": job.job_id, "address": job.address}})
 
 
 def rounding_notes(spec) -> list[str]:  # type: ignore[no-untyped-def]
@@ -225,11 +237,54 @@ def _pid_alive(pid: int) -> bool:
         return True
 
 
+def _cluster(address: str | None, settings: Settings, *, wait: bool):  # type: ignore[no-untyped-def]
+    """With --address: the cluster's job server, checked to be there (exit 2 if not); else None."""
+    if address is None:
+        return None
+    from orchestrator.errors import BadInputError
+    from orchestrator.scheduler.cluster import check_reachable_settings, connect, normalise_address
+
+    if wait:
+        raise BadInputError(
+            "--wait runs the scheduler here and --address runs it on the cluster: give one of them",
+            hint="with --address, `orch status EXPERIMENT --watch` follows the experiment from here",
+        )
+    url = normalise_address(address)
+    check_reachable_settings(settings)
+    return url, connect(url)
+
+
 def _start_scheduler(  # type: ignore[no-untyped-def]
-    database, settings: Settings, name: str, *, wait: bool, quiet: bool = False, train_cpus: int = 1
-) -> None:
+    database,
+    settings: Settings,
+    name: str,
+    *,
+    wait: bool,
+    quiet: bool = False,
+    train_cpus: int = 1,
+    cluster=None,
+):  # type: ignore[no-untyped-def]
+    """Start the experiment's scheduler: here (--wait), detached here, or as a Ray job (its `RayJob`)."""
     _refuse_if_running(database, name)
     console = out_console()
+    if cluster is not None:
+        from orchestrator.scheduler.cluster import submit_scheduler
+
+        address, client = cluster
+        job, started = submit_scheduler(client, address, settings, name, train_cpus=train_cpus)
+        if not started:
+            err_console().print(
+                f"the Ray job {job.job_id} has not started its scheduler yet; "
+                f"`ray job status --address {address} {job.job_id}` says why",
+                markup=False,
+            )
+        if not quiet:
+            console.print(f"scheduler submitted as Ray job {job.job_id} on {address}", markup=False)
+            console.print(f"its output: `{job.logs_command}`", markup=False)
+            console.print(
+                f"follow it with `orch status {name}`; results go to {settings.db_url}", markup=False
+            )
+        return job
     if not wait:
         from orchestrator.scheduler import spawn_detached
 
@@ -237,7 +292,7 @@ def _start_scheduler(  # type: ignore[no-untyped-def]
         if not quiet:
             console.print(f"scheduler started in the background; log: {log_path}")
             console.print(f"follow it with `orch status {name}`; results go to {settings.db_url}")
-        return
+        return None
 
     from orchestrator.progress import RichDisplay
     from orchestrator.scheduler import Scheduler
@@ -256,6 +311,7 @@ def _start_scheduler(  # type: ignore[no-untyped-def]
         _print_results_location(settings, name, status)
     if status != "finished":
         raise typer.Exit(1)
+    return None
 
 
 def _print_results_location(settings: Settings, name: str, status: str) -> None:
@@ -276,6 +332,7 @@ def resume_command(
         help="Also train this run again (even if it finished) from its last snapshot before the first "
         "one that does not verify; repeatable.",
     ),
+    address: str | None = AddressOption,
     db: str | None = DbOption,
     store: str | None = StoreOption,
 ) -> None:
@@ -287,6 +344,7 @@ def resume_command(
     database = existing_database(settings)
     with naming_experiment(database, settings, experiment):
         _refuse_if_running(database, experiment)
+    cluster = _cluster(address, settings, wait=wait)  # before anything is written
     console = out_console()
     for run_id in run:
         retrain = retrain_run(database, experiment, run_id, SnapshotStore(settings.store_url).verify)
@@ -302,7 +360,7 @@ def resume_command(
     console.print(
         f"experiment {experiment}: {plural(runs, 'run')} to continue, {plural(evals, 'evaluation')} to do"
     )
-    _start_scheduler(database, settings, experiment, wait=wait, train_cpus=train_cpus)
+    _start_scheduler(database, settings, experiment, wait=wait, train_cpus=train_cpus, cluster=cluster)
 
 
 @shows_errors

@@ -20,6 +20,7 @@ from orchestrator.commands.common import (
 )
 from orchestrator.commands.tables import print_table
 from orchestrator.errors import BadInputError
+from orchestrator.scheduler.cluster import RayJob
 
 ENDED = ("finished", "failed", "cancelled", "interrupted")
 
@@ -58,7 +59,7 @@ def status_command(
     if json_output:
         data = [
             {
-                **x.to_dict(),
+                **_with_ray_job(x.to_dict()),
                 **annotations.get(x.id, {"tags": [], "notes": []}),
                 **({"study": studies[x.name].to_dict()} if x.name in studies else {}),
             }
@@ -155,11 +156,25 @@ def _print_runs(console: Console, x: Any, annotation: dict[str, Any]) -> None:
         console.print(f"note{where} {note['created_at'][:16]}: {note['text']}", markup=False)
     if x.scheduler is not None:
         sched = x.scheduler
+        job = RayJob.parse(sched.log_path)
+        if job is not None:
+            where = f"; Ray job {job.job_id}, its output: `{job.logs_command}`"
+        else:
+            where = f"; log: {sched.log_path}" if sched.log_path else ""
         console.print(
             f"scheduler pid {sched.pid} on {sched.host}, last heartbeat {sched.heartbeat_age_s:.0f}s ago"
-            + (f"; log: {sched.log_path}" if sched.log_path else ""),
+            + where,
             markup=False,
         )
+
+
+def _with_ray_job(summary: dict[str, Any]) -> dict[str, Any]:
+    """The summary's scheduler with the Ray job it runs as (None for a scheduler started otherwise)."""
+    sched = summary.get("scheduler")
+    if isinstance(sched, dict):
+        job = RayJob.parse(sched.get("log_path"))
+        sched["ray_job"] = None if job is None else {"id": job.job_id, "address": job.address}
+    return summary
 
 
 def _snapshot_tag_lines(annotation: dict[str, Any]) -> list[str]:
@@ -232,7 +247,8 @@ def scheduler_text(sched: Any) -> str:
     if sched is None:
         return "never started"
     if sched.alive:
-        return f"alive (pid {sched.pid})"
+        job = RayJob.parse(sched.log_path)
+        return f"alive (pid {sched.pid}" + (f", Ray job {job.job_id})" if job else ")")
     if sched.stopped_at is not None:
         return "stopped"
     return f"dead (no heartbeat for {sched.heartbeat_age_s:.0f}s)"

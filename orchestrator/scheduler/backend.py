@@ -14,11 +14,18 @@ import socket
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any, Generic, Protocol, TypeVar
 
+from orchestrator.errors import OrchError
+
 if TYPE_CHECKING:  # annotations only: the workers' modules import torch
     from workers.evaluate import SnapshotEvaluation, SnapshotToEvaluate
     from workers.train import IterationResult, TrainConfig
 
 T = TypeVar("T", covariant=True)
+
+ALIVE_TIMEOUT_S = 3.0
+"""how long `RayBackend.alive` waits for Ray's control store (GCS) to answer"""
+DEAD_AFTER_S = 15.0
+"""a backend that fails its liveness check for this long is gone"""
 
 
 class Future(Generic[T]):
@@ -94,6 +101,34 @@ class Backend(Protocol):
     def node(self) -> str:
         """Where the scheduler itself runs (host and backend node id)."""
         ...
+
+    def alive(self) -> bool:
+        """Whether the compute can still be reached (a check of a few seconds at most)."""
+        ...
+
+
+class BackendDeadError(OrchError):
+    """The backend's compute went away under the scheduler (Ray stopped, the node it runs on lost)."""
+
+
+class LivenessWatch:
+    """Raises BackendDeadError once the backend has failed every liveness check for `dead_after_s`."""
+
+    def __init__(self, backend: Backend, dead_after_s: float = DEAD_AFTER_S) -> None:
+        self.backend = backend
+        self.dead_after_s = dead_after_s
+        self.failing_since: float | None = None
+
+    def check(self, now: float) -> None:
+        if self.backend.alive():
+            self.failing_since = None
+            return
+        if self.failing_since is None:
+            self.failing_since = now
+        elif now - self.failing_since >= self.dead_after_s:
+            raise BackendDeadError(
+                f"the compute backend has not answered for {now - self.failing_since:.0f}s"
+            )
 
 
 class RayBackend:
@@ -184,6 +219,28 @@ class RayBackend:
 
     def node(self) -> str:
         return node_name()
+
+    def alive(self) -> bool:
+        """Ray's control store answers and counts this process's node alive.
+
+        Once Ray is stopped under a driver, `ray.wait` only ever times out: this is how the scheduler
+        tells a dead cluster from a quiet one.
+        """
+        import ray
+
+        if not ray.is_initialized():
+            return False
+        try:
+            from ray._private.worker import global_worker
+
+            me = ray.get_runtime_context().get_node_id()
+            nodes = global_worker.gcs_client.get_all_node_info(timeout=ALIVE_TIMEOUT_S)
+        except Exception:
+            return False
+        for node_id, info in nodes.items():
+            if node_id.hex() == me:
+                return bool(info.state == type(info).ALIVE)
+        return False
 
 
 def node_name() -> str:

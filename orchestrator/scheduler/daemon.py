@@ -16,7 +16,7 @@ from db.models import ExperimentStatus
 from db.queries import get_experiment
 from db.session import Database
 from orchestrator.errors import OrchError
-from orchestrator.scheduler.backend import Backend
+from orchestrator.scheduler.backend import Backend, BackendDeadError
 from orchestrator.scheduler.loop import Scheduler
 from orchestrator.scheduler.registry import hooks_for
 from orchestrator.settings import Settings
@@ -130,4 +130,7 @@ def main(argv: list[str] | None = None, *, backend: Backend | None = None) -> in
     except LeaseLostError as exc:
         print(f"error: {exc}", flush=True)
         return EXIT_LEASE_LOST
+    except BackendDeadError as exc:  # the runs went back to pending: `orch resume` continues them
+        print(f"error: {exc}", flush=True)
+        return 1
     return 0 if status == ExperimentStatus.FINISHED.value else 1

@@ -181,6 +181,9 @@ class InProcessBackend:
     def node(self) -> str:
         return NODE
 
+    def alive(self) -> bool:
+        return True
+
 
 def _actor(trainer: TrainerHandle) -> InProcessTrainer:
     assert isinstance(trainer, InProcessTrainer), "a handle from another backend"

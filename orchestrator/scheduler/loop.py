@@ -22,7 +22,14 @@ from db.models import PROTOCOL, ExperimentStatus, RunStatus
 from db.queries import RequestedEvaluation
 from db.session import Database, reconnecting
 from orchestrator.additions import Budget
-from orchestrator.scheduler.backend import Backend, Future, RayBackend, TrainerHandle
+from orchestrator.scheduler.backend import (
+    Backend,
+    BackendDeadError,
+    Future,
+    LivenessWatch,
+    RayBackend,
+    TrainerHandle,
+)
 from orchestrator.scheduler.control import Control
 from orchestrator.scheduler.display import Display, LogDisplay
 from orchestrator.scheduler.evalqueue import EvalBatch, Queue
@@ -105,6 +112,7 @@ class Scheduler:
         self.evaluate = EvaluateSpec()
         self.cancelled = False
         self._last_beat = 0.0
+        self.liveness = LivenessWatch(self.backend)
         self._last_run_id = 0
         self._last_request_id = 0
         self._stops_due = False
@@ -202,6 +210,13 @@ class Scheduler:
         except KeyboardInterrupt:  # runs in flight go back to pending: `orch resume` continues them
             self._stop_all(RunStatus.PENDING)
             self.recorder.mark_stopped()
+            raise
+        except BackendDeadError as exc:  # its jobs are gone with it: nothing to stop there
+            self.recorder.stop_runs([job.run_id for job in self.training.values()], RunStatus.PENDING)
+            self.training.clear()
+            self.evaluating.clear()
+            self.recorder.mark_stopped()
+            self.display.message(f"stopping: {exc}; `orch resume {self.name}` continues once it is back")
             raise
         finally:
             self.backend.shutdown()
@@ -387,6 +402,7 @@ class Scheduler:
         if now - self._last_beat < HEARTBEAT_EVERY_S:
             return
         self._last_beat = now
+        self.liveness.check(now)
         self._poll()
         self._stops_due = True
 

@@ -144,7 +144,7 @@ def _running_on_worker(x: Experiment, head: str) -> tuple[int, str, int] | None:
         x.db,
         "SELECT id, node, iterations_done FROM runs WHERE status = 'running' AND iterations_done >= 1 "
         "AND iterations_done <= :most ORDER BY iterations_done",
-        most=ITERATIONS - 6,
+        most=ITERATIONS - 4,
     )
     for run_id, node, done in rows:
         for node_id, (index, _) in x.cluster.raylets().items():
@@ -222,6 +222,8 @@ def test_the_scheduler_as_a_ray_job_survives_a_dead_node_and_its_own_death(
         assert attempts >= 1, f"run {run_id}'s training job failed with its node\n{x.state()}"
         nodes = {n for (n,) in _rows(db, "SELECT DISTINCT node FROM evaluations")}
         assert not any(n.endswith("/" + head[:12]) for n in nodes if n), "the head runs no jobs"
+        shown = x.state()  # what a failed wait shows
+        assert "runs (id, status, node" in shown and f"Ray job {second_job}" in shown, shown
     elapsed = time.monotonic() - started
 
     keys = [r.key for r in grid.runs]

@@ -3,7 +3,8 @@
 Its parts, one job each:
 
 - `loop`: the event loop (`Scheduler`), which starts jobs, waits for results and hands them on;
-- `backend`: where jobs run, the `Backend` protocol and `RayBackend` (local Ray or a cluster);
+- `backend`: where jobs run, the `Backend` protocol and `RayBackend` (local Ray or a cluster), and
+  `LivenessWatch`, which stops the scheduler (`BackendDeadError`) once the backend stops answering;
   `inprocess.InProcessBackend` runs them in this process, for tests;
 - `recorder`: `Recorder`, the only code that writes the database;
 - `slots`: how many jobs to start, as a pure function;
@@ -11,7 +12,8 @@ Its parts, one job each:
 - `hooks`: code the scheduler calls in its process (`SchedulerHook`), and what it may ask of it
   (`SchedulerControl`, carried out by `control`); `registry.hooks_for` says which hooks an
   experiment runs with;
-- `daemon`: the detached scheduler process and its log file.
+- `daemon`: the detached scheduler process and its log file;
+- `cluster`: the scheduler as a Ray job on a cluster (`orch submit/resume --address`).
 
 Runs and evaluations are added to an experiment, and runs stopped, from anywhere with
 `orchestrator.experiments.add_runs`, `request_evaluations` and `request_stop`; a running scheduler picks
@@ -22,6 +24,9 @@ them up within a heartbeat.
 # say) does not import the others.
 _EXPORTS = {
     "Backend": "backend",
+    "BackendDeadError": "backend",
+    "LivenessWatch": "backend",
+    "RayJob": "cluster",
     "Future": "backend",
     "RayBackend": "backend",
     "TrainerHandle": "backend",

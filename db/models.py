@@ -115,6 +115,13 @@ class Run(Base):
     stop_status: Mapped[RunStatus | None] = mapped_column(_enum(RunStatus, "run_stop_status"), nullable=True)
     """set by a stop request: the scheduler stops the run at its next tick and marks it so"""
     stop_reason: Mapped[str | None] = mapped_column(Text, nullable=True)
+    init_snapshot_id: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    """the snapshot a fine-tuned run starts from (its grid's `init_from:`, resolved at submit); NULL:
+    from scratch. No foreign key: the source experiment may be deleted, its object is kept"""
+    init_uri: Mapped[str | None] = mapped_column(Text, nullable=True)
+    """that snapshot's object in the store, which the training job loads"""
+    init_origin: Mapped[str | None] = mapped_column(Text, nullable=True)
+    """where that snapshot comes from, in words: experiment, run, role, iteration and why that one"""
     experiment: Mapped[Experiment] = relationship(back_populates="runs")
 
 

@@ -72,6 +72,10 @@ class RunInfo:
     timesteps_done: int
     total_timesteps: int
     config_json: str
+    init_snapshot_id: int | None = None
+    """a fine-tuned run's starting snapshot (NULL: trained from scratch)"""
+    init_origin: str | None = None
+    """where that snapshot comes from, in words"""
 
     @functools.cached_property
     def config(self) -> dict[str, object]:
@@ -149,6 +153,8 @@ class ExperimentSummary:
                     "total_iterations": r.total_iterations,
                     "timesteps_done": r.timesteps_done,
                     "total_timesteps": r.total_timesteps,
+                    "init_snapshot_id": r.init_snapshot_id,
+                    "init_origin": r.init_origin,
                 }
                 for r in self.run_details
             ],
@@ -200,6 +206,8 @@ def run_infos(session: Session, experiment_id: int) -> tuple[RunInfo, ...]:
         Run.timesteps_done,
         Run.total_timesteps,
         Run.config_json,
+        Run.init_snapshot_id,
+        Run.init_origin,
     )
     stmt = select(*columns).where(Run.experiment_id == experiment_id).order_by(Run.id)
     return tuple(RunInfo(*row) for row in session.connection().execute(stmt))

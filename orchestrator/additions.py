@@ -30,6 +30,7 @@ from db.models import (
 from db.queries import get_experiment
 from db.session import Database
 from orchestrator.errors import BadInputError
+from orchestrator.init_from import ResolvedInit
 from orchestrator.spec import RARL_ONLY_KEYS, TRAIN_KEYS, RunSpec, run_key
 
 PURPOSE_RE = re.compile(r"[a-z][a-z0-9_-]{0,31}")
@@ -64,8 +65,14 @@ def resolve_run(config: Mapping[str, Any], source: str) -> RunSpec:
     return RunSpec(key=run_key(resolved), config=resolved)
 
 
-def _add_pending_runs(s: Session, exp: Experiment, runs: Sequence[RunSpec]) -> list[Run]:
-    """Insert runs known not to be in `exp` yet, pending: the one way runs enter an experiment."""
+def _add_pending_runs(
+    s: Session, exp: Experiment, runs: Sequence[RunSpec], inits: Mapping[str, ResolvedInit] | None = None
+) -> list[Run]:
+    """Insert runs known not to be in `exp` yet, pending: the one way runs enter an experiment.
+
+    `inits`: the starting snapshot of each fine-tuned run, by run key (`orchestrator.init_from`).
+    """
+    inits = inits or {}
     rows = [
         Run(
             experiment_id=exp.id,
@@ -78,6 +85,9 @@ def _add_pending_runs(s: Session, exp: Experiment, runs: Sequence[RunSpec]) -> l
             total_iterations=r.total_iterations,
             total_timesteps=r.total_timesteps,
             planned_snapshots=r.snapshots,
+            init_snapshot_id=init.snapshot_id if (init := inits.get(r.key)) else None,
+            init_uri=init.uri if init else None,
+            init_origin=init.origin if init else None,
         )
         for r in runs
     ]

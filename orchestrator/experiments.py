@@ -35,6 +35,7 @@ from orchestrator.additions import add_runs as add_runs
 from orchestrator.additions import request_evaluations as request_evaluations
 from orchestrator.additions import request_stop as request_stop
 from orchestrator.errors import BadInputError, SpecError
+from orchestrator.init_from import ResolvedInit, resolve_inits
 from orchestrator.spec import EvaluateSpec, GridSpec
 
 UNFINISHED = (RunStatus.PENDING, RunStatus.RUNNING, RunStatus.FAILED, RunStatus.CANCELLED)
@@ -138,10 +139,39 @@ class SubmitOutcome:
         return self.created or self.new_runs > 0 or self.new_targets > 0
 
 
-def record_grid(db: Database, grid: GridSpec) -> SubmitOutcome:
-    """Insert the experiment, its targets and its runs; what already exists is left as it is."""
+def check_inits(db: Database | None, grid: GridSpec, store_url: str) -> dict[str, ResolvedInit]:
+    """The starting snapshot of each new fine-tuned run of `grid` (`init_from:`), by run key; a bad
+    reference is a SpecError naming its key. Reads only (`db` None: there is no database yet)."""
+    if not any(r.init_from is not None for r in grid.runs):
+        return {}
+    if db is None:
+        first = next(r.init_from for r in grid.runs if r.init_from is not None)
+        assert first is not None
+        raise SpecError(
+            grid.path,
+            f"{first.where}.experiment",
+            f"no experiment {first.experiment!r}: there is no database yet",
+            hint="submit the source experiment first, or pass the --db that holds it",
+        )
+    with db.session() as s:
+        exp_id = s.scalar(select(Experiment.id).where(Experiment.name == grid.name))
+        existing = set(s.scalars(select(Run.key).where(Run.experiment_id == exp_id))) if exp_id else set()
+        return resolve_inits(s, [r for r in grid.runs if r.key not in existing], store_url, grid.path)
+
+
+def record_grid(db: Database, grid: GridSpec, *, store_url: str | None = None) -> SubmitOutcome:
+    """Insert the experiment, its targets and its runs; what already exists is left as it is.
+
+    A grid with `init_from:` needs `store_url` (default: the settings'), to check each starting
+    snapshot against its run before anything is written.
+    """
     from workers.envs import parse_target
 
+    if store_url is None and any(r.init_from is not None for r in grid.runs):
+        from orchestrator.settings import Settings
+
+        store_url = Settings.resolve().store_url
+    inits = check_inits(db, grid, store_url) if store_url is not None else {}
     with db.session() as s:
         exp = s.scalar(select(Experiment).where(Experiment.name == grid.name))
         created = exp is None
@@ -212,7 +242,7 @@ def record_grid(db: Database, grid: GridSpec) -> SubmitOutcome:
 
         existing = set(s.scalars(select(Run.key).where(Run.experiment_id == exp.id)))
         new_runs = [r for r in grid.runs if r.key not in existing]
-        _add_pending_runs(s, exp, new_runs)
+        _add_pending_runs(s, exp, new_runs, inits)
         if (new_runs or new_targets) and exp.status in (ExperimentStatus.FINISHED, ExperimentStatus.FAILED):
             exp.status = ExperimentStatus.PENDING
         return SubmitOutcome(

@@ -8,7 +8,12 @@ from typing import Any
 
 from workers.config import RARL_ONLY_KEYS
 
-OFF_BY_DEFAULT = {"entropy_coef": 0.0, "adversary_entropy_coef": 0.0, "curriculum": "none"}
+OFF_BY_DEFAULT = {
+    "entropy_coef": 0.0,
+    "adversary_entropy_coef": 0.0,
+    "curriculum": "none",
+    "init_from": None,
+}
 """values that mean "this feature is off": left out of labels"""
 
 
@@ -72,6 +77,17 @@ def _labels(configs: Sequence[Mapping[str, Any]]) -> list[str]:
             if k in follows_algorithm or not _relevant(k, c):
                 continue
             v = c.get(k)
-            parts.append(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}")
+            if k == "init_from":
+                parts.append(f"from={init_label(v)}")
+            else:
+                parts.append(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}")
         labels.append(" ".join(parts))
     return labels
+
+
+def init_label(ref: Mapping[str, Any]) -> str:
+    """A run config's `init_from` in short: EXP@last, EXP@150, EXP@best:TARGET (+adam: its Adam state)."""
+    iteration = ref.get("iteration")
+    if isinstance(iteration, dict):
+        iteration = f"best:{iteration.get('best_on')}"
+    return f"{ref.get('experiment')}@{iteration}{'' if ref.get('fresh_optimizer', True) else '+adam'}"

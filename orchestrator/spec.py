@@ -15,6 +15,7 @@ from typing import Any
 
 from orchestrator.errors import SpecError
 from orchestrator.grid_keys import EVALUATE_KEYS, GridLimits
+from orchestrator.init_from import InitRef, parse_init_from
 from orchestrator.labels import configuration_key, configuration_labels  # noqa: F401 (re-exported)
 from workers import strict_yaml
 from workers.config import (  # noqa: F401 (ALGORITHMS re-exported)
@@ -35,13 +36,18 @@ BUILTIN_TARGET_SETS = Path(__file__).resolve().parent.parent / "configs" / "targ
 TRAIN_KEYS: dict[str, KeySpec] = grid_keys()
 """the grid's `train:` keys, as `workers.config.TrainConfig` declares them"""
 
-TOP_KEYS = {"name", "description", "source", "train", "variants", "evaluate"}
+TOP_KEYS = {"name", "description", "source", "train", "variants", "evaluate", "init_from"}
+INIT_FROM = "init_from"
+"""the grid key (top level, or in a variant) that starts its runs from a stored snapshot"""
 
 
 @dataclass(frozen=True)
 class RunSpec:  # not slotted: caches its iteration count
     key: str
     config: dict[str, Any]
+    init_from: InitRef | None = None
+    """where the run starts (`orchestrator.init_from`); None: from scratch. The config holds it too
+    (`config["init_from"]`), so a fine-tuned run and its from-scratch twin are two runs"""
 
     @property
     def algorithm(self) -> str:
@@ -242,23 +248,28 @@ def _expand_train(
     if not isinstance(train, dict):
         raise SpecError(path, "train", "must be a mapping of training keys")
     shared = _train_values(train, path, "train")
+    init = parse_init_from(raw.get(INIT_FROM), path, INIT_FROM)
     variants = raw.get("variants")
     if variants is None:
         limits.refuse(path, "train", "the grid's runs", _combinations(shared), "runs")
-        return tuple(_product(shared, {}, source, path, "train", available).values())
+        return tuple(_product(shared, {}, source, path, "train", available, init).values())
     if not isinstance(variants, list) or not variants:
         raise SpecError(path, "variants", "must be a non-empty list of mappings of training keys")
-    checked: list[tuple[str, dict[str, Any]]] = []
+    checked: list[tuple[str, dict[str, Any], InitRef | None]] = []
     for i, variant in enumerate(variants):
         where = f"variants[{i}]"
         if not isinstance(variant, dict):
             raise SpecError(path, where, "must be a mapping of training keys")
-        checked.append((where, _train_values(variant, path, where)))
-    count = sum(_combinations({**shared, **values}) for _, values in checked)
+        own = init
+        if INIT_FROM in variant:  # a variant's own start (null: from scratch) replaces the grid's
+            variant = dict(variant)
+            own = parse_init_from(variant.pop(INIT_FROM), path, f"{where}.{INIT_FROM}")
+        checked.append((where, _train_values(variant, path, where), own))
+    count = sum(_combinations({**shared, **values}) for _, values, _ in checked)
     limits.refuse(path, "variants", "the grid's runs", count, "runs")
     runs: dict[str, RunSpec] = {}
-    for where, values in checked:
-        for key, spec in _product(shared, values, source, path, where, available).items():
+    for where, values, own in checked:
+        for key, spec in _product(shared, values, source, path, where, available, own).items():
             runs.setdefault(key, spec)
     return tuple(runs.values())
 
@@ -293,6 +304,7 @@ def _product(
     path: str,
     where: str,
     available: tuple[str, ...] | None,
+    init: InitRef | None = None,
 ) -> dict[str, RunSpec]:
     merged = {**shared, **variant}
     axes = {k: v for k, v in merged.items() if isinstance(v, list)}
@@ -321,8 +333,10 @@ def _product(
                 config[k] = TRAIN_KEYS[k].default
         for name, problem in cross_key_problems(config):
             raise SpecError(path, f"{key_of.get(name, 'train')}.{name}", problem)
+        if init is not None:
+            config[INIT_FROM] = init.as_config()
         key = run_key(config)
-        runs.setdefault(key, RunSpec(key=key, config=config))
+        runs.setdefault(key, RunSpec(key=key, config=config, init_from=init))
     return runs
 
 

@@ -140,6 +140,11 @@ ADVERSARY_FORCE_RANGE = _float(
 )
 
 
+RUN_KEYS = ("init_from",)
+"""keys of a run's config that are not training keys: where the run starts (`init_from`, resolved by
+the orchestrator to a snapshot that the training job is handed), not how it trains"""
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """One training run (thesis Table 5.1); every field but `source` is a grid key."""
@@ -255,8 +260,10 @@ class TrainConfig:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> TrainConfig:
-        """Build from a mapping of field names; an unknown key is a TypeError naming it."""
+        """Build from a mapping of field names (a run's config: `RUN_KEYS` are left out); an unknown
+        key is a TypeError naming it."""
         names = [f.name for f in dataclasses.fields(cls)]
+        d = {k: v for k, v in d.items() if k not in RUN_KEYS}
         unknown = sorted(set(d) - set(names))
         if unknown:
             raise TypeError(f"unknown training config key {unknown[0]!r} (known: {', '.join(names)})")

@@ -26,6 +26,7 @@ from workers.config import (  # noqa: F401 (re-exported: the config used to live
     TrainConfig,
 )
 from workers.errors import NonFiniteError
+from workers.finetune import InitFrom
 from workers.snapshot import write_snapshot
 
 PROTAGONIST = "protagonist"
@@ -76,20 +77,30 @@ class Trainer:
     A snapshot of each of the algorithm's roles is written at every iteration that is a multiple of
     `snapshot_every`, and at the last one. With `resume_uri` (a protagonist snapshot of the same
     config) training continues after that snapshot's iteration; the envs start fresh episodes.
+    Without it, `init` starts the run from another run's snapshot (`workers.finetune`); a resumed
+    fine-tuned run continues from its own snapshots, so `init` is then not read.
     """
 
-    def __init__(self, config: TrainConfig, store_url: str, resume_uri: str | None = None) -> None:
+    def __init__(
+        self,
+        config: TrainConfig,
+        store_url: str,
+        resume_uri: str | None = None,
+        init: InitFrom | None = None,
+    ) -> None:
         torch.set_num_threads(1)
         self.config = config
         self.store = SnapshotStore(store_url)
         self.total_iterations = config.iterations
         self.algorithm = make_algorithm(config, self.store)
-        if resume_uri is not None:
-            try:
+        try:
+            if resume_uri is not None:
                 self._resume(resume_uri)
-            except BaseException:
-                self.algorithm.close()
-                raise
+            elif init is not None:
+                self._start_from(init)
+        except BaseException:
+            self.algorithm.close()
+            raise
 
     def _resume(self, uri: str) -> None:
         tensors, metadata = self.store.get_tensors(uri)
@@ -103,6 +114,10 @@ class Trainer:
                 f"this config has {key}={current.get(key)!r}"
             )
         self.algorithm.load_state(tensors, metadata)
+
+    def _start_from(self, init: InitFrom) -> None:
+        tensors, metadata = self.store.get_tensors(init.uri)
+        self.algorithm.load_start(tensors, metadata, fresh_optimizer=init.fresh_optimizer)
 
     @property
     def iteration(self) -> int:

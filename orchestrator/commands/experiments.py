@@ -69,7 +69,7 @@ def submit_command(
     from orchestrator.experiments import record_grid
 
     database = _database(settings)
-    outcome = record_grid(database, spec)
+    outcome = record_grid(database, spec, store_url=settings.store_url)
     console = out_console()
     if json_output:
         print_json(
@@ -124,19 +124,26 @@ def rounding_notes(spec) -> list[str]:  # type: ignore[no-untyped-def]
 
 def _dry_run(spec, settings: Settings, notes: list[str], *, json_output: bool) -> None:  # type: ignore[no-untyped-def]
     from orchestrator.estimate import describe_grid
-    from orchestrator.experiments import plan_resubmit, refuse_changed
+    from orchestrator.experiments import check_inits, plan_resubmit, refuse_changed
 
     plan = None
     if settings.database_exists():
         database = existing_database(settings)
         try:
             plan = plan_resubmit(database, spec)
+            if plan is not None:
+                refuse_changed(spec, plan.changed)
+            inits = check_inits(database, spec, settings.store_url)
         finally:
             database.dispose()
-    if plan is not None:
-        refuse_changed(spec, plan.changed)
+    else:
+        inits = check_inits(None, spec, settings.store_url)
     if json_output:
         extra = {"notes": notes, "database": settings.db_url, "exists": plan is not None}
+        if inits:
+            extra["init_from"] = {
+                key: {"snapshot_id": i.snapshot_id, "origin": i.origin} for key, i in inits.items()
+            }
         if plan is not None:
             extra.update(
                 {
@@ -151,6 +158,8 @@ def _dry_run(spec, settings: Settings, notes: list[str], *, json_output: bool) -
     console = out_console()
     for note in notes:
         console.print(note, markup=False)
+    for key, init in inits.items():
+        console.print(f"run {key} would start from snapshot {init.snapshot_id}: {init.origin}", markup=False)
     if plan is None:
         console.print(f"new experiment; it would be recorded in {settings.db_url}", markup=False)
         return

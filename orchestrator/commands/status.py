@@ -140,13 +140,23 @@ def _print_runs(console: Console, x: Any, annotation: dict[str, Any]) -> None:
         ]
         for r, label in zip(x.run_details, labels, strict=True)
     ]
+    columns = ["run", "configuration", "seed", "status", "iterations", "attempts", "error"]
+    if any(r.init_snapshot_id is not None for r in x.run_details):
+        columns.insert(3, "starts from")
+        for row, r in zip(rows, x.run_details, strict=True):
+            row.insert(3, "scratch" if r.init_snapshot_id is None else f"snapshot {r.init_snapshot_id}")
     print_table(
         console,
-        ["run", "configuration", "seed", "status", "iterations", "attempts", "error"],
+        columns,
         rows,
         title=f"runs of {x.name}",
         right=("run", "seed", "attempts"),
     )
+    for r in x.run_details:  # the origins in full: the table's column names the snapshot only
+        if r.init_snapshot_id is not None:
+            console.print(
+                f"run {r.id} starts from snapshot {r.init_snapshot_id}: {r.init_origin}", markup=False
+            )
     console.print(f"submitted with {provenance.one_line(x.provenance)}", markup=False, soft_wrap=False)
     for tag_line in _snapshot_tag_lines(annotation):
         console.print(tag_line, markup=False)

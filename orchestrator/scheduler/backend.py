@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING, Any, Generic, Protocol, TypeVar
 
 if TYPE_CHECKING:  # annotations only: the workers' modules import torch
     from workers.evaluate import SnapshotEvaluation, SnapshotToEvaluate
+    from workers.finetune import InitFrom
     from workers.train import IterationResult, TrainConfig
 
 T = TypeVar("T", covariant=True)
@@ -51,8 +52,11 @@ class Backend(Protocol):
         """Release what `start` started."""
         ...
 
-    def start_trainer(self, config: TrainConfig, store_url: str, resume_uri: str | None) -> TrainerHandle:
-        """A training actor for one run (continuing after the snapshot at `resume_uri` if given)."""
+    def start_trainer(
+        self, config: TrainConfig, store_url: str, resume_uri: str | None, init: InitFrom | None = None
+    ) -> TrainerHandle:
+        """A training actor for one run (continuing after the snapshot at `resume_uri` if given, else
+        starting from another run's snapshot if `init` is given: a fine-tuned run)."""
         ...
 
     def run_iteration(self, trainer: TrainerHandle) -> Future[list[IterationResult]]:
@@ -129,8 +133,10 @@ class RayBackend:
             ray.shutdown()
             self._owns_ray = False
 
-    def start_trainer(self, config: TrainConfig, store_url: str, resume_uri: str | None) -> TrainerHandle:
-        handle: TrainerHandle = self._actor_cls.remote(config, store_url, resume_uri)
+    def start_trainer(
+        self, config: TrainConfig, store_url: str, resume_uri: str | None, init: InitFrom | None = None
+    ) -> TrainerHandle:
+        handle: TrainerHandle = self._actor_cls.remote(config, store_url, resume_uri, init)
         return handle
 
     def run_iteration(self, trainer: TrainerHandle) -> Future[list[IterationResult]]:

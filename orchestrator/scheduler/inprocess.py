@@ -18,6 +18,7 @@ from orchestrator.scheduler.backend import Future, TrainerHandle
 
 if TYPE_CHECKING:  # annotations only: the workers' modules import torch
     from workers.evaluate import SnapshotEvaluation, SnapshotToEvaluate
+    from workers.finetune import InitFrom
     from workers.train import IterationResult, TrainConfig
 
 T = TypeVar("T")
@@ -96,13 +97,16 @@ class InProcessBackend:
         for actor in self.trainers:
             self.kill(actor)
 
-    def start_trainer(self, config: TrainConfig, store_url: str, resume_uri: str | None) -> TrainerHandle:
+    def start_trainer(
+        self, config: TrainConfig, store_url: str, resume_uri: str | None, init: InitFrom | None = None
+    ) -> TrainerHandle:
         factory = self.trainer_factory
         if factory is None:
             from workers.train import Trainer
 
             factory = Trainer
-        actor = InProcessTrainer(make=lambda: factory(config, store_url, resume_uri))
+        args = (config, store_url, resume_uri) if init is None else (config, store_url, resume_uri, init)
+        actor = InProcessTrainer(make=lambda: factory(*args))
         self.trainers.append(actor)
         return actor
 

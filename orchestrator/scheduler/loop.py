@@ -246,12 +246,16 @@ class Scheduler:
                 f"run {run_id}: resuming from iteration {start.resumed_at}; these later snapshots do not "
                 f"verify and are trained again: {'; '.join(start.skipped)}"
             )
+        from workers.finetune import InitFrom
         from workers.train import TrainConfig
 
         backend = self.backend
-        actor = backend.start_trainer(
-            TrainConfig.from_dict(start.config), self.settings.store_url, start.resume_uri
-        )
+        config = TrainConfig.from_dict(start.config)
+        if start.init_uri is None:
+            actor = backend.start_trainer(config, self.settings.store_url, start.resume_uri)
+        else:
+            init = InitFrom(start.init_uri, start.fresh_optimizer)
+            actor = backend.start_trainer(config, self.settings.store_url, start.resume_uri, init)
         future = backend.run_iteration(actor)
         # an actor runs its calls in order: ask for the node before queueing the second iteration
         node_ref = backend.node_of(actor)

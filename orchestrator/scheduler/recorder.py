@@ -282,15 +282,18 @@ class Recorder:
                 run.status = RunStatus.FINISHED
                 run.finished_at = utcnow()
                 return RunStatus.FINISHED
+            config = json.loads(run.config_json)
             return RunStart(
                 run_id=run_id,
-                config=json.loads(run.config_json),
+                config=config,
                 resume_uri=last.uri if last is not None else None,
                 resumed_at=resumed_at,
                 total_iterations=run.total_iterations,
                 fallback_label=f"{run.algorithm} seed={run.seed}",
                 skipped=tuple(skipped),
                 dropped_snapshots=dropped,
+                init_uri=run.init_uri if last is None else None,
+                fresh_optimizer=bool((config.get("init_from") or {}).get("fresh_optimizer", True)),
             )
 
     def record_iterations(

@@ -43,6 +43,9 @@ class RunStart:
     """why each newer protagonist snapshot was passed over (it does not verify), newest first"""
     dropped_snapshots: frozenset[int] = frozenset()
     """snapshot rows removed with them (both roles, their evaluations too): training writes them again"""
+    init_uri: str | None = None
+    """a fine-tuned run with no snapshot of its own yet: the snapshot it starts from"""
+    fresh_optimizer: bool = True
 
 
 @dataclass(frozen=True)

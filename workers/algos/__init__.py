@@ -25,6 +25,8 @@ class Algorithm(Protocol):
     the env-step counter advance inside it. `state_tensors(role)` is what a snapshot of `role`
     stores: the protagonist's is what `workers.snapshot.load_policy` reads plus everything
     `load_state` needs to resume; other roles store their policy under a `<role>.` prefix.
+    `load_start(tensors, metadata, fresh_optimizer=...)` starts a fresh run from another run's
+    protagonist snapshot (`workers.finetune`): its policy, critic, normaliser (and Adam).
     """
 
     roles: tuple[str, ...]
@@ -36,5 +38,9 @@ class Algorithm(Protocol):
     def state_tensors(self, role: str) -> tuple[dict[str, torch.Tensor], dict[str, str]]: ...
 
     def load_state(self, tensors: dict[str, torch.Tensor], metadata: dict[str, str]) -> None: ...
+
+    def load_start(
+        self, tensors: dict[str, torch.Tensor], metadata: dict[str, str], *, fresh_optimizer: bool
+    ) -> None: ...
 
     def close(self) -> None: ...

@@ -56,6 +56,7 @@ from workers.algos.normalizer import RunningMeanStd
 from workers.algos.rollout import actor_params, normalized_tensor
 from workers.algos.update import Backend, ppo_update
 from workers.envs import make as make_env
+from workers.finetune import start_parts
 from workers.sampling import VecEnv
 from workers.snapshot import (
     SnapshotFormatError,
@@ -415,6 +416,18 @@ class RARL:
         self.curriculum = curriculum
         self.iteration, self.timesteps = iteration, timesteps
         self.env_starts.pending = True
+
+    def load_start(
+        self, tensors: dict[str, torch.Tensor], metadata: dict[str, str], *, fresh_optimizer: bool
+    ) -> None:
+        """Start the protagonist from another run's policy, critic and normaliser (and Adam, unless
+        `fresh_optimizer`); the adversary starts fresh, reading the loaded normaliser."""
+        tensors, metadata = start_parts(tensors, metadata, self.protagonist, fresh_optimizer=fresh_optimizer)
+        load_module_tensors(self.protagonist, tensors, "policy")
+        load_module_tensors(self.critics[PROTAGONIST], tensors, "critic")
+        self.obs_rms = normalizer_from_tensors(tensors)
+        if "optimizer.param_groups" in metadata:
+            load_optimizer_state(self.optimizers[PROTAGONIST], tensors, metadata, "optimizer")
 
     def close(self) -> None:
         self.vec_env.close()

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import pytest
 import torch
@@ -17,7 +17,6 @@ from db.models import Evaluation, Experiment, Role, Run, RunStatus, Snapshot, Ta
 from db.session import Database
 from db.store import SnapshotStore
 from orchestrator.cli import app
-from orchestrator.errors import SpecError
 from orchestrator.experiments import check_inits, record_grid
 from orchestrator.scheduler import Scheduler
 from orchestrator.scheduler.inprocess import InProcessBackend
@@ -250,7 +249,7 @@ class Quiet:
 class FirstPolicy:
     """The real Trainer, keeping the state its first iteration starts from."""
 
-    started: list[dict[str, torch.Tensor]] = []
+    started: ClassVar[list[dict[str, torch.Tensor]]] = []
 
     def __new__(cls, *args: Any) -> Any:
         from workers.train import Trainer
@@ -288,7 +287,9 @@ def test_a_fine_tuned_run_starts_from_its_snapshot_end_to_end(workdir: Path) -> 
         assert len(starts) == 2
         carried = [k for k in tensors if k.split(".")[0] in ("policy", "critic", "obs_rms", "optimizer")]
         assert any(k.startswith("optimizer.state.") for k in carried)
-        matching = [all(k in start and torch.equal(start[k], tensors[k]) for k in carried) for start in starts]
+        matching = [
+            all(k in start and torch.equal(start[k], tensors[k]) for k in carried) for start in starts
+        ]
         assert sorted(matching) == [False, True], (
             "exactly one run (the fine-tuned one) starts from the snapshot"
         )
@@ -299,5 +300,12 @@ def test_a_fine_tuned_run_starts_from_its_snapshot_end_to_end(workdir: Path) -> 
         assert status.exit_code == 0, status.output
         assert f"snapshot {source_snap.id}" in status.stdout and "scratch" in status.stdout
         assert f"run {tuned_id} starts from snapshot {source_snap.id}: src run" in status.stdout
+        report = CliRunner().invoke(
+            app, ["report", "ft", "-o", str(workdir / "ft.html"), "--bootstrap-reps", "100"]
+        )
+        assert report.exit_code == 0, report.output
+        page = (workdir / "ft.html").read_text()
+        assert "Fine-tuned against from scratch" in page and "src@1+adam" in page
+        assert "no from-scratch run" not in page
     finally:
         db.dispose()

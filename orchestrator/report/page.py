@@ -293,6 +293,13 @@ def _training(page: Page) -> str | None:
     return heading("training", "Training") + train if train else None
 
 
+def _finetuning(page: Page) -> str | None:
+    from orchestrator.report.finetuning import finetuning_html
+
+    table = finetuning_html(page.data)
+    return heading("finetuning", "Fine-tuned against from scratch") + table if table else None
+
+
 def _methods(page: Page) -> str:
     return heading("methods", "How these numbers are computed") + methods_html(
         page.data, page.correlations[2]
@@ -308,6 +315,7 @@ DEFAULT_SECTIONS: tuple[Section, ...] = (
     Section("best-on", "best iterations", _best_on),
     Section("transfer", "source vs target", _transfer),
     Section("training", "training", _training),
+    Section("finetuning", "fine-tuning", _finetuning),
     Section("methods", "methods", _methods),
 )
 

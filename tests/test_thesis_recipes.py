@@ -27,6 +27,7 @@ EXPECTED = {
     "thesis-humanoid-delivery",
     "thesis-humanoid-friction",
     "thesis-humanoid-friction-scratch",
+    "thesis-humanoid-friction-continue",
     "thesis-humanoid-gravity",
 }
 MINI_BUDGET = 7_500_000
@@ -43,8 +44,23 @@ def grid(name: str) -> GridSpec:
 
 
 def methods(spec: GridSpec) -> set[str]:
+    """The runs' settings but the budget; a mini starts from the mini of the full grid's source."""
+
+    def start(config: dict[str, object]) -> object:
+        init = config.get("init_from")
+        if not isinstance(init, dict):
+            return init
+        return {**init, "experiment": str(init["experiment"]).removesuffix("-mini")}
+
     return {
-        json.dumps({k: v for k, v in r.config.items() if k not in BUDGET_KEYS}, sort_keys=True)
+        json.dumps(
+            {
+                k: start(r.config) if k == "init_from" else v
+                for k, v in r.config.items()
+                if k not in BUDGET_KEYS
+            },
+            sort_keys=True,
+        )
         for r in spec.runs
     }
 
@@ -63,6 +79,12 @@ def test_recipe_validates_through_the_dry_run(
     result = CliRunner().invoke(
         app, ["submit", str(CONFIGS / f"{name}.yaml"), "--dry-run", "--json", "--db", f"sqlite:///{db}"]
     )
+    if any(r.init_from is not None for r in grid(name).runs):  # it needs its source's results first
+        source = next(r.init_from.experiment for r in grid(name).runs if r.init_from is not None)
+        assert result.exit_code == 2, result.output
+        assert f".init_from.experiment: no experiment {source!r}" in result.stderr, result.stderr
+        assert not db.exists()
+        return
     assert result.exit_code == 0, result.output + result.stderr
     shown = json.loads(result.stdout)
     spec = grid(name)

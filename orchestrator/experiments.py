@@ -27,7 +27,7 @@ from db.models import (
 )
 from db.queries import get_experiment, pending_evaluations, pending_requests
 from db.session import Database
-from db.store import SnapshotStore
+from db.store import SnapshotStore, sha256_of_uri
 from orchestrator import provenance
 from orchestrator.additions import Budget as Budget
 from orchestrator.additions import _add_pending_runs
@@ -449,6 +449,10 @@ def plan_delete(db: Database, name: str) -> DeletePlan:
             if shas
             else set()
         )
+        starts = s.scalars(  # objects other experiments' fine-tuned runs start from
+            select(Run.init_uri).where(Run.experiment_id != exp.id, Run.init_uri.is_not(None))
+        )
+        elsewhere |= {sha for uri in starts if uri and (sha := sha256_of_uri(uri)) in shas}
     uris = {sha: uri for sha, uri in mine}
     return DeletePlan(
         experiment=name,

@@ -17,7 +17,7 @@ from db.models import Evaluation, Experiment, Role, Run, RunStatus, Snapshot, Ta
 from db.session import Database
 from db.store import SnapshotStore
 from orchestrator.cli import app
-from orchestrator.experiments import check_inits, record_grid
+from orchestrator.experiments import check_inits, plan_delete, record_grid
 from orchestrator.scheduler import Scheduler
 from orchestrator.scheduler.inprocess import InProcessBackend
 from orchestrator.settings import Settings
@@ -307,5 +307,7 @@ def test_a_fine_tuned_run_starts_from_its_snapshot_end_to_end(workdir: Path) -> 
         page = (workdir / "ft.html").read_text()
         assert "Fine-tuned against from scratch" in page and "src@1+adam" in page
         assert "no from-scratch run" not in page
+        kept = plan_delete(db, "src")  # the object the fine-tuned run starts from outlives its experiment
+        assert source_snap.uri not in kept.objects and kept.shared >= 1
     finally:
         db.dispose()

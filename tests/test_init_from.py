@@ -311,3 +311,22 @@ def test_a_fine_tuned_run_starts_from_its_snapshot_end_to_end(workdir: Path) -> 
         assert source_snap.uri not in kept.objects and kept.shared >= 1
     finally:
         db.dispose()
+
+
+def test_an_rarl_run_starts_its_protagonist_from_a_ppo_snapshot(tmp_path: Path) -> None:
+    from workers.finetune import InitFrom
+    from workers.train import TrainConfig, Trainer
+
+    store_url = f"file://{tmp_path / 'store'}"
+    uri = snapshot_object(SnapshotStore(store_url))
+    tensors, _ = SnapshotStore(store_url).get_tensors(uri)
+    config = TrainConfig(
+        algorithm="rarl", num_envs=1, horizon=16, batch_size=16, epochs=1, total_timesteps=32
+    )
+    with Trainer(config, store_url, init=InitFrom(uri)) as trainer:
+        started, _ = trainer.algorithm.state_tensors(Role.PROTAGONIST)
+        assert trainer.iteration == 0
+        for k in tensors:
+            assert torch.equal(started[k], tensors[k]), k
+        trainer.run_iterations(1)  # and it trains from there
+        assert trainer.iteration == 1

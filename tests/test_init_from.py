@@ -190,6 +190,15 @@ def test_a_bad_reference_exits_2_naming_the_key_and_writes_nothing(
     assert _rows(db) == before
 
 
+def test_without_a_database_a_fine_tuning_grid_is_refused_and_none_is_created(workdir: Path) -> None:
+    (workdir / "ft.yaml").write_text(grid("{experiment: src, run: 1}"))
+    for extra in (["--dry-run"], []):
+        result = CliRunner().invoke(app, ["submit", str(workdir / "ft.yaml"), *extra])
+        assert result.exit_code == 2, result.output
+        assert "init_from.experiment: no experiment 'src': there is no database yet" in result.stderr
+        assert not (workdir / "orch.db").exists()
+
+
 def test_spaces_that_differ_are_refused(
     built: tuple[Database, Settings, dict[str, Any]], workdir: Path
 ) -> None:

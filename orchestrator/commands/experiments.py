@@ -66,8 +66,10 @@ def submit_command(
         _dry_run(spec, settings, notes, json_output=json_output)
         return
 
-    from orchestrator.experiments import record_grid
+    from orchestrator.experiments import check_inits, record_grid
 
+    if not settings.database_exists():
+        check_inits(None, spec, settings.store_url)  # a grid that starts from snapshots needs their database
     database = _database(settings)
     outcome = record_grid(database, spec, store_url=settings.store_url)
     console = out_console()

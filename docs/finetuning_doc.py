@@ -13,9 +13,10 @@ left out, the same way when the doc is written and when it is checked:
   commit) are left out: a line `…` stands for the lines left out there.
 
 The block after the `<!-- fine-tuning section of FILE -->` line is the fine-tuning table of the report
-page FILE as a Markdown table. Its metric cells are returns of real training, which differ in their
-last bits from platform to platform, so the check compares their shape (numbers as N) and everything
-else exactly.
+page FILE as a Markdown table. Its metric cells are returns of real training, which differ from
+platform to platform (the arithmetic differs in its last bits and training carries that on; whether a
+curve reaches the threshold can too), so the check compares their shape (each value as N) and
+everything else exactly. On one platform the returns are bit-identical from run to run.
 
     python docs/finetuning_doc.py --write        # run the example (local Ray) and rewrite the outputs
     python docs/finetuning_doc.py                # exit 1 if the doc does not match (local Ray)
@@ -144,11 +145,12 @@ def section_table(page: Path) -> str:
 
 
 def shape(table: str) -> str:
-    """A fine-tuning table with its metric cells' numbers as N: what does not vary across platforms."""
+    """A fine-tuning table with each value of its metric cells (a number, or — for none) as N: what does
+    not vary across platforms."""
     out = []
     for line in table.splitlines():
         cells = line.split(" | ")
-        out.append(" | ".join(cells[:3] + [re.sub(r"-?\d[\d,]*(\.\d+)?", "N", c) for c in cells[3:]]))
+        out.append(" | ".join(cells[:3] + [re.sub(r"-?\d[\d,]*(\.\d+)?|—|nan", "N", c) for c in cells[3:]]))
     return "\n".join(out)
 
 
@@ -171,8 +173,10 @@ def _environment(workdir: Path) -> Iterator[None]:
 def _run_with_ray(command: str, workdir: Path) -> tuple[str, int]:
     """`command` as a user runs it: its own process, the scheduler on local Ray."""
     args = [sys.executable, "-m", "orchestrator.cli", *_split(command)]
+    env = dict(os.environ)  # the orch of this checkout, wherever the package is installed from
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH")) if p)
     done = subprocess.run(
-        args, cwd=workdir, env=dict(os.environ), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
+        args, cwd=workdir, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True
     )
     return done.stdout, done.returncode
 

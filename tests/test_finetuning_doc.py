@@ -71,7 +71,8 @@ def test_only_the_table_numbers_are_compared_by_shape(example) -> None:  # type:
     row = table.splitlines()[2].split(" | ")
     assert doc.shape(table) == doc.shape(table.replace(row[3], "12.5", 1))
     assert doc.shape(table) != doc.shape(table.replace(row[1], "hopper-src@2", 1))
-    assert doc.shape("| a | b | c | 1.5 | — |") != doc.shape("| a | b | c | 1.5 | 2 |")
+    assert doc.shape("| a | b | c | 1.5 | — / 2 |") == doc.shape("| a | b | c | -3 | 1 / — |")
+    assert doc.shape("| a | b | c | 1.5 | 1 / 2 |") != doc.shape("| a | b | c | 1.5 | 1 |")
 
 
 def test_what_varies_is_masked(tmp_path: Path) -> None:

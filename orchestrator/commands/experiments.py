@@ -75,10 +75,12 @@ def submit_command(
         return
     cluster = _cluster(address, settings, wait=wait)  # before anything is written
 
-    from orchestrator.experiments import record_grid
+    from orchestrator.experiments import check_inits, record_grid
 
+    if not settings.database_exists():
+        check_inits(None, spec, settings.store_url)  # a grid that starts from snapshots needs their database
     database = _database(settings)
-    outcome = record_grid(database, spec)
+    outcome = record_grid(database, spec, store_url=settings.store_url)
     console = out_console()
     summary = {
         "experiment": outcome.experiment,
@@ -136,19 +138,26 @@ def rounding_notes(spec) -> list[str]:  # type: ignore[no-untyped-def]
 
 def _dry_run(spec, settings: Settings, notes: list[str], *, json_output: bool) -> None:  # type: ignore[no-untyped-def]
     from orchestrator.estimate import describe_grid
-    from orchestrator.experiments import plan_resubmit, refuse_changed
+    from orchestrator.experiments import check_inits, plan_resubmit, refuse_changed
 
     plan = None
     if settings.database_exists():
         database = existing_database(settings)
         try:
             plan = plan_resubmit(database, spec)
+            if plan is not None:
+                refuse_changed(spec, plan.changed)
+            inits = check_inits(database, spec, settings.store_url)
         finally:
             database.dispose()
-    if plan is not None:
-        refuse_changed(spec, plan.changed)
+    else:
+        inits = check_inits(None, spec, settings.store_url)
     if json_output:
         extra = {"notes": notes, "database": settings.db_url, "exists": plan is not None}
+        if inits:
+            extra["init_from"] = {
+                key: {"snapshot_id": i.snapshot_id, "origin": i.origin} for key, i in inits.items()
+            }
         if plan is not None:
             extra.update(
                 {
@@ -163,6 +172,8 @@ def _dry_run(spec, settings: Settings, notes: list[str], *, json_output: bool) -
     console = out_console()
     for note in notes:
         console.print(note, markup=False)
+    for key, init in inits.items():
+        console.print(f"run {key} would start from snapshot {init.snapshot_id}: {init.origin}", markup=False)
     if plan is None:
         console.print(f"new experiment; it would be recorded in {settings.db_url}", markup=False)
         return

@@ -37,7 +37,9 @@ from orchestrator.tune_spec import CategoricalParam, FloatParam, IntParam, TuneS
 
 log = logging.getLogger("orch.tuning")
 
-SYNC_EVERY_S = 2.0
+SYNC_EVERY_S = 10.0
+"""how often the tuner looks at the study with nothing new (every result makes it look at the next tick):
+for a finished run whose last evaluations failed, and the held-out step, to go on after STALL_S"""
 STALL_S = 600.0
 """how long a finished run may wait for its last validation results (or the study for its held-out ones)
 before the tuner goes on with what it has: an evaluation that failed is not waited for forever"""
@@ -200,22 +202,31 @@ class Tuner:
         self._done = False
         self._requested_heldout = False
         self._last_sync = 0.0
+        self._due = False
+        """an evaluation came in or a run ended since the last sync"""
+        self._run_of: dict[int, int] | None = None
+        self._trial_ids: dict[int, int] = {}
         self._waiting_since: dict[object, float] = {}
         """when the tuner began waiting for a finished run's validations (by run id) or the held-out"""
 
     # --- the hook protocol ----------------------------------------------------------------------
+    # An evaluation or a run's end only marks the study due: the scheduler calls `on_tick` once per pass
+    # of its loop, after starting what its free slots allow, so the study's reads and writes (Optuna's
+    # storage is several round trips) run once per pass however many results came in, and never hold
+    # up a job's start.
     def on_start(self, ctl: Any) -> None:
         self._requested_heldout = False
+        self._run_of = self._read_mapping()
         self.sync(ctl)
 
     def on_evaluation(self, ctl: Any, record: Any) -> None:
-        self.sync(ctl)
+        self._due = True
 
     def on_run_ended(self, ctl: Any, run_id: int, status: Any) -> None:
-        self.sync(ctl)
+        self._due = True
 
     def on_tick(self, ctl: Any) -> None:
-        if time.monotonic() - self._last_sync >= SYNC_EVERY_S:
+        if self._due or time.monotonic() - self._last_sync >= SYNC_EVERY_S:
             self.sync(ctl)
 
     def finished(self) -> bool:
@@ -225,18 +236,22 @@ class Tuner:
     def sync(self, ctl: Any) -> None:
         """Bring the study up to date with the database, then ask for trials while there is room."""
         self._last_sync = time.monotonic()
+        self._due = False
         if self._done:
             return
-        for _ in range(self.spec.n_trials + 1):  # a new trial may reuse a finished run: advance it too
-            mapping = self._advance_all(ctl)
-            if not self._fill(ctl, mapping):
-                break
-        self._finish_if_done(ctl, self._mapping())
-
-    def _advance_all(self, ctl: Any) -> dict[int, int]:
-        optuna = import_optuna()
-        running = optuna.trial.TrialState.RUNNING
         trials = self.study.get_trials(deepcopy=False)
+        for _ in range(self.spec.n_trials + 1):  # a new trial may reuse a finished run: advance it too
+            statuses, told = self._advance_all(ctl, trials)
+            if told:
+                trials = self.study.get_trials(deepcopy=False)
+            if not self._fill(ctl, trials, statuses):
+                break
+            trials = self.study.get_trials(deepcopy=False)
+        self._finish_if_done(ctl, trials)
+
+    def _advance_all(self, ctl: Any, trials: list[Any]) -> tuple[dict[int, RunStatus], bool]:
+        """Report, prune and tell the running trials; their runs' statuses, and whether any was told."""
+        running = import_optuna().trial.TrialState.RUNNING
         mapping = self._mapping()
         for t in trials:
             if t.state == running and t.number not in mapping:  # asked, but the run was not recorded
@@ -244,59 +259,73 @@ class Tuner:
         live = [t for t in trials if t.state == running]
         runs = self._runs({mapping[t.number] for t in live})
         returns = self._returns(list(runs))
+        told = False
         for t in live:
-            self._advance(ctl, t, mapping[t.number], runs, returns)
-        return mapping
+            told |= self._advance(ctl, t, mapping[t.number], runs, returns)
+        return runs, told
 
-    def _advance(self, ctl: Any, t: Any, run_id: int, runs: dict[int, RunStatus], returns: Any) -> None:
+    def _advance(self, ctl: Any, t: Any, run_id: int, runs: dict[int, RunStatus], returns: Any) -> bool:
+        """Report the trial's new validation returns; prune or tell it if its run is done: whether told."""
         optuna = import_optuna()
         status = runs.get(run_id)
         snaps = returns.get(run_id, [])
         its, vals = _validated(snaps, self.spec)
-        trial = optuna.trial.Trial(self.study, self._trial_id(t.number))
-        reported = False
-        for it, value in zip(its, vals, strict=True):
-            if it not in t.intermediate_values and math.isfinite(value):
-                trial.report(value, step=it)
-                reported = True
+        new = [
+            (it, value)
+            for it, value in zip(its, vals, strict=True)
+            if it not in t.intermediate_values and math.isfinite(value)
+        ]
+        for it, value in new:  # what `Trial.report` writes, without building a Trial for it
+            self.storage.set_trial_intermediate_value(self._trial_id(t.number), it, value)
         if status == RunStatus.FAILED:  # a cancelled run is resumed with its experiment: its trial waits
             self.study.tell(t.number, state=optuna.trial.TrialState.FAIL)
-            return
-        if status == RunStatus.PRUNED or (reported and status != RunStatus.FINISHED and trial.should_prune()):
+            return True
+        if status == RunStatus.PRUNED or (
+            new and status != RunStatus.FINISHED and self._should_prune(t.number)
+        ):
             if status not in (RunStatus.FINISHED, RunStatus.PRUNED):
                 ctl.request_stop(run_id, status="pruned", reason=f"trial {t.number} pruned by its validation")
             self.study.tell(t.number, state=optuna.trial.TrialState.PRUNED)
             log.info("trial %d (run %d) pruned", t.number, run_id)
-            return
+            return True
         if status == RunStatus.FINISHED and snaps and (len(its) == len(snaps) or self._stalled(run_id, its)):
             result = trial_value(snaps, self.spec)
             if result is None:  # no snapshot with a finite validation return
                 self.study.tell(t.number, state=optuna.trial.TrialState.FAIL)
-                return
+                return True
             value, iteration = result
             self.storage.set_trial_user_attr(self._trial_id(t.number), "best_iteration", iteration)
             self.storage.set_trial_user_attr(self._trial_id(t.number), "run_id", run_id)
             self.study.tell(t.number, value)
             log.info("trial %d (run %d): %.4g at iteration %d", t.number, run_id, value, iteration)
+            return True
+        return False
 
-    def _fill(self, ctl: Any, mapping: dict[int, int]) -> bool:
-        """Ask for trials while fewer than `parallel` runs train; whether any was asked."""
+    def _should_prune(self, number: int) -> bool:
+        if self.spec.pruner == "none":  # Optuna's NopPruner: no need to read the study to say no
+            return False
+        trial = import_optuna().trial.Trial(self.study, self._trial_id(number))
+        return bool(trial.should_prune())
+
+    def _fill(self, ctl: Any, trials: list[Any], statuses: dict[int, RunStatus]) -> bool:
+        """Ask for trials while fewer than `parallel` runs train; whether any was asked.
+
+        `trials` and `statuses` (the running trials' runs) are as `_advance_all` left them."""
         optuna = import_optuna()
-        asked = False
-        while True:
-            trials = _asked(self.study)
-            if len(trials) >= self.spec.n_trials:
-                return asked
-            live_runs = {mapping[t.number] for t in trials if t.state == optuna.trial.TrialState.RUNNING}
-            statuses = self._runs(live_runs)
-            active = [r for r, s in statuses.items() if s in (RunStatus.PENDING, RunStatus.RUNNING)]
-            if len(active) >= self.spec.parallel:
-                return asked
+        mapping = self._mapping()
+        asked = [t for t in trials if t.state != optuna.trial.TrialState.WAITING]
+        live_runs = {mapping[t.number] for t in asked if t.state == optuna.trial.TrialState.RUNNING}
+        active = {r for r in live_runs if statuses.get(r) in (RunStatus.PENDING, RunStatus.RUNNING)}
+        count = len(asked)
+        while count < self.spec.n_trials and len(active) < self.spec.parallel:
             trial = self.study.ask()
-            asked = True
+            count += 1
             params = suggest(trial, self.spec)
-            mapping[trial.number] = self._run_for(ctl, trial.number, params)
+            run_id = self._run_for(ctl, trial.number, params)
+            if self._runs({run_id}).get(run_id) in (RunStatus.PENDING, RunStatus.RUNNING):
+                active.add(run_id)  # (a configuration trained before gives its finished run)
             log.info("trial %d: %s", trial.number, json.dumps(params, default=str))
+        return count > len(asked)
 
     def _run_for(self, ctl: Any, number: int, params: Mapping[str, Any]) -> int:
         """The run of trial `number`: the run of its configuration, added if there is none yet."""
@@ -309,11 +338,13 @@ class Tuner:
         with self.db.session() as s:
             if s.get(TuningTrial, (self.experiment_id, number)) is None:
                 s.add(TuningTrial(experiment_id=self.experiment_id, trial_number=number, run_id=int(run_id)))
+        self._mapping()[number] = int(run_id)
         return int(run_id)
 
-    def _finish_if_done(self, ctl: Any, mapping: dict[int, int]) -> None:
+    def _finish_if_done(self, ctl: Any, trials: list[Any]) -> None:
         optuna = import_optuna()
-        trials = _asked(self.study)
+        mapping = self._mapping()
+        trials = [t for t in trials if t.state != optuna.trial.TrialState.WAITING]
         if len(trials) < self.spec.n_trials or any(
             t.state == optuna.trial.TrialState.RUNNING for t in trials
         ):
@@ -379,9 +410,19 @@ class Tuner:
 
     # --- reading --------------------------------------------------------------------------------
     def _trial_id(self, number: int) -> int:
-        return int(self.storage.get_trial_id_from_study_id_trial_number(self.study_id, number))
+        if number not in self._trial_ids:
+            self._trial_ids[number] = int(
+                self.storage.get_trial_id_from_study_id_trial_number(self.study_id, number)
+            )
+        return self._trial_ids[number]
 
     def _mapping(self) -> dict[int, int]:
+        """Trial number -> run id: read once, then kept up to date here (this tuner is its only writer)."""
+        if self._run_of is None:
+            self._run_of = self._read_mapping()
+        return self._run_of
+
+    def _read_mapping(self) -> dict[int, int]:
         with self.db.session() as s:
             rows = s.execute(
                 select(TuningTrial.trial_number, TuningTrial.run_id).where(
@@ -404,12 +445,6 @@ class Tuner:
             if heldout:
                 return run_snapshot_returns(s, run_ids, self.spec.targets, purpose=HELDOUT)
             return run_snapshot_returns(s, run_ids, self.spec.validation, purpose=PROTOCOL)
-
-
-def _asked(study: Any) -> list[Any]:
-    """The trials asked so far (enqueued ones wait to be asked and do not count yet)."""
-    optuna = import_optuna()
-    return [t for t in study.get_trials(deepcopy=False) if t.state != optuna.trial.TrialState.WAITING]
 
 
 def tuner_for(db: Database, experiment: str) -> Tuner | None:

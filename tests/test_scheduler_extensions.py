@@ -228,6 +228,32 @@ def test_the_scheduler_keeps_running_while_a_hook_has_work(setup: tuple[Database
     assert rows(db, f"SELECT status FROM runs WHERE id = {hook.added[0]}") == [("finished",)]
 
 
+def test_a_freed_slot_is_filled_before_the_hooks_tick(setup: tuple[Database, Settings]) -> None:
+    """A hook's on_tick may be slow (a tuner reads its study): the run waiting for the slot a finished
+    run freed starts first, in the same pass of the loop."""
+    db, settings = setup
+    (second,) = add_runs(db, "ext", [{**TRAIN, "snapshot_every": 1, "seed": 3}])
+    events: list[tuple[str, int]] = []
+
+    class Shows(Quiet):
+        def run_started(self, run_id: int, label: str, done: int, total: int) -> None:
+            events.append(("started", run_id))
+
+        def run_ended(self, run_id: int, status: str) -> None:
+            events.append(("ended", run_id))
+
+    class Ticks(BaseHook):
+        def on_tick(self, ctl: SchedulerControl) -> None:
+            events.append(("tick", 0))
+
+    scheduler = Scheduler(
+        db, settings, "ext", display=Shows(), backend=InProcessBackend(), hooks=[Ticks()], max_training_jobs=1
+    )
+    assert scheduler.run() == "finished"
+    ended = events.index(("ended", 1))
+    assert events[ended + 1] == ("started", second), events
+
+
 def test_no_hooks_are_registered_yet(setup: tuple[Database, Settings]) -> None:
     assert hooks_for(setup[0], "ext") == []
 

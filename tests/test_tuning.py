@@ -21,6 +21,7 @@ from db.models import (
     TuningTrial,
 )
 from db.session import Database
+from orchestrator import tuning
 from orchestrator.spec import RunSpec, run_key
 from orchestrator.tune_spec import parse_tune
 from orchestrator.tuning import HELDOUT, Tuner, record_tune
@@ -198,6 +199,31 @@ def test_a_study_runs_its_trials_and_is_kept_in_the_experiment_database(db: Data
     with db.session() as s:
         n_snapshots = s.scalar(select(func.count()).select_from(Snapshot))
     assert 1 <= len(ids) < n_snapshots
+
+
+def test_results_reach_the_study_once_per_pass_of_the_loop(
+    db: Database, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Evaluations and run ends are noted; the study is brought up to date at the scheduler's next tick,
+    once however many came in (Optuna's storage is several round trips a read)."""
+    monkeypatch.setattr(tuning, "SYNC_EVERY_S", 3600.0)  # no sync by the clock in this test
+    tuner, sched = start(db)
+    tuner.on_start(sched)
+    syncs: list[int] = []
+    sync = tuner.sync
+    monkeypatch.setattr(tuner, "sync", lambda ctl: syncs.append(1) or sync(ctl))
+    assert sched.step()  # one iteration of both live runs: two evaluations noted, then one tick
+    assert len(syncs) == 1
+    for t in tuner.study.trials:
+        assert t.intermediate_values == {1: validation_return(t.params, 1)}
+    syncs.clear()
+    for _ in range(5):
+        tuner.on_evaluation(sched, None)
+    tuner.on_run_ended(sched, 1, "finished")
+    assert syncs == []
+    tuner.on_tick(sched)
+    tuner.on_tick(sched)  # nothing new since: no second sync
+    assert len(syncs) == 1
 
 
 def test_a_trial_with_poor_validation_returns_is_pruned_and_its_run_stopped(db: Database) -> None:

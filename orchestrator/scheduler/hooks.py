@@ -76,7 +76,9 @@ class SchedulerHook(Protocol):
         ...
 
     def on_tick(self, ctl: SchedulerControl) -> None:
-        """Once per pass of the event loop (at least every second or so)."""
+        """Once per pass of the event loop (at least every second or so), after the pass has started
+        what the free slots allow: work that can wait for it (reading the database, say) is best
+        noted in the other calls and done here, once per pass, where it delays no job's start."""
         ...
 
     def finished(self) -> bool:

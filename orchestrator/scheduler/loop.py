@@ -180,9 +180,10 @@ class Scheduler:
                     return self._finish(ExperimentStatus.CANCELLED)
                 if self._stops_due:
                     self._apply_stops()
+                self._fill(limits)  # what is queued starts before the hooks' work, which may be slow
                 for hook in self.hooks:
                     hook.on_tick(self.control)
-                self._fill(limits)
+                self._fill(limits)  # and what the hooks added
                 futures: list[Future[object]] = [*self.training, *self.evaluating]
                 if not futures:  # a last look for work added from elsewhere before ending
                     self._poll()

@@ -16,6 +16,7 @@ scheduler continues the study: a trial is never asked twice, and `n_trials` coun
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import math
@@ -45,6 +46,7 @@ STALL_S = 600.0
 before the tuner goes on with what it has: an evaluation that failed is not waited for forever"""
 
 
+@functools.cache  # its verbosity is set once: setting it clears the logging module's caches
 def import_optuna() -> Any:
     import optuna
 

@@ -76,7 +76,8 @@ class Backend(Protocol):
         ...
 
     def wait(self, futures: Sequence[Future[object]], timeout: float) -> list[Future[object]]:
-        """At least one of `futures` that is ready (empty after `timeout` seconds with none ready)."""
+        """Those of `futures` that are ready, at least one (empty after `timeout` seconds with none
+        ready): the scheduler records the evaluations among them together."""
         ...
 
     def result(self, future: Future[T], timeout: float | None = None) -> T:
@@ -157,7 +158,10 @@ class RayBackend:
         import ray
 
         by_ref = {f.ref: f for f in futures}
-        ready, _ = ray.wait(list(by_ref), num_returns=1, timeout=timeout)
+        ready, rest = ray.wait(list(by_ref), num_returns=1, timeout=timeout)
+        if ready and rest:  # and whatever else is ready by now, without waiting for more
+            more, _ = ray.wait(rest, num_returns=len(rest), timeout=0)
+            ready += more
         return [by_ref[r] for r in ready]
 
     def result(self, future: Future[T], timeout: float | None = None) -> T:

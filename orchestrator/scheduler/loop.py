@@ -28,6 +28,7 @@ from orchestrator.scheduler.display import Display, LogDisplay
 from orchestrator.scheduler.evalqueue import EvalBatch, Queue
 from orchestrator.scheduler.hooks import SchedulerHook
 from orchestrator.scheduler.recorder import Recorder, RunStart
+from orchestrator.scheduler.rows import FinishedBatch
 from orchestrator.scheduler.slots import SlotLimits, plan_slots, slot_limits
 from orchestrator.settings import Settings
 from orchestrator.spec import EvaluateSpec
@@ -194,11 +195,13 @@ class Scheduler:
                         break
                     time.sleep(IDLE_WAIT_S)
                     continue
+                finished_evals: list[EvalJob] = []
                 for fut in self.backend.wait(futures, timeout=1.0):
                     if fut in self.training:
                         self._on_training_result(self.training.pop(fut))  # type: ignore[call-overload]
                     else:
-                        self._on_eval_result(self.evaluating.pop(fut))  # type: ignore[call-overload]
+                        finished_evals.append(self.evaluating.pop(fut))  # type: ignore[call-overload]
+                self._on_eval_results(finished_evals)
         except KeyboardInterrupt:  # runs in flight go back to pending: `orch resume` continues them
             self._stop_all(RunStatus.PENDING)
             self.recorder.mark_stopped()
@@ -345,22 +348,29 @@ class Scheduler:
         )
         self.evaluating[future] = EvalJob(future, batch)
 
-    def _on_eval_result(self, job: EvalJob) -> None:
-        batch = job.batch
-        try:
-            results = self.backend.result(job.future)
-        except Exception as exc:
-            self.display.message(
-                f"evaluation of snapshots {job.snapshot_ids} on {batch.target} failed: {one_line_error(exc)}"
+    def _on_eval_results(self, jobs: Sequence[EvalJob]) -> None:
+        """Record the finished evaluation jobs' results together: one transaction for all of them."""
+        finished: list[FinishedBatch] = []
+        for job in jobs:
+            batch = job.batch
+            try:
+                results = self.backend.result(job.future)
+            except Exception as exc:
+                why = one_line_error(exc)
+                self.display.message(
+                    f"evaluation of snapshots {job.snapshot_ids} on {batch.target} failed: {why}"
+                )
+                self._evals_failed += len(batch.items)
+                continue
+            request_ids = {item.snapshot_id: item.request_id for item in batch.items}
+            finished.append(
+                FinishedBatch(batch.target_env_id, batch.target, batch.budget, results, request_ids)
             )
-            self._evals_failed += len(batch.items)
+        if not finished:
             return
-        request_ids = {item.snapshot_id: item.request_id for item in batch.items}
-        recorded = self.recorder.record_evaluations(
-            batch.target_env_id, batch.target, batch.budget, results, request_ids
-        )
+        recorded = self.recorder.record_evaluations(finished)
         for fault in recorded.faults:
-            self.display.message(f"evaluation on {batch.target}: {fault}")
+            self.display.message(f"evaluation {fault}")
         self._evals_done += recorded.written
         self._evals_unloadable += recorded.failed
         self._show_evaluations()

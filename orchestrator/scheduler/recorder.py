@@ -17,7 +17,7 @@ from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from typing import TYPE_CHECKING
 
-from sqlalchemy import delete, func, select
+from sqlalchemy import delete, func, insert, select
 from sqlalchemy.orm import Session
 
 from db import lease
@@ -25,10 +25,7 @@ from db.errors import DatabaseError
 from db.lease import HEARTBEAT_EVERY_S, LeaseHeldError, LeaseLostError
 from db.models import (
     TRAIN_METRIC_COLUMNS,
-    Episode,
-    Evaluation,
     EvaluationRequest,
-    EvaluationStatus,
     Experiment,
     ExperimentStatus,
     Role,
@@ -48,7 +45,6 @@ from db.queries import (
 )
 from db.session import Database
 from orchestrator.additions import Budget, insert_evaluation_requests, insert_runs, mark_stop, resolve_run
-from orchestrator.scheduler.hooks import EvaluationRecord
 from orchestrator.scheduler.records import (
     EvalCounts,
     LoadedExperiment,
@@ -56,12 +52,17 @@ from orchestrator.scheduler.records import (
     RunStart,
     StopRequest,
 )
-from orchestrator.scheduler.rows import evaluation_row, finite, newest_verified_snapshot
+from orchestrator.scheduler.rows import (
+    EvaluationKey,
+    FinishedBatch,
+    finite,
+    newest_verified_snapshot,
+    write_evaluations,
+)
 from orchestrator.spec import EvaluateSpec, configuration_labels
 
 if TYPE_CHECKING:  # annotations only: the workers' modules import torch
-    from workers.evaluate import SnapshotEvaluation
-    from workers.train import IterationResult
+    from workers.train import IterationResult, SnapshotRecord
 
 log = logging.getLogger("orch.scheduler")
 
@@ -87,6 +88,10 @@ class Recorder:
         self._beat_thread: threading.Thread | None = None
         self._notes: dict[int, str] = {}
         """per run: the snapshots it was resumed past, kept as its error once it finishes"""
+        self._reported: set[EvaluationKey] = set()
+        """the evaluations this scheduler has reported to the event loop"""
+        self._reported_snapshots: set[int] = set()
+        """the protagonist snapshots this scheduler has reported to the event loop (to evaluate)"""
 
     @contextmanager
     def _write(self) -> Iterator[Session]:
@@ -296,13 +301,17 @@ class Recorder:
     def record_iterations(
         self, run_id: int, results: Sequence[IterationResult], node: str | None
     ) -> list[tuple[int, str]]:
-        """Write the iterations' metrics and snapshots; the new protagonist snapshots (id, uri)."""
-        new_snaps: list[tuple[int, str]] = []
+        """Write the iterations' metrics and snapshots; the new protagonist snapshots (id, uri).
+
+        Safe to repeat: an iteration's metrics replace the ones written before, and a snapshot already
+        recorded (by a commit whose acknowledgement was lost) is not written again but is still
+        returned, once per scheduler, so that it is evaluated."""
         with self._write() as s:
             run = s.get(Run, run_id)
             assert run is not None
             if node is not None:
                 run.node = node
+            metrics = []
             for r in results:
                 phase = Role(r.phase)
                 s.execute(
@@ -314,43 +323,63 @@ class Recorder:
                 )
                 known = {k: finite(r.metrics.get(k)) for k in TRAIN_METRIC_COLUMNS}
                 extra = {k: v for k, v in r.metrics.items() if k not in TRAIN_METRIC_COLUMNS and k != "phase"}
-                s.add(
-                    TrainMetric(
-                        run_id=run_id,
-                        iteration=r.iteration,
-                        phase=phase,
-                        timesteps=r.timesteps,
-                        extra_json=json.dumps({k: finite(v) for k, v in extra.items()}) if extra else None,
+                metrics.append(
+                    {
+                        "run_id": run_id,
+                        "iteration": r.iteration,
+                        "phase": phase,
+                        "timesteps": r.timesteps,
+                        "extra_json": json.dumps({k: finite(v) for k, v in extra.items()}) if extra else None,
                         **known,
-                    )
+                    }
                 )
-                for snap in r.snapshots:
-                    exists = s.scalar(
-                        select(Snapshot.id).where(
-                            Snapshot.run_id == run_id,
-                            Snapshot.role == Role(snap.role),
-                            Snapshot.iteration == snap.iteration,
-                        )
-                    )
-                    if exists is not None:
-                        continue
-                    row = Snapshot(
-                        run_id=run_id,
-                        role=Role(snap.role),
-                        iteration=snap.iteration,
-                        timesteps=snap.timesteps,
-                        train_return=finite(snap.train_return),
-                        uri=snap.uri,
-                        sha256=snap.sha256,
-                        bytes=snap.bytes,
-                    )
-                    s.add(row)
-                    s.flush()
-                    if row.role == Role.PROTAGONIST:
-                        new_snaps.append((row.id, row.uri))
                 run.iterations_done = max(run.iterations_done, r.iteration)
                 run.timesteps_done = max(run.timesteps_done, r.timesteps)
+            if metrics:
+                s.execute(insert(TrainMetric), metrics)
+            new_snaps = self._write_snapshots(s, run_id, [snap for r in results for snap in r.snapshots])
+        self._reported_snapshots.update(sid for sid, _ in new_snaps)
         return new_snaps
+
+    def _write_snapshots(
+        self, s: Session, run_id: int, snaps: Sequence[SnapshotRecord]
+    ) -> list[tuple[int, str]]:
+        """Insert the snapshots not recorded yet; the protagonist ones this scheduler has not reported."""
+        if not snaps:
+            return []
+        existing = {
+            (role, int(iteration)): (int(sid), uri)
+            for sid, role, iteration, uri in s.execute(
+                select(Snapshot.id, Snapshot.role, Snapshot.iteration, Snapshot.uri).where(
+                    Snapshot.run_id == run_id, Snapshot.iteration.in_(sorted({x.iteration for x in snaps}))
+                )
+            )
+        }
+        rows = []
+        for snap in snaps:
+            key = (Role(snap.role), snap.iteration)
+            if key in existing:
+                continue
+            existing[key] = (0, snap.uri)
+            rows.append(
+                {
+                    "run_id": run_id,
+                    "role": Role(snap.role),
+                    "iteration": snap.iteration,
+                    "timesteps": snap.timesteps,
+                    "train_return": finite(snap.train_return),
+                    "uri": snap.uri,
+                    "sha256": snap.sha256,
+                    "bytes": snap.bytes,
+                }
+            )
+        if rows:
+            ids = s.scalars(insert(Snapshot).returning(Snapshot.id, sort_by_parameter_order=True), rows).all()
+            for sid, row in zip(ids, rows, strict=True):
+                existing[(row["role"], row["iteration"])] = (int(sid), row["uri"])
+        protagonist = sorted({snap.iteration for snap in snaps if Role(snap.role) == Role.PROTAGONIST})
+        found = [existing[(Role.PROTAGONIST, i)] for i in protagonist]
+        return [(sid, uri) for sid, uri in found if sid not in self._reported_snapshots]
 
     def record_failure(self, run_id: int, message: str) -> int:
         """Keep the run's error; the attempts it has had."""
@@ -437,73 +466,13 @@ class Recorder:
                     run.status = status
 
     # --- evaluations ----------------------------------------------------------------------------
-    def record_evaluations(
-        self,
-        target_env_id: int,
-        target: str,
-        budget: Budget,
-        results: Sequence[SnapshotEvaluation],
-        request_ids: Mapping[int, int | None],
-    ) -> RecordedEvaluations:
-        """Write a batch's new evaluations (one target, one budget) and their episodes. A NaN or
-        infinite return is stored as NULL with the evaluation's status `non_finite`; a snapshot that
+    def record_evaluations(self, batches: Sequence[FinishedBatch]) -> RecordedEvaluations:
+        """Write the finished batches' new evaluations and their episodes, all in one transaction. A NaN
+        or infinite return is stored as NULL with the evaluation's status `non_finite`; a snapshot that
         could not be loaded gets a `failed` evaluation with its error. Results for snapshots that are
-        gone meanwhile are dropped."""
-        written = failed = 0
-        faults: list[str] = []
-        records: list[EvaluationRecord] = []
+        gone meanwhile are dropped. Safe to repeat (`rows.write_evaluations`): rows are written once,
+        and reported once per scheduler."""
         with self._write() as s:
-            for res in results:
-                snapshot = s.get(Snapshot, res.snapshot_id)
-                if snapshot is None:  # dropped meanwhile: its run is trained again
-                    continue
-                exists = s.scalar(
-                    select(Evaluation.id).where(
-                        Evaluation.snapshot_id == res.snapshot_id,
-                        Evaluation.target_env_id == target_env_id,
-                        Evaluation.purpose == budget.purpose,
-                        Evaluation.budget == budget.key,
-                    )
-                )
-                if exists is not None:
-                    continue
-                ev = evaluation_row(res, target_env_id)
-                ev.purpose, ev.budget = budget.purpose, budget.key
-                ev.request_id = request_ids.get(res.snapshot_id)
-                if ev.status == EvaluationStatus.FAILED:
-                    ev.error = (
-                        f"{ev.error}; `orch resume {self.name} --run {snapshot.run_id}` trains its run again"
-                    )[:2000]
-                    failed += 1
-                if ev.status != EvaluationStatus.OK:
-                    faults.append(f"snapshot {res.snapshot_id}: {ev.error}")
-                s.add(ev)
-                s.flush()
-                s.add_all(
-                    Episode(
-                        evaluation_id=ev.id,
-                        seed=e.seed,
-                        episode=e.episode,
-                        return_=finite(e.return_),
-                        length=int(e.length),
-                        complete=bool(e.complete),
-                    )
-                    for e in res.episodes
-                )
-                written += 1
-                records.append(
-                    EvaluationRecord(
-                        evaluation_id=ev.id,
-                        snapshot_id=res.snapshot_id,
-                        run_id=snapshot.run_id,
-                        iteration=snapshot.iteration,
-                        target=target,
-                        purpose=budget.purpose,
-                        episodes=budget.episodes,
-                        steps_per_seed=budget.steps_per_seed,
-                        deterministic=budget.deterministic,
-                        mean_return=ev.mean_return,
-                        request_id=ev.request_id,
-                    )
-                )
-        return RecordedEvaluations(written, failed, tuple(faults), tuple(records))
+            recorded, keys = write_evaluations(s, self.name, batches, self._reported)
+        self._reported |= keys  # only once committed: a call rolled back reports them when repeated
+        return recorded

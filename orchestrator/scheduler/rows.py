@@ -1,18 +1,38 @@
 """Rows from what the workers send back: an evaluation's row with its status, finite metric values, the
-snapshot a run resumes from. Pure functions over a session, used by the recorder."""
+snapshot a run resumes from, and the evaluations of finished batches written in one go. Functions over a
+session, used by the recorder."""
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from typing import TYPE_CHECKING
+from collections.abc import Callable, Mapping, Sequence, Set
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
-from sqlalchemy import select
+from sqlalchemy import insert, select
 from sqlalchemy.orm import Session
 
-from db.models import Evaluation, EvaluationStatus, Role, Snapshot
+from db.models import Episode, Evaluation, EvaluationStatus, Role, Snapshot
+from orchestrator.additions import Budget
+from orchestrator.scheduler.hooks import EvaluationRecord
+from orchestrator.scheduler.records import RecordedEvaluations
 
 if TYPE_CHECKING:  # annotations only: the workers' modules import torch
     from workers.evaluate import SnapshotEvaluation
+
+EvaluationKey = tuple[int, int, str, str]
+"""an evaluation's natural key: (snapshot_id, target_env_id, purpose, budget key)"""
+
+
+@dataclass(frozen=True)
+class FinishedBatch:
+    """An evaluation job's results: one target env, one budget."""
+
+    target_env_id: int
+    target: str
+    budget: Budget
+    results: Sequence[SnapshotEvaluation]
+    request_ids: Mapping[int, int | None]
+    """per snapshot id: the evaluation request it answers (None for the experiment's protocol)"""
 
 
 def newest_verified_snapshot(
@@ -34,31 +54,153 @@ def newest_verified_snapshot(
 
 def evaluation_row(res: SnapshotEvaluation, target_env_id: int) -> Evaluation:
     """The `evaluations` row of a worker's result: NaN and inf become NULL, and the status says why."""
+    return Evaluation(**evaluation_values(res, target_env_id))
+
+
+def evaluation_values(res: SnapshotEvaluation, target_env_id: int) -> dict[str, Any]:
+    """`evaluation_row`'s columns, as a bulk insert takes them."""
     mean, std, length = finite(res.mean_return), finite(res.std_return), finite(res.mean_length)
-    ev = Evaluation(
-        snapshot_id=res.snapshot_id,
-        target_env_id=target_env_id,
-        episodes=len(res.episodes),
-        mean_return=mean,
-        std_return=std,
-        mean_length=length,
-        status=EvaluationStatus.OK,
-        node=res.node,
-    )
+    values: dict[str, Any] = {
+        "snapshot_id": res.snapshot_id,
+        "target_env_id": target_env_id,
+        "episodes": len(res.episodes),
+        "mean_return": mean,
+        "std_return": std,
+        "mean_length": length,
+        "status": EvaluationStatus.OK,
+        "error": None,
+        "node": res.node,
+    }
     if res.error is not None:
-        ev.status, ev.error = EvaluationStatus.FAILED, res.error[:2000]
+        values["status"], values["error"] = EvaluationStatus.FAILED, res.error[:2000]
     elif mean is None or std is None:
         returns = [e.return_ for e in res.episodes]
         bad = [r for r in returns if finite(r) is None]
         nan = sum(1 for r in bad if r != r)
-        ev.status = EvaluationStatus.NON_FINITE
-        ev.error = (
+        values["status"] = EvaluationStatus.NON_FINITE
+        values["error"] = (
             f"{len(bad)} of {len(returns)} episode returns are not finite "
             f"({nan} NaN, {len(bad) - nan} infinite)"
             if bad
             else f"the mean or std of the returns overflows (mean {res.mean_return}, std {res.std_return})"
         )
-    return ev
+    return values
+
+
+def write_evaluations(
+    s: Session, experiment: str, batches: Sequence[FinishedBatch], reported: Set[EvaluationKey]
+) -> tuple[RecordedEvaluations, set[EvaluationKey]]:
+    """Insert the batches' new evaluations and their episodes, in four statements whatever their number;
+    what was recorded, and the keys it reports (for the caller to add to `reported` once committed).
+
+    Idempotent by the evaluations' natural key, checked in the same transaction: a key already in the
+    table is not written again, so a call repeated after a commit whose acknowledgement was lost writes
+    nothing twice. Such an evaluation is still reported (once: unless its key is in `reported`, what
+    this process has reported so far), so the repeated call reports what the lost commit wrote. Results
+    for snapshots that are gone meanwhile (their run is trained again) are dropped.
+    """
+    ids = sorted({res.snapshot_id for b in batches for res in b.results})
+    if not ids:
+        return RecordedEvaluations(0, 0, ()), set()
+    snapshots = {
+        int(sid): (int(run_id), int(iteration))
+        for sid, run_id, iteration in s.execute(
+            select(Snapshot.id, Snapshot.run_id, Snapshot.iteration).where(Snapshot.id.in_(ids))
+        )
+    }
+    target_ids = sorted({b.target_env_id for b in batches})
+    existing = {
+        (int(sid), int(tid), purpose, budget): (int(eid), mean, request_id, status, error)
+        for sid, tid, purpose, budget, eid, mean, request_id, status, error in s.execute(
+            select(
+                Evaluation.snapshot_id,
+                Evaluation.target_env_id,
+                Evaluation.purpose,
+                Evaluation.budget,
+                Evaluation.id,
+                Evaluation.mean_return,
+                Evaluation.request_id,
+                Evaluation.status,
+                Evaluation.error,
+            ).where(Evaluation.snapshot_id.in_(ids), Evaluation.target_env_id.in_(target_ids))
+        )
+    }
+    seen: set[EvaluationKey] = set()
+    recorded: list[tuple[FinishedBatch, int, int, float | None, int | None]] = []
+    """(batch, snapshot id, evaluation id, mean return, request id) of each evaluation reported"""
+    new_rows: list[dict[str, Any]] = []
+    new_of: list[tuple[FinishedBatch, SnapshotEvaluation]] = []
+    failed = 0
+    faults: list[str] = []
+    for b in batches:
+        for res in b.results:
+            key = (res.snapshot_id, b.target_env_id, b.budget.purpose, b.budget.key)
+            if res.snapshot_id not in snapshots or key in seen:
+                continue
+            seen.add(key)
+            if key in existing:  # written before: by a commit this process did not hear of, or reported
+                if key in reported:
+                    continue
+                eid, mean, request_id, status, error = existing[key]
+                failed += status == EvaluationStatus.FAILED
+                if status != EvaluationStatus.OK:
+                    faults.append(f"on {b.target}: snapshot {res.snapshot_id}: {error}")
+                recorded.append((b, res.snapshot_id, eid, mean, request_id))
+                continue
+            values = evaluation_values(res, b.target_env_id)
+            values["purpose"], values["budget"] = b.budget.purpose, b.budget.key
+            values["request_id"] = b.request_ids.get(res.snapshot_id)
+            if values["status"] == EvaluationStatus.FAILED:
+                run_id = snapshots[res.snapshot_id][0]
+                values["error"] = (
+                    f"{values['error']}; `orch resume {experiment} --run {run_id}` trains its run again"
+                )[:2000]
+                failed += 1
+            if values["status"] != EvaluationStatus.OK:
+                faults.append(f"on {b.target}: snapshot {res.snapshot_id}: {values['error']}")
+            new_rows.append(values)
+            new_of.append((b, res))
+    if new_rows:
+        new_ids = s.scalars(
+            insert(Evaluation).returning(Evaluation.id, sort_by_parameter_order=True), new_rows
+        ).all()
+        episodes: list[dict[str, Any]] = []
+        for eid, values, (b, res) in zip(new_ids, new_rows, new_of, strict=True):
+            recorded.append((b, res.snapshot_id, int(eid), values["mean_return"], values["request_id"]))
+            episodes.extend(
+                {
+                    "evaluation_id": int(eid),
+                    "seed": e.seed,
+                    "episode": e.episode,
+                    "return_": finite(e.return_),
+                    "length": int(e.length),
+                    "complete": bool(e.complete),
+                }
+                for e in res.episodes
+            )
+        if episodes:
+            s.execute(insert(Episode), episodes)
+    records = tuple(
+        EvaluationRecord(
+            evaluation_id=eid,
+            snapshot_id=sid,
+            run_id=snapshots[sid][0],
+            iteration=snapshots[sid][1],
+            target=b.target,
+            purpose=b.budget.purpose,
+            episodes=b.budget.episodes,
+            steps_per_seed=b.budget.steps_per_seed,
+            deterministic=b.budget.deterministic,
+            mean_return=mean,
+            request_id=request_id,
+        )
+        for b, sid, eid, mean, request_id in recorded
+    )
+    keys = {
+        (r.snapshot_id, b.target_env_id, b.budget.purpose, b.budget.key)
+        for (b, *_), r in zip(recorded, records, strict=True)
+    }
+    return RecordedEvaluations(len(records), failed, tuple(faults), records), keys
 
 
 def finite(value: object) -> float | None:

@@ -21,7 +21,10 @@ Two phases per database:
 
 Rates are over the window from the scheduler's first recorded result to its last (`*_per_s`), and over
 the whole `Scheduler.run` including loading and Ray set-up (`*_per_s_whole`). `--profile` runs the
-evaluate phase once more under cProfile and prints where the scheduler's time goes.
+evaluate phase once more under cProfile and prints where the scheduler's time goes. `*_per_cpu_s`
+divide by the scheduler process's own CPU time instead: on a machine loaded by other work the wall rate
+says how much CPU the scheduler got, this what a core of its own gives it (Ray's raylet and GCS run
+beside it and are not counted).
 
 PostgreSQL is a throw-away server started as the tests start theirs (`tests/services.py`, fsync off).
 The last line printed is a JSON object with every figure.
@@ -212,7 +215,7 @@ def run_scheduler(db: Any, settings: Any, args: argparse.Namespace, profile: cPr
         max_training_jobs=args.runs,
         max_eval_jobs=args.eval_jobs,
     )
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), time.process_time()
     if profile is not None:
         profile.enable()
     try:
@@ -220,7 +223,7 @@ def run_scheduler(db: Any, settings: Any, args: argparse.Namespace, profile: cPr
     finally:
         if profile is not None:
             profile.disable()
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
     evals = clock.eval_times
     first_done = evals[0][1] if evals else 0
     n_evals = (evals[-1][1] - first_done) if evals else 0
@@ -228,6 +231,9 @@ def run_scheduler(db: Any, settings: Any, args: argparse.Namespace, profile: cPr
     return {
         "status": status,
         "wall_s": round(wall, 2),
+        "scheduler_cpu_s": round(cpu, 2),
+        "evals_per_cpu_s": round((n_evals + first_done) / cpu, 1) if evals and cpu > 0 else float("nan"),
+        "iterations_per_cpu_s": round(n_iters / cpu, 1) if cpu > 0 else float("nan"),
         "evaluations": n_evals + (first_done if evals else 0),
         "iterations": n_iters,
         "evals_per_s": round(rate([t for t, _ in evals], [d for _, d in evals]), 1),
@@ -296,22 +302,23 @@ def bench_database(url: str, root: Path, args: argparse.Namespace) -> dict:
 
 
 PROFILE_PARTS = {
-    "recorder: evaluations": ("recorder.py", ("record_evaluations", "record_evaluation_batches")),
+    "recorder: evaluations (rows built, inserted, committed)": ("recorder.py", ("record_evaluations",)),
     "recorder: iterations": ("recorder.py", ("record_iterations",)),
-    "recorder: other (polls, run status)": ("recorder.py", None),
-    "rows (row building)": ("rows.py", None),
-    "db commit": ("session.py", ("commit",)),
+    "recorder: the rest (polls, run status, load)": ("recorder.py", None),
+    "  of which episode rows inserted": ("rows.py", ("insert_episodes",)),
+    "  of which commit": ("session.py", ("commit",)),
     "ray.wait": ("worker.py", ("wait",)),
-    "ray.get": ("worker.py", ("get",)),
+    "ray.get (result fetched, unpickled)": ("worker.py", ("get",)),
     "ray submit (.remote)": ("remote_function.py", ("_remote",)),
     "slot planning": ("slots.py", None),
-    "queue (evalqueue)": ("evalqueue.py", None),
+    "evaluation queue": ("evalqueue.py", None),
 }
 
 
 def where_time_goes(profile: cProfile.Profile, wall_s: float) -> dict[str, float]:
-    """Cumulative seconds in each part of the scheduler (a part's calls from another part count in
-    both), and the top functions by own time."""
+    """Cumulative seconds in each part of the scheduler, counting each part's entry from outside it
+    (a recorder method called by the event loop, not by another recorder method), and the top
+    functions by own time."""
     stats = pstats.Stats(profile)
     parts: dict[str, float] = {}
     for name, (filename, funcs) in PROFILE_PARTS.items():
@@ -319,13 +326,19 @@ def where_time_goes(profile: cProfile.Profile, wall_s: float) -> dict[str, float
         for (file, _line, func), (_cc, _nc, _tt, ct, callers) in stats.stats.items():  # type: ignore[attr-defined]
             if not file.endswith(filename) or (funcs is not None and func not in funcs):
                 continue
-            # count only calls from outside the same file (else recursion/nesting counts twice)
-            outside = sum(v[3] for k, v in callers.items() if not k[0].endswith(filename))
-            total += outside if callers else ct
+            if filename == "recorder.py":  # entered from the event loop, through `reconnecting`
+                total += sum(v[3] for k, v in callers.items() if k[0].endswith(("session.py", "loop.py")))
+            else:
+                total += (
+                    sum(v[3] for k, v in callers.items() if not k[0].endswith(filename)) if callers else ct
+                )
         parts[name] = round(total, 3)
-    recorded = parts["recorder: evaluations"] + parts["recorder: iterations"]
-    parts["recorder: other (polls, run status)"] = round(
-        parts["recorder: other (polls, run status)"] - recorded, 3
+    rest = "recorder: the rest (polls, run status, load)"
+    parts[rest] = round(
+        parts[rest]
+        - parts["recorder: evaluations (rows built, inserted, committed)"]
+        - parts["recorder: iterations"],
+        3,
     )
     parts["wall (profiled)"] = wall_s
     buf = io.StringIO()
@@ -390,12 +403,13 @@ def main() -> None:
     rows = []
     for name in dbs:
         for phase, r in result[name].items():
-            rows.append([name, phase, r["wall_s"], r["evaluations"], r["evals_per_s"], r["iterations"],
-                         r["iterations_per_s"]])  # fmt: skip
+            rows.append([name, phase, r["wall_s"], r["scheduler_cpu_s"], r["evaluations"], r["evals_per_s"],
+                         r["evals_per_cpu_s"], r["iterations"], r["iterations_per_s"]])  # fmt: skip
             if "profile" in r:
                 print(f"{name} {phase}: cumulative seconds")
                 print(table(["part", "s"], sorted(r["profile"].items(), key=lambda kv: -kv[1])))
-    print(table(["db", "phase", "wall s", "evals", "evals/s", "iterations", "iterations/s"], rows))
+    headers = ["db", "phase", "wall s", "cpu s", "evals", "evals/s", "evals/cpu s", "iterations", "iter/s"]
+    print(table(headers, rows))
     met = {n: result[n]["evaluate"]["evals_per_s"] >= TARGET_EVALS_PER_S for n in dbs}
     result["target_evals_per_s"] = TARGET_EVALS_PER_S
     result["target_met"] = met

@@ -99,11 +99,11 @@ def result(
 
 
 def make_recorder(
-    tmp_path: Path, name: str
+    tmp_path: Path, name: str, url: str | None = None
 ) -> tuple[Database, Recorder, list[tuple[int, str]], list[tuple[int, str]]]:
     """A recorder that holds a fresh experiment with snapshots of two runs: (db, recorder, snapshots,
     targets)."""
-    db = Database(f"sqlite:///{tmp_path / f'{name}.db'}")
+    db = Database(url or f"sqlite:///{tmp_path / f'{name}.db'}")
     (tmp_path / "grid.yaml").write_text(GRID.format(timesteps=64 * ITERATIONS))
     record_grid(db, load_grid(tmp_path / "grid.yaml"))
     rec = Recorder(db, "batched")
@@ -166,9 +166,16 @@ def table_rows(db: Database) -> tuple[list[tuple], list[tuple]]:
     return evals, eps
 
 
-def test_batches_written_together_give_the_rows_of_one_batch_per_transaction(tmp_path: Path) -> None:
-    one_db, one, snaps, targets = make_recorder(tmp_path, "one")
-    all_db, together, snaps2, _ = make_recorder(tmp_path, "all")
+@pytest.mark.parametrize("dialect", ["sqlite", "postgresql"])
+def test_batches_written_together_give_the_rows_of_one_batch_per_transaction(
+    tmp_path: Path, request: pytest.FixtureRequest, dialect: str
+) -> None:
+    urls: list[str | None] = [None, None]
+    if dialect == "postgresql":
+        server = request.getfixturevalue("postgres")
+        urls = [server.new_database(), server.new_database()]
+    one_db, one, snaps, targets = make_recorder(tmp_path, "one", urls[0])
+    all_db, together, snaps2, _ = make_recorder(tmp_path, "all", urls[1])
     assert snaps == snaps2
     singly = [one.record_evaluations([b]) for b in batches(snaps, targets)]
     at_once = together.record_evaluations(batches(snaps, targets))

@@ -164,22 +164,15 @@ def write_evaluations(
         new_ids = s.scalars(
             insert(Evaluation).returning(Evaluation.id, sort_by_parameter_order=True), new_rows
         ).all()
-        episodes: list[dict[str, Any]] = []
+        episodes: list[tuple[int, int, int, float | None, int, bool]] = []
         for eid, values, (b, res) in zip(new_ids, new_rows, new_of, strict=True):
             recorded.append((b, res.snapshot_id, int(eid), values["mean_return"], values["request_id"]))
             episodes.extend(
-                {
-                    "evaluation_id": int(eid),
-                    "seed": e.seed,
-                    "episode": e.episode,
-                    "return_": finite(e.return_),
-                    "length": int(e.length),
-                    "complete": bool(e.complete),
-                }
+                (int(eid), e.seed, e.episode, finite(e.return_), int(e.length), bool(e.complete))
                 for e in res.episodes
             )
         if episodes:
-            s.execute(insert(Episode), episodes)
+            insert_episodes(s, episodes)
     records = tuple(
         EvaluationRecord(
             evaluation_id=eid,
@@ -201,6 +194,23 @@ def write_evaluations(
         for (b, *_), r in zip(recorded, records, strict=True)
     }
     return RecordedEvaluations(len(records), failed, tuple(faults), records), keys
+
+
+EPISODE_COLUMNS = ("evaluation_id", "seed", "episode", "return", "length", "complete")
+
+
+def insert_episodes(s: Session, rows: Sequence[tuple[int, int, int, float | None, int, bool]]) -> None:
+    """Insert (evaluation_id, seed, episode, return, length, complete) rows with the driver's own
+    executemany: 32 rows an evaluation, and SQLAlchemy's per-row parameter processing cost more than
+    the database's insert. The values are plain ints, floats, None and bools, which both drivers take."""
+    conn = s.connection()
+    mark = "?" if conn.dialect.paramstyle == "qmark" else "%s"
+    quote = conn.dialect.identifier_preparer.quote
+    columns = ", ".join(quote(Episode.__table__.c[name].name) for name in EPISODE_COLUMNS)
+    sql = (
+        f"INSERT INTO {Episode.__tablename__} ({columns}) VALUES ({', '.join([mark] * len(EPISODE_COLUMNS))})"
+    )
+    conn.exec_driver_sql(sql, list(rows))
 
 
 def finite(value: object) -> float | None:

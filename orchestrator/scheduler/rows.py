@@ -197,27 +197,33 @@ def write_evaluations(
 
 
 EPISODE_COLUMNS = ("evaluation_id", "seed", "episode", "return", "length", "complete")
+EPISODES_PER_INSERT = 1000
 
 
 def insert_episodes(s: Session, rows: Sequence[tuple[int, int, int, float | None, int, bool]]) -> None:
-    """Insert (evaluation_id, seed, episode, return, length, complete) rows with the driver's own
-    executemany: 32 rows an evaluation, and SQLAlchemy's per-row parameter processing cost more than
-    the database's insert. The values are plain ints, floats, None and bools, which both drivers take."""
+    """Insert (evaluation_id, seed, episode, return, length, complete) rows through the driver: 32 rows
+    an evaluation, where SQLAlchemy's per-row parameter processing costs more than the insert itself.
+    SQLite takes them as one executemany; a server, as multi-row INSERTs of EPISODES_PER_INSERT rows
+    (one statement each, not one per row). The values are plain ints, floats, None and bools."""
     conn = s.connection()
-    mark = "?" if conn.dialect.paramstyle == "qmark" else "%s"
     quote = conn.dialect.identifier_preparer.quote
     columns = ", ".join(quote(Episode.__table__.c[name].name) for name in EPISODE_COLUMNS)
-    sql = (
-        f"INSERT INTO {Episode.__tablename__} ({columns}) VALUES ({', '.join([mark] * len(EPISODE_COLUMNS))})"
-    )
-    conn.exec_driver_sql(sql, list(rows))
+    head = f"INSERT INTO {Episode.__tablename__} ({columns}) VALUES "
+    if conn.dialect.paramstyle == "qmark":
+        conn.exec_driver_sql(head + "(" + ", ".join(["?"] * len(EPISODE_COLUMNS)) + ")", list(rows))
+        return
+    one = "(" + ", ".join(["%s"] * len(EPISODE_COLUMNS)) + ")"
+    for start in range(0, len(rows), EPISODES_PER_INSERT):
+        chunk = rows[start : start + EPISODES_PER_INSERT]
+        conn.exec_driver_sql(head + ", ".join([one] * len(chunk)), tuple(v for row in chunk for v in row))
 
 
 def finite(value: object) -> float | None:
+    """`value` as a float, or None where it is none, not a number, NaN or infinite."""
     if value is None:
         return None
     try:
         x = float(value)  # type: ignore[arg-type]
     except (TypeError, ValueError):
         return None
-    return x if x == x and x not in (float("inf"), float("-inf")) else None
+    return x if x - x == 0.0 else None  # NaN and ±inf give NaN

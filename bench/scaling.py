@@ -1,0 +1,201 @@
+"""One Ray node against two on the same machine: the same tiny grid, the same CPUs in all.
+
+    nice -n 10 python bench/scaling.py                 # 3 short Hopper runs + their evaluations, ~5 min
+    nice -n 10 python bench/scaling.py --runs 4 --iterations 4 --cpus 2 --repeat 2
+
+Each setup is a fresh cluster of `ray start` nodes on this machine (`tests/services.ray_cluster`: own
+temp dirs and ports, stopped by their process groups): one node with `--cpus` CPUs, then two nodes
+with half of them each. The grid is submitted to a fresh SQLite database and the real scheduler runs it
+on the cluster (`RayBackend`, real training and evaluation jobs) until every run and evaluation is done.
+
+Figures per setup:
+
+- **makespan**: `Scheduler.run` from start to end (Ray connection made before).
+- **busy core-s**: the jobs' execution time on the workers, from Ray's task timeline (`ray.timeline`:
+  every actor call and task execution; an actor's start-up, its imports, is not in it).
+- **idle fraction**: 1 - busy / (CPUs x makespan).
+- **ideal**: the makespan no schedule can beat with this work on these CPUs: the larger of busy / CPUs
+  and the longest run's own chain (its iterations one after another, then its last evaluation), and
+  the idle fraction at that makespan.
+
+`makespan_ratio` is the two-node makespan over the one-node one (1.0: a second node costs nothing). On
+a machine that other work loads, the figures move with it (the load averages are kept with them). The
+last line printed is a JSON object with every figure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import shutil
+import sys
+import tempfile
+import time
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+from bench.common import machine, table
+
+GRID = """
+name: scaling
+source: hopper
+train:
+  algorithm: ppo
+  seed: {seeds}
+  num_envs: 2
+  horizon: 512
+  batch_size: 64
+  epochs: 2
+  total_timesteps: {timesteps}
+  snapshot_every: 1
+evaluate:
+  episodes: {episodes}
+  steps_per_seed: {steps}
+  batch: 4
+  targets: [hopper, {{env: hopper, torso_mass: 6}}]
+"""
+
+
+class Quiet:
+    def __getattr__(self, name: str) -> Any:
+        return lambda *args, **kwargs: None
+
+
+def job_spans() -> list[dict[str, Any]]:
+    """Ray's execution events of the jobs (actor calls, an actor's constructor, tasks) so far."""
+    import ray
+
+    return [ev for ev in ray.timeline() if ev.get("ph") == "X" and ev.get("cat") == "task:execute"]
+
+
+def is_evaluation(ev: dict[str, Any]) -> bool:
+    return "evaluate" in str(ev.get("args", {}).get("func_or_class_name", ""))
+
+
+def run_setup(nodes: int, cpus: int, args: argparse.Namespace, work: Path) -> dict[str, Any]:
+    import ray
+    from services import ray_cluster
+
+    from db.session import Database
+    from orchestrator.experiments import record_grid
+    from orchestrator.scheduler import Scheduler
+    from orchestrator.scheduler.backend import RayBackend
+    from orchestrator.settings import Settings
+    from orchestrator.spec import load_grid
+
+    root = Path(tempfile.mkdtemp(prefix=f"orch-scale-{nodes}-", dir=work))
+    load_before = [round(x, 2) for x in os.getloadavg()]
+    with ray_cluster(nodes=nodes, cpus_per_node=cpus // nodes) as cluster:
+        settings = Settings.resolve(
+            db_url=f"sqlite:///{root / 'orch.db'}", store_url=f"file://{root / 'store'}", cwd=root
+        )
+        db = Database(settings.db_url)
+        (root / "grid.yaml").write_text(
+            GRID.format(
+                seeds=list(range(args.runs)),
+                timesteps=args.iterations * 1024,
+                episodes=args.episodes,
+                steps=args.steps_per_seed,
+            )
+        )
+        record_grid(db, load_grid(root / "grid.yaml"))
+        os.environ.setdefault("RAY_worker_niceness", "0")
+        ray.init(
+            address=cluster.address,
+            include_dashboard=False,
+            log_to_driver=False,
+            logging_level=logging.WARNING,
+            runtime_env={"env_vars": {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}},
+        )
+        try:
+            backend = RayBackend(cluster.address)
+            t0 = time.perf_counter()
+            status = Scheduler(db, settings, "scaling", display=Quiet(), backend=backend).run()
+            makespan = time.perf_counter() - t0
+            spans = job_spans()
+        finally:
+            ray.shutdown()
+        with db.session() as s:
+            from sqlalchemy import text
+
+            nodes_used = s.execute(text("SELECT count(DISTINCT node) FROM evaluations")).scalar_one()
+            run_nodes = s.execute(text("SELECT count(DISTINCT node) FROM runs")).scalar_one()
+            evaluations = s.execute(text("SELECT count(*) FROM evaluations")).scalar_one()
+        db.dispose()
+    shutil.rmtree(root, ignore_errors=True)
+    busy = sum(ev["dur"] for ev in spans) / 1e6
+    by_kind: dict[str, float] = defaultdict(float)
+    chains: dict[str, float] = defaultdict(float)
+    for ev in spans:
+        kind = "evaluate" if is_evaluation(ev) else "train"
+        by_kind[kind] += ev["dur"] / 1e6
+        if kind == "train":  # an actor's calls, one after another: one run's chain
+            chains[str(ev.get("args", {}).get("actor_id"))] += ev["dur"] / 1e6
+    longest_eval = max((ev["dur"] / 1e6 for ev in spans if is_evaluation(ev)), default=0.0)
+    longest_chain = max(chains.values(), default=0.0) + longest_eval
+    ideal = max(busy / cpus, longest_chain)
+    return {
+        "nodes": nodes,
+        "cpus": cpus,
+        "status": status,
+        "makespan_s": round(makespan, 1),
+        "busy_core_s": round(busy, 1),
+        "busy_train_core_s": round(by_kind["train"], 1),
+        "busy_evaluate_core_s": round(by_kind["evaluate"], 1),
+        "idle_fraction": round(1 - busy / (cpus * makespan), 3),
+        "ideal_makespan_s": round(ideal, 1),
+        "ideal_idle_fraction": round(1 - busy / (cpus * ideal), 3) if ideal > 0 else float("nan"),
+        "evaluations": int(evaluations),
+        "evaluation_nodes": int(nodes_used),
+        "run_nodes": int(run_nodes),
+        "job_spans": len(spans),
+        "loadavg_before": load_before,
+        "loadavg_after": [round(x, 2) for x in os.getloadavg()],
+    }
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--cpus", type=int, default=2, help="CPUs in all: one node, or two nodes with half each")
+    p.add_argument("--runs", type=int, default=3)
+    p.add_argument("--iterations", type=int, default=3, help="per run, of 1024 steps")
+    p.add_argument("--episodes", type=int, default=4)
+    p.add_argument("--steps-per-seed", type=int, default=300)
+    p.add_argument("--repeat", type=int, default=1, help="one-node and two-node setups, alternating")
+    p.add_argument("--json", type=Path, help="also write the figures here")
+    args = p.parse_args()
+    if args.cpus % 2:
+        raise SystemExit("--cpus must be even: the two nodes get half each")
+    logging.basicConfig(level=logging.WARNING)
+    result: dict[str, Any] = {"machine": machine(), "args": {k: str(v) for k, v in vars(args).items()}}
+    work = Path(tempfile.mkdtemp(prefix="orch-scale-", dir="/tmp"))
+    setups: list[dict[str, Any]] = []
+    try:
+        for _ in range(args.repeat):
+            for nodes in (1, 2):
+                setups.append(run_setup(nodes, args.cpus, args, work))
+                print(json.dumps(setups[-1]), flush=True)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    result["setups"] = setups
+    one = [s["makespan_s"] for s in setups if s["nodes"] == 1]
+    two = [s["makespan_s"] for s in setups if s["nodes"] == 2]
+    result["makespan_ratio"] = round(sum(two) / sum(one), 3)
+    keys = ["nodes", "makespan_s", "busy_core_s", "idle_fraction", "ideal_makespan_s", "ideal_idle_fraction"]
+    print(table([*keys, "eval nodes"], [[s[k] for k in keys] + [s["evaluation_nodes"]] for s in setups]))
+    print(f"makespan ratio (two nodes / one): {result['makespan_ratio']}")
+    if args.json:
+        from bench.common import write_json
+
+        write_json(args.json, result)
+    print(json.dumps(result))
+
+
+if __name__ == "__main__":
+    main()

@@ -42,6 +42,7 @@ if TYPE_CHECKING:  # annotations only: the workers' modules import torch
 MAX_ATTEMPTS = 3
 NODE_TIMEOUT_S = 5.0
 IDLE_WAIT_S = 0.5
+CANCEL_CHECK_S = 0.2
 """with no job in flight but a hook with more work: how long a pass of the loop waits"""
 
 
@@ -106,6 +107,7 @@ class Scheduler:
         self.evaluate = EvaluateSpec()
         self.cancelled = False
         self._last_beat = 0.0
+        self._last_cancel_check = float("-inf")
         self._last_run_id = 0
         self._last_request_id = 0
         self._stops_due = False
@@ -176,7 +178,7 @@ class Scheduler:
                 hook.on_start(self.control)
             while True:
                 self._heartbeat()
-                if self.recorder.cancel_requested():
+                if self._cancel_requested():
                     self._stop_all(RunStatus.CANCELLED)
                     return self._finish(ExperimentStatus.CANCELLED)
                 if self._stops_due:
@@ -389,6 +391,15 @@ class Scheduler:
         self.display.evaluations(self._evals_done, max(self._evals_total, self._evals_expected))
 
     # --- bookkeeping ----------------------------------------------------------------------------
+    def _cancel_requested(self) -> bool:
+        """Whether `orch cancel` was asked, read at most every CANCEL_CHECK_S: a pass of the loop may
+        handle a single result, and a read per result costs round trips on a database server."""
+        now = time.monotonic()
+        if now - self._last_cancel_check < CANCEL_CHECK_S:
+            return False
+        self._last_cancel_check = now
+        return bool(self.recorder.cancel_requested())
+
     def _heartbeat(self) -> None:
         """Every heartbeat (the recorder's thread beats): look for work added from elsewhere."""
         if self.recorder.lost is not None:

@@ -67,11 +67,24 @@ class Quiet:
         return lambda *args, **kwargs: None
 
 
-def job_spans() -> list[dict[str, Any]]:
-    """Ray's execution events of the jobs (actor calls, an actor's constructor, tasks) so far."""
+def job_spans(evaluations: int, timeout_s: float = 60.0) -> list[dict[str, Any]]:
+    """Ray's execution events of the jobs (actor calls, an actor's constructor, tasks), once the
+    workers have reported them: an evaluation's among them if there were `evaluations`, and no change
+    for 3 s (workers send their events every second or so)."""
     import ray
 
-    return [ev for ev in ray.timeline() if ev.get("ph") == "X" and ev.get("cat") == "task:execute"]
+    deadline = time.monotonic() + timeout_s
+    spans: list[dict[str, Any]] = []
+    stable_since = time.monotonic()
+    while time.monotonic() < deadline:
+        now = [ev for ev in ray.timeline() if ev.get("ph") == "X" and ev.get("cat") == "task:execute"]
+        if len(now) != len(spans):
+            spans, stable_since = now, time.monotonic()
+        seen_all = any(is_evaluation(ev) for ev in spans) or not evaluations
+        if seen_all and time.monotonic() - stable_since > 3.0:
+            break
+        time.sleep(0.5)
+    return spans
 
 
 def is_evaluation(ev: dict[str, Any]) -> bool:
@@ -81,6 +94,7 @@ def is_evaluation(ev: dict[str, Any]) -> bool:
 def run_setup(nodes: int, cpus: int, args: argparse.Namespace, work: Path) -> dict[str, Any]:
     import ray
     from services import ray_cluster
+    from sqlalchemy import text
 
     from db.session import Database
     from orchestrator.experiments import record_grid
@@ -118,15 +132,13 @@ def run_setup(nodes: int, cpus: int, args: argparse.Namespace, work: Path) -> di
             t0 = time.perf_counter()
             status = Scheduler(db, settings, "scaling", display=Quiet(), backend=backend).run()
             makespan = time.perf_counter() - t0
-            spans = job_spans()
+            with db.session() as s:
+                nodes_used = s.execute(text("SELECT count(DISTINCT node) FROM evaluations")).scalar_one()
+                run_nodes = s.execute(text("SELECT count(DISTINCT node) FROM runs")).scalar_one()
+                evaluations = s.execute(text("SELECT count(*) FROM evaluations")).scalar_one()
+            spans = job_spans(int(evaluations))
         finally:
             ray.shutdown()
-        with db.session() as s:
-            from sqlalchemy import text
-
-            nodes_used = s.execute(text("SELECT count(DISTINCT node) FROM evaluations")).scalar_one()
-            run_nodes = s.execute(text("SELECT count(DISTINCT node) FROM runs")).scalar_one()
-            evaluations = s.execute(text("SELECT count(*) FROM evaluations")).scalar_one()
         db.dispose()
     shutil.rmtree(root, ignore_errors=True)
     busy = sum(ev["dur"] for ev in spans) / 1e6
@@ -155,6 +167,7 @@ def run_setup(nodes: int, cpus: int, args: argparse.Namespace, work: Path) -> di
         "evaluation_nodes": int(nodes_used),
         "run_nodes": int(run_nodes),
         "job_spans": len(spans),
+        "span_kinds": sorted({str(ev.get("args", {}).get("func_or_class_name")) for ev in spans}),
         "loadavg_before": load_before,
         "loadavg_after": [round(x, 2) for x in os.getloadavg()],
     }

@@ -11,8 +11,9 @@ on the cluster (`RayBackend`, real training and evaluation jobs) until every run
 Figures per setup:
 
 - **makespan**: `Scheduler.run` from start to end (Ray connection made before).
-- **busy core-s**: the jobs' execution time on the workers, from Ray's task timeline (`ray.timeline`:
-  every actor call and task execution; an actor's start-up, its imports, is not in it).
+- **busy core-s**: the jobs' time on the workers, from Ray's task timeline (`ray.timeline`: every
+  actor call, an actor's constructor and every task; a worker process's start-up, its imports before
+  the constructor, is not in it).
 - **idle fraction**: 1 - busy / (CPUs x makespan).
 - **ideal**: the makespan no schedule can beat with this work on these CPUs: the larger of busy / CPUs
   and the longest run's own chain (its iterations one after another, then its last evaluation), and
@@ -68,7 +69,8 @@ class Quiet:
 
 
 def job_spans(evaluations: int, timeout_s: float = 60.0) -> list[dict[str, Any]]:
-    """Ray's execution events of the jobs (actor calls, an actor's constructor, tasks), once the
+    """Ray's events of the jobs (each actor call, an actor's constructor, each task: from deserialising
+    its arguments to storing its result), once the
     workers have reported them: an evaluation's among them if there were `evaluations`, and no change
     for 3 s (workers send their events every second or so)."""
     import ray
@@ -77,7 +79,7 @@ def job_spans(evaluations: int, timeout_s: float = 60.0) -> list[dict[str, Any]]
     spans: list[dict[str, Any]] = []
     stable_since = time.monotonic()
     while time.monotonic() < deadline:
-        now = [ev for ev in ray.timeline() if ev.get("ph") == "X" and ev.get("cat") == "task:execute"]
+        now = [ev for ev in ray.timeline() if ev.get("ph") == "X" and str(ev.get("cat")).startswith("task::")]
         if len(now) != len(spans):
             spans, stable_since = now, time.monotonic()
         seen_all = any(is_evaluation(ev) for ev in spans) or not evaluations
@@ -88,7 +90,8 @@ def job_spans(evaluations: int, timeout_s: float = 60.0) -> list[dict[str, Any]]
 
 
 def is_evaluation(ev: dict[str, Any]) -> bool:
-    return "evaluate" in str(ev.get("args", {}).get("func_or_class_name", ""))
+    """An evaluation task's event ("task::evaluate"; an actor call's is "task::TrainerActor.NAME")."""
+    return str(ev.get("cat")) == "task::evaluate"
 
 
 def run_setup(nodes: int, cpus: int, args: argparse.Namespace, work: Path) -> dict[str, Any]:
@@ -148,7 +151,7 @@ def run_setup(nodes: int, cpus: int, args: argparse.Namespace, work: Path) -> di
         kind = "evaluate" if is_evaluation(ev) else "train"
         by_kind[kind] += ev["dur"] / 1e6
         if kind == "train":  # an actor's calls, one after another: one run's chain
-            chains[str(ev.get("args", {}).get("actor_id"))] += ev["dur"] / 1e6
+            chains[f"{ev.get('pid')}/{ev.get('tid')}"] += ev["dur"] / 1e6
     longest_eval = max((ev["dur"] / 1e6 for ev in spans if is_evaluation(ev)), default=0.0)
     longest_chain = max(chains.values(), default=0.0) + longest_eval
     ideal = max(busy / cpus, longest_chain)
@@ -167,7 +170,7 @@ def run_setup(nodes: int, cpus: int, args: argparse.Namespace, work: Path) -> di
         "evaluation_nodes": int(nodes_used),
         "run_nodes": int(run_nodes),
         "job_spans": len(spans),
-        "span_kinds": sorted({str(ev.get("args", {}).get("func_or_class_name")) for ev in spans}),
+        "span_kinds": sorted({str(ev.get("cat")) for ev in spans}),
         "loadavg_before": load_before,
         "loadavg_after": [round(x, 2) for x in os.getloadavg()],
     }

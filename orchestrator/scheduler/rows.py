@@ -197,25 +197,25 @@ def write_evaluations(
 
 
 EPISODE_COLUMNS = ("evaluation_id", "seed", "episode", "return", "length", "complete")
-EPISODES_PER_INSERT = 1000
 
 
 def insert_episodes(s: Session, rows: Sequence[tuple[int, int, int, float | None, int, bool]]) -> None:
     """Insert (evaluation_id, seed, episode, return, length, complete) rows through the driver: 32 rows
     an evaluation, where SQLAlchemy's per-row parameter processing costs more than the insert itself.
-    SQLite takes them as one executemany; a server, as multi-row INSERTs of EPISODES_PER_INSERT rows
-    (one statement each, not one per row). The values are plain ints, floats, None and bools."""
+    SQLite takes them as one executemany; PostgreSQL as one INSERT from six arrays (`unnest`), a
+    statement of fixed text whatever the number of rows (one round trip, parsed once)."""
     conn = s.connection()
     quote = conn.dialect.identifier_preparer.quote
     columns = ", ".join(quote(Episode.__table__.c[name].name) for name in EPISODE_COLUMNS)
-    head = f"INSERT INTO {Episode.__tablename__} ({columns}) VALUES "
-    if conn.dialect.paramstyle == "qmark":
-        conn.exec_driver_sql(head + "(" + ", ".join(["?"] * len(EPISODE_COLUMNS)) + ")", list(rows))
+    head = f"INSERT INTO {Episode.__tablename__} ({columns}) "
+    if conn.dialect.name == "postgresql":
+        arrays = "%s::integer[], %s::integer[], %s::integer[], %s::float8[], %s::integer[], %s::boolean[]"
+        conn.exec_driver_sql(
+            f"{head}SELECT * FROM unnest({arrays})", tuple(list(c) for c in zip(*rows, strict=True))
+        )
         return
-    one = "(" + ", ".join(["%s"] * len(EPISODE_COLUMNS)) + ")"
-    for start in range(0, len(rows), EPISODES_PER_INSERT):
-        chunk = rows[start : start + EPISODES_PER_INSERT]
-        conn.exec_driver_sql(head + ", ".join([one] * len(chunk)), tuple(v for row in chunk for v in row))
+    mark = "?" if conn.dialect.paramstyle == "qmark" else "%s"
+    conn.exec_driver_sql(head + "VALUES (" + ", ".join([mark] * len(EPISODE_COLUMNS)) + ")", list(rows))
 
 
 def finite(value: object) -> float | None:

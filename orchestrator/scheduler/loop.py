@@ -1,7 +1,8 @@
 """The scheduler's event loop: keeps training and evaluation jobs in flight on a backend.
 
-One scheduler serves one experiment. Results are written as each job finishes (by the recorder, the only
-database writer), so a crash loses at most the work in flight; ``orch resume`` restarts unfinished runs
+One scheduler serves one experiment. Results are written as jobs finish (by the recorder, the only
+database writer; the evaluation jobs that are ready together in one transaction), so a crash loses at
+most the work in flight; ``orch resume`` restarts unfinished runs
 from their last snapshot. A training actor always has its next iteration queued behind the running one,
 so it never waits on this process.
 """

@@ -1,8 +1,9 @@
 """The results recorder: the only code of the scheduler that writes the database.
 
-Every write is one transaction through `Recorder._write`: metrics and snapshots of an iteration, an
-evaluation batch with its episodes, a run's status, the heartbeat. What the event loop needs from the
-database comes back as frozen records.
+Every write is one transaction through `Recorder._write`: metrics and snapshots of an iteration, the
+evaluation jobs that finished together with their episodes, a run's status, the heartbeat. Writes are
+idempotent, so `db.session.reconnecting` may repeat one whose connection dropped, even after its
+commit. What the event loop needs from the database comes back as frozen records.
 """
 
 from __future__ import annotations

@@ -90,8 +90,9 @@ def evaluation_values(res: SnapshotEvaluation, target_env_id: int) -> dict[str, 
 def write_evaluations(
     s: Session, experiment: str, batches: Sequence[FinishedBatch], reported: Set[EvaluationKey]
 ) -> tuple[RecordedEvaluations, set[EvaluationKey]]:
-    """Insert the batches' new evaluations and their episodes, in four statements whatever their number;
-    what was recorded, and the keys it reports (for the caller to add to `reported` once committed).
+    """Insert the batches' new evaluations and their episodes, in three statements whatever their
+    number (a query, two inserts); what was recorded, and the keys it reports (for the caller to add
+    to `reported` once committed).
 
     Idempotent by the evaluations' natural key, checked in the same transaction: a key already in the
     table is not written again, so a call repeated after a commit whose acknowledgement was lost writes
@@ -102,28 +103,33 @@ def write_evaluations(
     ids = sorted({res.snapshot_id for b in batches for res in b.results})
     if not ids:
         return RecordedEvaluations(0, 0, ()), set()
-    snapshots = {
-        int(sid): (int(run_id), int(iteration))
-        for sid, run_id, iteration in s.execute(
-            select(Snapshot.id, Snapshot.run_id, Snapshot.iteration).where(Snapshot.id.in_(ids))
-        )
-    }
     target_ids = sorted({b.target_env_id for b in batches})
+    # the snapshots and their evaluations on these targets, in one query (one round trip to a server)
+    known = s.execute(
+        select(
+            Snapshot.id,
+            Snapshot.run_id,
+            Snapshot.iteration,
+            Evaluation.target_env_id,
+            Evaluation.purpose,
+            Evaluation.budget,
+            Evaluation.id,
+            Evaluation.mean_return,
+            Evaluation.request_id,
+            Evaluation.status,
+            Evaluation.error,
+        )
+        .outerjoin(
+            Evaluation,
+            (Evaluation.snapshot_id == Snapshot.id) & Evaluation.target_env_id.in_(target_ids),
+        )
+        .where(Snapshot.id.in_(ids))
+    ).all()
+    snapshots = {int(row[0]): (int(row[1]), int(row[2])) for row in known}
     existing = {
         (int(sid), int(tid), purpose, budget): (int(eid), mean, request_id, status, error)
-        for sid, tid, purpose, budget, eid, mean, request_id, status, error in s.execute(
-            select(
-                Evaluation.snapshot_id,
-                Evaluation.target_env_id,
-                Evaluation.purpose,
-                Evaluation.budget,
-                Evaluation.id,
-                Evaluation.mean_return,
-                Evaluation.request_id,
-                Evaluation.status,
-                Evaluation.error,
-            ).where(Evaluation.snapshot_id.in_(ids), Evaluation.target_env_id.in_(target_ids))
-        )
+        for sid, _, _, tid, purpose, budget, eid, mean, request_id, status, error in known
+        if eid is not None
     }
     seen: set[EvaluationKey] = set()
     recorded: list[tuple[FinishedBatch, int, int, float | None, int | None]] = []

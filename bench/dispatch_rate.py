@@ -284,7 +284,8 @@ def bench_database(url: str, root: Path, args: argparse.Namespace) -> dict:
     out["train"]["evaluations_in_db"] = count(db, "SELECT count(*) FROM evaluations")
     out["train"]["episodes_in_db"] = count(db, "SELECT count(*) FROM episodes")
     out["train"]["train_metrics_in_db"] = count(db, "SELECT count(*) FROM train_metrics")
-    for phase in ("evaluate", *(("evaluate_profiled",) if args.profile else ())):
+    repeats = [f"evaluate#{k + 1}" if k else "evaluate" for k in range(args.repeat)]
+    for phase in (*repeats, *(("evaluate_profiled",) if args.profile else ())):
         forget_evaluations(db)
         profile = cProfile.Profile() if phase == "evaluate_profiled" else None
         out[phase] = run_scheduler(db, settings, args, profile)
@@ -380,6 +381,7 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=32)
     p.add_argument("--batch", type=int, default=8, help="snapshots per evaluation job (evaluate.batch)")
     p.add_argument("--eval-jobs", type=int, default=16, help="evaluation jobs in flight at most")
+    p.add_argument("--repeat", type=int, default=1, help="times the evaluate phase runs (unprofiled)")
     p.add_argument("--profile", action="store_true", help="also profile the evaluate phase")
     p.add_argument("--json", type=Path, help="also write the figures here")
     args = p.parse_args()

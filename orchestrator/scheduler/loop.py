@@ -1,7 +1,8 @@
 """The scheduler's event loop: keeps training and evaluation jobs in flight on a backend.
 
-One scheduler serves one experiment. Results are written as each job finishes (by the recorder, the only
-database writer), so a crash loses at most the work in flight; ``orch resume`` restarts unfinished runs
+One scheduler serves one experiment. Results are written as jobs finish (by the recorder, the only
+database writer; the evaluation jobs that are ready together in one transaction), so a crash loses at
+most the work in flight; ``orch resume`` restarts unfinished runs
 from their last snapshot. A training actor always has its next iteration queued behind the running one,
 so it never waits on this process.
 """
@@ -35,6 +36,7 @@ from orchestrator.scheduler.display import Display, LogDisplay
 from orchestrator.scheduler.evalqueue import EvalBatch, Queue
 from orchestrator.scheduler.hooks import SchedulerHook
 from orchestrator.scheduler.recorder import Recorder, RunStart
+from orchestrator.scheduler.rows import FinishedBatch
 from orchestrator.scheduler.slots import SlotLimits, plan_slots, slot_limits
 from orchestrator.settings import Settings
 from orchestrator.spec import EvaluateSpec
@@ -48,6 +50,7 @@ if TYPE_CHECKING:  # annotations only: the workers' modules import torch
 MAX_ATTEMPTS = 3
 NODE_TIMEOUT_S = 5.0
 IDLE_WAIT_S = 0.5
+CANCEL_CHECK_S = 0.2
 """with no job in flight but a hook with more work: how long a pass of the loop waits"""
 
 
@@ -113,6 +116,7 @@ class Scheduler:
         self.cancelled = False
         self._last_beat = 0.0
         self.liveness = LivenessWatch(self.backend)
+        self._last_cancel_check = float("-inf")
         self._last_run_id = 0
         self._last_request_id = 0
         self._stops_due = False
@@ -183,7 +187,7 @@ class Scheduler:
                 hook.on_start(self.control)
             while True:
                 self._heartbeat()
-                if self.recorder.cancel_requested():
+                if self._cancel_requested():
                     self._stop_all(RunStatus.CANCELLED)
                     return self._finish(ExperimentStatus.CANCELLED)
                 if self._stops_due:
@@ -203,11 +207,13 @@ class Scheduler:
                         break
                     time.sleep(IDLE_WAIT_S)
                     continue
+                finished_evals: list[EvalJob] = []
                 for fut in self.backend.wait(futures, timeout=1.0):
                     if fut in self.training:
                         self._on_training_result(self.training.pop(fut))  # type: ignore[call-overload]
                     else:
-                        self._on_eval_result(self.evaluating.pop(fut))  # type: ignore[call-overload]
+                        finished_evals.append(self.evaluating.pop(fut))  # type: ignore[call-overload]
+                self._on_eval_results(finished_evals)
         except KeyboardInterrupt:  # runs in flight go back to pending: `orch resume` continues them
             self._stop_all(RunStatus.PENDING)
             self.recorder.mark_stopped()
@@ -365,22 +371,29 @@ class Scheduler:
         )
         self.evaluating[future] = EvalJob(future, batch)
 
-    def _on_eval_result(self, job: EvalJob) -> None:
-        batch = job.batch
-        try:
-            results = self.backend.result(job.future)
-        except Exception as exc:
-            self.display.message(
-                f"evaluation of snapshots {job.snapshot_ids} on {batch.target} failed: {one_line_error(exc)}"
+    def _on_eval_results(self, jobs: Sequence[EvalJob]) -> None:
+        """Record the finished evaluation jobs' results together: one transaction for all of them."""
+        finished: list[FinishedBatch] = []
+        for job in jobs:
+            batch = job.batch
+            try:
+                results = self.backend.result(job.future)
+            except Exception as exc:
+                why = one_line_error(exc)
+                self.display.message(
+                    f"evaluation of snapshots {job.snapshot_ids} on {batch.target} failed: {why}"
+                )
+                self._evals_failed += len(batch.items)
+                continue
+            request_ids = {item.snapshot_id: item.request_id for item in batch.items}
+            finished.append(
+                FinishedBatch(batch.target_env_id, batch.target, batch.budget, results, request_ids)
             )
-            self._evals_failed += len(batch.items)
+        if not finished:
             return
-        request_ids = {item.snapshot_id: item.request_id for item in batch.items}
-        recorded = self.recorder.record_evaluations(
-            batch.target_env_id, batch.target, batch.budget, results, request_ids
-        )
+        recorded = self.recorder.record_evaluations(finished)
         for fault in recorded.faults:
-            self.display.message(f"evaluation on {batch.target}: {fault}")
+            self.display.message(f"evaluation {fault}")
         self._evals_done += recorded.written
         self._evals_unloadable += recorded.failed
         self._show_evaluations()
@@ -399,6 +412,15 @@ class Scheduler:
         self.display.evaluations(self._evals_done, max(self._evals_total, self._evals_expected))
 
     # --- bookkeeping ----------------------------------------------------------------------------
+    def _cancel_requested(self) -> bool:
+        """Whether `orch cancel` was asked, read at most every CANCEL_CHECK_S: a pass of the loop may
+        handle a single result, and a read per result costs round trips on a database server."""
+        now = time.monotonic()
+        if now - self._last_cancel_check < CANCEL_CHECK_S:
+            return False
+        self._last_cancel_check = now
+        return bool(self.recorder.cancel_requested())
+
     def _heartbeat(self) -> None:
         """Every heartbeat (the recorder's thread beats): look for work added from elsewhere."""
         if self.recorder.lost is not None:

@@ -1,7 +1,7 @@
 """How well does choosing a snapshot on a surrogate validation task do? `orch select` on a real buffer.
 
     python bench/select_regret.py select-hopper-buffer                      # the default pairs
-    python bench/select_regret.py EXP --pair 5:6,7,8 --pair 2:1 --episodes 1 2 4 8 16
+    python bench/select_regret.py EXP --pair 6:8 --sweep 5:6,7,8 --episodes 1 4 16   # --episodes 4: no sweep
     python bench/select_regret.py EXP --sweep 5:6,7,8 --json /tmp/select_regret.json
 
 Runs `orch select EXP --validation V --targets T --episodes E --json` (in a subprocess, against the
@@ -9,15 +9,16 @@ experiment's database and store: `--db`/`--store` or $ORCH_DB_URL/$ORCH_STORE_UR
 (hopper torso masses by default; `--env` and `--param` name other ones) at the reference budget
 (`--reference`, default 4 episodes), and for the `--sweep` pairs at every `--episodes` budget. The
 validation evaluations are the scheduler's and stay in the database, so a second run of this script
-costs only the selects.
+costs only the selects (each ~80 s on a loaded 2-core box: the scheduler and Ray start).
 
 Printed: per pair, the regret (the oracle's held-out return minus the pick's) of the validation-chosen,
 last and source-best snapshots of each configuration (its curve averaged over seeds) and the mean over
 runs of the per-run regrets; Spearman's ρ of validation vs held-out return over all snapshots; and per
-swept pair, the configuration's validation-chosen iteration at each budget, with the smallest budget
-from which the pick no longer changes. The held-out figure of a pair with several targets is their mean
-(`orch select`'s "mean" row). `--json` writes all of it with each select's full output, after every
-select; `--load FILE` prints the tables of such a file again (of the selects it holds).
+swept pair, the validation-chosen iteration of each configuration and run at each budget, with the
+smallest budget from which the pick no longer changes. The held-out figure of a pair with several
+targets is their mean (`orch select`'s "mean" row). `--json` writes all of it with each select's full
+output, after every select; `--load FILE` prints the tables of such a file again (of the selects it
+holds).
 """
 
 from __future__ import annotations

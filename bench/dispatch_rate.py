@@ -81,7 +81,7 @@ evaluate:
 class TrivialTrainer:
     """A training actor whose every iteration returns at once what a real one returns."""
 
-    def __init__(self, config: Any, store_url: str, resume_uri: str | None) -> None:
+    def __init__(self, config: Any, store_url: str, resume_uri: str | None, init: Any = None) -> None:
         self.iteration = 0
         self.per_iteration = config.num_envs * config.horizon
         self.snapshot_every = config.snapshot_every

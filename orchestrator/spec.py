@@ -211,7 +211,7 @@ def parse_grid(
     if not isinstance(description, str):
         raise SpecError(path, "description", "must be a string")
 
-    source = _target_name(raw.get("source", "hopper"), path, "source")
+    source = _source_name(raw.get("source", "hopper"), path)
     runs = _expand_train(raw, source, path, available_algorithms, limits)
     evaluate = _parse_evaluate(raw.get("evaluate"), source, path, base_dir)
     grid = GridSpec(
@@ -351,11 +351,32 @@ def _target_name(value: Any, path: str, key: str) -> str:
     from workers.envs import EnvParamError, parse_target
 
     if not isinstance(value, str):
-        raise SpecError(path, key, f"must be an env name such as 'hopper' (got {_shown(value)})")
+        raise SpecError(
+            path,
+            key,
+            f"must be an env name such as 'hopper' (got {_shown(value)})",
+            hint="parameters go in the name, e.g. 'hopper?torso_mass=6' (`orch envs` lists them)",
+        )
     try:
         return parse_target(value).name
     except EnvParamError as exc:
         raise SpecError(path, key, str(exc)) from None
+
+
+def _source_name(value: Any, path: str) -> str:
+    """The source env: a name, or a mapping with 'env' and one value per parameter, as targets are
+    written."""
+    if isinstance(value, dict) and "env" in value and "set" not in value:
+        names = _expand_target(value, path, "source", None)
+        if len(names) != 1:
+            raise SpecError(
+                path,
+                "source",
+                f"is one env, but the mapping gives {len(names)}",
+                hint="lists of values make several targets, not a source",
+            )
+        return names[0]
+    return _target_name(value, path, "source")
 
 
 def _parse_evaluate(raw: Any, source: str, path: str, base_dir: Path | None) -> EvaluateSpec:

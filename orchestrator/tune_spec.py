@@ -41,7 +41,7 @@ from orchestrator.spec import (
     _check,
     _expand_target,
     _parse_evaluate,
-    _target_name,
+    _source_name,
     _train_values,
     _unknown,
 )
@@ -215,7 +215,7 @@ def parse_tune(
     description = raw.get("description") or ""
     if not isinstance(description, str):
         raise SpecError(path, "description", "must be a string")
-    source = _target_name(raw.get("source", "hopper"), path, "source")
+    source = _source_name(raw.get("source", "hopper"), path)
 
     train = raw.get("train") or {}
     if not isinstance(train, dict):

@@ -282,3 +282,23 @@ def test_labels_are_linear_in_the_runs() -> None:
     configs = [{"algorithm": "ppo", "clip": 0.1 + i % 10 / 100, "seed": i} for i in range(20_000)]
     labels = configuration_labels(configs)  # quadratic (labels.count per label) took minutes here
     assert len(set(labels)) == 10 and labels[0] == labels[10]
+
+
+def test_the_source_may_be_written_as_targets_are() -> None:
+    as_mapping = parse_grid(GRID.replace("source: hopper", "source: {env: hopper, torso_mass: 6}"), "g.yaml")
+    as_name = parse_grid(GRID.replace("source: hopper", "source: hopper?torso_mass=6"), "g.yaml")
+    assert as_mapping.source == as_name.source == "hopper?torso_mass=6"
+    assert [r.key for r in as_mapping.runs] == [r.key for r in as_name.runs]
+
+
+@pytest.mark.parametrize(
+    ("source", "message", "hint"),
+    [
+        ("{env: hopper, torso_mass: [5, 6]}", "is one env, but the mapping gives 2", "several targets"),
+        ("[hopper]", "must be an env name", "parameters go in the name"),
+    ],
+)
+def test_a_source_that_is_not_one_env_is_refused_with_a_hint(source: str, message: str, hint: str) -> None:
+    with pytest.raises(SpecError, match=message) as raised:
+        parse_grid(GRID.replace("source: hopper", f"source: {source}"), "g.yaml")
+    assert raised.value.key == "source" and hint in (raised.value.hint or "")

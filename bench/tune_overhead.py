@@ -117,9 +117,9 @@ def timeline_backend(cpus: float) -> Any:
         def _note(self, what: str, name: str) -> None:
             self.events.append((round(time.monotonic() - self.t0, 3), what, name))
 
-        def start_trainer(self, config: Any, store_url: str, resume_uri: str | None) -> Any:
+        def start_trainer(self, config: Any, store_url: str, resume_uri: str | None, init: Any = None) -> Any:
             self._count += 1
-            handle = super().start_trainer(config, store_url, resume_uri)
+            handle = super().start_trainer(config, store_url, resume_uri, init)
             self._names[id(handle)] = f"train{self._count}"
             self._note("start", self._names[id(handle)])
             return handle

@@ -67,7 +67,9 @@ class FakeBackend:
         self.dies_at = dies_at
         self.actors: list[FakeActor] = []
 
-    def start_trainer(self, config: Any, store_url: str, resume_uri: str | None) -> FakeActor:
+    def start_trainer(
+        self, config: Any, store_url: str, resume_uri: str | None, init: Any = None
+    ) -> FakeActor:
         actor = FakeActor(0, self.dies_at[len(self.actors)])
         self.actors.append(actor)
         return actor

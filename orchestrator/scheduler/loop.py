@@ -273,11 +273,8 @@ class Scheduler:
 
         backend = self.backend
         config = TrainConfig.from_dict(start.config)
-        if start.init_uri is None:
-            actor = backend.start_trainer(config, self.settings.store_url, start.resume_uri)
-        else:
-            init = InitFrom(start.init_uri, start.fresh_optimizer)
-            actor = backend.start_trainer(config, self.settings.store_url, start.resume_uri, init)
+        init = None if start.init_uri is None else InitFrom(start.init_uri, start.fresh_optimizer)
+        actor = backend.start_trainer(config, self.settings.store_url, start.resume_uri, init)
         future = backend.run_iteration(actor)
         # an actor runs its calls in order: ask for the node before queueing the second iteration
         node_ref = backend.node_of(actor)

@@ -52,13 +52,9 @@ def newest_verified_snapshot(
     return None, skipped
 
 
-def evaluation_row(res: SnapshotEvaluation, target_env_id: int) -> Evaluation:
-    """The `evaluations` row of a worker's result: NaN and inf become NULL, and the status says why."""
-    return Evaluation(**evaluation_values(res, target_env_id))
-
-
 def evaluation_values(res: SnapshotEvaluation, target_env_id: int) -> dict[str, Any]:
-    """`evaluation_row`'s columns, as a bulk insert takes them."""
+    """The `evaluations` columns of a worker's result, as a bulk insert takes them: NaN and inf become
+    NULL, and the status says why."""
     mean, std, length = finite(res.mean_return), finite(res.std_return), finite(res.mean_length)
     values: dict[str, Any] = {
         "snapshot_id": res.snapshot_id,
@@ -195,10 +191,7 @@ def write_evaluations(
         )
         for b, sid, eid, mean, request_id in recorded
     )
-    keys = {
-        (r.snapshot_id, b.target_env_id, b.budget.purpose, b.budget.key)
-        for (b, *_), r in zip(recorded, records, strict=True)
-    }
+    keys = {(sid, b.target_env_id, b.budget.purpose, b.budget.key) for b, sid, *_ in recorded}
     return RecordedEvaluations(len(records), failed, tuple(faults), records), keys
 
 

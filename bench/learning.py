@@ -1,8 +1,9 @@
-"""Does orch's PPO learn? Hopper for 1M env steps, two seeds, two configurations.
+"""Does orch's PPO learn? Hopper for 1M env steps, two seeds, two configurations (or Humanoid).
 
     python bench/learning.py                    # both configs, seeds 0 1, 1M steps (hours on 2 cores)
     python bench/learning.py --quick            # a minute: checks the script, not the learning
     python bench/learning.py --sb3              # also SB3 PPO on the same configs and seeds
+    python bench/learning.py --configs humanoid --seeds 0 1 2 --timesteps 5000000 --sb3
     nohup python bench/learning.py --json /tmp/learning.json > /tmp/learning.log 2>&1 &
 
 Each run is `workers.train.Trainer` directly (no Ray, no database). Every snapshot (~50k steps) is
@@ -57,6 +58,21 @@ CONFIGS: dict[str, dict[str, Any]] = {
         gamma=0.99,
         lam=0.95,
     ),
+    # Humanoid with OpenAI Baselines' Humanoid PPO setting (eps 0.1, lr 3e-4) on the thesis's batch
+    # layout: 16 envs x 2048 steps, minibatch 64 per env (1024), 10 epochs, constant schedules.
+    "humanoid": dict(
+        source="humanoid",
+        num_envs=16,
+        horizon=2048,
+        batch_size=64,
+        epochs=10,
+        clip=0.1,
+        lr=3e-4,
+        lr_schedule="constant",
+        clip_schedule="constant",
+        gamma=0.99,
+        lam=0.95,
+    ),
 }
 TARGET_RETURN = 2000.0
 
@@ -81,7 +97,7 @@ class RunSpec:
 def train_config(spec: RunSpec) -> Any:
     from workers.train import TrainConfig
 
-    params = CONFIGS[spec.config]
+    params = {k: v for k, v in CONFIGS[spec.config].items() if k != "source"}
     per_iteration = params["num_envs"] * params["horizon"]
     return TrainConfig(
         source=spec.source,
@@ -362,7 +378,16 @@ def main(argv: list[str] | None = None) -> int:
 
     impls = ["sb3"] if args.sb3_only else (["orch", "sb3"] if args.sb3 else ["orch"])
     specs = [
-        RunSpec(impl, config, seed, args.timesteps, args.snapshot_steps, args.eval_episodes, args.eval_steps)
+        RunSpec(
+            impl,
+            config,
+            seed,
+            args.timesteps,
+            args.snapshot_steps,
+            args.eval_episodes,
+            args.eval_steps,
+            CONFIGS[config].get("source", "hopper"),
+        )
         for impl in impls
         for config in args.configs
         for seed in args.seeds

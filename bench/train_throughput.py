@@ -1,14 +1,17 @@
 """Training throughput against the physical limit and against Stable-Baselines3.
 
-    python bench/train_throughput.py            # the record: ~3-5 minutes on 2 cores
-    python bench/train_throughput.py --quick    # ~1 minute: checks the script, figures not for the record
+    python bench/train_throughput.py                  # the record: ~3-5 minutes on 2 cores
+    python bench/train_throughput.py --env humanoid   # the same for Humanoid: ~10 minutes
+    python bench/train_throughput.py --quick          # ~1 minute: checks the script, not for the record
 
-Hopper, the thesis PPO config (16 envs, horizon 2048, batch 64 per env, 10 epochs, tanh 2x64, clip
-0.2), all measured in one run on this machine:
+Hopper (or Humanoid with `--env humanoid`), the thesis PPO config (16 envs, horizon 2048, batch 64
+per env, 10 epochs, tanh 2x64, clip 0.2), all measured in one run on this machine:
 
-  (a) limit      raw `mujoco.mj_step(nstep=frame_skip)` of the Hopper model with random controls, on
-                 all cores (one process per core, the 16 envs split between them); an env is reset
-                 where Hopper would terminate, so the states are those of early training
+  (a) limit      raw `mujoco.mj_step(nstep=frame_skip)` of the env's model with random controls, on
+                 all cores (one process per core, the 16 envs split between them), and for Humanoid
+                 the `mj_rnePostConstraint` its every step needs (its observation reads the contact
+                 forces it computes); an env is reset where the task would terminate, so the states
+                 are those of early training
   (b) sb3        Stable-Baselines3 PPO, same config, DummyVecEnv and SubprocVecEnv (the faster counts)
   (c) orch       `workers.train.Trainer` run directly, `--scheduler-runs` + 1 times
   (d) scheduler  the same job through `orch submit --wait` on a fresh local Ray, `--scheduler-runs`
@@ -29,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
 import json
 import multiprocessing
 import os
@@ -47,8 +51,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench.common import ROOT, machine, table, write_json
 
 THESIS = dict(num_envs=16, horizon=2048, batch_size=64, epochs=10, clip=0.2, lr=3e-4, gamma=0.99, lam=0.95)
-TARGETS = {"ratio_vs_sb3": 1.5, "fraction_of_limit": 0.7, "scheduler_overhead": 0.10}
-GOALS = {"ratio_vs_sb3": 2.0, "fraction_of_limit": 0.85}
+TARGETS = {"ratio_vs_sb3": 3.0, "fraction_of_limit": 0.85, "scheduler_overhead": 0.10}
 
 
 def usable_cpus() -> int:
@@ -61,25 +64,37 @@ def usable_cpus() -> int:
 # --- (a) the physical limit ----------------------------------------------------------------------
 
 
-def _limit_worker(num_envs: int, seed: int, barrier: Any, commands: Any, results: Any) -> None:
-    """Step `num_envs` Hopper physics states for as many steps as each command says, until None."""
+def _limit_worker(env_name: str, num_envs: int, seed: int, barrier: Any, commands: Any, results: Any) -> None:
+    """Step `num_envs` physics states of `env_name` for as many steps as each command says, until None."""
     import mujoco
     import numpy as np
 
     from workers.envs import make
 
-    env = make("hopper").unwrapped
+    env = make(env_name).unwrapped
     model, frame_skip = env.model, env.frame_skip
-    z_min = env._healthy_z_range[0]
-    angle_min, angle_max = env._healthy_angle_range
+    low, high = env.action_space.low, env.action_space.high
     datas = [mujoco.MjData(model) for _ in range(num_envs)]
     ctrls, qposs = [d.ctrl for d in datas], [d.qpos for d in datas]
     rng = np.random.default_rng(seed)
     step, reset, forward = mujoco.mj_step, mujoco.mj_resetData, mujoco.mj_forward
+    if env_name == "hopper":
+        z_min = env._healthy_z_range[0]
+        angle_min, angle_max = env._healthy_angle_range
+
+        def healthy(q: Any) -> bool:
+            return q[1] > z_min and angle_min < q[2] < angle_max
+    else:  # humanoid
+        z_min, z_max = env._healthy_z_range
+        rne = mujoco.mj_rnePostConstraint
+
+        def healthy(q: Any) -> bool:
+            return z_min < q[2] < z_max
+
     for d in datas:
         forward(model, d)
     while (steps := commands.get()) is not None:
-        controls = rng.uniform(-1.0, 1.0, size=(steps, num_envs, model.nu))
+        controls = rng.uniform(low, high, size=(steps, num_envs, model.nu))
         barrier.wait()
         started, cpu_started = time.perf_counter(), time.process_time()
         for t in range(steps):
@@ -88,28 +103,31 @@ def _limit_worker(num_envs: int, seed: int, barrier: Any, commands: Any, results
                 d = datas[k]
                 ctrls[k][:] = row[k]
                 step(model, d, frame_skip)
-                q = qposs[k]
-                if not (q[1] > z_min and angle_min < q[2] < angle_max):
+                if env_name == "humanoid":
+                    rne(model, d)
+                if not healthy(qposs[k]):
                     reset(model, d)
                     forward(model, d)
         results.put((steps * num_envs, started, time.perf_counter(), time.process_time() - cpu_started))
 
 
 class LimitWorkers:
-    """Raw stepping of `num_envs` Hopper envs split over `processes` processes, in bursts on command.
+    """Raw stepping of `num_envs` envs split over `processes` processes, in bursts on command.
 
     The processes stay up between bursts (idle, blocked on their queues), so the limit can be measured
     in short bursts between the iterations of another measurement: both then see the same machine,
     which on a shared VM drifts by ±10% within seconds. `total()` sums every burst so far.
     """
 
-    def __init__(self, num_envs: int, processes: int) -> None:
+    def __init__(self, env_name: str, num_envs: int, processes: int) -> None:
         ctx = multiprocessing.get_context("spawn")
         barrier, self._results = ctx.Barrier(processes), ctx.Queue()
         shares = [num_envs // processes + (i < num_envs % processes) for i in range(processes)]
         self._commands = [ctx.Queue() for _ in shares]
         self._procs = [
-            ctx.Process(target=_limit_worker, args=(share, i, barrier, commands, self._results), daemon=True)
+            ctx.Process(
+                target=_limit_worker, args=(env_name, share, i, barrier, commands, self._results), daemon=True
+            )
             for i, (share, commands) in enumerate(zip(shares, self._commands, strict=True))
         ]
         for p in self._procs:
@@ -197,12 +215,14 @@ def _timed(module: Any, name: str, totals: dict[str, float]) -> Iterator[None]:
         setattr(module, name, original)
 
 
-def _config(iterations: int, **overrides: Any) -> Any:
+def _config(env_name: str, iterations: int, **overrides: Any) -> Any:
     from workers.train import TrainConfig
 
     params = {**THESIS, **overrides}
     per_iteration = params["num_envs"] * params["horizon"]
-    return TrainConfig(seed=0, total_timesteps=iterations * per_iteration, snapshot_every=10_000, **params)
+    return TrainConfig(
+        source=env_name, seed=0, total_timesteps=iterations * per_iteration, snapshot_every=10_000, **params
+    )
 
 
 def _children_cpu(vec_env: Any) -> float:
@@ -217,13 +237,17 @@ def _children_cpu(vec_env: Any) -> float:
 
 
 def measure_orch(
-    iterations: int, warmup: int, horizon: int, between: Callable[[], object] | None = None
+    env_name: str,
+    iterations: int,
+    warmup: int,
+    horizon: int,
+    between: Callable[[], object] | None = None,
 ) -> dict[str, Any]:
     """The Trainer's timed iterations; `between()` runs before each and after the last, untimed."""
     import workers.algos.ppo as ppo
     from workers.train import Trainer
 
-    config = _config(warmup + iterations, horizon=horizon)
+    config = _config(env_name, warmup + iterations, horizon=horizon)
     totals: dict[str, float] = {}
     rows: list[dict[str, float]] = []
     with (
@@ -290,22 +314,20 @@ def measure_orch(
 # --- (b) Stable-Baselines3 ---------------------------------------------------------------------------
 
 
-def _hopper() -> Any:
-    from workers.envs import make
-
-    return make("hopper")
-
-
-def measure_sb3(kind: str, iterations: int, warmup: int, horizon: int) -> dict[str, Any]:
+def measure_sb3(env_name: str, kind: str, iterations: int, warmup: int, horizon: int) -> dict[str, Any]:
     import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv, VecNormalize
 
+    from workers.envs import make
+
     torch.set_num_threads(1)  # as orch's Trainer; more threads only oversubscribe 2 cores
     n = THESIS["num_envs"]
     vec_cls = DummyVecEnv if kind == "dummy" else SubprocVecEnv
-    venv = VecNormalize(vec_cls([_hopper] * n), norm_obs=True, norm_reward=False, clip_obs=5.0)
+    venv = VecNormalize(
+        vec_cls([functools.partial(make, env_name)] * n), norm_obs=True, norm_reward=False, clip_obs=5.0
+    )
     model = PPO(
         "MlpPolicy",
         venv,
@@ -364,7 +386,7 @@ def measure_sb3(kind: str, iterations: int, warmup: int, horizon: int) -> dict[s
 
 GRID = """\
 name: bench-throughput
-source: hopper
+source: {env}
 train:
   algorithm: ppo
   seed: 0
@@ -381,19 +403,19 @@ train:
 evaluate:
   episodes: 1
   steps_per_seed: 10
-  targets: [hopper]
+  targets: [{env}]
 """
 
 
 def measure_scheduler(
-    iterations: int, warmup: int, horizon: int, niceness: int | None, train_cpus: int
+    env_name: str, iterations: int, warmup: int, horizon: int, niceness: int | None, train_cpus: int
 ) -> dict[str, Any]:
     params = {**THESIS, "horizon": horizon}
     per_iteration = params["num_envs"] * horizon
     total = (warmup + iterations) * per_iteration
     with tempfile.TemporaryDirectory(prefix="orch-bench-sched-") as tmp:
         grid = Path(tmp) / "grid.yaml"
-        grid.write_text(GRID.format(total=total, **params))
+        grid.write_text(GRID.format(env=env_name, total=total, **params))
         db_path = Path(tmp) / "orch.db"
         env = {
             **os.environ,
@@ -509,7 +531,7 @@ def _memory_child(env_name: str, horizon: int) -> None:
 
     from workers.train import Trainer
 
-    config = _config(1, horizon=horizon, source=env_name)
+    config = _config(env_name, 1, horizon=horizon)
     with tempfile.TemporaryDirectory(prefix="orch-bench-mem-") as tmp, Trainer(config, f"file://{tmp}") as t:
         started = time.perf_counter()
         t.run_iterations(1)
@@ -570,6 +592,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--quick", action="store_true", help="horizon 512, 2 timed iterations, no SubprocVecEnv"
     )
+    parser.add_argument("--env", choices=["hopper", "humanoid"], default="hopper", help="the env trained")
     parser.add_argument("--iterations", type=int, default=5, help="timed iterations per measurement")
     parser.add_argument("--warmup", type=int, default=1, help="untimed iterations before them")
     parser.add_argument("--horizon", type=int, default=THESIS["horizon"])
@@ -596,13 +619,19 @@ def main(argv: list[str] | None = None) -> int:
     if args.quick:
         args.horizon, args.iterations = 512, 2
         args.skip = sorted({*args.skip, "subproc", "memory"})
-    its, warm, horizon = args.iterations, args.warmup, args.horizon
-    meta = {**machine(), "argv": sys.argv[1:], "quick": args.quick, "config": {**THESIS, "horizon": horizon}}
+    its, warm, horizon, env_name = args.iterations, args.warmup, args.horizon, args.env
+    meta = {
+        **machine(),
+        "argv": sys.argv[1:],
+        "quick": args.quick,
+        "env": env_name,
+        "config": {**THESIS, "horizon": horizon},
+    }
     print(f"{meta['date']}  {meta['cpus']} CPUs ({meta['cpu']}), load {meta['loadavg_at_start']}", flush=True)
 
     results: dict[str, dict[str, Any]] = {}
     scheduler_runs = 0 if "scheduler" in args.skip else args.scheduler_runs
-    with LimitWorkers(THESIS["num_envs"], args.processes) as limit:
+    with LimitWorkers(env_name, THESIS["num_envs"], args.processes) as limit:
         # Direct runs and scheduler runs alternate, direct first and last; the limit is measured in
         # bursts of one rollout's steps before each timed iteration of a direct run and after its last.
         def limit_burst() -> None:
@@ -612,27 +641,34 @@ def main(argv: list[str] | None = None) -> int:
             first = len(limit.bursts)
             results[f"orch_{k}"] = _run(
                 f"orch direct ({k}), limit between iterations",
-                lambda: measure_orch(its, warm, horizon, limit_burst),
+                lambda: measure_orch(env_name, its, warm, horizon, limit_burst),
             )
             results[f"limit_{k}"] = limit.total(limit.bursts[first:])
             if k <= scheduler_runs:
                 results[f"scheduler_{k}"] = _run(
                     f"orch submit --wait ({k})",
                     lambda: measure_scheduler(
-                        its, warm, horizon, args.ray_worker_niceness, results["orch_1"]["processes"]
+                        env_name,
+                        its,
+                        warm,
+                        horizon,
+                        args.ray_worker_niceness,
+                        results["orch_1"]["processes"],
                     ),
                 )
     if "sb3" not in args.skip:
-        results["sb3_dummy"] = _run("sb3 DummyVecEnv", lambda: measure_sb3("dummy", its, warm, horizon))
+        results["sb3_dummy"] = _run(
+            "sb3 DummyVecEnv", lambda: measure_sb3(env_name, "dummy", its, warm, horizon)
+        )
         if "subproc" not in args.skip:
             results["sb3_subproc"] = _run(
-                "sb3 SubprocVecEnv", lambda: measure_sb3("subproc", its, warm, horizon)
+                "sb3 SubprocVecEnv", lambda: measure_sb3(env_name, "subproc", its, warm, horizon)
             )
     memory = []
     if "memory" not in args.skip:
-        for env_name in ("hopper", "humanoid"):
-            print(f"[{time.strftime('%H:%M:%S')}] memory of a 16-env {env_name} job ...", flush=True)
-            memory.append(measure_memory(env_name, horizon))
+        for memory_env in ("hopper", "humanoid"):
+            print(f"[{time.strftime('%H:%M:%S')}] memory of a 16-env {memory_env} job ...", flush=True)
+            memory.append(measure_memory(memory_env, horizon))
 
     summary = _summary(results, memory, meta)
     _print_report(results, memory, summary)
@@ -669,6 +705,7 @@ def _summary(
         "orch_steps_per_cpu_s": _per_cpu(results, *_runs(results, "orch")),
         "sb3_dummy_steps_per_cpu_s": _per_cpu(results, "sb3_dummy"),
         "quick": meta["quick"],
+        "env": meta["env"],
         "date": meta["date"],
         "loadavg_at_start": meta["loadavg_at_start"],
     }

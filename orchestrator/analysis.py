@@ -7,6 +7,7 @@ population ones (ddof=0), as the evaluation's own `std_return` is.
 
 from __future__ import annotations
 
+import itertools
 import math
 import warnings
 from collections.abc import Sequence
@@ -302,6 +303,72 @@ def iqm_interval(
             rng=np.random.default_rng(seed),
         )
     return Interval(point, float(result.confidence_interval.low), float(result.confidence_interval.high))
+
+
+@dataclass(frozen=True)
+class PermutationTest:
+    """Two-sided permutation test of a difference between two groups of runs.
+
+    `difference` is statistic(a) - statistic(b); `pvalue` the share of relabellings whose |difference|
+    is at least the observed one (the observed labelling included, so it is never 0); `exact` says
+    whether every relabelling was enumerated or `permutations` random ones were drawn.
+    """
+
+    difference: float
+    pvalue: float
+    permutations: int
+    exact: bool
+
+
+def permutation_test(
+    a: Sequence[float],
+    b: Sequence[float],
+    *,
+    statistic: str = "mean",
+    max_exact: int = 200_000,
+    reps: int = 100_000,
+    seed: int = 0,
+) -> PermutationTest:
+    """Is group a's `statistic` ("mean" or "iqm") different from group b's beyond relabelling chance?
+
+    Under the null the runs are exchangeable, so every split of the pooled values into groups of
+    len(a) and len(b) is equally likely. With at most `max_exact` splits (8 against 8: 12,870) all are
+    enumerated and the p-value is exact; otherwise `reps` random splits are drawn and the p-value is
+    (hits + 1) / (reps + 1). Shapes: a [n], b [m], both n, m >= 1 after dropping non-finite values.
+    """
+    if statistic not in ("mean", "iqm"):
+        raise ValueError(f"statistic must be 'mean' or 'iqm', not {statistic!r}")
+    x = np.asarray(a, dtype=np.float64)
+    y = np.asarray(b, dtype=np.float64)
+    x, y = x[np.isfinite(x)], y[np.isfinite(y)]
+    if not x.size or not y.size:
+        return PermutationTest(math.nan, math.nan, 0, True)
+    pooled = np.concatenate([x, y])
+    n = x.size
+
+    def stat(groups: np.ndarray) -> np.ndarray:
+        if statistic == "mean":
+            return groups.mean(axis=-1)
+        return scipy.stats.trim_mean(groups, IQM_TRIM, axis=-1)
+
+    observed = float(stat(x) - stat(y))
+    total = math.comb(pooled.size, n)
+    if total <= max_exact:
+        chosen = np.array(list(itertools.combinations(range(pooled.size), n)), dtype=np.int64)
+        exact = True
+    else:
+        rng = np.random.default_rng(seed)
+        chosen = np.argsort(rng.random((reps, pooled.size)), axis=1)[:, :n]
+        exact = False
+    in_a = np.zeros((len(chosen), pooled.size), dtype=bool)
+    np.put_along_axis(in_a, chosen, True, axis=1)
+    order = np.argsort(~in_a, axis=1, kind="stable")  # each row: a's members first, then b's
+    relabelled = pooled[order]
+    differences = stat(relabelled[:, :n]) - stat(relabelled[:, n:])
+    # a relative tolerance, so that a split equal to the observed one in exact arithmetic counts
+    hits = int(np.sum(np.abs(differences) >= abs(observed) * (1 - 1e-12) - 1e-12))
+    pvalue = hits / len(chosen) if exact else (hits + 1) / (len(chosen) + 1)
+    return PermutationTest(observed, pvalue, len(chosen), exact)
 
 
 # -------------------------------------------------------------------------- rank correlation

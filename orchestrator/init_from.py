@@ -34,10 +34,6 @@ INIT_KEYS = ("experiment", "run", "role", "iteration", "fresh_optimizer")
 RUN_KEY_LENGTH = 16
 
 
-def _shown(value: Any) -> str:
-    return strict_yaml.shorten(repr(value), 60)
-
-
 @dataclass(frozen=True)
 class InitRef:
     """A checked `init_from:` mapping, and where in the grid file it is written."""
@@ -91,14 +87,18 @@ def parse_init_from(raw: Any, path: str, where: str) -> InitRef | None:
             )
     experiment = raw.get("experiment")
     if not isinstance(experiment, str) or not experiment:
-        raise SpecError(path, f"{where}.experiment", f"must name an experiment (got {_shown(experiment)})")
+        raise SpecError(
+            path, f"{where}.experiment", f"must name an experiment (got {strict_yaml.quoted(experiment)})"
+        )
 
     run = raw.get("run")
     run_ref: int | str | tuple[tuple[str, Any], ...] | None
     if run is None:
         run_ref = None
     elif isinstance(run, bool):
-        raise SpecError(path, f"{where}.run", f"must be a run id, a run key or a mapping (got {_shown(run)})")
+        raise SpecError(
+            path, f"{where}.run", f"must be a run id, a run key or a mapping (got {strict_yaml.quoted(run)})"
+        )
     elif isinstance(run, int):
         run_ref = run
     elif isinstance(run, str):
@@ -106,7 +106,7 @@ def parse_init_from(raw: Any, path: str, where: str) -> InitRef | None:
             raise SpecError(
                 path,
                 f"{where}.run",
-                f"{_shown(run)} is not a run key (16 hex digits)",
+                f"{strict_yaml.quoted(run)} is not a run key (16 hex digits)",
                 hint="`orch status EXP` lists them",
             )
         run_ref = run
@@ -128,14 +128,16 @@ def parse_init_from(raw: Any, path: str, where: str) -> InitRef | None:
                 raise SpecError(path, f"{where}.run.{k}", str(exc)) from None
         run_ref = tuple(sorted(pairs.items()))
     else:
-        raise SpecError(path, f"{where}.run", f"must be a run id, a run key or a mapping (got {_shown(run)})")
+        raise SpecError(
+            path, f"{where}.run", f"must be a run id, a run key or a mapping (got {strict_yaml.quoted(run)})"
+        )
 
     role = raw.get("role", Role.PROTAGONIST.value)
     if role != Role.PROTAGONIST.value:
         raise SpecError(
             path,
             f"{where}.role",
-            f"a run starts from a protagonist snapshot (got {_shown(role)})",
+            f"a run starts from a protagonist snapshot (got {strict_yaml.quoted(role)})",
             hint="an adversary snapshot holds no critic and acts on other dimensions",
         )
 
@@ -147,7 +149,9 @@ def parse_init_from(raw: Any, path: str, where: str) -> InitRef | None:
         target = iteration["best_on"]
         if not isinstance(target, str):
             raise SpecError(
-                path, f"{where}.iteration.best_on", f"must be a target name (got {_shown(target)})"
+                path,
+                f"{where}.iteration.best_on",
+                f"must be a target name (got {strict_yaml.quoted(target)})",
             )
         try:
             it_ref = "best_on:" + parse_target(target).name
@@ -161,12 +165,15 @@ def parse_init_from(raw: Any, path: str, where: str) -> InitRef | None:
         raise SpecError(
             path,
             f"{where}.iteration",
-            f"must be a snapshot iteration (>= 1), last, or {{best_on: TARGET}} (got {_shown(iteration)})",
+            "must be a snapshot iteration (>= 1), last, or {best_on: TARGET} "
+            f"(got {strict_yaml.quoted(iteration)})",
         )
 
     fresh = raw.get("fresh_optimizer", True)
     if not isinstance(fresh, bool):
-        raise SpecError(path, f"{where}.fresh_optimizer", f"must be true or false (got {_shown(fresh)})")
+        raise SpecError(
+            path, f"{where}.fresh_optimizer", f"must be true or false (got {strict_yaml.quoted(fresh)})"
+        )
     return InitRef(where, experiment, run_ref, it_ref, role, fresh)
 
 

@@ -206,7 +206,9 @@ def parse_grid(
     if name is None:
         raise SpecError(path, "name", "missing (letters, digits, - and _ only)")
     if not isinstance(name, str) or not NAME_RE.fullmatch(name):
-        raise SpecError(path, "name", f"must be 1-128 letters, digits, - or _ (got {_shown(name)})")
+        raise SpecError(
+            path, "name", f"must be 1-128 letters, digits, - or _ (got {strict_yaml.quoted(name)})"
+        )
     description = raw.get("description") or ""
     if not isinstance(description, str):
         raise SpecError(path, "description", "must be a string")
@@ -226,10 +228,6 @@ def parse_grid(
     limits.refuse(path, "train", "the grid's training env steps", grid.train_timesteps, "train_steps")
     limits.refuse(path, "evaluate", "the grid's evaluation env steps", grid.eval_timesteps, "eval_steps")
     return grid
-
-
-def _shown(value: Any) -> str:
-    return strict_yaml.shorten(repr(value), 60)
 
 
 def _unknown(d: Mapping[str, Any], allowed: set[str] | Mapping[str, Any], path: str, prefix: str) -> None:
@@ -354,7 +352,7 @@ def _target_name(value: Any, path: str, key: str) -> str:
         raise SpecError(
             path,
             key,
-            f"must be an env name such as 'hopper' (got {_shown(value)})",
+            f"must be an env name such as 'hopper' (got {strict_yaml.quoted(value)})",
             hint="parameters go in the name, e.g. 'hopper?torso_mass=6' (`orch envs` lists them)",
         )
     try:
@@ -396,7 +394,7 @@ def _parse_evaluate(raw: Any, source: str, path: str, base_dir: Path | None) -> 
     deterministic = raw.get("deterministic", True)
     if not isinstance(deterministic, bool):
         raise SpecError(
-            path, "evaluate.deterministic", f"must be true or false (got {_shown(deterministic)})"
+            path, "evaluate.deterministic", f"must be true or false (got {strict_yaml.quoted(deterministic)})"
         )
 
     entries = raw.get("targets", [source])
@@ -416,13 +414,13 @@ def _parse_evaluate(raw: Any, source: str, path: str, base_dir: Path | None) -> 
     for gname, members in groups_raw.items():
         key = f"evaluate.groups.{gname}"
         if not isinstance(gname, str) or not NAME_RE.fullmatch(gname):
-            raise SpecError(path, _shown(gname), "group names are 1-128 letters, digits, - and _")
+            raise SpecError(path, strict_yaml.quoted(gname), "group names are 1-128 letters, digits, - and _")
         if not isinstance(members, list) or not members:
             raise SpecError(path, key, "must be a non-empty list of target names")
         canon = [_target_name(m, path, key) for m in members]
         for m in canon:
             if m not in targets:
-                raise SpecError(path, key, f"{_shown(m)} is not one of the evaluated targets")
+                raise SpecError(path, key, f"{strict_yaml.quoted(m)} is not one of the evaluated targets")
         groups[gname] = tuple(canon)
     return EvaluateSpec(
         episodes=episodes,
@@ -442,7 +440,9 @@ def _expand_target(entry: Any, path: str, key: str, base_dir: Path | None) -> li
     if isinstance(entry, str):
         return [_target_name(entry, path, key)]
     if not isinstance(entry, dict):
-        raise SpecError(path, key, f"must be an env name or a mapping with 'env' (got {_shown(entry)})")
+        raise SpecError(
+            path, key, f"must be an env name or a mapping with 'env' (got {strict_yaml.quoted(entry)})"
+        )
     if "set" in entry:
         if len(entry) != 1:
             raise SpecError(path, key, "a target set entry has only the key 'set'")
@@ -456,7 +456,7 @@ def _expand_target(entry: Any, path: str, key: str, base_dir: Path | None) -> li
             raise SpecError(
                 path,
                 f"{key}.set",
-                f"unknown target set {_shown(set_name)}",
+                f"unknown target set {strict_yaml.quoted(set_name)}",
                 hint=f"known sets: {', '.join(sorted(sets)) or 'none'} (see `orch envs`)",
             )
         names: list[str] = []

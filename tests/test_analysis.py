@@ -160,6 +160,44 @@ def test_one_seed_has_no_interval() -> None:
     assert math.isnan(an.iqm_interval([]).point)
 
 
+# ------------------------------------------------------------------------------- permutation test
+
+
+def test_permutation_test_enumerates_every_split_by_hand() -> None:
+    # pooled 1, 2, 3, 4 split 2 + 2 six ways; mean(a) - mean(b) over the splits a = {1,2} {1,3} {1,4}
+    # {2,3} {2,4} {3,4}: -2, -1, 0, 0, 1, 2. Observed -2: two of six reach |2|.
+    t = an.permutation_test([1, 2], [3, 4])
+    assert t.exact and t.permutations == 6
+    assert t.difference == pytest.approx(-2.0)
+    assert t.pvalue == pytest.approx(2 / 6)
+
+
+def test_permutation_test_of_fully_separated_groups() -> None:
+    # 3 + 3 of 0s and 10s: 20 splits, only the observed one and its mirror reach |10|
+    t = an.permutation_test([0, 0, 0], [10, 10, 10])
+    assert t.pvalue == pytest.approx(2 / 20)
+    # identical groups: every split reaches the observed 0
+    assert an.permutation_test([5, 5], [5, 5]).pvalue == pytest.approx(1.0)
+
+
+def test_permutation_test_samples_when_there_are_too_many_splits() -> None:
+    t = an.permutation_test([1, 2], [3, 4], max_exact=5, reps=20_000, seed=1)
+    assert not t.exact and t.permutations == 20_000
+    assert t.pvalue == pytest.approx(1 / 3, abs=0.015)
+    again = an.permutation_test([1, 2], [3, 4], max_exact=5, reps=20_000, seed=1)
+    assert again == t
+
+
+def test_permutation_test_on_the_iqm_ignores_an_outlier() -> None:
+    # IQM of 4 values is the mean of the middle two: a 1.5, b 4.5; the means are 250.75 and 4.5
+    a, b = [0, 1, 2, 1000], [3, 4, 5, 6]
+    assert an.permutation_test(a, b, statistic="iqm").difference == pytest.approx(-3.0)
+    assert an.permutation_test(a, b).difference == pytest.approx(246.25)
+    with pytest.raises(ValueError, match="statistic"):
+        an.permutation_test(a, b, statistic="median")
+    assert math.isnan(an.permutation_test([], b).pvalue)
+
+
 # ----------------------------------------------------------------------------------- rank correlation
 
 

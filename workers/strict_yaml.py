@@ -27,6 +27,11 @@ def shorten(text: str, limit: int = MAX_SHOWN) -> str:
     return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
+def quoted(value: object) -> str:
+    """A value as an error message quotes it: its repr on one line, cut to 60 characters."""
+    return shorten(repr(value), 60)
+
+
 class _Loader(yaml.SafeLoader):
     _depth = 0
 

@@ -1,0 +1,84 @@
+"""The bench scripts' own arithmetic: the learning comparison, the code-agreement measure, and the
+limit's raw stepping for each env the training bench measures."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bench import agreement, learning_compare
+from bench.train_throughput import LimitWorkers
+
+
+def _results(path: Path, impl: str, lasts: list[float], config: str = "thesis") -> str:
+    runs = [
+        {
+            "run": {"impl": impl, "config": config, "seed": seed},
+            "last_return": last,
+            "best_return": last + 10.0,
+            "train_s": 1.0,
+        }
+        for seed, last in enumerate(lasts)
+    ]
+    other = {"run": {"impl": impl, "config": "ppo1", "seed": 0}, "last_return": 1e6, "best_return": 1e6}
+    path.write_text(json.dumps({"runs": [*runs, other]}))
+    return str(path)
+
+
+def test_learning_compare_reports_iqm_intervals_and_an_exact_permutation_test(tmp_path: Path) -> None:
+    a = _results(tmp_path / "a.json", "orch", [1.0, 2.0])
+    b = _results(tmp_path / "b.json", "orch", [3.0, 4.0])
+    out = tmp_path / "cmp.json"
+    assert learning_compare.main([f"new={a}", f"old={b}", "--json", str(out), "--bootstrap-reps", "200"]) == 0
+    summary = json.loads(out.read_text())
+    new = summary["codes"]["new"]["last_return"]
+    assert new["values"] == [1.0, 2.0] and new["mean"] == pytest.approx(1.5)  # the ppo1 run is left out
+    assert new["iqm_low"] <= new["iqm"] <= new["iqm_high"]
+    (mean_test,) = [t for t in summary["tests"] if t["measure"] == "last_return" and t["statistic"] == "mean"]
+    # 6 relabellings of 1, 2, 3, 4 into two pairs; |difference| >= 2 for two of them
+    assert mean_test["difference"] == pytest.approx(-2.0)
+    assert mean_test["pvalue"] == pytest.approx(1 / 3) and mean_test["exact"]
+
+
+def test_learning_compare_refuses_a_file_without_the_config(tmp_path: Path) -> None:
+    a = _results(tmp_path / "a.json", "orch", [1.0, 2.0], config="ppo1")
+    with pytest.raises(SystemExit, match="no run of config 'thesis'"):
+        learning_compare.main([f"new={a}"])
+    with pytest.raises(SystemExit, match="NAME=FILE"):
+        learning_compare.main([a])
+
+
+def test_agreement_is_relative_to_each_group_s_largest_magnitude(tmp_path: Path) -> None:
+    ours = {"1/policy.w": np.array([2.0, -4.0]), "1/critic.w": np.array([1.0]), "1/obs_rms.mean": np.zeros(2)}
+    theirs = {
+        "1/policy.w": np.array([2.0, -4.2]),
+        "1/critic.w": np.array([1.0]),
+        "1/obs_rms.mean": np.ones(2),
+    }
+    np.savez(tmp_path / "ours.npz", **ours)
+    np.savez(tmp_path / "theirs.npz", **theirs)
+    d = agreement.differences(np.load(tmp_path / "ours.npz"), np.load(tmp_path / "theirs.npz"), 1)
+    assert d["policy"] == pytest.approx(0.2 / 4.0)
+    assert d["critic"] == 0.0
+    assert d["normaliser"] == pytest.approx(1.0)  # all zeros here: the absolute difference
+    assert np.isnan(d["adam"])  # neither code stored it under that name
+
+
+@pytest.mark.parametrize("env", ["hopper", "humanoid"])
+def test_the_limit_steps_every_env_it_is_asked_to(env: str) -> None:
+    with LimitWorkers(env, num_envs=3, processes=2) as limit:
+        burst = limit.burst(5)
+    assert burst["steps"] == 15
+    assert burst["wall_s"] > 0 and burst["cpu_s"] > 0
+
+
+@pytest.mark.parametrize("env", ["hopper", "humanoid"])
+def test_the_training_bench_trains_the_env_it_measures(env: str) -> None:
+    from bench.train_throughput import THESIS, _config
+
+    config = _config(env, 3, horizon=64)
+    assert config.source == env and config.horizon == 64
+    assert config.total_timesteps == 3 * THESIS["num_envs"] * 64

@@ -2,11 +2,13 @@
 
     python bench/learning_compare.py current=current.json earliest=early.json sb3=sb3.json
     python bench/learning_compare.py current=a.json earliest=b.json --config thesis --json cmp.json
+    python bench/learning_compare.py orch=h1.json,h2.json sb3=s1.json,s2.json --config humanoid
 
 Each NAME=FILE is a results file of `bench/learning.py` (any implementation in it; runs of other
-configurations are ignored). For the last snapshot's return and each run's best snapshot: every seed's
-value, the mean, and the IQM with a 95% stratified-bootstrap interval (`orchestrator.analysis`, the
-report's own functions; one task, the seeds as its runs). Then for every pair of codes a two-sided
+configurations are ignored), or several, comma-separated, holding different seeds of one code. For
+the last snapshot's return and each run's best snapshot: every seed's value, the mean, and the IQM
+with a 95% stratified-bootstrap interval (`orchestrator.analysis`, the report's own functions; one
+task, the seeds as its runs). Then for every pair of codes a two-sided
 permutation test of the difference in mean and in IQM (exact: every relabelling of the seeds).
 """
 
@@ -26,16 +28,23 @@ MEASURES = {"last_return": "last snapshot", "best_return": "best snapshot"}
 
 
 def load(spec: str, config: str) -> tuple[str, dict[int, dict[str, Any]]]:
-    """NAME=FILE → (NAME, {seed: run}) for the runs of `config` in FILE."""
+    """NAME=FILE[,FILE...] → (NAME, {seed: run}) for the runs of `config` in the files (runs of one
+    code split over several invocations of bench/learning.py, e.g. seeds run in separate sessions)."""
     import json
 
-    name, sep, path = spec.partition("=")
-    if not sep or not name or not path:
+    name, sep, paths = spec.partition("=")
+    if not sep or not name or not paths:
         raise SystemExit(f"error: expected NAME=FILE, got {spec!r}")
-    runs = json.loads(Path(path).read_text())["runs"]
-    by_seed = {r["run"]["seed"]: r for r in runs if r["run"]["config"] == config}
+    by_seed: dict[int, dict[str, Any]] = {}
+    for path in paths.split(","):
+        for r in json.loads(Path(path).read_text())["runs"]:
+            if r["run"]["config"] != config:
+                continue
+            if r["run"]["seed"] in by_seed:
+                raise SystemExit(f"error: {name} has seed {r['run']['seed']} twice ({paths})")
+            by_seed[r["run"]["seed"]] = r
     if not by_seed:
-        raise SystemExit(f"error: {path} has no run of config {config!r}")
+        raise SystemExit(f"error: {paths} has no run of config {config!r}")
     return name, by_seed
 
 

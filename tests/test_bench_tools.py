@@ -43,6 +43,21 @@ def test_learning_compare_reports_iqm_intervals_and_an_exact_permutation_test(tm
     assert mean_test["pvalue"] == pytest.approx(1 / 3) and mean_test["exact"]
 
 
+def test_learning_compare_merges_the_seeds_of_several_files(tmp_path: Path) -> None:
+    first = _results(tmp_path / "a.json", "orch", [1.0, 2.0])
+    again = _results(tmp_path / "b.json", "orch", [7.0, 8.0])
+    name, runs = learning_compare.load(f"orch={first}", "thesis")
+    assert name == "orch" and sorted(runs) == [0, 1]
+    with pytest.raises(SystemExit, match="seed 0 twice"):
+        learning_compare.load(f"orch={first},{again}", "thesis")
+    later = json.loads(Path(again).read_text())
+    for r in later["runs"]:
+        r["run"]["seed"] += 2
+    Path(again).write_text(json.dumps(later))
+    _, runs = learning_compare.load(f"orch={first},{again}", "thesis")
+    assert [runs[s]["last_return"] for s in sorted(runs)] == [1.0, 2.0, 7.0, 8.0]
+
+
 def test_learning_compare_refuses_a_file_without_the_config(tmp_path: Path) -> None:
     a = _results(tmp_path / "a.json", "orch", [1.0, 2.0], config="ppo1")
     with pytest.raises(SystemExit, match="no run of config 'thesis'"):

@@ -1,8 +1,8 @@
 # The reference Hopper result: PPO and ACC-RARL at the thesis's full scale (16 envs x 1.875M steps =
 # 30M env steps, clip 0.3, lr 3e-4, batch 512 per env, constant schedules), every 10th-iteration
 # snapshot evaluated on the source and on torso masses 1..8 with 32 seeded streams of 2048 steps.
-# On 2 cores: ~30 min of training per run and ~40 min of evaluation for PPO (92 snapshots x 9 envs),
-# ~20 for ACC-RARL (46); the figures it gives are in BENCHMARKS.md "Learning at full scale".
+# 60M training and 81M evaluation env steps (PPO 92 snapshots x 9 envs, ACC-RARL 46): about 1 h 45 min
+# on 2 cores with nothing else running, at the training and evaluation rates BENCHMARKS.md records.
 #   orch submit configs/reference-hopper.yaml
 #   orch report reference-hopper --x steps
 #   orch report reference-hopper --config acc-rarl --iterations 150,170

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import torch
 
 from workers.algos.networks import Critic, GaussianPolicy
+from workers.algos.normalizer import RunningMeanStd
 from workers.snapshot import SNAPSHOT_FORMAT, Metadata, Tensors
 
 PARTS = ("policy", "critic", "obs_rms")
@@ -89,3 +90,24 @@ def start_parts(
     picked = {k: v for k, v in tensors.items() if k.split(".", 1)[0] in keep}
     meta = {k: v for k, v in metadata.items() if k.startswith("optimizer.")} if not fresh_optimizer else {}
     return picked, meta
+
+
+def load_start(
+    policy: GaussianPolicy,
+    critic: Critic,
+    optimizer: torch.optim.Optimizer,
+    tensors: Tensors,
+    metadata: Metadata,
+    *,
+    fresh_optimizer: bool,
+) -> RunningMeanStd:
+    """Load the start's protagonist policy and critic into these modules (and its Adam into `optimizer`
+    unless `fresh_optimizer`); returns its normaliser. SnapshotFormatError if the snapshot does not fit."""
+    from workers.snapshot import load_module_tensors, load_optimizer_state, normalizer_from_tensors
+
+    tensors, metadata = start_parts(tensors, metadata, policy, fresh_optimizer=fresh_optimizer)
+    load_module_tensors(policy, tensors, "policy")
+    load_module_tensors(critic, tensors, "critic")
+    if "optimizer.param_groups" in metadata:
+        load_optimizer_state(optimizer, tensors, metadata)
+    return normalizer_from_tensors(tensors)

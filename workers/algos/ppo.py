@@ -36,7 +36,7 @@ from workers.algos.networks import Critic, GaussianPolicy
 from workers.algos.normalizer import RunningMeanStd
 from workers.algos.rollout import actor_params, normalized_tensor
 from workers.algos.update import Backend, ppo_update
-from workers.finetune import start_parts
+from workers.finetune import load_start
 from workers.sampling import VecEnv
 from workers.snapshot import (
     load_module_tensors,
@@ -245,12 +245,9 @@ class PPO:
         self, tensors: dict[str, torch.Tensor], metadata: dict[str, str], *, fresh_optimizer: bool
     ) -> None:
         """Start from another run's policy, critic and normaliser (and Adam, unless `fresh_optimizer`)."""
-        tensors, metadata = start_parts(tensors, metadata, self.policy, fresh_optimizer=fresh_optimizer)
-        load_module_tensors(self.policy, tensors, "policy")
-        load_module_tensors(self.critic, tensors, "critic")
-        self.obs_rms = normalizer_from_tensors(tensors)
-        if "optimizer.param_groups" in metadata:
-            load_optimizer_state(self.optimizer, tensors, metadata)
+        self.obs_rms = load_start(
+            self.policy, self.critic, self.optimizer, tensors, metadata, fresh_optimizer=fresh_optimizer
+        )
 
     def close(self) -> None:
         self.vec_env.close()

@@ -56,7 +56,7 @@ from workers.algos.normalizer import RunningMeanStd
 from workers.algos.rollout import actor_params, normalized_tensor
 from workers.algos.update import Backend, ppo_update
 from workers.envs import make as make_env
-from workers.finetune import start_parts
+from workers.finetune import load_start
 from workers.sampling import VecEnv
 from workers.snapshot import (
     SnapshotFormatError,
@@ -422,12 +422,14 @@ class RARL:
     ) -> None:
         """Start the protagonist from another run's policy, critic and normaliser (and Adam, unless
         `fresh_optimizer`); the adversary starts fresh, reading the loaded normaliser."""
-        tensors, metadata = start_parts(tensors, metadata, self.protagonist, fresh_optimizer=fresh_optimizer)
-        load_module_tensors(self.protagonist, tensors, "policy")
-        load_module_tensors(self.critics[PROTAGONIST], tensors, "critic")
-        self.obs_rms = normalizer_from_tensors(tensors)
-        if "optimizer.param_groups" in metadata:
-            load_optimizer_state(self.optimizers[PROTAGONIST], tensors, metadata, "optimizer")
+        self.obs_rms = load_start(
+            self.protagonist,
+            self.critics[PROTAGONIST],
+            self.optimizers[PROTAGONIST],
+            tensors,
+            metadata,
+            fresh_optimizer=fresh_optimizer,
+        )
 
     def close(self) -> None:
         self.vec_env.close()

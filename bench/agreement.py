@@ -4,7 +4,8 @@
     python bench/agreement.py --against 5cafc90 --iterations 30 --json agreement.json
 
 The other commit is checked out in a temporary git worktree; each code trains the same PPO run (Hopper,
-1 env, horizon 2048, minibatch 512, 10 epochs, clip 0.3, lr 3e-4, constant schedules, seed 0) in its own
+bench/learning.py's thesis setting: 1 env, horizon 2048, minibatch 512, 10 epochs, clip 0.3, lr 3e-4,
+constant schedules; seed 0) in its own
 process through `workers.train.Trainer` and saves its state tensors (policy, critic, normaliser, Adam)
 after every iteration. Printed per iteration: the largest difference between the two over each group of
 tensors, relative to the group's largest magnitude, and both codes' training returns.
@@ -35,11 +36,10 @@ import json, sys, tempfile
 import numpy as np
 from workers.train import TrainConfig, Trainer
 
-out, iterations = sys.argv[1], int(sys.argv[2])
+out, iterations, params = sys.argv[1], int(sys.argv[2]), json.loads(sys.argv[3])
+per_iteration = params["num_envs"] * params["horizon"]
 config = TrainConfig(
-    source="hopper", seed=0, total_timesteps=489 * 2048, snapshot_every=10_000, num_envs=1, horizon=2048,
-    batch_size=512, epochs=10, clip=0.3, lr=3e-4, lr_schedule="constant", clip_schedule="constant",
-    gamma=0.99, lam=0.95,
+    source="hopper", seed=0, total_timesteps=iterations * per_iteration, snapshot_every=10_000, **params
 )
 arrays, returns = {}, []
 with tempfile.TemporaryDirectory() as tmp, Trainer(config, f"file://{tmp}") as trainer:
@@ -59,8 +59,13 @@ GROUPS = {"policy": "policy.", "critic": "critic.", "normaliser": "obs_rms.", "a
 
 
 def train(root: Path, out: Path, iterations: int) -> None:
+    """bench/learning.py's thesis setting, trained by the code under `root`."""
+    from bench.learning import CONFIGS
+
     env = {**os.environ, "PYTHONPATH": str(root)}
-    subprocess.run([sys.executable, "-c", TRAIN, str(out), str(iterations)], env=env, cwd=root, check=True)
+    params = json.dumps(CONFIGS["thesis"])
+    cmd = [sys.executable, "-c", TRAIN, str(out), str(iterations), params]
+    subprocess.run(cmd, env=env, cwd=root, check=True)
 
 
 def differences(ours: Any, theirs: Any, iteration: int) -> dict[str, float]:

@@ -78,6 +78,8 @@ def _limit_worker(env_name: str, num_envs: int, seed: int, barrier: Any, command
     ctrls, qposs = [d.ctrl for d in datas], [d.qpos for d in datas]
     rng = np.random.default_rng(seed)
     step, reset, forward = mujoco.mj_step, mujoco.mj_resetData, mujoco.mj_forward
+    post_step = env_name == "humanoid"  # decided once: the loop below is what the limit measures
+    rne = mujoco.mj_rnePostConstraint
     if env_name == "hopper":
         z_min = env._healthy_z_range[0]
         angle_min, angle_max = env._healthy_angle_range
@@ -86,7 +88,6 @@ def _limit_worker(env_name: str, num_envs: int, seed: int, barrier: Any, command
             return q[1] > z_min and angle_min < q[2] < angle_max
     else:  # humanoid
         z_min, z_max = env._healthy_z_range
-        rne = mujoco.mj_rnePostConstraint
 
         def healthy(q: Any) -> bool:
             return z_min < q[2] < z_max
@@ -103,7 +104,7 @@ def _limit_worker(env_name: str, num_envs: int, seed: int, barrier: Any, command
                 d = datas[k]
                 ctrls[k][:] = row[k]
                 step(model, d, frame_skip)
-                if env_name == "humanoid":
+                if post_step:
                     rne(model, d)
                 if not healthy(qposs[k]):
                     reset(model, d)

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from bench import agreement, learning_compare
+from bench.rollout_stepper import Group
 from bench.train_throughput import LimitWorkers
 
 
@@ -97,3 +98,14 @@ def test_the_training_bench_trains_the_env_it_measures(env: str) -> None:
     config = _config(env, 3, horizon=64)
     assert config.source == env and config.horizon == 64
     assert config.total_timesteps == 3 * THESIS["num_envs"] * 64
+
+
+def test_both_steppers_start_from_the_same_state_and_step_every_env() -> None:
+    group = Group("hopper", envs=2, steps=3, seed=0)
+    loop, loop_s = group.per_env_loop()
+    batched, batched_s = group.batched()
+    assert loop.shape == batched.shape == (3, 2, group.nstate)
+    # the first env step starts from the same state in both (the warm start only differs after it)
+    np.testing.assert_array_equal(loop[0], batched[0])
+    assert not np.array_equal(loop[0], loop[2])  # the physics moved
+    assert loop_s > 0 and batched_s > 0

@@ -109,3 +109,11 @@ def test_both_steppers_start_from_the_same_state_and_step_every_env() -> None:
     np.testing.assert_array_equal(loop[0], batched[0])
     assert not np.array_equal(loop[0], loop[2])  # the physics moved
     assert loop_s > 0 and batched_s > 0
+
+
+def test_the_memory_step_trains_one_iteration_of_the_env(capsys: pytest.CaptureFixture[str]) -> None:
+    from bench.train_throughput import _memory_child
+
+    _memory_child("hopper", 8)
+    shown = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert shown["env"] == "hopper" and shown["peak_rss_mib"] > 0 and shown["iteration_s"] > 0

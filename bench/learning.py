@@ -76,6 +76,10 @@ CONFIGS: dict[str, dict[str, Any]] = {
 }
 TARGET_RETURN = 2000.0
 
+# How orch's networks start. "ppo1" is orch as it trains; "orthogonal-init" re-initialises them as
+# SB3's ActorCriticPolicy does, to measure how much of a gap to SB3 the initialisation explains.
+VARIANTS = ("ppo1", "orthogonal-init")
+
 
 @dataclasses.dataclass(frozen=True)
 class RunSpec:
@@ -87,11 +91,30 @@ class RunSpec:
     snapshot_steps: int
     eval_episodes: int
     eval_steps: int
-    source: str = "hopper"
+    variant: str = "ppo1"
+
+    @property
+    def source(self) -> str:
+        return CONFIGS[self.config].get("source", "hopper")
 
     @property
     def label(self) -> str:
-        return f"{self.impl}/{self.config}/seed{self.seed}"
+        impl = self.impl if self.variant == "ppo1" else f"{self.impl}+{self.variant}"
+        return f"{impl}/{self.config}/seed{self.seed}"
+
+
+def orthogonal_init(policy: Any, critic: Any, seed: int) -> None:
+    """SB3's initialisation in place: orthogonal weights with gain sqrt(2) in hidden layers, 0.01 in
+    the policy's output and 1 in the critic's, zero biases; log-std untouched (0 in both codes)."""
+    import torch
+
+    generator = torch.Generator().manual_seed(seed)
+    for net, out_gain in ((policy.mean_net, 0.01), (critic.value_net, 1.0)):
+        linears = [m for m in net if isinstance(m, torch.nn.Linear)]
+        for i, linear in enumerate(linears):
+            gain = out_gain if i == len(linears) - 1 else math.sqrt(2)
+            torch.nn.init.orthogonal_(linear.weight, gain=gain, generator=generator)
+            torch.nn.init.zeros_(linear.bias)
 
 
 def train_config(spec: RunSpec) -> Any:
@@ -125,6 +148,8 @@ def run_orch(spec: RunSpec) -> dict[str, Any]:
     started = time.perf_counter()
     train_s = 0.0
     with tempfile.TemporaryDirectory(prefix="orch-learning-") as tmp, Trainer(config, f"file://{tmp}") as t:
+        if spec.variant == "orthogonal-init":
+            orthogonal_init(t.algorithm.policy, t.algorithm.critic, spec.seed)
         _log(spec, f"{config.iterations} iterations, snapshot every {config.snapshot_every}")
         while not t.done:
             it_started = time.perf_counter()
@@ -188,7 +213,7 @@ def _summary(spec: RunSpec, curve: list[dict[str, float]], train_s: float, wall_
         f"at {best['timesteps']} steps",
     )
     return {
-        "run": dataclasses.asdict(spec),
+        "run": {**dataclasses.asdict(spec), "source": spec.source},
         "label": spec.label,
         "curve": curve,
         "last_return": curve[-1]["eval_return"],
@@ -368,6 +393,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--eval-steps", type=int, default=1000, help="steps per seeded stream")
     parser.add_argument("--sb3", action="store_true", help="also train SB3 PPO on the same configs/seeds")
     parser.add_argument("--sb3-only", action="store_true", help="only SB3 (to compare with an earlier run)")
+    parser.add_argument(
+        "--variant", choices=VARIANTS, default="ppo1", help="how orch's networks start (SB3 runs ignore it)"
+    )
     parser.add_argument("--jobs", type=int, default=2, help="runs trained in parallel processes")
     parser.add_argument("--json", type=Path, default=Path("learning.json"), help="results file")
     parser.add_argument("--quick", action="store_true", help="tiny run: 3 iterations, short evaluation")
@@ -386,7 +414,7 @@ def main(argv: list[str] | None = None) -> int:
             args.snapshot_steps,
             args.eval_episodes,
             args.eval_steps,
-            CONFIGS[config].get("source", "hopper"),
+            args.variant if impl == "orch" else "ppo1",
         )
         for impl in impls
         for config in args.configs

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bench import agreement, learning_compare
+from bench import agreement, learning, learning_compare
 from bench.rollout_stepper import Group
 from bench.train_throughput import LimitWorkers
 
@@ -117,3 +117,39 @@ def test_the_memory_step_trains_one_iteration_of_the_env(capsys: pytest.CaptureF
     _memory_child("hopper", 8)
     shown = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert shown["env"] == "hopper" and shown["peak_rss_mib"] > 0 and shown["iteration_s"] > 0
+
+
+def test_the_orthogonal_variant_starts_the_networks_as_sb3_does() -> None:
+    import torch
+
+    from workers.algos.networks import Critic, GaussianPolicy
+
+    policy, critic = GaussianPolicy(11, 3), Critic(11)
+    learning.orthogonal_init(policy, critic, seed=0)
+    (h1, h2, out), (v1, v2, vout) = (
+        [m for m in net if isinstance(m, torch.nn.Linear)] for net in (policy.mean_net, critic.value_net)
+    )
+    # orthogonal rows (out <= in) or columns (out > in), scaled by the gain
+    assert torch.allclose(h1.weight.T @ h1.weight, 2 * torch.eye(11), atol=1e-5)  # 64 x 11
+    assert torch.allclose(h2.weight @ h2.weight.T, 2 * torch.eye(64), atol=1e-5)
+    assert torch.allclose(out.weight @ out.weight.T, 1e-4 * torch.eye(3), atol=1e-8)
+    assert torch.allclose(vout.weight @ vout.weight.T, torch.eye(1), atol=1e-5)
+    assert all(float(m.bias.abs().max()) == 0.0 for m in (h1, h2, out, v1, v2, vout))
+    again_policy, again_critic = GaussianPolicy(11, 3), Critic(11)
+    learning.orthogonal_init(again_policy, again_critic, seed=0)
+    assert torch.equal(again_policy.mean_net[0].weight, h1.weight)  # seeded
+
+
+def test_a_learning_run_trains_and_evaluates_with_the_variant(monkeypatch: pytest.MonkeyPatch) -> None:
+    started: list[int] = []
+    init = learning.orthogonal_init
+    monkeypatch.setattr(
+        learning, "orthogonal_init", lambda p, c, seed: (started.append(seed), init(p, c, seed))
+    )
+    spec = learning.RunSpec("orch", "thesis", 3, 2 * 2048, 2048, 1, 50, variant="orthogonal-init")
+    result = learning.run_orch(spec)
+    assert started == [3]
+    assert result["label"] == "orch+orthogonal-init/thesis/seed3"
+    assert result["run"]["source"] == "hopper" and result["run"]["variant"] == "orthogonal-init"
+    assert [p["timesteps"] for p in result["curve"]] == [2048, 4096]
+    assert all(np.isfinite(p["eval_return"]) for p in result["curve"])

@@ -2,10 +2,11 @@
 
     python bench/agreement.py --against 5cafc90                 # thesis Hopper setting, 10 iterations
     python bench/agreement.py --against 5cafc90 --iterations 30 --json agreement.json
+    python bench/agreement.py --against HEAD --config humanoid --iterations 2   # 16 Humanoid envs
 
-The other commit is checked out in a temporary git worktree; each code trains the same PPO run (Hopper,
-bench/learning.py's thesis setting: 1 env, horizon 2048, minibatch 512, 10 epochs, clip 0.3, lr 3e-4,
-constant schedules; seed 0) in its own
+The other commit is checked out in a temporary git worktree; each code trains the same PPO run (by default
+Hopper in bench/learning.py's thesis setting: 1 env, horizon 2048, minibatch 512, 10 epochs, clip 0.3,
+lr 3e-4, constant schedules; `--config` another of its settings; seed 0) in its own
 process through `workers.train.Trainer` and saves its state tensors (policy, critic, normaliser, Adam)
 after every iteration. Printed per iteration: the largest difference between the two over each group of
 tensors, relative to the group's largest magnitude, and both codes' training returns.
@@ -30,16 +31,17 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.common import ROOT, machine, table, write_json
+from bench.learning import CONFIGS
 
 TRAIN = """
 import json, sys, tempfile
 import numpy as np
 from workers.train import TrainConfig, Trainer
 
-out, iterations, params = sys.argv[1], int(sys.argv[2]), json.loads(sys.argv[3])
+out, iterations, source, params = sys.argv[1], int(sys.argv[2]), sys.argv[3], json.loads(sys.argv[4])
 per_iteration = params["num_envs"] * params["horizon"]
 config = TrainConfig(
-    source="hopper", seed=0, total_timesteps=iterations * per_iteration, snapshot_every=10_000, **params
+    source=source, seed=0, total_timesteps=iterations * per_iteration, snapshot_every=10_000, **params
 )
 arrays, returns = {}, []
 with tempfile.TemporaryDirectory() as tmp, Trainer(config, f"file://{tmp}") as trainer:
@@ -58,13 +60,13 @@ with open(out + ".json", "w") as f:
 GROUPS = {"policy": "policy.", "critic": "critic.", "normaliser": "obs_rms.", "adam": "optimizer."}
 
 
-def train(root: Path, out: Path, iterations: int) -> None:
-    """bench/learning.py's thesis setting, trained by the code under `root`."""
-    from bench.learning import CONFIGS
+def train(root: Path, out: Path, iterations: int, config: str = "thesis") -> None:
+    """bench/learning.py's `config`, trained by the code under `root`."""
+    from bench.learning import source_of, train_params
 
     env = {**os.environ, "PYTHONPATH": str(root)}
-    params = json.dumps(CONFIGS["thesis"])
-    cmd = [sys.executable, "-c", TRAIN, str(out), str(iterations), params]
+    params = json.dumps(train_params(config))
+    cmd = [sys.executable, "-c", TRAIN, str(out), str(iterations), source_of(config), params]
     subprocess.run(cmd, env=env, cwd=root, check=True)
 
 
@@ -92,6 +94,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--against", required=True, help="the other commit (any git revision)")
     parser.add_argument("--iterations", type=int, default=10)
+    parser.add_argument(
+        "--config", default="thesis", choices=list(CONFIGS), help="one of bench/learning.py's settings"
+    )
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
     revision = subprocess.run(
@@ -109,8 +114,8 @@ def main(argv: list[str] | None = None) -> int:
             ["git", "-C", str(ROOT), "worktree", "add", "--detach", "-q", str(other), commit], check=True
         )
         try:
-            train(ROOT, Path(tmp) / "ours", args.iterations)
-            train(other, Path(tmp) / "theirs", args.iterations)
+            train(ROOT, Path(tmp) / "ours", args.iterations, args.config)
+            train(other, Path(tmp) / "theirs", args.iterations, args.config)
         finally:
             subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(other)], check=False)
         ours, theirs = np.load(Path(tmp) / "ours.npz"), np.load(Path(tmp) / "theirs.npz")
@@ -133,7 +138,8 @@ def main(argv: list[str] | None = None) -> int:
         )
     )
     if args.json is not None:
-        write_json(args.json, {"meta": {**machine(), "argv": sys.argv[1:], "against": commit}, "rows": rows})
+        meta = {**machine(), "argv": sys.argv[1:], "against": commit, "config": args.config}
+        write_json(args.json, {"meta": meta, "rows": rows})
     return 0
 
 

@@ -81,6 +81,16 @@ TARGET_RETURN = 2000.0
 VARIANTS = ("ppo1", "orthogonal-init")
 
 
+def source_of(config: str) -> str:
+    """The env a config trains on (Hopper unless it names one)."""
+    return CONFIGS[config].get("source", "hopper")
+
+
+def train_params(config: str) -> dict[str, Any]:
+    """A config's TrainConfig fields other than the env."""
+    return {k: v for k, v in CONFIGS[config].items() if k != "source"}
+
+
 @dataclasses.dataclass(frozen=True)
 class RunSpec:
     impl: str
@@ -95,7 +105,7 @@ class RunSpec:
 
     @property
     def source(self) -> str:
-        return CONFIGS[self.config].get("source", "hopper")
+        return source_of(self.config)
 
     @property
     def label(self) -> str:
@@ -120,7 +130,7 @@ def orthogonal_init(policy: Any, critic: Any, seed: int) -> None:
 def train_config(spec: RunSpec) -> Any:
     from workers.train import TrainConfig
 
-    params = {k: v for k, v in CONFIGS[spec.config].items() if k != "source"}
+    params = train_params(spec.config)
     per_iteration = params["num_envs"] * params["horizon"]
     return TrainConfig(
         source=spec.source,

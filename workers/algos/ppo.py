@@ -34,7 +34,7 @@ from workers.algos.common import (
 from workers.algos.gae import compute_gae
 from workers.algos.networks import Critic, GaussianPolicy
 from workers.algos.normalizer import RunningMeanStd
-from workers.algos.rollout import actor_params, normalized_tensor
+from workers.algos.rollout import actor_params, normalized_tensor, rollout_values
 from workers.algos.update import Backend, ppo_update
 from workers.finetune import load_start
 from workers.sampling import VecEnv
@@ -90,9 +90,7 @@ def collect_rollout(
         raise ValueError(f"the VecEnv collects {vec_env.horizon} steps, not {horizon}")
     noise = torch.randn(horizon, vec_env.num_envs, vec_env.act_dim, generator=generator)
     rollout = vec_env.collect([actor_params(policy, obs_rms)], noise)
-    with torch.no_grad():
-        values = critic(normalized_tensor(obs_rms, rollout.obs.numpy()))
-        next_values = critic(normalized_tensor(obs_rms, rollout.next_obs.numpy()))
+    values, next_values = rollout_values(critic, obs_rms, rollout.obs, rollout.next_obs)
 
     return RolloutBatch(
         obs=rollout.obs,

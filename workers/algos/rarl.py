@@ -53,7 +53,7 @@ from workers.algos.critics import (
 from workers.algos.curriculum import AdversaryCurriculum
 from workers.algos.networks import Critic, GaussianPolicy
 from workers.algos.normalizer import RunningMeanStd
-from workers.algos.rollout import actor_params, normalized_tensor
+from workers.algos.rollout import actor_params, normalized_tensor, rollout_values
 from workers.algos.update import Backend, ppo_update
 from workers.envs import make as make_env
 from workers.finetune import load_start
@@ -152,11 +152,7 @@ def collect_joint_rollout(
 
 def critic_values(critic: Critic, obs_rms: RunningMeanStd, rollout: JointRollout) -> CriticValues:
     """V(s_t) and V(s_{t+1}) of a rollout, [T, N] each."""
-    with torch.no_grad():
-        return CriticValues(
-            critic(normalized_tensor(obs_rms, rollout.obs.numpy())),
-            critic(normalized_tensor(obs_rms, rollout.next_obs.numpy())),
-        )
+    return CriticValues(*rollout_values(critic, obs_rms, rollout.obs, rollout.next_obs))
 
 
 def make_batch(

@@ -153,3 +153,12 @@ def test_a_learning_run_trains_and_evaluates_with_the_variant(monkeypatch: pytes
     assert result["run"]["source"] == "hopper" and result["run"]["variant"] == "orthogonal-init"
     assert [p["timesteps"] for p in result["curve"]] == [2048, 4096]
     assert all(np.isfinite(p["eval_return"]) for p in result["curve"])
+
+
+def test_agreement_trains_the_setting_it_is_given(tmp_path: Path) -> None:
+    assert learning.source_of("humanoid") == "humanoid" and learning.source_of("thesis") == "hopper"
+    assert "source" not in learning.train_params("humanoid")
+    agreement.train(agreement.ROOT, tmp_path / "run", 1, "thesis")
+    saved = np.load(tmp_path / "run.npz")
+    assert saved["1/obs_rms.mean"].shape == (11,)  # Hopper's observation
+    assert len(json.loads((tmp_path / "run.json").read_text())) == 1

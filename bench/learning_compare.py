@@ -3,9 +3,11 @@
     python bench/learning_compare.py current=current.json earliest=early.json sb3=sb3.json
     python bench/learning_compare.py current=a.json earliest=b.json --config thesis --json cmp.json
     python bench/learning_compare.py orch=h1.json,h2.json sb3=s1.json,s2.json --config humanoid
+    python bench/learning_compare.py orch=both.json:orch sb3=both.json:sb3   # a --sb3 run's file
 
-Each NAME=FILE is a results file of `bench/learning.py` (any implementation in it; runs of other
-configurations are ignored), or several, comma-separated, holding different seeds of one code. For
+Each NAME=FILE is a results file of `bench/learning.py` (runs of other configurations are ignored),
+or several, comma-separated, holding different seeds of one code; FILE...:IMPL takes only the runs of
+one implementation (orch or sb3), as a file written with `--sb3` holds both. For
 the last snapshot's return and each run's best snapshot: every seed's value, the mean, and the IQM
 with a 95% stratified-bootstrap interval (`orchestrator.analysis`, the report's own functions; one
 task, the seeds as its runs). Then for every pair of codes a two-sided
@@ -28,23 +30,32 @@ MEASURES = {"last_return": "last snapshot", "best_return": "best snapshot"}
 
 
 def load(spec: str, config: str) -> tuple[str, dict[int, dict[str, Any]]]:
-    """NAME=FILE[,FILE...] → (NAME, {seed: run}) for the runs of `config` in the files (runs of one
-    code split over several invocations of bench/learning.py, e.g. seeds run in separate sessions)."""
+    """NAME=FILE[,FILE...][:IMPL] → (NAME, {seed: run}) for the runs of `config` (and of IMPL, if
+    given) in the files: runs of one code may be split over several invocations of bench/learning.py,
+    e.g. seeds run in separate sessions."""
     import json
 
     name, sep, paths = spec.partition("=")
-    if not sep or not name or not paths:
-        raise SystemExit(f"error: expected NAME=FILE, got {spec!r}")
+    paths, colon, impl = paths.partition(":")
+    if not sep or not name or not paths or (colon and not impl):
+        raise SystemExit(f"error: expected NAME=FILE[,FILE...][:IMPL], got {spec!r}")
     by_seed: dict[int, dict[str, Any]] = {}
     for path in paths.split(","):
-        for r in json.loads(Path(path).read_text())["runs"]:
-            if r["run"]["config"] != config:
+        runs = [r for r in json.loads(Path(path).read_text())["runs"] if r["run"]["config"] == config]
+        impls = sorted({r["run"]["impl"] for r in runs})
+        if not impl and len(impls) > 1:
+            raise SystemExit(
+                f"error: {path} holds runs of {' and '.join(impls)}; say which, e.g. {name}={path}:{impls[0]}"
+            )
+        for r in runs:
+            if impl and r["run"]["impl"] != impl:
                 continue
             if r["run"]["seed"] in by_seed:
                 raise SystemExit(f"error: {name} has seed {r['run']['seed']} twice ({paths})")
             by_seed[r["run"]["seed"]] = r
     if not by_seed:
-        raise SystemExit(f"error: {paths} has no run of config {config!r}")
+        of = f" by {impl}" if impl else ""
+        raise SystemExit(f"error: {paths} has no run of config {config!r}{of}")
     return name, by_seed
 
 

@@ -59,6 +59,19 @@ def test_learning_compare_merges_the_seeds_of_several_files(tmp_path: Path) -> N
     assert [runs[s]["last_return"] for s in sorted(runs)] == [1.0, 2.0, 7.0, 8.0]
 
 
+def test_learning_compare_takes_one_implementation_of_a_file_holding_two(tmp_path: Path) -> None:
+    orch = json.loads(Path(_results(tmp_path / "a.json", "orch", [1.0, 2.0])).read_text())["runs"]
+    sb3 = json.loads(Path(_results(tmp_path / "b.json", "sb3", [5.0, 6.0])).read_text())["runs"]
+    both = tmp_path / "both.json"
+    both.write_text(json.dumps({"runs": orch + sb3}))
+    with pytest.raises(SystemExit, match="holds runs of orch and sb3"):
+        learning_compare.load(f"orch={both}", "thesis")
+    _, runs = learning_compare.load(f"theirs={both}:sb3", "thesis")
+    assert [runs[s]["last_return"] for s in sorted(runs)] == [5.0, 6.0]
+    with pytest.raises(SystemExit, match="no run of config 'thesis' by ppo2"):
+        learning_compare.load(f"x={both}:ppo2", "thesis")
+
+
 def test_learning_compare_refuses_a_file_without_the_config(tmp_path: Path) -> None:
     a = _results(tmp_path / "a.json", "orch", [1.0, 2.0], config="ppo1")
     with pytest.raises(SystemExit, match="no run of config 'thesis'"):

@@ -31,7 +31,7 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.common import ROOT, machine, table, write_json
-from bench.learning import CONFIGS
+from bench.learning import CONFIGS, source_of, train_params
 
 TRAIN = """
 import json, sys, tempfile
@@ -62,8 +62,6 @@ GROUPS = {"policy": "policy.", "critic": "critic.", "normaliser": "obs_rms.", "a
 
 def train(root: Path, out: Path, iterations: int, config: str = "thesis") -> None:
     """bench/learning.py's `config`, trained by the code under `root`."""
-    from bench.learning import source_of, train_params
-
     env = {**os.environ, "PYTHONPATH": str(root)}
     params = json.dumps(train_params(config))
     cmd = [sys.executable, "-c", TRAIN, str(out), str(iterations), source_of(config), params]

@@ -76,9 +76,10 @@ CONFIGS: dict[str, dict[str, Any]] = {
 }
 TARGET_RETURN = 2000.0
 
-# How orch's networks start. "ppo1" is orch as it trains; "orthogonal-init" re-initialises them as
-# SB3's ActorCriticPolicy does, to measure how much of a gap to SB3 the initialisation explains.
-VARIANTS = ("ppo1", "orthogonal-init")
+# How orch's networks start. "normc-init" is orch as it trains (ppo1's initialisation);
+# "orthogonal-init" re-initialises them as SB3's ActorCriticPolicy does, to measure how much of a gap
+# to SB3 the initialisation explains.
+VARIANTS = ("normc-init", "orthogonal-init")
 
 
 def source_of(config: str) -> str:
@@ -101,7 +102,7 @@ class RunSpec:
     snapshot_steps: int
     eval_episodes: int
     eval_steps: int
-    variant: str = "ppo1"
+    variant: str = "normc-init"
 
     @property
     def source(self) -> str:
@@ -109,7 +110,7 @@ class RunSpec:
 
     @property
     def label(self) -> str:
-        impl = self.impl if self.variant == "ppo1" else f"{self.impl}+{self.variant}"
+        impl = self.impl if self.variant == "normc-init" else f"{self.impl}+{self.variant}"
         return f"{impl}/{self.config}/seed{self.seed}"
 
 
@@ -404,7 +405,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sb3", action="store_true", help="also train SB3 PPO on the same configs/seeds")
     parser.add_argument("--sb3-only", action="store_true", help="only SB3 (to compare with an earlier run)")
     parser.add_argument(
-        "--variant", choices=VARIANTS, default="ppo1", help="how orch's networks start (SB3 runs ignore it)"
+        "--variant",
+        choices=VARIANTS,
+        default="normc-init",
+        help="how orch's networks start (SB3 runs ignore it)",
     )
     parser.add_argument("--jobs", type=int, default=2, help="runs trained in parallel processes")
     parser.add_argument("--json", type=Path, default=Path("learning.json"), help="results file")
@@ -424,7 +428,7 @@ def main(argv: list[str] | None = None) -> int:
             args.snapshot_steps,
             args.eval_episodes,
             args.eval_steps,
-            args.variant if impl == "orch" else "ppo1",
+            args.variant if impl == "orch" else "normc-init",
         )
         for impl in impls
         for config in args.configs

@@ -17,12 +17,14 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures
+import contextlib
 import dataclasses
 import math
 import multiprocessing
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -76,10 +78,10 @@ CONFIGS: dict[str, dict[str, Any]] = {
 }
 TARGET_RETURN = 2000.0
 
-# How orch's networks start. "normc-init" is orch as it trains (ppo1's initialisation);
-# "orthogonal-init" re-initialises them as SB3's ActorCriticPolicy does, to measure how much of a gap
-# to SB3 the initialisation explains.
-VARIANTS = ("normc-init", "orthogonal-init")
+# orch as it trains ("normc-init", ppo1's initialisation) or with SB3's choices, to measure how much of
+# a gap to SB3 each explains: "orthogonal-init" re-initialises the networks as SB3's ActorCriticPolicy
+# does; "sb3-init-and-advantages" also standardises advantages per minibatch, as SB3 does.
+VARIANTS = ("normc-init", "orthogonal-init", "sb3-init-and-advantages")
 
 
 def source_of(config: str) -> str:
@@ -128,6 +130,33 @@ def orthogonal_init(policy: Any, critic: Any, seed: int) -> None:
             torch.nn.init.zeros_(linear.bias)
 
 
+def per_minibatch_advantages(policy_loss: Any) -> Any:
+    """`policy_loss` that first standardises its minibatch's advantages, as SB3's PPO does
+    ((a - mean) / (std + 1e-8), std with Bessel's correction). orch standardises over the whole batch
+    before the epochs; standardising again per minibatch gives SB3's values up to rounding."""
+
+    def loss(logp_new: Any, logp_old: Any, advantages: Any, clip: float) -> Any:
+        advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
+        return policy_loss(logp_new, logp_old, advantages, clip)
+
+    return loss
+
+
+@contextlib.contextmanager
+def _advantages_as(variant: str) -> Iterator[None]:
+    """With "sb3-init-and-advantages", the update's policy loss standardises per minibatch while the
+    block runs (this process's `workers.algos.update` module; restored after)."""
+    from workers.algos import update
+
+    original = update.policy_loss
+    if variant == "sb3-init-and-advantages":
+        update.policy_loss = per_minibatch_advantages(original)
+    try:
+        yield
+    finally:
+        update.policy_loss = original
+
+
 def train_config(spec: RunSpec) -> Any:
     from workers.train import TrainConfig
 
@@ -158,9 +187,16 @@ def run_orch(spec: RunSpec) -> dict[str, Any]:
     curve: list[dict[str, float]] = []
     started = time.perf_counter()
     train_s = 0.0
-    with tempfile.TemporaryDirectory(prefix="orch-learning-") as tmp, Trainer(config, f"file://{tmp}") as t:
-        if spec.variant == "orthogonal-init":
+    with (
+        tempfile.TemporaryDirectory(prefix="orch-learning-") as tmp,
+        Trainer(config, f"file://{tmp}") as t,
+        _advantages_as(spec.variant),
+    ):
+        if spec.variant in ("orthogonal-init", "sb3-init-and-advantages"):
             orthogonal_init(t.algorithm.policy, t.algorithm.critic, spec.seed)
+        if spec.variant == "sb3-init-and-advantages":
+            # The hand-written backend folds the loss into its own kernels; autograd calls policy_loss.
+            t.algorithm.backend = "autograd"
         _log(spec, f"{config.iterations} iterations, snapshot every {config.snapshot_every}")
         while not t.done:
             it_started = time.perf_counter()

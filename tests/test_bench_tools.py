@@ -175,3 +175,37 @@ def test_agreement_trains_the_setting_it_is_given(tmp_path: Path) -> None:
     saved = np.load(tmp_path / "run.npz")
     assert saved["1/obs_rms.mean"].shape == (11,)  # Hopper's observation
     assert len(json.loads((tmp_path / "run.json").read_text())) == 1
+
+
+def test_per_minibatch_advantages_standardise_before_the_loss() -> None:
+    import torch
+
+    seen: list[torch.Tensor] = []
+    loss = learning.per_minibatch_advantages(lambda new, old, adv, clip: seen.append(adv) or (adv.sum(), {}))
+    advantages = torch.tensor([1.0, 2.0, 3.0, 6.0])
+    loss(torch.zeros(4), torch.zeros(4), advantages, 0.2)
+    expected = (advantages - 3.0) / (torch.tensor([4.0, 1.0, 0.0, 9.0]).sum() / 3).sqrt()
+    assert torch.allclose(seen[0], expected, atol=1e-6)
+
+
+def test_the_sb3_variant_trains_through_the_per_minibatch_loss_and_restores_it(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from workers.algos import update
+
+    original = update.policy_loss
+    calls: list[int] = []
+
+    def counting(policy_loss: object) -> object:
+        def loss(*args: object) -> object:
+            calls.append(1)
+            return policy_loss(*args)  # type: ignore[operator]
+
+        return loss
+
+    monkeypatch.setattr(learning, "per_minibatch_advantages", counting)
+    spec = learning.RunSpec("orch", "thesis", 0, 2048, 2048, 1, 50, variant="sb3-init-and-advantages")
+    result = learning.run_orch(spec)
+    assert calls and len(calls) == 10 * 4  # 10 epochs x 4 minibatches of 512, through autograd's loss
+    assert update.policy_loss is original
+    assert result["label"] == "orch+sb3-init-and-advantages/thesis/seed0"

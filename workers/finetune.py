@@ -17,7 +17,14 @@ import torch
 
 from workers.algos.networks import Critic, GaussianPolicy
 from workers.algos.normalizer import RunningMeanStd
-from workers.snapshot import SNAPSHOT_FORMAT, Metadata, Tensors
+from workers.snapshot import (
+    SNAPSHOT_FORMAT,
+    Metadata,
+    Tensors,
+    load_module_tensors,
+    load_optimizer_state,
+    normalizer_from_tensors,
+)
 
 PARTS = ("policy", "critic", "obs_rms")
 """the snapshot entries every start takes (by prefix)"""
@@ -103,8 +110,6 @@ def load_start(
 ) -> RunningMeanStd:
     """Load the start's protagonist policy and critic into these modules (and its Adam into `optimizer`
     unless `fresh_optimizer`); returns its normaliser. SnapshotFormatError if the snapshot does not fit."""
-    from workers.snapshot import load_module_tensors, load_optimizer_state, normalizer_from_tensors
-
     tensors, metadata = start_parts(tensors, metadata, policy, fresh_optimizer=fresh_optimizer)
     load_module_tensors(policy, tensors, "policy")
     load_module_tensors(critic, tensors, "critic")

@@ -143,13 +143,18 @@ def per_minibatch_advantages(policy_loss: Any) -> Any:
 
 
 @contextlib.contextmanager
-def _advantages_as(variant: str) -> Iterator[None]:
-    """With "sb3-init-and-advantages", the update's policy loss standardises per minibatch while the
-    block runs (this process's `workers.algos.update` module; restored after)."""
+def _trained_as(variant: str, algorithm: Any, seed: int) -> Iterator[None]:
+    """`algorithm` (a PPO) set up as `variant` says while the block trains it. "sb3-init-and-advantages"
+    swaps this process's `workers.algos.update.policy_loss` (restored after: the pool reuses its
+    processes) and uses the autograd backend, since the hand-written one folds the loss into its own
+    kernels."""
     from workers.algos import update
 
     original = update.policy_loss
+    if variant != "normc-init":
+        orthogonal_init(algorithm.policy, algorithm.critic, seed)
     if variant == "sb3-init-and-advantages":
+        algorithm.backend = "autograd"
         update.policy_loss = per_minibatch_advantages(original)
     try:
         yield
@@ -190,13 +195,8 @@ def run_orch(spec: RunSpec) -> dict[str, Any]:
     with (
         tempfile.TemporaryDirectory(prefix="orch-learning-") as tmp,
         Trainer(config, f"file://{tmp}") as t,
-        _advantages_as(spec.variant),
+        _trained_as(spec.variant, t.algorithm, spec.seed),
     ):
-        if spec.variant in ("orthogonal-init", "sb3-init-and-advantages"):
-            orthogonal_init(t.algorithm.policy, t.algorithm.critic, spec.seed)
-        if spec.variant == "sb3-init-and-advantages":
-            # The hand-written backend folds the loss into its own kernels; autograd calls policy_loss.
-            t.algorithm.backend = "autograd"
         _log(spec, f"{config.iterations} iterations, snapshot every {config.snapshot_every}")
         while not t.done:
             it_started = time.perf_counter()

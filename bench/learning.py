@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import concurrent.futures
 import contextlib
+import copy
 import dataclasses
 import math
 import multiprocessing
@@ -78,10 +79,18 @@ CONFIGS: dict[str, dict[str, Any]] = {
 }
 TARGET_RETURN = 2000.0
 
-# orch as it trains ("normc-init", ppo1's initialisation) or with SB3's choices, to measure how much of
-# a gap to SB3 each explains: "orthogonal-init" re-initialises the networks as SB3's ActorCriticPolicy
-# does; "sb3-init-and-advantages" also standardises advantages per minibatch, as SB3 does.
-VARIANTS = ("normc-init", "orthogonal-init", "sb3-init-and-advantages")
+# orch as it trains ("normc-init": ppo1's choices) or with some of SB3's, to measure how much of a gap
+# to SB3 each explains. "orthogonal-init": the networks start as SB3's ActorCriticPolicy starts them;
+# "minibatch-advantages": advantages standardised again per minibatch, as SB3's PPO does;
+# "collection-normalizer": the update sees the observations normalised as they were when collected
+# (SB3's VecNormalize stores them so; ppo1 updates the normaliser first and normalises again).
+VARIANTS: dict[str, frozenset[str]] = {
+    "normc-init": frozenset(),
+    "orthogonal-init": frozenset({"orthogonal-init"}),
+    "sb3-init-and-advantages": frozenset({"orthogonal-init", "minibatch-advantages"}),
+    "collection-normalizer": frozenset({"collection-normalizer"}),
+    "sb3-all": frozenset({"orthogonal-init", "minibatch-advantages", "collection-normalizer"}),
+}
 
 
 def source_of(config: str) -> str:
@@ -142,24 +151,43 @@ def per_minibatch_advantages(policy_loss: Any) -> Any:
     return loss
 
 
+def collection_normalizer(collect_rollout: Any, make_ppo_batch: Any) -> tuple[Any, Any]:
+    """`workers.algos.ppo`'s collect_rollout and make_ppo_batch changed so the batch is normalised
+    with the normaliser as the rollout was collected with it, not as updated by that rollout. SB3 also
+    moves its statistics every step within a rollout; orch's env processes hold them for a rollout."""
+    held: list[Any] = []
+
+    def collecting(vec_env: Any, policy: Any, critic: Any, obs_rms: Any, *args: Any) -> Any:
+        held[:] = [copy.deepcopy(obs_rms)]
+        return collect_rollout(vec_env, policy, critic, obs_rms, *args)
+
+    def batching(rollout: Any, advantages: Any, returns: Any, policy: Any, obs_rms: Any) -> Any:
+        return make_ppo_batch(rollout, advantages, returns, policy, held.pop())
+
+    return collecting, batching
+
+
 @contextlib.contextmanager
 def _trained_as(variant: str, algorithm: Any, seed: int) -> Iterator[None]:
-    """`algorithm` (a PPO) set up as `variant` says while the block trains it. "sb3-init-and-advantages"
-    swaps this process's `workers.algos.update.policy_loss` (restored after: the pool reuses its
-    processes) and uses the autograd backend, since the hand-written one folds the loss into its own
-    kernels."""
-    from workers.algos import update
+    """`algorithm` (a PPO) set up as `variant` says while the block trains it. The per-minibatch
+    advantages swap this process's `workers.algos.update.policy_loss` and use the autograd backend
+    (the hand-written one folds the loss into its own kernels); the collection normaliser swaps two
+    functions of `workers.algos.ppo`. Both are restored after: the pool reuses its processes."""
+    from workers.algos import ppo, update
 
-    original = update.policy_loss
-    if variant != "normc-init":
+    features = VARIANTS[variant]
+    originals = (update.policy_loss, ppo.collect_rollout, ppo.make_ppo_batch)
+    if "orthogonal-init" in features:
         orthogonal_init(algorithm.policy, algorithm.critic, seed)
-    if variant == "sb3-init-and-advantages":
+    if "minibatch-advantages" in features:
         algorithm.backend = "autograd"
-        update.policy_loss = per_minibatch_advantages(original)
+        update.policy_loss = per_minibatch_advantages(originals[0])
+    if "collection-normalizer" in features:
+        ppo.collect_rollout, ppo.make_ppo_batch = collection_normalizer(*originals[1:])
     try:
         yield
     finally:
-        update.policy_loss = original
+        update.policy_loss, ppo.collect_rollout, ppo.make_ppo_batch = originals
 
 
 def train_config(spec: RunSpec) -> Any:
@@ -442,9 +470,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--sb3-only", action="store_true", help="only SB3 (to compare with an earlier run)")
     parser.add_argument(
         "--variant",
-        choices=VARIANTS,
+        choices=list(VARIANTS),
         default="normc-init",
-        help="how orch's networks start (SB3 runs ignore it)",
+        help="which of SB3's choices orch trains with (SB3 runs ignore it)",
     )
     parser.add_argument("--jobs", type=int, default=2, help="runs trained in parallel processes")
     parser.add_argument("--json", type=Path, default=Path("learning.json"), help="results file")

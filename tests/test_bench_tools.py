@@ -209,3 +209,28 @@ def test_the_sb3_variant_trains_through_the_per_minibatch_loss_and_restores_it(
     assert calls and len(calls) == 10 * 4  # 10 epochs x 4 minibatches of 512, through autograd's loss
     assert update.policy_loss is original
     assert result["label"] == "orch+sb3-init-and-advantages/thesis/seed0"
+
+
+@pytest.mark.parametrize(
+    "variant, expected_count", [("normc-init", 2048 + 1e-4), ("collection-normalizer", 1e-4)]
+)
+def test_the_collection_normalizer_variant_batches_with_the_statistics_the_rollout_used(
+    monkeypatch: pytest.MonkeyPatch, variant: str, expected_count: float
+) -> None:
+    from workers.algos import ppo
+
+    original = ppo.make_ppo_batch
+    counts: list[float] = []
+
+    def spying(
+        rollout: object, advantages: object, returns: object, policy: object, obs_rms: object
+    ) -> object:
+        counts.append(obs_rms.count)  # type: ignore[attr-defined]
+        return original(rollout, advantages, returns, policy, obs_rms)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(ppo, "make_ppo_batch", spying)
+    spec = learning.RunSpec("orch", "thesis", 0, 2048, 2048, 1, 50, variant=variant)
+    learning.run_orch(spec)
+    # one iteration of 2048 steps: its rollout was collected with the initial statistics
+    assert counts == [pytest.approx(expected_count)]
+    assert ppo.make_ppo_batch is spying and ppo.collect_rollout is not None

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bench import agreement, learning, learning_compare
+from bench import agreement, eval_forward, learning, learning_compare
 from bench.rollout_stepper import Group
 from bench.train_throughput import LimitWorkers
 
@@ -234,3 +234,34 @@ def test_the_collection_normalizer_variant_batches_with_the_statistics_the_rollo
     # one iteration of 2048 steps: its rollout was collected with the initial statistics
     assert counts == [pytest.approx(expected_count)]
     assert ppo.make_ppo_batch is spying and ppo.collect_rollout is not None
+
+
+def test_the_forward_forms_are_batch_invariant_and_agree_with_the_evaluation_job(tmp_path: Path) -> None:
+    out = tmp_path / "forward.json"
+    assert (
+        eval_forward.main(
+            ["--snapshots", "3", "--seeds", "4", "--steps", "2", "--repeats", "1", "--json", str(out)]
+        )
+        == 0
+    )
+    summary = json.loads(out.read_text())["summary"]
+    assert summary["exact"] == {"current": True, "outer": True, "per-snapshot": True}
+    assert summary["largest_difference"]["current"] == 0.0
+    assert summary["largest_difference"]["per-snapshot"] == 0.0  # the same sums, a snapshot at a time
+    assert 0.0 <= summary["largest_difference"]["outer"] < 1e-5
+    assert summary["mj_step_us"] > 0
+
+
+def test_a_batch_dependent_forward_is_caught() -> None:
+    import torch
+
+    stacked = eval_forward.stacked_policies(2, seed=0)
+    x = stacked.normalize(np.random.default_rng(1).normal(size=(2, 3, 11)))
+
+    def shifted_by_batch(st: object) -> object:
+        # a stream's result depends on how many streams the batch holds
+        return lambda obs: st.mean_actions(obs) + 1e-3 * obs.shape[1]  # type: ignore[attr-defined]
+
+    assert not eval_forward.batch_invariant(shifted_by_batch, stacked, x)
+    assert eval_forward.batch_invariant(lambda st: st.mean_actions, stacked, x)  # type: ignore[attr-defined]
+    assert isinstance(x, torch.Tensor)

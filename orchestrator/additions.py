@@ -31,7 +31,7 @@ from db.queries import get_experiment
 from db.session import Database
 from orchestrator.errors import BadInputError
 from orchestrator.init_from import ResolvedInit
-from orchestrator.spec import RARL_ONLY_KEYS, TRAIN_KEYS, RunSpec, run_key
+from orchestrator.spec import RARL_ONLY_KEYS, TRAIN_KEYS, RunSpec, run_key, without_added_defaults
 
 PURPOSE_RE = re.compile(r"[a-z][a-z0-9_-]{0,31}")
 MAX_REQUEST_EPISODES = 10_000
@@ -62,6 +62,7 @@ def resolve_run(config: Mapping[str, Any], source: str) -> RunSpec:
         raise BadInputError(
             f"batch_size must be <= horizon ({resolved['batch_size']} > {resolved['horizon']})"
         )
+    resolved = without_added_defaults(resolved)
     return RunSpec(key=run_key(resolved), config=resolved)
 
 

@@ -28,7 +28,7 @@ from db.models import PROTOCOL, Evaluation, Experiment, Role, Run, Snapshot, Tar
 from orchestrator.errors import SpecError
 from orchestrator.labels import configuration_labels
 from workers import strict_yaml
-from workers.config import grid_keys
+from workers.config import grid_keys, with_added_defaults
 
 INIT_KEYS = ("experiment", "run", "role", "iteration", "fresh_optimizer")
 RUN_KEY_LENGTH = 16
@@ -215,7 +215,7 @@ def _pick_run(ref: InitRef, runs: Sequence[_SourceRun], seed: int, path: str) ->
         found = [r for r in runs if r.key == ref.run]
     else:
         pairs = ref.run or ()
-        found = [r for r in runs if all(r.config.get(k) == v for k, v in pairs)]
+        found = [r for r in runs if all(with_added_defaults(r.config).get(k) == v for k, v in pairs)]
     if not found:
         raise SpecError(
             path, where, f"experiment {ref.experiment!r} has no run matching {_match_text(ref)}", hint=hint

@@ -6,12 +6,13 @@ import json
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from workers.config import RARL_ONLY_KEYS
+from workers.config import RARL_ONLY_KEYS, with_added_defaults
 
 OFF_BY_DEFAULT = {
     "entropy_coef": 0.0,
     "adversary_entropy_coef": 0.0,
     "curriculum": "none",
+    "update_normalizer": "updated",
     "init_from": None,
 }
 """values that mean "this feature is off": left out of labels"""
@@ -59,6 +60,8 @@ def configuration_labels(configs: Sequence[Mapping[str, Any]]) -> list[str]:
 
 
 def _labels(configs: Sequence[Mapping[str, Any]]) -> list[str]:
+    configs = [with_added_defaults(c) for c in configs]
+
     def value(c: Mapping[str, Any], k: str) -> str:
         return json.dumps(c.get(k), default=str)
 

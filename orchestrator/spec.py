@@ -27,6 +27,7 @@ from workers.config import (  # noqa: F401 (ALGORITHMS re-exported)
     grid_keys,
     iteration_timesteps_of,
     iterations_of,
+    without_added_defaults,
 )
 
 NAME_RE = re.compile(r"[A-Za-z0-9_-]{1,128}")
@@ -331,6 +332,7 @@ def _product(
                 config[k] = TRAIN_KEYS[k].default
         for name, problem in cross_key_problems(config):
             raise SpecError(path, f"{key_of.get(name, 'train')}.{name}", problem)
+        config = without_added_defaults(config)
         if init is not None:
             config[INIT_FROM] = init.as_config()
         key = run_key(config)

@@ -44,6 +44,7 @@ from orchestrator.spec import (
     _source_name,
     _train_values,
     _unknown,
+    without_added_defaults,
 )
 
 
@@ -175,7 +176,7 @@ class TuneSpec:
         if config["algorithm"] == "ppo":
             for k in RARL_ONLY_KEYS:
                 config[k] = TRAIN_KEYS[k].default
-        return config
+        return without_added_defaults(config)
 
 
 def load_tune(path: str | Path, *, available_algorithms: tuple[str, ...] | None = None) -> TuneSpec:

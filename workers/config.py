@@ -21,6 +21,7 @@ IMPLEMENTED_ALGORITHMS = ALGORITHMS
 """what `workers.train.make_algorithm` can build; grid validation refuses the others"""
 SCHEDULES = ("constant", "linear")
 CURRICULA = ("none", "last_t", "ps")
+UPDATE_NORMALIZERS = ("updated", "collected")
 
 MAX_SAMPLES_PER_ITERATION = 2**20
 """num_envs * horizon: a Humanoid rollout buffer of 2^20 float64 observations (348 each) is ~2.9 GB"""
@@ -209,6 +210,12 @@ class TrainConfig:
         "value loss coefficient (ppo1: 1)",
         _float(0, 100, "weights the value loss against the unit-scale policy loss; 0.5-1 is usual"),
     )
+    update_normalizer: str = key(
+        "updated",
+        "observation statistics the update normalises its batch with: updated with the rollout (ppo1) "
+        "or as the rollout was collected (SB3)",
+        _choice(*UPDATE_NORMALIZERS),
+    )
     total_timesteps: int = key(
         1_000_000,
         "env steps to train for, over all envs (rounded up to whole iterations)",
@@ -320,6 +327,24 @@ def grid_keys() -> dict[str, KeySpec]:
         for f in dataclasses.fields(TrainConfig)
         if f.name != "source"
     }
+
+
+ADDED_KEYS = ("update_normalizer",)
+"""keys added after runs were first recorded: a resolved config leaves them out while they are at
+their default (`without_added_defaults`), so the runs recorded before them keep their configs and
+run keys, and a grid resubmitted unchanged matches them"""
+
+
+def without_added_defaults(config: Mapping[str, Any]) -> dict[str, Any]:
+    """`config` without the `ADDED_KEYS` that are at their default."""
+    defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig) if f.name in ADDED_KEYS}
+    return {k: v for k, v in config.items() if not (k in defaults and v == defaults[k])}
+
+
+def with_added_defaults(config: Mapping[str, Any]) -> dict[str, Any]:
+    """`config` with every absent `ADDED_KEYS` key at its default (what `TrainConfig.from_dict` reads)."""
+    defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig) if f.name in ADDED_KEYS}
+    return {**defaults, **config}
 
 
 RARL_ONLY_KEYS = (

@@ -24,6 +24,7 @@ from workers.config import (  # noqa: F401 (re-exported: the config used to live
     RARL_ALGORITHMS,
     SCHEDULES,
     TrainConfig,
+    with_added_defaults,
 )
 from workers.errors import NonFiniteError
 from workers.finetune import InitFrom
@@ -104,7 +105,7 @@ class Trainer:
 
     def _resume(self, uri: str) -> None:
         tensors, metadata = self.store.get_tensors(uri)
-        saved = json.loads(metadata.get("config", "{}"))
+        saved = with_added_defaults(json.loads(metadata.get("config", "{}")))
         current = dataclasses.asdict(self.config)
         differing = sorted(k for k in current.keys() | saved.keys() if saved.get(k) != current.get(k))
         if differing:

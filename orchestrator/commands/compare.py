@@ -20,6 +20,7 @@ from orchestrator.commands.common import (
 )
 from orchestrator.commands.tables import plural, print_table
 from orchestrator.errors import BadInputError
+from workers.config import with_added_defaults
 
 ALL_TARGETS = "all targets"
 
@@ -58,7 +59,11 @@ def compare(results: list[Any]) -> tuple[list[str], list[ConfigurationRow], list
             by_config.setdefault(configuration_key(run.config), []).append(run)
         rows.extend(
             ConfigurationRow(
-                res.name, "", sorted(r.seed for r in runs), dict(runs[0].config), [r.id for r in runs]
+                res.name,
+                "",
+                sorted(r.seed for r in runs),
+                with_added_defaults(runs[0].config),
+                [r.id for r in runs],
             )
             for runs in by_config.values()
         )

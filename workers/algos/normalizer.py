@@ -67,6 +67,12 @@ class RunningMeanStd:
         self.var = m2 / total
         self.count = total
 
+    def copy(self) -> RunningMeanStd:
+        """An independent copy (the statistics as they are now)."""
+        rms = RunningMeanStd(self.shape)
+        rms.mean, rms.var, rms.count = self.mean.copy(), self.var.copy(), self.count
+        return rms
+
     def normalize(self, obs: np.ndarray, clip: float = OBS_CLIP, out: np.ndarray | None = None) -> np.ndarray:
         """clip((obs - mean) / sqrt(var + 1e-8), ±clip) for obs [..., *shape]; into `out` if given."""
         return standardize(obs, self.mean, self.scale, -clip, clip, out)

@@ -1,7 +1,8 @@
 """PPO as OpenAI Baselines ppo1 runs it (thesis §2.5, Fig. 2.4, §5.1, Table 5.1).
 
 One iteration: collect `horizon` steps in each of N envs, compute GAE, update the observation
-normaliser with the rollout's observations, then `epochs` passes of shuffled minibatches over the
+normaliser with the rollout's observations (the batch is normalised with the updated statistics, or
+with those of the collection: `update_normalizer`), then `epochs` passes of shuffled minibatches over the
 whole rollout with one Adam over policy and critic. As in ppo1: advantages standardised over the
 iteration's batch, value loss without clipping, vf_coef 1, no gradient clipping, clip and lr either
 constant or multiplied by 1 - (iteration - 1) / total_iterations.
@@ -112,10 +113,13 @@ def make_ppo_batch(
     policy: GaussianPolicy,
     obs_rms: RunningMeanStd,
 ) -> PPOBatch:
-    """Flatten a rollout; observations normalised and `logp_old` computed with `obs_rms` as it is now.
+    """Flatten a rollout; observations normalised and `logp_old` computed with `obs_rms`.
 
     ppo1 updates the normaliser before copying the policy into `oldpi`, so the ratio starts at 1 under
-    the updated normaliser; calling this after `obs_rms.update` does the same.
+    the updated normaliser: `update_normalizer: updated` passes `obs_rms` after `obs_rms.update`.
+    `collected` passes the statistics the rollout was collected with, so the batch holds the
+    observations the policy acted on and `logp_old` is the sampling policy's (SB3's VecNormalize
+    stores observations normalised as they were collected).
     """
     horizon, n, obs_dim = rollout.obs.shape
     obs = normalized_tensor(obs_rms, rollout.obs.reshape(horizon * n, obs_dim).numpy())
@@ -180,8 +184,10 @@ class PPO:
             cfg.gamma,
             cfg.lam,
         )
+        collected_with = self.obs_rms.copy()
         self.obs_rms.update(rollout.obs.reshape(-1, self.vec_env.obs_dim).numpy())
-        batch = make_ppo_batch(rollout, advantages, returns, self.policy, self.obs_rms)
+        batch_rms = collected_with if cfg.update_normalizer == "collected" else self.obs_rms
+        batch = make_ppo_batch(rollout, advantages, returns, self.policy, batch_rms)
         metrics = ppo_update(
             self.policy,
             self.critic,

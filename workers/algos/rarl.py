@@ -163,7 +163,7 @@ def make_batch(
     obs_rms: RunningMeanStd,
 ) -> PPOBatch:
     """Flatten one side's samples ([T, N, ...] -> [T * N, ...]); as `ppo.make_ppo_batch`, observations
-    and `logp_old` use the normaliser as it is now (already updated with this rollout)."""
+    and `logp_old` use `obs_rms` (updated with this rollout, or as collected: `update_normalizer`)."""
     flat_obs = normalized_tensor(obs_rms, obs.reshape(-1, obs.shape[-1]).numpy())
     flat_actions = actions.reshape(-1, actions.shape[-1])
     with torch.no_grad():
@@ -322,9 +322,11 @@ class RARL:
             cfg.gamma,
             cfg.lam,
         )
+        collected_with = self.obs_rms.copy()
         self.obs_rms.update(rollout.obs.reshape(-1, self.vec_env.obs_dim).numpy())
         actions = rollout.protagonist_actions if phase == PROTAGONIST else rollout.adversary_actions
-        batch = make_batch(rollout.obs, actions, targets, learner, self.obs_rms)
+        batch_rms = collected_with if cfg.update_normalizer == "collected" else self.obs_rms
+        batch = make_batch(rollout.obs, actions, targets, learner, batch_rms)
         metrics = ppo_update(
             learner,
             self.critics[targets.trained_critic] if targets.trained_critic else None,

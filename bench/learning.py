@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import concurrent.futures
 import contextlib
-import copy
 import dataclasses
 import math
 import multiprocessing
@@ -83,7 +82,8 @@ TARGET_RETURN = 2000.0
 # to SB3 each explains. "orthogonal-init": the networks start as SB3's ActorCriticPolicy starts them;
 # "minibatch-advantages": advantages standardised again per minibatch, as SB3's PPO does;
 # "collection-normalizer": the update sees the observations normalised as they were when collected
-# (SB3's VecNormalize stores them so; ppo1 updates the normaliser first and normalises again).
+# (`update_normalizer: collected`; SB3's VecNormalize stores them so, where ppo1 updates the
+# normaliser first and normalises again).
 VARIANTS: dict[str, frozenset[str]] = {
     "normc-init": frozenset(),
     "orthogonal-init": frozenset({"orthogonal-init"}),
@@ -151,49 +151,33 @@ def per_minibatch_advantages(policy_loss: Any) -> Any:
     return loss
 
 
-def collection_normalizer(collect_rollout: Any, make_ppo_batch: Any) -> tuple[Any, Any]:
-    """`workers.algos.ppo`'s collect_rollout and make_ppo_batch changed so the batch is normalised
-    with the normaliser as the rollout was collected with it, not as updated by that rollout. SB3 also
-    moves its statistics every step within a rollout; orch's env processes hold them for a rollout."""
-    held: list[Any] = []
-
-    def collecting(vec_env: Any, policy: Any, critic: Any, obs_rms: Any, *args: Any) -> Any:
-        held[:] = [copy.deepcopy(obs_rms)]
-        return collect_rollout(vec_env, policy, critic, obs_rms, *args)
-
-    def batching(rollout: Any, advantages: Any, returns: Any, policy: Any, obs_rms: Any) -> Any:
-        return make_ppo_batch(rollout, advantages, returns, policy, held.pop())
-
-    return collecting, batching
-
-
 @contextlib.contextmanager
 def _trained_as(variant: str, algorithm: Any, seed: int) -> Iterator[None]:
     """`algorithm` (a PPO) set up as `variant` says while the block trains it. The per-minibatch
     advantages swap this process's `workers.algos.update.policy_loss` and use the autograd backend
-    (the hand-written one folds the loss into its own kernels); the collection normaliser swaps two
-    functions of `workers.algos.ppo`. Both are restored after: the pool reuses its processes."""
-    from workers.algos import ppo, update
+    (the hand-written one folds the loss into its own kernels), restored after: the pool reuses its
+    processes. The collection normaliser is a training key (`train_config`)."""
+    from workers.algos import update
 
     features = VARIANTS[variant]
-    originals = (update.policy_loss, ppo.collect_rollout, ppo.make_ppo_batch)
+    original = update.policy_loss
     if "orthogonal-init" in features:
         orthogonal_init(algorithm.policy, algorithm.critic, seed)
     if "minibatch-advantages" in features:
         algorithm.backend = "autograd"
-        update.policy_loss = per_minibatch_advantages(originals[0])
-    if "collection-normalizer" in features:
-        ppo.collect_rollout, ppo.make_ppo_batch = collection_normalizer(*originals[1:])
+        update.policy_loss = per_minibatch_advantages(original)
     try:
         yield
     finally:
-        update.policy_loss, ppo.collect_rollout, ppo.make_ppo_batch = originals
+        update.policy_loss = original
 
 
 def train_config(spec: RunSpec) -> Any:
     from workers.train import TrainConfig
 
     params = train_params(spec.config)
+    if "collection-normalizer" in VARIANTS[spec.variant]:
+        params["update_normalizer"] = "collected"
     per_iteration = params["num_envs"] * params["horizon"]
     return TrainConfig(
         source=spec.source,

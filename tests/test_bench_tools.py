@@ -233,7 +233,6 @@ def test_the_collection_normalizer_variant_batches_with_the_statistics_the_rollo
     learning.run_orch(spec)
     # one iteration of 2048 steps: its rollout was collected with the initial statistics
     assert counts == [pytest.approx(expected_count)]
-    assert ppo.make_ppo_batch is spying and ppo.collect_rollout is not None
 
 
 def test_the_forward_forms_are_batch_invariant_and_agree_with_the_evaluation_job(tmp_path: Path) -> None:

@@ -90,7 +90,12 @@ VARIANTS: dict[str, frozenset[str]] = {
     "sb3-init-and-advantages": frozenset({"orthogonal-init", "minibatch-advantages"}),
     "collection-normalizer": frozenset({"collection-normalizer"}),
     "sb3-all": frozenset({"orthogonal-init", "minibatch-advantages", "collection-normalizer"}),
+    "std-floor": frozenset({"std-floor"}),
 }
+# "std-floor" is not SB3's but ppo1's own normaliser (baselines.common.mpi_running_mean_std): it divides
+# by sqrt(max(var, 1e-2)), so no observation component is scaled by less than 0.1, where orch (and
+# SB3's VecNormalize) divide by sqrt(var + 1e-8).
+PPO1_VAR_FLOOR = 1e-2
 
 
 def source_of(config: str) -> str:
@@ -151,25 +156,37 @@ def per_minibatch_advantages(policy_loss: Any) -> Any:
     return loss
 
 
+def ppo1_scale(rms: Any) -> Any:
+    """What ppo1's normaliser divides by: sqrt(max(var, 1e-2))."""
+    import numpy as np
+
+    return np.sqrt(np.maximum(rms.var, PPO1_VAR_FLOOR))
+
+
 @contextlib.contextmanager
 def _trained_as(variant: str, algorithm: Any, seed: int) -> Iterator[None]:
     """`algorithm` (a PPO) set up as `variant` says while the block trains it. The per-minibatch
     advantages swap this process's `workers.algos.update.policy_loss` and use the autograd backend
     (the hand-written one folds the loss into its own kernels), restored after: the pool reuses its
-    processes. The collection normaliser is a training key (`train_config`)."""
+    processes. The collection normaliser is a training key (`train_config`). The std floor replaces
+    `RunningMeanStd.scale`, which the rollout, the update's batch and the evaluation all divide by."""
     from workers.algos import update
+    from workers.algos.normalizer import RunningMeanStd
 
     features = VARIANTS[variant]
-    original = update.policy_loss
+    original, original_scale = update.policy_loss, RunningMeanStd.scale
     if "orthogonal-init" in features:
         orthogonal_init(algorithm.policy, algorithm.critic, seed)
     if "minibatch-advantages" in features:
         algorithm.backend = "autograd"
         update.policy_loss = per_minibatch_advantages(original)
+    if "std-floor" in features:
+        RunningMeanStd.scale = property(ppo1_scale)  # type: ignore[method-assign]
     try:
         yield
     finally:
         update.policy_loss = original
+        RunningMeanStd.scale = original_scale  # type: ignore[method-assign]
 
 
 def train_config(spec: RunSpec) -> Any:

@@ -235,6 +235,32 @@ def test_the_collection_normalizer_variant_batches_with_the_statistics_the_rollo
     assert counts == [pytest.approx(expected_count)]
 
 
+def test_the_std_floor_variant_divides_by_ppo1s_floored_std_and_restores_it(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import numpy as np
+
+    from workers.algos import ppo
+    from workers.algos.normalizer import RunningMeanStd
+
+    original = ppo.make_ppo_batch
+    scales: list[np.ndarray] = []
+
+    def spying(
+        rollout: object, advantages: object, returns: object, policy: object, obs_rms: RunningMeanStd
+    ) -> object:
+        scales.append(obs_rms.scale)
+        np.testing.assert_array_equal(obs_rms.scale, np.sqrt(np.maximum(obs_rms.var, 1e-2)))
+        return original(rollout, advantages, returns, policy, obs_rms)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(ppo, "make_ppo_batch", spying)
+    learning.run_orch(learning.RunSpec("orch", "thesis", 0, 2048, 2048, 1, 50, variant="std-floor"))
+    assert len(scales) == 1 and scales[0].min() == pytest.approx(0.1), "a component below the floor"
+    rms = RunningMeanStd(2)
+    rms.var = np.array([1e-6, 4.0])
+    np.testing.assert_array_equal(rms.scale, np.sqrt(rms.var + 1e-8))
+
+
 def test_the_forward_forms_are_batch_invariant_and_agree_with_the_evaluation_job(tmp_path: Path) -> None:
     out = tmp_path / "forward.json"
     assert (

@@ -11,7 +11,9 @@ one implementation (orch or sb3), as a file written with `--sb3` holds both. For
 the last snapshot's return and each run's best snapshot: every seed's value, the mean, and the IQM
 with a 95% stratified-bootstrap interval (`orchestrator.analysis`, the report's own functions; one
 task, the seeds as its runs). Then for every pair of codes a two-sided
-permutation test of the difference in mean and in IQM (exact: every relabelling of the seeds).
+permutation test of the difference in mean and in IQM: exact (every relabelling of the seeds) up to
+200,000 relabellings, else over 100,000 random ones (`orchestrator.analysis.permutation_test`); the
+table says which.
 """
 
 from __future__ import annotations
@@ -120,10 +122,10 @@ def main(argv: list[str] | None = None) -> int:
             rows.append([name, *per_seed, f"{e['mean']:.0f}", ci])
         print(table(["code", *(f"s{s}" for s in seeds), "mean", "IQM [95% CI]"], rows))
         print()
-    print("two-sided permutation tests (exact over every relabelling of the seeds):")
+    print("two-sided permutation tests:")
     print(
         table(
-            ["a", "b", "measure", "statistic", "a - b", "p"],
+            ["a", "b", "measure", "statistic", "a - b", "p", "relabellings"],
             [
                 [
                     t["a"],
@@ -132,6 +134,7 @@ def main(argv: list[str] | None = None) -> int:
                     t["statistic"],
                     f"{t['difference']:.0f}",
                     f"{t['pvalue']:.4f}",
+                    f"{'all' if t['exact'] else 'random'} {t['permutations']:,}",
                 ]
                 for t in summary["tests"]
             ],

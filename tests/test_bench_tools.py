@@ -29,11 +29,14 @@ def _results(path: Path, impl: str, lasts: list[float], config: str = "thesis") 
     return str(path)
 
 
-def test_learning_compare_reports_iqm_intervals_and_an_exact_permutation_test(tmp_path: Path) -> None:
+def test_learning_compare_reports_iqm_intervals_and_an_exact_permutation_test(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     a = _results(tmp_path / "a.json", "orch", [1.0, 2.0])
     b = _results(tmp_path / "b.json", "orch", [3.0, 4.0])
     out = tmp_path / "cmp.json"
     assert learning_compare.main([f"new={a}", f"old={b}", "--json", str(out), "--bootstrap-reps", "200"]) == 0
+    assert "all 6" in capsys.readouterr().out
     summary = json.loads(out.read_text())
     new = summary["codes"]["new"]["last_return"]
     assert new["values"] == [1.0, 2.0] and new["mean"] == pytest.approx(1.5)  # the ppo1 run is left out

@@ -335,16 +335,19 @@ their default (`without_added_defaults`), so the runs recorded before them keep 
 run keys, and a grid resubmitted unchanged matches them"""
 
 
+def _added_defaults() -> dict[str, Any]:
+    return {f.name: f.default for f in dataclasses.fields(TrainConfig) if f.name in ADDED_KEYS}
+
+
 def without_added_defaults(config: Mapping[str, Any]) -> dict[str, Any]:
     """`config` without the `ADDED_KEYS` that are at their default."""
-    defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig) if f.name in ADDED_KEYS}
+    defaults = _added_defaults()
     return {k: v for k, v in config.items() if not (k in defaults and v == defaults[k])}
 
 
 def with_added_defaults(config: Mapping[str, Any]) -> dict[str, Any]:
     """`config` with every absent `ADDED_KEYS` key at its default (what `TrainConfig.from_dict` reads)."""
-    defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig) if f.name in ADDED_KEYS}
-    return {**defaults, **config}
+    return {**_added_defaults(), **config}
 
 
 RARL_ONLY_KEYS = (

@@ -2,8 +2,8 @@
 
 One iteration: collect `horizon` steps in each of N envs, compute GAE, update the observation
 normaliser with the rollout's observations (the batch is normalised with the updated statistics, or
-with those of the collection: `update_normalizer`), then `epochs` passes of shuffled minibatches over the
-whole rollout with one Adam over policy and critic. As in ppo1: advantages standardised over the
+with those of the collection: `update_normalizer`), then `epochs` passes of shuffled minibatches
+over the whole rollout with one Adam over policy and critic. As in ppo1: advantages standardised over the
 iteration's batch, value loss without clipping, vf_coef 1, no gradient clipping, clip and lr either
 constant or multiplied by 1 - (iteration - 1) / total_iterations.
 

@@ -473,7 +473,7 @@ def main(argv: list[str] | None = None) -> int:
         "--variant",
         choices=list(VARIANTS),
         default="normc-init",
-        help="which of SB3's choices orch trains with (SB3 runs ignore it)",
+        help="which of SB3's choices (or ppo1's own normaliser) orch trains with (SB3 runs ignore it)",
     )
     parser.add_argument("--jobs", type=int, default=2, help="runs trained in parallel processes")
     parser.add_argument("--json", type=Path, default=Path("learning.json"), help="results file")

@@ -1,5 +1,6 @@
-"""What PPO and the RARL family share: Adam as ppo1 sets it, the lr and clip schedules, the envs'
-fresh start after a resume, and the parts every training snapshot has."""
+"""What PPO and the RARL family share: Adam as ppo1 sets it, the lr and clip schedules, the
+normaliser's update before each batch, the envs' fresh start after a resume, and the parts every
+training snapshot has."""
 
 from __future__ import annotations
 
@@ -7,9 +8,11 @@ import math
 from collections.abc import Iterable, Sequence
 from typing import NamedTuple
 
+import numpy as np
 import torch
 
 from db.store import Role
+from workers.algos.normalizer import RunningMeanStd
 from workers.sampling import VecEnv
 from workers.snapshot import Metadata, SnapshotFormatError, Tensors
 
@@ -50,6 +53,15 @@ def iteration_schedule(
         lr * schedule_multiplier(lr_schedule, iteration, total_iterations),
         clip * schedule_multiplier(clip_schedule, iteration, total_iterations),
     )
+
+
+def update_before_batch(obs_rms: RunningMeanStd, obs: np.ndarray, update_normalizer: str) -> RunningMeanStd:
+    """Update `obs_rms` with a rollout's observations [B, obs_dim] and return the statistics its batch
+    is normalised with: `obs_rms` itself, updated (`updated`, ppo1), or a copy of it as the rollout was
+    collected with it (`collected`)."""
+    collected_with = obs_rms.copy() if update_normalizer == "collected" else obs_rms
+    obs_rms.update(obs)
+    return collected_with
 
 
 def set_lr(optimizers: Iterable[torch.optim.Optimizer], lr: float) -> None:

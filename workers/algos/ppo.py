@@ -3,9 +3,9 @@
 One iteration: collect `horizon` steps in each of N envs, compute GAE, update the observation
 normaliser with the rollout's observations (the batch is normalised with the updated statistics, or
 with those of the collection: `update_normalizer`), then `epochs` passes of shuffled minibatches
-over the whole rollout with one Adam over policy and critic. As in ppo1: advantages standardised over the
-iteration's batch, value loss without clipping, vf_coef 1, no gradient clipping, clip and lr either
-constant or multiplied by 1 - (iteration - 1) / total_iterations.
+over the whole rollout with one Adam over policy and critic. As in ppo1: advantages standardised
+over the iteration's batch, value loss without clipping, vf_coef 1, no gradient clipping, clip and
+lr either constant or multiplied by 1 - (iteration - 1) / total_iterations.
 
 Unlike ppo1, a time-limit truncation bootstraps from V(final observation) (see `gae.py`).
 """
@@ -31,6 +31,7 @@ from workers.algos.common import (
     progress_metadata,
     progress_of,
     set_lr,
+    update_before_batch,
 )
 from workers.algos.gae import compute_gae
 from workers.algos.networks import Critic, GaussianPolicy
@@ -184,9 +185,9 @@ class PPO:
             cfg.gamma,
             cfg.lam,
         )
-        collected_with = self.obs_rms.copy()
-        self.obs_rms.update(rollout.obs.reshape(-1, self.vec_env.obs_dim).numpy())
-        batch_rms = collected_with if cfg.update_normalizer == "collected" else self.obs_rms
+        batch_rms = update_before_batch(
+            self.obs_rms, rollout.obs.reshape(-1, self.vec_env.obs_dim).numpy(), cfg.update_normalizer
+        )
         batch = make_ppo_batch(rollout, advantages, returns, self.policy, batch_rms)
         metrics = ppo_update(
             self.policy,

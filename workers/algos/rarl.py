@@ -42,6 +42,7 @@ from workers.algos.common import (
     progress_metadata,
     progress_of,
     set_lr,
+    update_before_batch,
 )
 from workers.algos.critics import (
     CriticValues,
@@ -322,10 +323,10 @@ class RARL:
             cfg.gamma,
             cfg.lam,
         )
-        collected_with = self.obs_rms.copy()
-        self.obs_rms.update(rollout.obs.reshape(-1, self.vec_env.obs_dim).numpy())
+        batch_rms = update_before_batch(
+            self.obs_rms, rollout.obs.reshape(-1, self.vec_env.obs_dim).numpy(), cfg.update_normalizer
+        )
         actions = rollout.protagonist_actions if phase == PROTAGONIST else rollout.adversary_actions
-        batch_rms = collected_with if cfg.update_normalizer == "collected" else self.obs_rms
         batch = make_batch(rollout.obs, actions, targets, learner, batch_rms)
         metrics = ppo_update(
             learner,

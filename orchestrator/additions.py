@@ -31,7 +31,7 @@ from db.queries import get_experiment
 from db.session import Database
 from orchestrator.errors import BadInputError
 from orchestrator.init_from import ResolvedInit
-from orchestrator.spec import RARL_ONLY_KEYS, TRAIN_KEYS, RunSpec, run_key, without_added_defaults
+from orchestrator.spec import TRAIN_KEYS, RunSpec, recorded_config, run_key
 
 PURPOSE_RE = re.compile(r"[a-z][a-z0-9_-]{0,31}")
 MAX_REQUEST_EPISODES = 10_000
@@ -55,14 +55,11 @@ def resolve_run(config: Mapping[str, Any], source: str) -> RunSpec:
             except ValueError as exc:
                 raise BadInputError(f"{key}: {exc}") from None
     resolved["source"] = source
-    if resolved["algorithm"] == "ppo":
-        for k in RARL_ONLY_KEYS:
-            resolved[k] = TRAIN_KEYS[k].default
+    resolved = recorded_config(resolved)
     if resolved["batch_size"] > resolved["horizon"]:
         raise BadInputError(
             f"batch_size must be <= horizon ({resolved['batch_size']} > {resolved['horizon']})"
         )
-    resolved = without_added_defaults(resolved)
     return RunSpec(key=run_key(resolved), config=resolved)
 
 

@@ -20,14 +20,13 @@ from orchestrator.labels import configuration_key, configuration_labels  # noqa:
 from workers import strict_yaml
 from workers.config import (  # noqa: F401 (ALGORITHMS re-exported)
     ALGORITHMS,
-    RARL_ONLY_KEYS,
     KeySpec,
     TrainConfig,
     cross_key_problems,
     grid_keys,
     iteration_timesteps_of,
     iterations_of,
-    without_added_defaults,
+    recorded_config,
 )
 
 NAME_RE = re.compile(r"[A-Za-z0-9_-]{1,128}")
@@ -327,12 +326,9 @@ def _product(
         config = dict(fixed)
         config.update(zip(names, combo, strict=True))
         config["source"] = source
-        if config["algorithm"] == "ppo":
-            for k in RARL_ONLY_KEYS:
-                config[k] = TRAIN_KEYS[k].default
+        config = recorded_config(config)
         for name, problem in cross_key_problems(config):
             raise SpecError(path, f"{key_of.get(name, 'train')}.{name}", problem)
-        config = without_added_defaults(config)
         if init is not None:
             config[INIT_FROM] = init.as_config()
         key = run_key(config)

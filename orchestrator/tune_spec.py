@@ -35,7 +35,6 @@ from orchestrator.errors import SpecError
 from orchestrator.spec import (
     ALGORITHMS,
     NAME_RE,
-    RARL_ONLY_KEYS,
     TRAIN_KEYS,
     EvaluateSpec,
     _check,
@@ -44,7 +43,7 @@ from orchestrator.spec import (
     _source_name,
     _train_values,
     _unknown,
-    without_added_defaults,
+    recorded_config,
 )
 
 
@@ -171,12 +170,7 @@ class TuneSpec:
 
     def trial_config(self, params: Mapping[str, Any]) -> dict[str, Any]:
         """A trial's resolved run config: the fixed keys, the sampled ones, RARL keys reset for PPO."""
-        config = dict(self.fixed)
-        config.update(params)
-        if config["algorithm"] == "ppo":
-            for k in RARL_ONLY_KEYS:
-                config[k] = TRAIN_KEYS[k].default
-        return without_added_defaults(config)
+        return recorded_config({**self.fixed, **params})
 
 
 def load_tune(path: str | Path, *, available_algorithms: tuple[str, ...] | None = None) -> TuneSpec:

@@ -345,6 +345,16 @@ def without_added_defaults(config: Mapping[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in config.items() if not (k in defaults and v == defaults[k])}
 
 
+def recorded_config(config: Mapping[str, Any]) -> dict[str, Any]:
+    """A resolved run config as it is recorded and keyed: a PPO run's RARL-only keys at their
+    defaults, and the `ADDED_KEYS` left out where they are at theirs."""
+    config = dict(config)
+    if config["algorithm"] == "ppo":
+        defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
+        config.update({k: defaults[k] for k in RARL_ONLY_KEYS})
+    return without_added_defaults(config)
+
+
 def with_added_defaults(config: Mapping[str, Any]) -> dict[str, Any]:
     """`config` with every absent `ADDED_KEYS` key at its default (what `TrainConfig.from_dict` reads)."""
     return {**_added_defaults(), **config}

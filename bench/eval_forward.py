@@ -180,7 +180,7 @@ def main(argv: list[str] | None = None) -> int:
         [
             name,
             exact[name],
-            largest[name],
+            f"{largest[name]:.1e}",  # a rounding-level difference would print as 0.000
             medians[name],
             medians[name] / medians["current"],
             medians[name] / (medians[name] + physics),

@@ -326,6 +326,33 @@ class RayCluster:
                         found[flags["node_id"]] = (index, int(cmdline_file.parent.name))
         return found
 
+    def kill_node(self, node_id: str) -> list[int]:
+        """What a machine's loss does to a node: SIGKILL, at once, its raylet and every process under it
+        (its workers and what they started) and in its process group. The pids killed.
+
+        Killing the raylet alone is not a lost node: its workers notice only at their next check of the
+        raylet (about a second) and may go on training and writing results until then.
+        """
+        index, raylet = self.raylets()[node_id]
+        group = os.getpgid(self.procs[index].pid)
+        parents: dict[int, int] = {}
+        groups: dict[int, int] = {}
+        for stat_file in Path("/proc").glob("[0-9]*/stat"):
+            with contextlib.suppress(OSError, ValueError, IndexError):
+                fields = stat_file.read_text().rsplit(")", 1)[1].split()
+                pid = int(stat_file.parent.name)
+                parents[pid], groups[pid] = int(fields[1]), int(fields[2])
+        doomed = {pid for pid, pgid in groups.items() if pgid == group} | {raylet}
+        grew = True
+        while grew:
+            below = {pid for pid, ppid in parents.items() if ppid in doomed} - doomed
+            doomed |= below
+            grew = bool(below)
+        for pid in doomed:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, signal.SIGKILL)
+        return sorted(doomed)
+
     def log_text(self) -> str:
         """Everything the nodes' workers wrote to their logs."""
         parts = []

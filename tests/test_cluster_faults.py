@@ -4,8 +4,9 @@ over. The experiment ends with every snapshot and evaluation of the grid, each o
 
 The cluster is a head that runs only the dashboard and the scheduler (no CPUs, as docs/cluster.md
 advises) and two worker nodes of one CPU each, so every training job runs on a worker node: the test
-kills whichever worker holds the run that is training (its raylet, kill -9), and the run continues on the
-other. A wait that times out shows the runs table, `orch status`, and the tail of the scheduler's logs.
+kills whichever worker node holds the run that is training (its raylet and every process under it, kill
+-9 at once, as a lost machine), and the run continues on the other. A wait that times out shows the
+runs table, `orch status`, and the tail of the scheduler's logs.
 """
 
 from __future__ import annotations
@@ -182,7 +183,8 @@ def test_the_scheduler_as_a_ray_job_survives_a_dead_node_and_its_own_death(
         run_id, dead_node, done_at_kill = x.wait_for(
             "a run training on a worker node", lambda: _running_on_worker(x, head), 300
         )
-        os.kill(cluster.raylets()[dead_node][1], signal.SIGKILL)
+        killed_pids = cluster.kill_node(dead_node)
+        assert len(killed_pids) > 1, killed_pids  # the raylet and the worker training the run
 
         def moved() -> bool:
             rows = _rows(x.db, "SELECT node, iterations_done FROM runs WHERE id = :id", id=run_id)

@@ -56,7 +56,9 @@ def test_an_unreachable_store_gives_up_after_its_patience(
     obj = s3_store.put(b"x")
     monkeypatch.setenv("ORCH_STORE_RETRY_S", "2")
     impatient = SnapshotStore(s3_store.url)
-    back = _back_after(s3, 20.0)
+    # each call gives up after its patience plus the libraries' own retries of its last try (7-9 s a
+    # call here, more on a loaded machine): the server stays away longer than both calls can take
+    back = _back_after(s3, 120.0)
     try:
         with pytest.raises(StoreError, match="unreachable"):
             impatient.put(b"y")

@@ -293,3 +293,25 @@ def test_a_batch_dependent_forward_is_caught() -> None:
     assert not eval_forward.batch_invariant(shifted_by_batch, stacked, x)
     assert eval_forward.batch_invariant(lambda st: st.mean_actions, stacked, x)  # type: ignore[attr-defined]
     assert isinstance(x, torch.Tensor)
+
+
+def test_cpu_by_phase_accounts_for_the_iteration(tmp_path: Path) -> None:
+    from bench import cpu_by_phase
+
+    out = tmp_path / "cpu.json"
+    assert cpu_by_phase.main(["--iterations", "2", "--horizon", "64", "--json", str(out)]) == 0
+    summary = json.loads(out.read_text())["summary"]
+    phases = summary["phases"]
+    assert {"iteration", "collect_rollout", "ppo_update", "other"} <= set(phases)
+    parts = ("collect_rollout", *cpu_by_phase.OUTSIDE_ROLLOUT, "other")
+    assert sum(phases[p]["wall_s"] for p in parts) == pytest.approx(phases["iteration"]["wall_s"])
+    assert phases["rollout_values"]["wall_s"] <= phases["collect_rollout"]["wall_s"]
+    for name, p in phases.items():
+        if name != "other":
+            assert p["wall_s"] > 0 and 0 <= p["busy_cores"] <= summary["cores"] + 0.5, (name, p)
+    it = phases["iteration"]
+    assert summary["shortest_iteration_s"] == pytest.approx(it["cpu_s"] / summary["cores"])
+    assert summary["overlap_bound"] == pytest.approx(it["wall_s"] / summary["shortest_iteration_s"])
+    import workers.algos.ppo as ppo
+
+    assert ppo.collect_rollout.__name__ == "collect_rollout", "the timing wrappers are removed"

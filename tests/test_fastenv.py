@@ -103,6 +103,34 @@ def test_time_limit_truncation_equals_gymnasium(
     assert events == {"truncated"}
 
 
+class ContactCosts(gym.Wrapper):
+    """The contact costs (clipped, as the reward subtracts them) of the env's steps."""
+
+    def __init__(self, env: gym.Env) -> None:
+        super().__init__(env)
+        self.costs: list[float] = []
+
+    def step(self, action: np.ndarray) -> tuple:
+        out = super().step(action)
+        self.costs.append(-float(out[4]["reward_contact"]))
+        return out
+
+
+def test_humanoid_contact_cost_clipped_at_both_ends_equals_gymnasium(monkeypatch: pytest.MonkeyPatch) -> None:
+    low, high = 0.05, 0.3  # the default range starts at 0 and a step's cost rarely reaches its 10
+
+    def narrow(name: str, **kwargs: object) -> gym.Env:
+        return gym.make("Humanoid-v5", contact_cost_range=(low, high))
+
+    monkeypatch.setattr(workers.sampling, "make_env", narrow)
+    with VecEnv("any", 2, seed=5) as vec:
+        assert vec.fast
+        refs = [ContactCosts(narrow("any")) for _ in range(2)]
+        assert_matches_gymnasium(vec, refs, random_actions(6, 200, 2, 17, scale=0.3))
+    costs = [c for ref in refs for c in ref.costs]
+    assert low in costs and high in costs and any(low < c < high for c in costs)
+
+
 VARIANTS = [
     ("hopper?torso_mass=6", {}),
     ("hopper?friction=0.5&gravity_scale=1.5", {}),

@@ -315,3 +315,19 @@ def test_cpu_by_phase_accounts_for_the_iteration(tmp_path: Path) -> None:
     import workers.algos.ppo as ppo
 
     assert ppo.collect_rollout.__name__ == "collect_rollout", "the timing wrappers are removed"
+
+
+@pytest.mark.parametrize("env", ["hopper", "humanoid"])
+def test_env_logic_times_the_observe_step_against_the_physics(tmp_path: Path, env: str) -> None:
+    from bench import env_logic
+
+    out = tmp_path / "logic.json"
+    assert (
+        env_logic.main(["--env", env, "--envs", "2", "--steps", "20", "--repeats", "1", "--json", str(out)])
+        == 0
+    )
+    summary = json.loads(out.read_text())["summary"]
+    assert summary["env"] == env and summary["observe_step_us"] > 0 and summary["physics_us"] > 0
+    assert summary["share_of_step"] == pytest.approx(
+        summary["observe_step_us"] / (summary["observe_step_us"] + summary["physics_us"])
+    )

@@ -150,7 +150,7 @@ def test_the_orthogonal_variant_starts_the_networks_as_sb3_does() -> None:
     assert torch.allclose(h2.weight @ h2.weight.T, 2 * torch.eye(64), atol=1e-5)
     assert torch.allclose(out.weight @ out.weight.T, 1e-4 * torch.eye(3), atol=1e-8)
     assert torch.allclose(vout.weight @ vout.weight.T, torch.eye(1), atol=1e-5)
-    assert all(float(m.bias.abs().max()) == 0.0 for m in (h1, h2, out, v1, v2, vout))
+    assert all(float(m.bias.detach().abs().max()) == 0.0 for m in (h1, h2, out, v1, v2, vout))
     again_policy, again_critic = GaussianPolicy(11, 3), Critic(11)
     learning.orthogonal_init(again_policy, again_critic, seed=0)
     assert torch.equal(again_policy.mean_net[0].weight, h1.weight)  # seeded

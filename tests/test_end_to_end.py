@@ -30,7 +30,7 @@ train:
   batch_size: 32
   epochs: 2
   total_timesteps: {steps}
-  snapshot_every: 1
+  snapshot_every: {snapshot_every}
 evaluate:
   episodes: 2
   steps_per_seed: 60
@@ -51,9 +51,9 @@ def counts(db_url: str) -> dict[str, int]:
         db.dispose()
 
 
-def write_grid(workdir: Path, name: str, steps: int) -> Path:
+def write_grid(workdir: Path, name: str, steps: int, snapshot_every: int = 1) -> Path:
     path = workdir / f"{name}.yaml"
-    path.write_text(TINY.format(name=name, steps=steps))
+    path.write_text(TINY.format(name=name, steps=steps, snapshot_every=snapshot_every))
     return path
 
 
@@ -137,7 +137,7 @@ def test_submit_wait_trains_snapshots_evaluates_and_resubmit_adds_nothing(workdi
 
 def test_bad_grid_through_the_cli_exits_2_and_writes_nothing(workdir: Path) -> None:
     bad = workdir / "bad.yaml"
-    bad.write_text(TINY.format(name="bad", steps=0))
+    bad.write_text(TINY.format(name="bad", steps=0, snapshot_every=1))
     result = CliRunner().invoke(app, ["submit", str(bad)])
     assert result.exit_code == 2
     assert "train.total_timesteps" in result.output and str(bad) in result.output
@@ -238,7 +238,9 @@ def _wait_for(predicate, timeout: float = 180.0):  # type: ignore[no-untyped-def
 
 
 def test_detached_scheduler_survives_its_terminal_and_resume_after_a_crash(workdir: Path) -> None:
-    grid = write_grid(workdir, "detached", steps=2048)  # 16 iterations per run
+    # 128 iterations per run, a snapshot every 8th: training lasts long enough after the resume for
+    # evaluations to land while it goes on, even when a loaded machine is slow to start Ray workers
+    grid = write_grid(workdir, "detached", steps=16_384, snapshot_every=8)
     out = _orch("submit", str(grid), "--train-cpus", "2")
     assert "log:" in out.stdout
     first = _wait_for(lambda: (s := _status("detached"))["snapshots"] >= 2 and s)
@@ -257,12 +259,13 @@ def test_detached_scheduler_survives_its_terminal_and_resume_after_a_crash(workd
     assert final["snapshots"] == 32
     assert final["evaluations_done"] == final["evaluations_expected"] == 64
     n = counts(os.environ["ORCH_DB_URL"])
-    assert n["snapshots"] == 32 and n["evaluations"] == 64 and n["train_metrics"] == 32
+    assert n["snapshots"] == 32 and n["evaluations"] == 64 and n["train_metrics"] == 256
     with Database(os.environ["ORCH_DB_URL"], create=False).session() as s:
         first_eval, last_snapshot = s.execute(
             text("SELECT (SELECT min(created_at) FROM evaluations), (SELECT max(created_at) FROM snapshots)")
         ).one()
-    assert first_eval < last_snapshot  # snapshots are evaluated while training goes on
+    # snapshots are evaluated while training goes on
+    assert first_eval < last_snapshot, f"first evaluation {first_eval}, last snapshot {last_snapshot}"
 
 
 def test_cancel_stops_a_running_experiment(workdir: Path) -> None:

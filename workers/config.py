@@ -11,7 +11,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -335,13 +335,14 @@ their default (`without_added_defaults`), so the runs recorded before them keep 
 run keys, and a grid resubmitted unchanged matches them"""
 
 
-def _added_defaults() -> dict[str, Any]:
-    return {f.name: f.default for f in dataclasses.fields(TrainConfig) if f.name in ADDED_KEYS}
+def _defaults(names: Sequence[str]) -> dict[str, Any]:
+    """The `TrainConfig` defaults of the keys `names`."""
+    return {f.name: f.default for f in dataclasses.fields(TrainConfig) if f.name in names}
 
 
 def without_added_defaults(config: Mapping[str, Any]) -> dict[str, Any]:
     """`config` without the `ADDED_KEYS` that are at their default."""
-    defaults = _added_defaults()
+    defaults = _defaults(ADDED_KEYS)
     return {k: v for k, v in config.items() if not (k in defaults and v == defaults[k])}
 
 
@@ -350,14 +351,13 @@ def recorded_config(config: Mapping[str, Any]) -> dict[str, Any]:
     defaults, and the `ADDED_KEYS` left out where they are at theirs."""
     config = dict(config)
     if config["algorithm"] == "ppo":
-        defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
-        config.update({k: defaults[k] for k in RARL_ONLY_KEYS})
+        config.update(_defaults(RARL_ONLY_KEYS))
     return without_added_defaults(config)
 
 
 def with_added_defaults(config: Mapping[str, Any]) -> dict[str, Any]:
     """`config` with every absent `ADDED_KEYS` key at its default (what `TrainConfig.from_dict` reads)."""
-    return {**_added_defaults(), **config}
+    return {**_defaults(ADDED_KEYS), **config}
 
 
 RARL_ONLY_KEYS = (

@@ -26,7 +26,7 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.common import machine, table, write_json
-from bench.train_throughput import _children_cpu, _config
+from bench.train_throughput import bench_config, children_cpu
 
 OUTSIDE_ROLLOUT = ("compute_gae", "update_before_batch", "make_ppo_batch", "ppo_update")
 PHASES = ("collect_rollout", "rollout_values", *OUTSIDE_ROLLOUT)
@@ -61,10 +61,18 @@ def timed_phases(clock: Callable[[], float], totals: dict[str, list[float]]) -> 
             setattr(ppo, name, fn)
 
 
+def _per_iteration(cpu: float, wall: float, iterations: int) -> dict[str, float]:
+    return {
+        "wall_s": wall / iterations,
+        "cpu_s": cpu / iterations,
+        "busy_cores": cpu / wall if wall > 0 else float("nan"),
+    }
+
+
 def measure(env: str, iterations: int, horizon: int) -> dict[str, Any]:
     from workers.train import Trainer
 
-    config = _config(env, 1 + iterations, horizon=horizon)
+    config = bench_config(env, 1 + iterations, horizon=horizon)
     totals: dict[str, list[float]] = {}
     with (
         tempfile.TemporaryDirectory(prefix="orch-bench-") as tmp,
@@ -74,7 +82,7 @@ def measure(env: str, iterations: int, horizon: int) -> dict[str, Any]:
         trainer.run_iterations(1)  # warm-up: env processes started, buffers touched
 
         def clock() -> float:
-            return time.process_time() + _children_cpu(vec_env)
+            return time.process_time() + children_cpu(vec_env)
 
         with timed_phases(clock, totals):
             cpu, wall = clock(), time.perf_counter()
@@ -88,15 +96,7 @@ def measure(env: str, iterations: int, horizon: int) -> dict[str, Any]:
         totals["iteration"][1] - sum(w for _, w in inside),
     ]
     order = [name for name in totals if name != "iteration"] + ["iteration"]
-    phases = {
-        name: {
-            "wall_s": wall / iterations,
-            "cpu_s": cpu / iterations,
-            "busy_cores": cpu / wall if wall > 0 else float("nan"),
-        }
-        for name in order
-        for cpu, wall in [totals[name]]
-    }
+    phases = {name: _per_iteration(*totals[name], iterations) for name in order}
     it = phases["iteration"]
     shortest = it["cpu_s"] / cores
     return {

@@ -216,7 +216,8 @@ def _timed(module: Any, name: str, totals: dict[str, float]) -> Iterator[None]:
         setattr(module, name, original)
 
 
-def _config(env_name: str, iterations: int, **overrides: Any) -> Any:
+def bench_config(env_name: str, iterations: int, **overrides: Any) -> Any:
+    """The training benches' `TrainConfig`: THESIS on `env_name` for `iterations` iterations."""
     from workers.train import TrainConfig
 
     params = {**THESIS, **overrides}
@@ -226,7 +227,7 @@ def _config(env_name: str, iterations: int, **overrides: Any) -> Any:
     )
 
 
-def _children_cpu(vec_env: Any) -> float:
+def children_cpu(vec_env: Any) -> float:
     """CPU seconds the VecEnv's env processes have used so far (Linux /proc)."""
     total = 0.0
     ticks = os.sysconf("SC_CLK_TCK")
@@ -248,7 +249,7 @@ def measure_orch(
     import workers.algos.ppo as ppo
     from workers.train import Trainer
 
-    config = _config(env_name, warmup + iterations, horizon=horizon)
+    config = bench_config(env_name, warmup + iterations, horizon=horizon)
     totals: dict[str, float] = {}
     rows: list[dict[str, float]] = []
     with (
@@ -267,11 +268,11 @@ def measure_orch(
                 if between is not None:
                     between()
                 started, cpu_started = time.perf_counter(), time.process_time()
-                children_cpu_started = _children_cpu(vec_env)
+                children_cpu_started = children_cpu(vec_env)
                 (result,) = trainer.run_iterations(1)
                 it_wall = time.perf_counter() - started
                 wall += it_wall
-                cpu += time.process_time() - cpu_started + _children_cpu(vec_env) - children_cpu_started
+                cpu += time.process_time() - cpu_started + children_cpu(vec_env) - children_cpu_started
                 rows.append({**result.metrics, "wall_s": it_wall})
                 for sums, part in zip(processes, vec_env.collect_profile(), strict=True):
                     for key, value in part.items():
@@ -532,7 +533,7 @@ def _memory_child(env_name: str, horizon: int) -> None:
 
     from workers.train import Trainer
 
-    config = _config(env_name, 1, horizon=horizon)
+    config = bench_config(env_name, 1, horizon=horizon)
     with tempfile.TemporaryDirectory(prefix="orch-bench-mem-") as tmp, Trainer(config, f"file://{tmp}") as t:
         started = time.perf_counter()
         t.run_iterations(1)

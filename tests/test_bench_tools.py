@@ -109,9 +109,9 @@ def test_the_limit_steps_every_env_it_is_asked_to(env: str) -> None:
 
 @pytest.mark.parametrize("env", ["hopper", "humanoid"])
 def test_the_training_bench_trains_the_env_it_measures(env: str) -> None:
-    from bench.train_throughput import THESIS, _config
+    from bench.train_throughput import THESIS, bench_config
 
-    config = _config(env, 3, horizon=64)
+    config = bench_config(env, 3, horizon=64)
     assert config.source == env and config.horizon == 64
     assert config.total_timesteps == 3 * THESIS["num_envs"] * 64
 

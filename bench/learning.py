@@ -60,6 +60,21 @@ CONFIGS: dict[str, dict[str, Any]] = {
         gamma=0.99,
         lam=0.95,
     ),
+    # The thesis's Hopper setting at its own scale: 16 envs x 2048 steps (the thesis's 16 processes),
+    # minibatches of 512 per env (8,192 in all, ppo1's optim_batchsize per MPI process); `--set
+    # minibatch_size=512` (with batch_size null) reads Table 5.1's 512 as the whole minibatch instead.
+    "thesis16": dict(
+        num_envs=16,
+        horizon=2048,
+        batch_size=512,
+        epochs=10,
+        clip=0.3,
+        lr=3e-4,
+        lr_schedule="constant",
+        clip_schedule="constant",
+        gamma=0.99,
+        lam=0.95,
+    ),
     # Humanoid with OpenAI Baselines' Humanoid PPO setting (eps 0.1, lr 3e-4) on the thesis's batch
     # layout: 16 envs x 2048 steps, minibatch 64 per env (1024), 10 epochs, constant schedules.
     "humanoid": dict(
@@ -119,15 +134,39 @@ class RunSpec:
     eval_episodes: int
     eval_steps: int
     variant: str = "normc-init"
+    overrides: tuple[tuple[str, Any], ...] = ()
+    """training keys set on top of the config (`--set KEY=VALUE`), in the order given"""
+    targets: tuple[str, ...] = ()
+    """target envs each snapshot is also evaluated on (orch runs), beside the source"""
 
     @property
     def source(self) -> str:
         return source_of(self.config)
 
     @property
+    def setting(self) -> str:
+        """The config and its overrides, e.g. "thesis16 batch_size=32 reward_scale=0.1": what
+        `bench/learning_compare.py --config` matches."""
+        return " ".join([self.config, *(f"{k}={_shown(v)}" for k, v in self.overrides)])
+
+    @property
     def label(self) -> str:
         impl = self.impl if self.variant == "normc-init" else f"{self.impl}+{self.variant}"
-        return f"{impl}/{self.config}/seed{self.seed}"
+        return f"{impl}/{self.setting.replace(' ', ',')}/seed{self.seed}"
+
+
+def _shown(value: Any) -> str:
+    return "null" if value is None else str(value)
+
+
+def parse_override(text: str) -> tuple[str, Any]:
+    """"KEY=VALUE" -> (key, value), the value read as YAML reads it (0.1, null, return)."""
+    import yaml
+
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    return key, yaml.safe_load(value)
 
 
 def orthogonal_init(policy: Any, critic: Any, seed: int) -> None:
@@ -192,7 +231,7 @@ def _trained_as(variant: str, algorithm: Any, seed: int) -> Iterator[None]:
 def train_config(spec: RunSpec) -> Any:
     from workers.train import TrainConfig
 
-    params = train_params(spec.config)
+    params = train_params(spec.config) | dict(spec.overrides)
     if "collection-normalizer" in VARIANTS[spec.variant]:
         params["update_normalizer"] = "collected"
     per_iteration = params["num_envs"] * params["horizon"]
@@ -229,25 +268,36 @@ def run_orch(spec: RunSpec) -> dict[str, Any]:
         _log(spec, f"{config.iterations} iterations, snapshot every {config.snapshot_every}")
         while not t.done:
             it_started = time.perf_counter()
-            result = t.run_iterations(1)[-1]  # PPO has one phase per iteration
+            results = t.run_iterations(1)  # PPO: one phase; the RARL family: protagonist, adversary
             train_s += time.perf_counter() - it_started
-            for snap in result.snapshots:
-                (ev,) = evaluate(
-                    f"file://{tmp}",
-                    [SnapshotToEvaluate(result.iteration, snap.uri)],
-                    spec.source,
-                    episodes=spec.eval_episodes,
-                    steps_per_seed=spec.eval_steps,
-                )
+            protagonist = results[0]
+            for snap in results[-1].snapshots:
+                if snap.role != "protagonist":
+                    continue
+                evaluations = {
+                    target: evaluate(
+                        f"file://{tmp}",
+                        [SnapshotToEvaluate(protagonist.iteration, snap.uri)],
+                        target,
+                        episodes=spec.eval_episodes,
+                        steps_per_seed=spec.eval_steps,
+                    )[0]
+                    for target in (spec.source, *spec.targets)
+                }
+                ev = evaluations[spec.source]
                 point = _point(
-                    result.iteration,
-                    result.timesteps,
+                    protagonist.iteration,
+                    protagonist.timesteps,
                     ev.mean_return,
                     ev.std_return,
                     ev.mean_length,
-                    result.metrics.get("train_return", math.nan),
+                    protagonist.metrics.get("train_return", math.nan),
                     started,
                 )
+                point["explained_variance"] = protagonist.metrics.get("explained_variance", math.nan)
+                point["value_loss"] = protagonist.metrics.get("value_loss", math.nan)
+                if spec.targets:
+                    point["targets"] = {k: e.mean_return for k, e in evaluations.items() if k != spec.source}
                 curve.append(point)
                 _log(spec, _point_text(point))
     return _summary(spec, curve, train_s, time.perf_counter() - started)
@@ -273,11 +323,13 @@ def _point(
     }
 
 
-def _point_text(p: dict[str, float]) -> str:
+def _point_text(p: dict[str, Any]) -> str:
+    targets = "".join(f"  {k.partition('?')[2] or k} {v:.0f}" for k, v in p.get("targets", {}).items())
+    ev = f"  ev {p['explained_variance']:.2f}" if "explained_variance" in p else ""
     return (
         f"it {p['iteration']:4d}  steps {p['timesteps']:8d}  eval {p['eval_return']:7.1f} "
-        f"± {p['eval_std']:6.1f}  len {p['eval_length']:6.1f}  train {p['train_return']:7.1f}  "
-        f"{p['wall_s']:6.0f}s"
+        f"± {p['eval_std']:6.1f}  len {p['eval_length']:6.1f}  train {p['train_return']:7.1f}{ev}  "
+        f"{p['wall_s']:6.0f}s{targets}"
     )
 
 
@@ -289,7 +341,7 @@ def _summary(spec: RunSpec, curve: list[dict[str, float]], train_s: float, wall_
         f"at {best['timesteps']} steps",
     )
     return {
-        "run": {**dataclasses.asdict(spec), "source": spec.source},
+        "run": {**dataclasses.asdict(spec), "source": spec.source, "setting": spec.setting},
         "label": spec.label,
         "curve": curve,
         "last_return": curve[-1]["eval_return"],
@@ -298,6 +350,31 @@ def _summary(spec: RunSpec, curve: list[dict[str, float]], train_s: float, wall_
         "train_s": train_s,
         "wall_s": wall_s,
     }
+
+
+SB3_OVERRIDES = {"batch_size", "minibatch_size", "reward_scale", "reward_normalizer", "clip", "lr", "epochs"}
+"""the `--set` keys an SB3 run maps: the value-scale readings as VecNormalize(norm_reward=True, clip
+10) and a reward multiplier after it, the rest as PPO's own arguments"""
+
+
+def _scaled_rewards_wrapper() -> Any:
+    from stable_baselines3.common.vec_env import VecEnvWrapper
+
+    class ScaledRewards(VecEnvWrapper):
+        """Rewards multiplied by a constant, as `reward_scale` multiplies what orch's GAE reads."""
+
+        def __init__(self, venv: Any, scale: float) -> None:
+            super().__init__(venv)
+            self.scale = scale
+
+        def reset(self) -> Any:
+            return self.venv.reset()
+
+        def step_wait(self) -> Any:
+            obs, rewards, dones, infos = self.venv.step_wait()
+            return obs, rewards * self.scale, dones, infos
+
+    return ScaledRewards
 
 
 def run_sb3(spec: RunSpec) -> dict[str, Any]:
@@ -314,6 +391,8 @@ def run_sb3(spec: RunSpec) -> dict[str, Any]:
     from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
+    ScaledRewards = _scaled_rewards_wrapper()
+
     from db.store import SnapshotStore
     from workers.algos.networks import GaussianPolicy
     from workers.algos.normalizer import RunningMeanStd
@@ -322,7 +401,10 @@ def run_sb3(spec: RunSpec) -> dict[str, Any]:
     from workers.snapshot import policy_state, write_snapshot
 
     torch.set_num_threads(1)
-    params = CONFIGS[spec.config]
+    params = CONFIGS[spec.config] | dict(spec.overrides)
+    unmapped = {k for k, _ in spec.overrides} - SB3_OVERRIDES
+    if unmapped:
+        raise SystemExit(f"error: SB3 runs cannot take --set {', '.join(sorted(unmapped))}")
     n_envs, horizon = params["num_envs"], params["horizon"]
     per_iteration = n_envs * horizon
     snapshot_every = max(1, round(spec.snapshot_steps / per_iteration))
@@ -336,13 +418,22 @@ def run_sb3(spec: RunSpec) -> dict[str, Any]:
 
     venv = DummyVecEnv([lambda: make(spec.source)] * n_envs)
     venv.seed(spec.seed)
-    venv = VecNormalize(venv, norm_obs=True, norm_reward=False, clip_obs=5.0, gamma=params["gamma"])
+    venv = VecNormalize(
+        venv,
+        norm_obs=True,
+        norm_reward=params.get("reward_normalizer", "none") == "return",
+        clip_obs=5.0,
+        clip_reward=10.0,
+        gamma=params["gamma"],
+    )
+    if params.get("reward_scale", 1.0) != 1.0:
+        venv = ScaledRewards(venv, params["reward_scale"])
     model = PPO(
         "MlpPolicy",
         venv,
         learning_rate=schedule(params["lr"], params["lr_schedule"]),
         n_steps=horizon,
-        batch_size=params["batch_size"] * n_envs,
+        batch_size=params.get("minibatch_size") or params["batch_size"] * n_envs,
         n_epochs=params["epochs"],
         gamma=params["gamma"],
         gae_lambda=params["lam"],
@@ -425,11 +516,16 @@ def _run(spec: RunSpec) -> dict[str, Any]:
     return run_orch(spec) if spec.impl == "orch" else run_sb3(spec)
 
 
+def setting_of(run: dict[str, Any]) -> str:
+    """A results file's run's setting (files written before `--set` hold the config alone)."""
+    return str(run["run"].get("setting", run["run"]["config"]))
+
+
 def aggregate(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Per (impl, config): mean over seeds of last and per-seed-best returns; best of the mean curve."""
     groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for r in runs:
-        groups.setdefault((r["run"]["impl"], r["run"]["config"]), []).append(r)
+        groups.setdefault((r["run"]["impl"], setting_of(r)), []).append(r)
     out = []
     for (impl, config), rs in sorted(groups.items()):
         n_points = min(len(r["curve"]) for r in rs)
@@ -475,6 +571,22 @@ def main(argv: list[str] | None = None) -> int:
         default="normc-init",
         help="which of SB3's choices (or ppo1's own normaliser) orch trains with (SB3 runs ignore it)",
     )
+    parser.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        type=parse_override,
+        default=[],
+        metavar="KEY=VALUE",
+        help="a training key on top of each config (repeatable), e.g. --set reward_scale=0.1",
+    )
+    parser.add_argument(
+        "--targets",
+        nargs="+",
+        default=[],
+        metavar="TARGET",
+        help="target envs each orch snapshot is also evaluated on, e.g. 'hopper?torso_mass=6'",
+    )
     parser.add_argument("--jobs", type=int, default=2, help="runs trained in parallel processes")
     parser.add_argument("--json", type=Path, default=Path("learning.json"), help="results file")
     parser.add_argument("--quick", action="store_true", help="tiny run: 3 iterations, short evaluation")
@@ -494,6 +606,8 @@ def main(argv: list[str] | None = None) -> int:
             args.eval_episodes,
             args.eval_steps,
             args.variant if impl == "orch" else "normc-init",
+            tuple(args.overrides),
+            tuple(args.targets),
         )
         for impl in impls
         for config in args.configs
@@ -517,7 +631,7 @@ def main(argv: list[str] | None = None) -> int:
         curves = {
             r["run"]["seed"]: r["curve"]
             for r in runs
-            if (r["run"]["impl"], r["run"]["config"]) == (s["impl"], s["config"])
+            if (r["run"]["impl"], setting_of(r)) == (s["impl"], s["config"])
         }
         print(f"{s['impl']}/{s['config']}: deterministic eval return by snapshot")
         rows = [

@@ -43,7 +43,11 @@ def load(spec: str, config: str) -> tuple[str, dict[int, dict[str, Any]]]:
         raise SystemExit(f"error: expected NAME=FILE[,FILE...][:IMPL], got {spec!r}")
     by_seed: dict[int, dict[str, Any]] = {}
     for path in paths.split(","):
-        runs = [r for r in json.loads(Path(path).read_text())["runs"] if r["run"]["config"] == config]
+        runs = [
+            r
+            for r in json.loads(Path(path).read_text())["runs"]
+            if r["run"].get("setting", r["run"]["config"]) == config
+        ]
         impls = sorted({r["run"]["impl"] for r in runs})
         if not impl and len(impls) > 1:
             raise SystemExit(
@@ -104,7 +108,12 @@ def main(argv: list[str] | None = None) -> int:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("files", nargs="+", metavar="NAME=FILE")
-    parser.add_argument("--config", default="thesis", help="the configuration compared")
+    parser.add_argument(
+        "--config",
+        default="thesis",
+        help="the configuration compared, with its --set overrides as bench/learning.py labels it "
+        '(e.g. "thesis16 batch_size=32 reward_scale=0.1")',
+    )
     parser.add_argument("--bootstrap-reps", type=int, default=10_000)
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)

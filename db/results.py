@@ -62,7 +62,21 @@ class TrainRow:
     phase: str
     timesteps: int
     values: dict[str, float | None]
-    """the columns of TRAIN_METRIC_COLUMNS"""
+    """the columns of TRAIN_METRIC_COLUMNS, and the `REPORTED_EXTRA_METRICS` its extra_json holds"""
+
+
+REPORTED_EXTRA_METRICS = ("explained_variance",)
+"""metrics of a train_metrics row's extra_json that the report plots"""
+
+
+def _extra_metrics(extra_json: str | None) -> dict[str, float | None]:
+    if not extra_json:
+        return {}
+    try:
+        extra = json.loads(extra_json)
+    except ValueError:
+        return {}
+    return {k: extra[k] for k in REPORTED_EXTRA_METRICS if isinstance(extra, dict) and k in extra}
 
 
 @dataclass(frozen=True)
@@ -161,11 +175,16 @@ def experiment_results(session: Session, name: str) -> ExperimentResults:
             iteration=int(row[1]),
             phase=row[2].value if isinstance(row[2], Role) else str(row[2]),
             timesteps=int(row[3]),
-            values=dict(zip(TRAIN_METRIC_COLUMNS, row[4:], strict=True)),
+            values=dict(zip(TRAIN_METRIC_COLUMNS, row[4:-1], strict=True)) | _extra_metrics(row[-1]),
         )
         for row in session.execute(
             select(
-                TrainMetric.run_id, TrainMetric.iteration, TrainMetric.phase, TrainMetric.timesteps, *columns
+                TrainMetric.run_id,
+                TrainMetric.iteration,
+                TrainMetric.phase,
+                TrainMetric.timesteps,
+                *columns,
+                TrainMetric.extra_json,
             )
             .join(Run, Run.id == TrainMetric.run_id)
             .where(Run.experiment_id == exp.id)

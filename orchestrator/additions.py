@@ -31,7 +31,7 @@ from db.queries import get_experiment
 from db.session import Database
 from orchestrator.errors import BadInputError
 from orchestrator.init_from import ResolvedInit
-from orchestrator.spec import TRAIN_KEYS, RunSpec, recorded_config, run_key
+from orchestrator.spec import TRAIN_KEYS, RunSpec, cross_key_problems, recorded_config, run_key
 
 PURPOSE_RE = re.compile(r"[a-z][a-z0-9_-]{0,31}")
 MAX_REQUEST_EPISODES = 10_000
@@ -55,11 +55,13 @@ def resolve_run(config: Mapping[str, Any], source: str) -> RunSpec:
             except ValueError as exc:
                 raise BadInputError(f"{key}: {exc}") from None
     resolved["source"] = source
-    resolved = recorded_config(resolved)
-    if resolved["batch_size"] > resolved["horizon"]:
+    if "batch_size" in config and resolved.get("minibatch_size") is not None:
         raise BadInputError(
-            f"batch_size must be <= horizon ({resolved['batch_size']} > {resolved['horizon']})"
+            "minibatch_size is given with batch_size: give one (batch_size is per env, minibatch_size in all)"
         )
+    resolved = recorded_config(resolved)
+    for key, problem in cross_key_problems(resolved):
+        raise BadInputError(f"{key} {problem}")
     return RunSpec(key=run_key(resolved), config=resolved)
 
 

@@ -12,6 +12,7 @@ from rich.table import Table
 from orchestrator.commands.common import out_console, print_json
 from orchestrator.settings import Settings
 from orchestrator.spec import GridSpec
+from workers.config import RARL_ONLY_KEYS, adam_steps_of, minibatch_of, with_added_defaults
 
 MEASURE_S = 0.5
 
@@ -103,12 +104,45 @@ def step_rates(grid: GridSpec, settings: Settings) -> StepRates:
 
 
 def _axes(grid: GridSpec) -> list[str]:
-    """Config keys whose value differs between runs (one pass over the runs)."""
+    """Config keys whose value differs between runs (one pass over the runs; a key a recorded config
+    leaves out at its default counts as that default, and a PPO run's RARL-only keys do not count)."""
     values: dict[str, set[str]] = {}
     for run in grid.runs:
-        for k, v in run.config.items():
+        for k, v in with_added_defaults(run.config).items():
+            if run.algorithm == "ppo" and k in RARL_ONLY_KEYS:
+                continue  # a PPO run takes their defaults: not a difference a grid asked for
             values.setdefault(k, set()).add(str(v))
     return sorted(k for k, seen in values.items() if len(seen) > 1)
+
+
+@dataclass(frozen=True)
+class UpdateLayout:
+    """How the runs of a grid that share it cut each rollout into gradient steps."""
+
+    minibatch: int
+    """samples in one gradient step, over all envs"""
+    num_envs: int
+    adam_steps: int
+    """gradient steps per phase iteration (epochs x whole minibatches)"""
+    runs: int
+
+    @property
+    def text(self) -> str:
+        per_env = self.minibatch / self.num_envs
+        shown = f"{per_env:.0f}" if per_env.is_integer() else f"{per_env:.1f}"
+        return (
+            f"{self.minibatch:,} in all ({shown} per env x {self.num_envs} envs), "
+            f"{self.adam_steps:,} Adam steps an iteration"
+        )
+
+
+def update_layouts(grid: GridSpec) -> list[UpdateLayout]:
+    """The grid's distinct minibatch layouts, each with how many runs use it (an RARL iteration
+    takes this many steps in each of its phases)."""
+    counts = Counter(
+        (minibatch_of(r.config), r.config["num_envs"], adam_steps_of(r.config)) for r in grid.runs
+    )
+    return [UpdateLayout(m, n, steps, runs) for (m, n, steps), runs in sorted(counts.items())]
 
 
 def describe_grid(
@@ -119,6 +153,7 @@ def describe_grid(
     train_h = grid.train_timesteps / rates.train_steps_per_s / 3600
     eval_h = grid.eval_timesteps / rates.eval_steps_per_s / 3600
     by_algo = Counter(r.algorithm for r in grid.runs)
+    layouts = update_layouts(grid)
     data = {
         "experiment": grid.name,
         "source": grid.source,
@@ -126,6 +161,12 @@ def describe_grid(
         "runs_by_algorithm": dict(by_algo),
         "axes": _axes(grid),
         "train_timesteps": grid.train_timesteps,
+        "train_timesteps_protagonist": grid.protagonist_timesteps,
+        "train_timesteps_adversary": grid.adversary_timesteps,
+        "minibatches": [
+            {"minibatch": u.minibatch, "num_envs": u.num_envs, "adam_steps_per_iteration": u.adam_steps, "runs": u.runs}
+            for u in layouts
+        ],
         "snapshots": grid.snapshots,
         "targets": list(grid.evaluate.targets),
         "eval_episodes": grid.eval_episodes,
@@ -148,7 +189,13 @@ def describe_grid(
     table.add_row("source", grid.source)
     table.add_row("runs", f"{len(grid.runs)} ({', '.join(f'{n} {a}' for a, n in sorted(by_algo.items()))})")
     table.add_row("grid axes", ", ".join(data["axes"]) or "none")
-    table.add_row("training env steps", f"{grid.train_timesteps:,}")
+    steps = f"{grid.train_timesteps:,}"
+    if grid.adversary_timesteps:
+        steps += f" (protagonist {grid.protagonist_timesteps:,}, adversary {grid.adversary_timesteps:,})"
+    table.add_row("training env steps", steps)
+    for i, layout in enumerate(layouts):
+        runs = f" ({layout.runs} runs)" if len(layouts) > 1 else ""
+        table.add_row("minibatch" if i == 0 else "", layout.text + runs)
     table.add_row("snapshots", f"{grid.snapshots:,}")
     table.add_row("targets", f"{len(grid.evaluate.targets)}: {', '.join(grid.evaluate.targets)}")
     table.add_row(

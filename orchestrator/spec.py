@@ -22,10 +22,12 @@ from workers.config import (  # noqa: F401 (ALGORITHMS re-exported)
     ALGORITHMS,
     KeySpec,
     TrainConfig,
+    adversary_timesteps_of,
     cross_key_problems,
     grid_keys,
     iteration_timesteps_of,
     iterations_of,
+    protagonist_timesteps_of,
     recorded_config,
 )
 
@@ -69,6 +71,16 @@ class RunSpec:  # not slotted: caches its iteration count
     @property
     def total_timesteps(self) -> int:
         return iteration_timesteps_of(self.config) * self.total_iterations
+
+    @property
+    def protagonist_timesteps(self) -> int:
+        """env steps of the protagonist's rollouts (all of a PPO run's)"""
+        return protagonist_timesteps_of(self.config) * self.total_iterations
+
+    @property
+    def adversary_timesteps(self) -> int:
+        """env steps of the adversary's rollouts (RARL family; 0 for PPO)"""
+        return adversary_timesteps_of(self.config) * self.total_iterations
 
     def train_config(self) -> TrainConfig:
         """The config as the training job takes it."""
@@ -140,6 +152,14 @@ class GridSpec:
     @property
     def train_timesteps(self) -> int:
         return sum(r.total_timesteps for r in self.runs)
+
+    @property
+    def protagonist_timesteps(self) -> int:
+        return sum(r.protagonist_timesteps for r in self.runs)
+
+    @property
+    def adversary_timesteps(self) -> int:
+        return sum(r.adversary_timesteps for r in self.runs)
 
     @property
     def snapshots(self) -> int:
@@ -326,6 +346,12 @@ def _product(
         config = dict(fixed)
         config.update(zip(names, combo, strict=True))
         config["source"] = source
+        if "batch_size" in merged and config.get("minibatch_size") is not None:
+            raise SpecError(
+                path,
+                f"{key_of['minibatch_size']}.minibatch_size",
+                "is given with batch_size: give one (batch_size is per env, minibatch_size in all)",
+            )
         config = recorded_config(config)
         for name, problem in cross_key_problems(config):
             raise SpecError(path, f"{key_of.get(name, 'train')}.{name}", problem)

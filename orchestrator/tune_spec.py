@@ -367,6 +367,8 @@ def _check_algorithms(
 def _check_batch_size(fixed: Mapping[str, Any], search: tuple[Param, ...], path: str) -> None:
     by_name = {p.name: p for p in search}
     largest_batch = max(_values(by_name["batch_size"])) if "batch_size" in by_name else fixed["batch_size"]
+    if largest_batch is None:  # the minibatch is given in all (minibatch_size)
+        return
     smallest_horizon = min(_values(by_name["horizon"])) if "horizon" in by_name else fixed["horizon"]
     if largest_batch > smallest_horizon:
         key = "search.batch_size" if "batch_size" in by_name else "train.batch_size"

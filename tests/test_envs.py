@@ -540,7 +540,7 @@ def test_envs_json() -> None:
     assert set(envs) == {"hopper", "humanoid"}
     assert envs["hopper"]["gym_id"] == "Hopper-v5"
     hopper_params = {p["name"]: p for p in envs["hopper"]["params"]}
-    assert set(hopper_params) == {"torso_mass", "gravity_scale", "friction"}
+    assert set(hopper_params) == {"torso_mass", "gravity_scale", "friction", "max_episode_steps"}
     assert hopper_params["torso_mass"]["default"] == pytest.approx(HOPPER_TORSO_MASS)
     assert hopper_params["torso_mass"]["valid_range"] == "[0.01, 100]"
     assert all(p["why"] for e in envs.values() for p in e["params"])  # every range says why
@@ -549,6 +549,7 @@ def test_envs_json() -> None:
         "friction",
         "morphology",
         "delivery_mass",
+        "max_episode_steps",
     }
     assert envs["humanoid"]["adversary_dim"] == 3
     sets = {s["name"]: s["targets"] for s in doc["target_sets"]}

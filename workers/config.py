@@ -22,11 +22,15 @@ IMPLEMENTED_ALGORITHMS = ALGORITHMS
 SCHEDULES = ("constant", "linear")
 CURRICULA = ("none", "last_t", "ps")
 UPDATE_NORMALIZERS = ("updated", "collected")
+REWARD_NORMALIZERS = ("none", "return")
+TIMESTEPS_COUNTED = ("all", "protagonist")
 
 MAX_SAMPLES_PER_ITERATION = 2**20
 """num_envs * horizon: a Humanoid rollout buffer of 2^20 float64 observations (348 each) is ~2.9 GB"""
 MAX_ITERATIONS = 1_000_000
 """iterations of one run: each writes a train_metrics row per phase, and a report plots them all"""
+MAX_EPISODE_STEPS = 1_000_000
+"""an episode's time limit, in training and in evaluation"""
 
 
 def format_bound(x: float) -> str:
@@ -192,10 +196,33 @@ class TrainConfig:
         "steps per env per iteration",
         _int(1, 65536, "the rollout buffer is horizon x num_envs samples (at most 2^20 together)"),
     )
-    batch_size: int = key(
+    max_episode_steps: int | None = key(
+        None,
+        "time limit of a training episode in steps; null: the env's own (1000 in v5)",
+        Range(
+            "int",
+            1,
+            MAX_EPISODE_STEPS,
+            optional=True,
+            why="an episode ends by time at most once per 10^6 steps: past that it is one endless episode",
+        ),
+    )
+    batch_size: int | None = key(
         64,
-        "minibatch size per env: a gradient step uses batch_size * num_envs samples",
-        _int(1, 65536, "a minibatch is part of one rollout: at most horizon"),
+        "minibatch size per env: a gradient step uses batch_size * num_envs samples "
+        "(null where minibatch_size is given)",
+        Range("int", 1, 65536, optional=True, why="a minibatch is part of one rollout: at most horizon"),
+    )
+    minibatch_size: int | None = key(
+        None,
+        "samples in one gradient step over all envs, as SB3's batch_size (give it or batch_size)",
+        Range(
+            "int",
+            1,
+            MAX_SAMPLES_PER_ITERATION,
+            optional=True,
+            why="a minibatch is part of one rollout: at most num_envs x horizon",
+        ),
     )
     epochs: int = key(
         10,
@@ -210,6 +237,23 @@ class TrainConfig:
         "value loss coefficient (ppo1: 1)",
         _float(0, 100, "weights the value loss against the unit-scale policy loss; 0.5-1 is usual"),
     )
+    reward_scale: float = key(
+        1.0,
+        "rewards multiplied by this before GAE and the value targets (training returns stay unscaled)",
+        _float(
+            0,
+            100,
+            "only the critic's target scale changes (advantages are standardised); Baselines' ppo1 "
+            "scripts use 0.1",
+            lo_open=True,
+        ),
+    )
+    reward_normalizer: str = key(
+        "none",
+        "none, or return: rewards divided by the running std of the discounted return and clipped to "
+        "±10 before GAE (SB3's VecNormalize norm_reward)",
+        _choice(*REWARD_NORMALIZERS),
+    )
     update_normalizer: str = key(
         "updated",
         "observation statistics the update normalises its batch with: updated with the rollout (ppo1) "
@@ -220,6 +264,12 @@ class TrainConfig:
         1_000_000,
         "env steps to train for, over all envs (rounded up to whole iterations)",
         _int(1, 10**10, "10^10 steps is about a core-year at the measured training speed"),
+    )
+    timesteps_counted: str = key(
+        "all",
+        "the env steps total_timesteps counts: all, or the protagonist's rollouts alone (RARL family: "
+        "the thesis's budget)",
+        _choice(*TIMESTEPS_COUNTED),
     )
     snapshot_every: int = key(
         10,
@@ -239,6 +289,12 @@ class TrainConfig:
         None,
         "bound on each component of the adversary's force in N; null: the env's default (5 or 13)",
         ADVERSARY_FORCE_RANGE,
+    )
+    adversary_body: str | None = key(
+        None,
+        "body the adversary pushes (hopper: torso, thigh, leg or foot; humanoid: torso, lwaist or "
+        "pelvis); null: the env's default (hopper foot, humanoid torso)",
+        Range("str", optional=True),
     )
     curriculum: str = key(
         "none",
@@ -264,6 +320,9 @@ class TrainConfig:
                 raise ValueError(f"{f.name} {exc}") from None
             if value is not getattr(self, f.name):
                 object.__setattr__(self, f.name, value)
+        problem = minibatch_problem(self.batch_size, self.minibatch_size)
+        if problem:
+            raise ValueError(problem[1])
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> TrainConfig:
@@ -292,18 +351,73 @@ class TrainConfig:
     def iterations(self) -> int:
         return iterations_of(vars(self))
 
+    @property
+    def minibatch(self) -> int:
+        """Samples in one gradient step (see `minibatch_of`)."""
+        return minibatch_of(vars(self))
+
+
+def _given(config: Mapping[str, Any], name: str) -> Any:
+    """`config[name]`, or the key's default where a recorded config leaves it out (`ADDED_KEYS`)."""
+    return config[name] if name in config else _defaults((name,))[name]
+
+
+def minibatch_of(config: Mapping[str, Any]) -> int:
+    """Samples in one gradient step of `config`: minibatch_size, else batch_size per env; at most
+    one phase's rollout (`workers.algos.update.ppo_update` takes a larger one as the whole batch)."""
+    total = _given(config, "minibatch_size")
+    if total is None:
+        total = config["batch_size"] * config["num_envs"]
+    return min(total, config["num_envs"] * config["horizon"])
+
+
+def adam_steps_of(config: Mapping[str, Any]) -> int:
+    """Gradient steps one phase's update takes: epochs x whole minibatches of its rollout."""
+    return config["epochs"] * ((config["num_envs"] * config["horizon"]) // minibatch_of(config))
+
+
+def minibatch_problem(batch_size: int | None, minibatch_size: int | None) -> tuple[str, str] | None:
+    """(key, message) where the minibatch is given twice or not at all."""
+    if batch_size is not None and minibatch_size is not None:
+        return (
+            "minibatch_size",
+            f"is given with batch_size ({minibatch_size} in all and {batch_size} per env): give one "
+            "(batch_size: null to use minibatch_size)",
+        )
+    if batch_size is None and minibatch_size is None:
+        return ("batch_size", "is null and minibatch_size is not given: give one of them")
+    return None
+
 
 def iteration_timesteps_of(config: Mapping[str, Any]) -> int:
     """env steps one training iteration of `config` takes: an RARL iteration is iterations_pro
     protagonist rollouts and iterations_adv adversary rollouts"""
+    return protagonist_timesteps_of(config) + adversary_timesteps_of(config)
+
+
+def protagonist_timesteps_of(config: Mapping[str, Any]) -> int:
+    """env steps of one iteration's protagonist rollouts (all of a PPO iteration's)"""
     rarl = config["algorithm"] in RARL_ALGORITHMS
-    rollouts = config["iterations_pro"] + config["iterations_adv"] if rarl else 1
-    return config["num_envs"] * config["horizon"] * rollouts
+    return config["num_envs"] * config["horizon"] * (config["iterations_pro"] if rarl else 1)
+
+
+def adversary_timesteps_of(config: Mapping[str, Any]) -> int:
+    """env steps of one iteration's adversary rollouts (none for PPO)"""
+    rarl = config["algorithm"] in RARL_ALGORITHMS
+    return config["num_envs"] * config["horizon"] * config["iterations_adv"] if rarl else 0
+
+
+def counted_timesteps_of(config: Mapping[str, Any]) -> int:
+    """env steps of one iteration that total_timesteps counts (`timesteps_counted`)"""
+    if _given(config, "timesteps_counted") == "protagonist":
+        return protagonist_timesteps_of(config)
+    return iteration_timesteps_of(config)
 
 
 def iterations_of(config: Mapping[str, Any]) -> int:
-    """Iterations a run of `config` trains for: total_timesteps rounded up to whole iterations."""
-    return math.ceil(config["total_timesteps"] / iteration_timesteps_of(config))
+    """Iterations a run of `config` trains for: total_timesteps rounded up to whole iterations, of
+    all env steps or of the protagonist's (`timesteps_counted`)."""
+    return math.ceil(config["total_timesteps"] / counted_timesteps_of(config))
 
 
 @dataclass(frozen=True)
@@ -329,7 +443,15 @@ def grid_keys() -> dict[str, KeySpec]:
     }
 
 
-ADDED_KEYS = ("update_normalizer",)
+ADDED_KEYS = (
+    "update_normalizer",
+    "max_episode_steps",
+    "minibatch_size",
+    "reward_scale",
+    "reward_normalizer",
+    "timesteps_counted",
+    "adversary_body",
+)
 """keys added after runs were first recorded: a resolved config leaves them out while they are at
 their default (`without_added_defaults`), so the runs recorded before them keep their configs and
 run keys, and a grid resubmitted unchanged matches them"""
@@ -348,10 +470,13 @@ def without_added_defaults(config: Mapping[str, Any]) -> dict[str, Any]:
 
 def recorded_config(config: Mapping[str, Any]) -> dict[str, Any]:
     """A resolved run config as it is recorded and keyed: a PPO run's RARL-only keys at their
-    defaults, and the `ADDED_KEYS` left out where they are at theirs."""
+    defaults, batch_size null where it is at its default and minibatch_size is given, and the
+    `ADDED_KEYS` left out where they are at theirs."""
     config = dict(config)
     if config["algorithm"] == "ppo":
         config.update(_defaults(RARL_ONLY_KEYS))
+    if _given(config, "minibatch_size") is not None and config["batch_size"] == _defaults(("batch_size",))["batch_size"]:
+        config["batch_size"] = None  # the minibatch is given in all: batch_size per env is not
     return without_added_defaults(config)
 
 
@@ -365,6 +490,8 @@ RARL_ONLY_KEYS = (
     "iterations_pro",
     "iterations_adv",
     "adversary_max_force",
+    "adversary_body",
+    "timesteps_counted",
     "curriculum",
     "curriculum_last_t",
     "chi",
@@ -375,9 +502,34 @@ RARL_ONLY_KEYS = (
 def cross_key_problems(config: Mapping[str, Any]) -> list[tuple[str, str]]:
     """(key, message) for each limit that involves several keys of a resolved config."""
     problems = []
-    if config["batch_size"] > config["horizon"]:
-        problems.append(("batch_size", f"must be <= horizon ({config['batch_size']} > {config['horizon']})"))
+    batch_size, minibatch_size = config["batch_size"], _given(config, "minibatch_size")
+    if (problem := minibatch_problem(batch_size, minibatch_size)) is not None:
+        problems.append(problem)
+    if batch_size is not None and batch_size > config["horizon"]:
+        problems.append(("batch_size", f"must be <= horizon ({batch_size} > {config['horizon']})"))
     samples = config["num_envs"] * config["horizon"]
+    if minibatch_size is not None and minibatch_size > samples:
+        problems.append(
+            (
+                "minibatch_size",
+                f"must be <= num_envs x horizon ({minibatch_size} > {config['num_envs']} x "
+                f"{config['horizon']}): a minibatch is part of one rollout",
+            )
+        )
+    if _given(config, "max_episode_steps") is not None and "max_episode_steps=" in str(config.get("source", "")):
+        problems.append(
+            (
+                "max_episode_steps",
+                f"is given and the source {config['source']!r} has a time limit of its own: give it once",
+            )
+        )
+    body = _given(config, "adversary_body")
+    if body is not None and config["algorithm"] in RARL_ALGORITHMS:
+        from workers.envs.registry import adversary_bodies
+
+        bodies = adversary_bodies(str(config.get("source", "hopper")))
+        if body not in bodies:
+            problems.append(("adversary_body", f"must be one of {', '.join(bodies)} (got {body!r})"))
     if samples > MAX_SAMPLES_PER_ITERATION:
         problems.append(
             (

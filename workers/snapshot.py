@@ -6,6 +6,7 @@ Layout of a snapshot written by PPO (other algorithms add their own prefixed ent
     obs_rms.{mean,var,count}    observation normaliser (float64)   } (`load_policy`)
     critic.<param>              critic weights
     optimizer.state.<i>.<key>   Adam moments and step of parameter i
+    reward_rms.{mean,var,count} running variance of the discounted return (reward_normalizer: return)
     rng.torch                   torch generator state (uint8)
     metadata: format, obs_dim, act_dim, hidden, activation (only where not tanh),
               optimizer.{param_groups,state_scalars}, rng.numpy (JSON),

@@ -124,16 +124,28 @@ def submit_command(
 
 def rounding_notes(spec) -> list[str]:  # type: ignore[no-untyped-def]
     """One line per requested total_timesteps that training rounds up to whole iterations."""
-    seen: dict[tuple[int, int], int] = {}
+    from workers.config import counted_timesteps_of
+
+    seen: dict[tuple[int, int, int], int] = {}
     for r in spec.runs:
         asked = int(r.config["total_timesteps"])
-        if r.total_timesteps != asked:
-            seen.setdefault((asked, r.total_timesteps), r.total_timesteps // r.total_iterations)
-    return [
-        f"total_timesteps {asked:,} is rounded up to whole iterations: {actual:,} env steps "
-        f"({plural(actual // per, 'iteration')} of {per:,} steps)"
-        for (asked, actual), per in seen.items()
-    ]
+        counted = counted_timesteps_of(r.config)
+        if counted * r.total_iterations != asked:
+            seen.setdefault((asked, counted * r.total_iterations, r.total_timesteps), counted)
+    notes = []
+    for (asked, actual, total), per in seen.items():
+        iterations = plural(actual // per, "iteration")
+        if actual == total:
+            notes.append(
+                f"total_timesteps {asked:,} is rounded up to whole iterations: {actual:,} env steps "
+                f"({iterations} of {per:,} steps)"
+            )
+        else:
+            notes.append(
+                f"total_timesteps {asked:,} (protagonist steps) is rounded up to whole iterations: "
+                f"{actual:,} protagonist env steps ({iterations} of {per:,}), {total:,} env steps in all"
+            )
+    return notes
 
 
 def _dry_run(spec, settings: Settings, notes: list[str], *, json_output: bool) -> None:  # type: ignore[no-untyped-def]

@@ -18,6 +18,7 @@ TRAIN_METRICS = (
     ("train_return", "training return"),
     ("train_length", "training episode length"),
     ("value_loss", "value loss"),
+    ("explained_variance", "explained variance of the critic"),
     ("policy_loss", "policy loss"),
     ("entropy", "entropy"),
     ("approx_kl", "approx. KL"),

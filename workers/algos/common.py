@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Sequence
-from typing import NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 import torch
@@ -15,6 +15,9 @@ from db.store import Role
 from workers.algos.normalizer import RunningMeanStd
 from workers.sampling import VecEnv
 from workers.snapshot import Metadata, SnapshotFormatError, Tensors
+
+if TYPE_CHECKING:
+    from workers.config import TrainConfig
 
 ADAM_BETAS = (0.9, 0.999)
 ADAM_EPS = 1e-5
@@ -53,6 +56,19 @@ def iteration_schedule(
         lr * schedule_multiplier(lr_schedule, iteration, total_iterations),
         clip * schedule_multiplier(clip_schedule, iteration, total_iterations),
     )
+
+
+def training_env_kwargs(config: TrainConfig) -> dict[str, Any]:
+    """`workers.envs.make`'s keyword arguments for a run's training envs: its time limit, and the RARL
+    family's adversary (where it pushes, how hard). Keys at their defaults are left out."""
+    kwargs: dict[str, Any] = {}
+    if config.max_episode_steps is not None:
+        kwargs["max_episode_steps"] = config.max_episode_steps
+    if config.is_rarl:
+        kwargs |= {"adversary": True, "adversary_max_force": config.adversary_max_force}
+        if config.adversary_body is not None:
+            kwargs["adversary_body"] = config.adversary_body
+    return kwargs
 
 
 def update_before_batch(obs_rms: RunningMeanStd, obs: np.ndarray, update_normalizer: str) -> RunningMeanStd:

@@ -25,6 +25,7 @@ from workers.algos.batch import PPOBatch
 from workers.algos.common import (
     EnvStarts,
     assemble,
+    training_env_kwargs,
     explained_variance,
     iteration_schedule,
     make_adam,
@@ -36,6 +37,7 @@ from workers.algos.common import (
 from workers.algos.gae import compute_gae
 from workers.algos.networks import Critic, GaussianPolicy
 from workers.algos.normalizer import RunningMeanStd
+from workers.algos.rewards import RewardScaling
 from workers.algos.rollout import actor_params, normalized_tensor, rollout_values
 from workers.algos.update import Backend, ppo_update
 from workers.finetune import load_start
@@ -152,12 +154,21 @@ class PPO:
         self.generator = torch.Generator().manual_seed(config.seed)
         # PPO draws nothing from numpy; its generator is in the snapshot as RARL's is.
         self.rng = np.random.default_rng(config.seed)
-        self.vec_env = VecEnv(config.source, config.num_envs, seed=config.seed, horizon=config.horizon)
+        self.vec_env = VecEnv(
+            config.source,
+            config.num_envs,
+            seed=config.seed,
+            env_kwargs=training_env_kwargs(config),
+            horizon=config.horizon,
+        )
         obs_dim, act_dim = self.vec_env.obs_dim, self.vec_env.act_dim
         self.policy = GaussianPolicy(obs_dim, act_dim, generator=self.generator)
         self.critic = Critic(obs_dim, generator=self.generator)
         self.obs_rms = RunningMeanStd(obs_dim)
         self.optimizer = make_adam([*self.policy.parameters(), *self.critic.parameters()], config.lr)
+        self.reward_scaling = RewardScaling(
+            config.reward_scale, config.reward_normalizer, config.gamma, config.num_envs
+        )
         self.iteration = 0
         self.timesteps = 0
         self.env_starts = EnvStarts(self.vec_env, config.seed)
@@ -177,7 +188,7 @@ class PPO:
         )
         collected = time.perf_counter()
         advantages, returns = compute_gae(
-            rollout.rewards,
+            self.reward_scaling(rollout.rewards, rollout.dones),
             rollout.values,
             rollout.next_values,
             rollout.terminated,
@@ -196,7 +207,7 @@ class PPO:
             batch,
             clip=clip,
             epochs=cfg.epochs,
-            minibatch_size=cfg.batch_size * cfg.num_envs,
+            minibatch_size=cfg.minibatch,
             entropy_coef=cfg.entropy_coef,
             vf_coef=cfg.vf_coef,
             generator=self.generator,
@@ -227,6 +238,7 @@ class PPO:
                 policy_state(self.policy, self.obs_rms),
                 (module_tensors(self.critic, "critic"), {}),
                 optimizer_state(self.optimizer),
+                (self.reward_scaling.state_tensors(), {}),
                 rng_state(self.generator, self.rng),
                 (
                     {},
@@ -243,6 +255,7 @@ class PPO:
         self.obs_rms = normalizer_from_tensors(tensors)
         load_optimizer_state(self.optimizer, tensors, metadata)
         load_rng_state(self.generator, self.rng, tensors, metadata)
+        self.reward_scaling.load_state(tensors)
         self.iteration, self.timesteps = iteration, timesteps
         self.env_starts.pending = True
 

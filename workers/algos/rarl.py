@@ -16,7 +16,9 @@ Snapshot layout (see `workers/snapshot.py` for the protagonist's part, which `lo
     protagonist   policy.*, obs_rms.*, critic.*, optimizer.*   protagonist policy, normaliser, critic, Adam
                   adversary.policy.*, adversary.obs_rms.*      adversary policy (the same normaliser)
                   adversary.critic.*, adversary.optimizer.*    adversary critic (not SC-RARL), Adam
-                  rng.*; metadata curriculum (JSON), adversary_max_force and PPO's keys
+                  reward_rms.* (with reward_normalizer: return)         the return normaliser of both phases
+                  rng.*; metadata curriculum (JSON), adversary_max_force, adversary_body (where
+                  not the env's default) and PPO's keys
     adversary     adversary.policy.*, adversary.obs_rms.*      what `load_adversary` reads
 """
 
@@ -36,6 +38,7 @@ from workers.algos.batch import PPOBatch
 from workers.algos.common import (
     EnvStarts,
     assemble,
+    training_env_kwargs,
     explained_variance,
     iteration_schedule,
     make_adam,
@@ -54,6 +57,7 @@ from workers.algos.critics import (
 from workers.algos.curriculum import AdversaryCurriculum
 from workers.algos.networks import Critic, GaussianPolicy
 from workers.algos.normalizer import RunningMeanStd
+from workers.algos.rewards import RewardScaling
 from workers.algos.rollout import actor_params, normalized_tensor, rollout_values
 from workers.algos.update import Backend, ppo_update
 from workers.envs import make as make_env
@@ -186,7 +190,7 @@ def load_adversary(store: SnapshotStore, uri: str) -> tuple[GaussianPolicy, Runn
 
 def adversary_env_dims(config: TrainConfig) -> tuple[int, int, float]:
     """(protagonist action dim, adversary action dim, force bound in use) of the config's source env."""
-    probe = make_env(config.source, adversary=True, adversary_max_force=config.adversary_max_force)
+    probe = make_env(config.source, **training_env_kwargs(config))
     try:
         return probe.protagonist_action_dim, probe.adversary_action_dim, probe.adversary_max_force
     finally:
@@ -241,7 +245,7 @@ class RARL:
             config.source,
             config.num_envs,
             seed=config.seed,
-            env_kwargs={"adversary": True, "adversary_max_force": config.adversary_max_force},
+            env_kwargs=training_env_kwargs(config),
             horizon=config.horizon,
         )
         obs_dim = self.vec_env.obs_dim
@@ -263,6 +267,10 @@ class RARL:
             for role in self.roles
         }
         self.curriculum = AdversaryCurriculum(config.curriculum, config.curriculum_last_t, config.chi)
+        self.reward_scaling = RewardScaling(
+            config.reward_scale, config.reward_normalizer, config.gamma, config.num_envs
+        )
+        """one scale for the env's reward r in both phases (the adversary learns -r in it)"""
         self.iteration = 0
         self.timesteps = 0
         self.env_starts = EnvStarts(self.vec_env, config.seed)
@@ -316,7 +324,7 @@ class RARL:
         targets = phase_targets(
             self.structure,
             phase,
-            rollout.rewards,
+            self.reward_scaling(rollout.rewards, rollout.dones),
             values,
             rollout.terminated,
             rollout.dones,
@@ -335,7 +343,7 @@ class RARL:
             batch,
             clip=clip,
             epochs=cfg.epochs,
-            minibatch_size=cfg.batch_size * cfg.num_envs,
+            minibatch_size=cfg.minibatch,
             entropy_coef=cfg.entropy_coef if phase == PROTAGONIST else cfg.adversary_entropy_coef,
             vf_coef=cfg.vf_coef,
             generator=self.generator,
@@ -368,9 +376,12 @@ class RARL:
 
     # --- snapshots ------------------------------------------------------------------------------
     def _metadata(self, role: Role) -> dict[str, str]:
-        return progress_metadata(self.config.algorithm, role, self.iteration, self.timesteps) | {
+        metadata = progress_metadata(self.config.algorithm, role, self.iteration, self.timesteps) | {
             "adversary_max_force": repr(self.adversary_max_force)
         }
+        if self.config.adversary_body is not None:
+            metadata["adversary_body"] = self.config.adversary_body
+        return metadata
 
     def state_tensors(self, role: Role = PROTAGONIST) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
         if role not in self.roles:
@@ -388,6 +399,7 @@ class RARL:
                 *critics,
                 optimizer_state(self.optimizers[PROTAGONIST], "optimizer"),
                 optimizer_state(self.optimizers[ADVERSARY], f"{ADVERSARY_PREFIX}optimizer"),
+                (self.reward_scaling.state_tensors(), {}),
                 rng_state(self.generator, self.rng),
                 (
                     {},
@@ -412,6 +424,7 @@ class RARL:
         load_optimizer_state(self.optimizers[PROTAGONIST], tensors, metadata, "optimizer")
         load_optimizer_state(self.optimizers[ADVERSARY], tensors, metadata, f"{ADVERSARY_PREFIX}optimizer")
         load_rng_state(self.generator, self.rng, tensors, metadata)
+        self.reward_scaling.load_state(tensors)
         self.curriculum = curriculum
         self.iteration, self.timesteps = iteration, timesteps
         self.env_starts.pending = True

@@ -40,6 +40,8 @@ class ParamSpec:
     unit: str = ""
     why: str = ""
     """What physical or practical reason sets the bounds."""
+    integer: bool = False
+    """A count: whole numbers only."""
 
     @property
     def valid_range(self) -> str:
@@ -67,6 +69,8 @@ class ParamSpec:
             number < self.minimum if self.min_inclusive else number <= self.minimum
         )
         too_large = self.maximum is not None and number > self.maximum
+        if self.integer and not number.is_integer():
+            raise EnvParamError(f"{base}: {self.name} must be a whole number (got {format_number(number)})")
         if too_small or too_large:
             unit = f" {self.unit}" if self.unit else ""
             raise EnvParamError(
@@ -110,6 +114,19 @@ _GRAVITY = ParamSpec(
     maximum=10.0,
     why="0 is weightless; 10 g is four times Jupiter's, past which no v5 controller can stand",
 )
+MAX_EPISODE_STEPS = "max_episode_steps"
+"""the parameter that sets an env's time limit (Gymnasium's TimeLimit), not its physics"""
+_TIME_LIMIT = ParamSpec(
+    name=MAX_EPISODE_STEPS,
+    kind="float",
+    doc="time limit of an episode in steps (v5: 1000; the thesis truncates at its 2048-step horizon)",
+    default=1000.0,
+    minimum=1.0,
+    maximum=1e6,
+    unit="steps",
+    why="an episode ends by time at most once per 10^6 steps: past that it is one endless episode",
+    integer=True,
+)
 _FRICTION_WHY = "0 is frictionless; real dry contacts are below 2 (rubber on concrete ~1): 10 is far past any"
 
 PARAMS: dict[str, tuple[ParamSpec, ...]] = {
@@ -124,6 +141,7 @@ PARAMS: dict[str, tuple[ParamSpec, ...]] = {
             why=_FRICTION_WHY,
         ),
         _GRAVITY,
+        _TIME_LIMIT,
         ParamSpec(
             name="torso_mass",
             kind="float",
@@ -158,6 +176,7 @@ PARAMS: dict[str, tuple[ParamSpec, ...]] = {
             why=_FRICTION_WHY,
         ),
         _GRAVITY,
+        _TIME_LIMIT,
         ParamSpec(
             name="morphology",
             kind="choice",

@@ -7,8 +7,8 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
 from workers.envs.errors import EnvParamError
-from workers.envs.names import parse_target
-from workers.envs.params import PARAMS, ParamSpec, ParamValue, format_number
+from workers.envs.names import TargetSpec, parse_target
+from workers.envs.params import MAX_EPISODE_STEPS, PARAMS, ParamSpec, ParamValue, format_number
 
 if TYPE_CHECKING:
     import gymnasium
@@ -27,6 +27,8 @@ class AdversarySpec:
     default_max_force: float
     """Default bound of each force component, in newtons."""
     doc: str
+    bodies: tuple[str, ...] = ()
+    """Bodies `adversary_body` may name instead of `body` (the default is one of them)."""
 
     @property
     def dim(self) -> int:
@@ -57,6 +59,7 @@ BASES: dict[str, BaseEnv] = {
                 "2-D (x, z) force on the foot. Bound 5 N as in the original RARL code (which pushed "
                 "the torso): ~3% of the v5 hopper's weight (15.8 kg), ~10% of the foot's (5.3 kg)."
             ),
+            bodies=("torso", "thigh", "leg", "foot"),
         ),
     ),
     "humanoid": BaseEnv(
@@ -71,9 +74,32 @@ BASES: dict[str, BaseEnv] = {
                 "3-D force on the torso. Bound 13 N: the same fraction of body weight as the "
                 "hopper's 5 N (~3% of the v5 humanoid's 42 kg)."
             ),
+            bodies=("torso", "lwaist", "pelvis"),
         ),
     ),
 }
+
+
+def adversary_bodies(name: str) -> tuple[str, ...]:
+    """The bodies an adversary of env `name` (a target name; its base decides) may push."""
+    return BASES[parse_target(name).base].adversary.bodies
+
+
+def _time_limit(target: TargetSpec, max_episode_steps: int | None) -> int | None:
+    """The episode time limit of `target` built with `max_episode_steps` (None: the v5 task's)."""
+    named = target.as_dict().get(MAX_EPISODE_STEPS)
+    if max_episode_steps is not None and not (
+        isinstance(max_episode_steps, int) and not isinstance(max_episode_steps, bool) and max_episode_steps >= 1
+    ):
+        raise EnvParamError(
+            f"{target.base}: max_episode_steps must be a positive integer (got {max_episode_steps!r})"
+        )
+    if named is not None and max_episode_steps is not None and int(float(named)) != max_episode_steps:
+        raise EnvParamError(
+            f"{target.name} has a time limit of its own: max_episode_steps={max_episode_steps} "
+            "cannot change it"
+        )
+    return int(float(named)) if named is not None else max_episode_steps
 
 
 def make(
@@ -81,13 +107,16 @@ def make(
     *,
     adversary: bool = False,
     adversary_max_force: float | None = None,
+    adversary_body: str | None = None,
+    max_episode_steps: int | None = None,
     render_mode: str | None = None,
 ) -> gymnasium.Env:
     """The target env `name`, wrapped exactly as `gymnasium.make` wraps its v5 base.
 
-    With `adversary=True` the action is (protagonist action, adversary action), see
-    `AdversaryWrapper`; `adversary_max_force` (newtons, default per base env) is ignored otherwise.
-    Raises EnvParamError for a bad name.
+    `max_episode_steps`: the time limit (None: the v5 task's, 1000). With `adversary=True` the action
+    is (protagonist action, adversary action), see `AdversaryWrapper`; `adversary_max_force`
+    (newtons) and `adversary_body` (one of `adversary_bodies(name)`) default per base env and are
+    ignored otherwise. Raises EnvParamError for a bad name, body, force or limit.
     """
     import gymnasium
 
@@ -100,13 +129,22 @@ def make(
         entry_point=base.entry_point,
         kwargs={"target": target.name},
     )
-    env = gymnasium.make(env_spec, render_mode=render_mode)
+    env = gymnasium.make(
+        env_spec, render_mode=render_mode, max_episode_steps=_time_limit(target, max_episode_steps)
+    )
     if not adversary:
         return env
     force = base.adversary.default_max_force if adversary_max_force is None else adversary_max_force
     if not force >= 0.0:
         raise EnvParamError(f"{target.base}: adversary_max_force must be >= 0 (got {force!r})")
-    return AdversaryWrapper(env, base.adversary, force)
+    pushed = base.adversary
+    if adversary_body is not None:
+        if adversary_body not in pushed.bodies:
+            raise EnvParamError(
+                f"{target.base}: adversary_body must be one of {', '.join(pushed.bodies)} (got {adversary_body!r})"
+            )
+        pushed = dataclasses.replace(pushed, body=adversary_body)
+    return AdversaryWrapper(env, pushed, force)
 
 
 @dataclass(frozen=True)

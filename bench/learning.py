@@ -160,7 +160,7 @@ def _shown(value: Any) -> str:
 
 
 def parse_override(text: str) -> tuple[str, Any]:
-    """"KEY=VALUE" -> (key, value), the value read as YAML reads it (0.1, null, return)."""
+    """ "KEY=VALUE" -> (key, value), the value read as YAML reads it (0.1, null, return)."""
     import yaml
 
     key, sep, value = text.partition("=")

@@ -23,3 +23,7 @@ class SchemaVersionError(DatabaseError):
     def __init__(self, message: str, *, hint: str) -> None:
         super().__init__(message)
         self.hint = hint
+
+
+class NewerSchemaError(SchemaVersionError):
+    """The database's schema is at a revision this orch does not know: a newer orch's."""

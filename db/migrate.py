@@ -26,7 +26,7 @@ from alembic.script import ScriptDirectory
 from sqlalchemy import inspect, text
 from sqlalchemy.engine import Connection, Engine
 
-from db.errors import SchemaVersionError
+from db.errors import NewerSchemaError, SchemaVersionError
 from db.models import SCHEMA_VERSION, VIEWS, Base, SchemaInfo
 
 MIGRATIONS = Path(__file__).parent / "migrations"
@@ -110,7 +110,7 @@ def check_revision(revision: str, url: str) -> None:
     if revision == head:
         return
     if revision not in known_revisions():
-        raise SchemaVersionError(
+        raise NewerSchemaError(
             f"database {url} is at schema revision {revision}, newer than this orch knows (head {head})",
             hint="install the orch that last upgraded this database",
         )
@@ -120,19 +120,45 @@ def check_revision(revision: str, url: str) -> None:
 
 
 def upgrade(engine: Engine, target: str = "head") -> tuple[str | None, str]:
-    """Bring the database to `target` (head by default); (revision before, revision after)."""
-    with engine.begin() as conn:
-        before = current_revision(conn)
-        if before is None and target == "head":
-            create_at_head(conn)
-            return None, head_revision()
-        if (
-            before == BASELINE
-            and MigrationContext.configure(conn, opts=CONTEXT_OPTS).get_current_revision() is None
-        ):
-            command.stamp(alembic_config(conn), BASELINE)
-        command.upgrade(alembic_config(conn), target)
-        after = MigrationContext.configure(conn, opts=CONTEXT_OPTS).get_current_revision()
+    """Bring the database to `target` (head by default); (revision before, revision after).
+
+    A database at a revision this orch does not know (a newer orch's) is refused before anything
+    runs. On SQLite the revisions run with foreign keys off: a revision that rebuilds a table (SQLite's
+    way to change a constraint) drops the old one, and with foreign keys on that drop would delete
+    every row referencing it through ON DELETE CASCADE. The foreign keys are checked afterwards.
+    """
+    with engine.connect() as conn:
+        sqlite = conn.dialect.name == "sqlite"
+        if sqlite:  # outside a transaction, where SQLite honours it
+            conn.exec_driver_sql("PRAGMA foreign_keys=OFF")
+            conn.commit()
+        try:
+            with conn.begin():
+                before = current_revision(conn)
+                if before is not None and before not in known_revisions():
+                    raise NewerSchemaError(
+                        f"the database is at schema revision {before}, newer than this orch's head "
+                        f"{head_revision()}: it cannot be upgraded by this orch",
+                        hint="install the orch that last upgraded this database",
+                    )
+                if before is None and target == "head":
+                    create_at_head(conn)
+                    return None, head_revision()
+                if (
+                    before == BASELINE
+                    and MigrationContext.configure(conn, opts=CONTEXT_OPTS).get_current_revision() is None
+                ):
+                    command.stamp(alembic_config(conn), BASELINE)
+                command.upgrade(alembic_config(conn), target)
+                if sqlite:
+                    broken = conn.exec_driver_sql("PRAGMA foreign_key_check").fetchall()
+                    if broken:
+                        raise RuntimeError(f"the upgrade left rows whose foreign keys dangle: {broken[:5]}")
+                after = MigrationContext.configure(conn, opts=CONTEXT_OPTS).get_current_revision()
+        finally:
+            if sqlite:
+                conn.exec_driver_sql("PRAGMA foreign_keys=ON")
+                conn.commit()
     assert after is not None
     return before, after
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import enum
 from datetime import datetime, timezone
+from typing import Any
 
 from sqlalchemy import (
     Boolean,
@@ -17,6 +18,8 @@ from sqlalchemy import (
     String,
     Text,
     UniqueConstraint,
+    Update,
+    update,
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
@@ -117,12 +120,20 @@ class Run(Base):
     stop_reason: Mapped[str | None] = mapped_column(Text, nullable=True)
     init_snapshot_id: Mapped[int | None] = mapped_column(Integer, nullable=True)
     """the snapshot a fine-tuned run starts from (its grid's `init_from:`, resolved at submit); NULL:
-    from scratch. No foreign key: the source experiment may be deleted, its object is kept"""
+    from scratch, or that snapshot's row was deleted (its object is kept: `init_uri`, `init_origin`).
+    Every deletion of snapshots sets it NULL (`forget_starts`), so a later snapshot that reuses the id
+    is never taken for it. Not a foreign key: runs and snapshots would name each other"""
     init_uri: Mapped[str | None] = mapped_column(Text, nullable=True)
     """that snapshot's object in the store, which the training job loads"""
     init_origin: Mapped[str | None] = mapped_column(Text, nullable=True)
     """where that snapshot comes from, in words: experiment, run, role, iteration and why that one"""
     experiment: Mapped[Experiment] = relationship(back_populates="runs")
+
+
+def forget_starts(snapshot_ids: Any) -> Update:
+    """The statement that sets NULL every run's `init_snapshot_id` among `snapshot_ids` (a list or a
+    subquery): run it in the transaction that deletes those snapshots."""
+    return update(Run).where(Run.init_snapshot_id.in_(snapshot_ids)).values(init_snapshot_id=None)
 
 
 TRAIN_METRIC_COLUMNS = (
@@ -192,6 +203,7 @@ class ExperimentTarget(Base):
         ForeignKey("experiments.id", ondelete="CASCADE"), primary_key=True
     )
     target_env_id: Mapped[int] = mapped_column(ForeignKey("target_envs.id"), primary_key=True)
+    """no ON DELETE rule (NO ACTION): a target env is never deleted while anything names it"""
 
 
 PROTOCOL = "protocol"
@@ -217,6 +229,7 @@ class EvaluationRequest(Base):
     experiment_id: Mapped[int] = mapped_column(ForeignKey("experiments.id", ondelete="CASCADE"))
     snapshot_id: Mapped[int] = mapped_column(ForeignKey("snapshots.id", ondelete="CASCADE"))
     target_env_id: Mapped[int] = mapped_column(ForeignKey("target_envs.id"))
+    """no ON DELETE rule (NO ACTION): target envs are shared by experiments and never deleted"""
     episodes: Mapped[int] = mapped_column(Integer)
     steps_per_seed: Mapped[int] = mapped_column(Integer)
     deterministic: Mapped[bool] = mapped_column(Boolean)
@@ -230,6 +243,7 @@ class Evaluation(Base):
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     snapshot_id: Mapped[int] = mapped_column(ForeignKey("snapshots.id", ondelete="CASCADE"))
     target_env_id: Mapped[int] = mapped_column(ForeignKey("target_envs.id"))
+    """no ON DELETE rule (NO ACTION): target envs are shared by experiments and never deleted"""
     episodes: Mapped[int] = mapped_column(Integer)
     mean_return: Mapped[float | None] = mapped_column(Float, nullable=True)
     """NULL when it is not finite or the snapshot was not evaluated (see `status`)"""
@@ -343,7 +357,9 @@ class TuningStudy(Base):
     """the tune file"""
     created_at: Mapped[datetime] = mapped_column(DateTime, default=utcnow)
     finished_at: Mapped[datetime | None] = mapped_column(DateTime, nullable=True)
-    chosen_run_id: Mapped[int | None] = mapped_column(ForeignKey("runs.id"), nullable=True)
+    chosen_run_id: Mapped[int | None] = mapped_column(
+        ForeignKey("runs.id", ondelete="SET NULL"), nullable=True
+    )
     chosen_iteration: Mapped[int | None] = mapped_column(Integer, nullable=True)
     """the chosen configuration's run and its snapshot chosen on validation"""
 

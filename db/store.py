@@ -73,8 +73,29 @@ class SnapshotStore:
                     f.write(data)
                 self._fs.mv(tmp, path)
             except OSError as exc:
+                self._remove_quietly(tmp)  # a partial file would keep a full disk full
                 raise StoreError(f"cannot write snapshot {sha[:12]} to {self.url}: {exc}") from exc
         return StoredObject(uri=self._uri(path), sha256=sha, bytes=len(data))
+
+    def _remove_quietly(self, path: str) -> None:
+        try:
+            if self._fs.exists(path):
+                self._fs.rm(path)
+        except OSError:
+            pass
+
+    def check_writable(self) -> None:
+        """Write a small probe object and remove it: StoreError saying why when the store cannot be
+        written (read-only, full, unreachable), before any training counts on it."""
+        probe = posixpath.join(self._root, "objects", f"probe-{uuid.uuid4().hex}.tmp")
+        try:
+            self._fs.makedirs(posixpath.dirname(probe), exist_ok=True)
+            with self._fs.open(probe, "wb") as f:
+                f.write(b"orch: can the store be written?\n" * 128)
+        except OSError as exc:
+            self._remove_quietly(probe)
+            raise StoreError(f"cannot write to the snapshot store {self.url}: {exc}") from exc
+        self._remove_quietly(probe)
 
     def _damaged(self, path: str, sha: str) -> bool:
         try:

@@ -55,7 +55,7 @@ class ShownError:
 
 def describe_error(exc: BaseException) -> ShownError | None:
     """Map an exception to what the CLI prints; None for errors that are bugs (let them raise)."""
-    from db.errors import DatabaseError, NotFoundError, SchemaVersionError
+    from db.errors import DatabaseError, NewerSchemaError, NotFoundError, SchemaVersionError
     from db.lease import LeaseHeldError, LeaseLostError
     from db.readonly import QueryError, ReadOnlyViolation
     from db.store import CorruptObjectError, StoreError
@@ -83,6 +83,8 @@ def describe_error(exc: BaseException) -> ShownError | None:
         return ShownError(
             str(exc), "another scheduler runs the experiment now; this one wrote nothing more", 1
         )
+    if isinstance(exc, NewerSchemaError):  # the wrong orch for this database: nothing to retry
+        return ShownError(str(exc), exc.hint, EXIT_BAD_INPUT)
     if isinstance(exc, SchemaVersionError):
         return ShownError(str(exc), exc.hint, 1)
     if isinstance(exc, DatabaseError):

@@ -164,7 +164,12 @@ def describe_grid(
         "train_timesteps_protagonist": grid.protagonist_timesteps,
         "train_timesteps_adversary": grid.adversary_timesteps,
         "minibatches": [
-            {"minibatch": u.minibatch, "num_envs": u.num_envs, "adam_steps_per_iteration": u.adam_steps, "runs": u.runs}
+            {
+                "minibatch": u.minibatch,
+                "num_envs": u.num_envs,
+                "adam_steps_per_iteration": u.adam_steps,
+                "runs": u.runs,
+            }
             for u in layouts
         ],
         "snapshots": grid.snapshots,

@@ -10,10 +10,13 @@ from dataclasses import dataclass
 
 from sqlalchemy import delete, func, select, update
 
+from db.errors import DatabaseUnavailable, DuplicateError
 from db.models import (
     Episode,
     Evaluation,
+    EvaluationRequest,
     Experiment,
+    ExperimentLease,
     ExperimentStatus,
     ExperimentTarget,
     Note,
@@ -24,6 +27,9 @@ from db.models import (
     Tag,
     TargetEnv,
     TrainMetric,
+    TuningStudy,
+    TuningTrial,
+    forget_starts,
 )
 from db.queries import get_experiment, pending_evaluations, pending_requests
 from db.session import Database
@@ -159,22 +165,41 @@ def check_inits(db: Database | None, grid: GridSpec, store_url: str) -> dict[str
         return resolve_inits(s, [r for r in grid.runs if r.key not in existing], store_url, grid.path)
 
 
-def record_grid(db: Database, grid: GridSpec, *, store_url: str | None = None) -> SubmitOutcome:
+def record_grid(
+    db: Database, grid: GridSpec, *, store_url: str | None = None, study: bool = False
+) -> SubmitOutcome:
     """Insert the experiment, its targets and its runs; what already exists is left as it is.
 
     A grid with `init_from:` needs `store_url` (default: the settings'), to check each starting
-    snapshot against its run before anything is written.
+    snapshot against its run before anything is written. `study`: the grid is a tuning study's own
+    (`orchestrator.tuning.record_tune`); any other grid is refused under a study's name, whose runs
+    are its trials. Two submits of one grid at once both succeed: the one that loses the race to
+    insert reads what the other wrote, as a submit of an existing grid does.
     """
-    from workers.envs import parse_target
-
     if store_url is None and any(r.init_from is not None for r in grid.runs):
         from orchestrator.settings import Settings
 
         store_url = Settings.resolve().store_url
     inits = check_inits(db, grid, store_url) if store_url is not None else {}
+    try:
+        return _record(db, grid, inits, study)
+    except (DuplicateError, DatabaseUnavailable):  # another submit inserted the same rows meanwhile
+        return _record(db, grid, inits, study)
+
+
+def _record(db: Database, grid: GridSpec, inits: dict[str, ResolvedInit], study: bool) -> SubmitOutcome:
+    from workers.envs import parse_target
+
     with db.session() as s:
         exp = s.scalar(select(Experiment).where(Experiment.name == grid.name))
         created = exp is None
+        if exp is not None and not study and s.get(TuningStudy, exp.id) is not None:
+            raise SpecError(
+                grid.path,
+                "name",
+                f"experiment {grid.name!r} is a tuning study: its runs are its trials",
+                hint=f"use a new name, or `orch resume {grid.name}` to continue the study",
+            )
         if exp is None:
             exp = Experiment(
                 name=grid.name,
@@ -307,6 +332,8 @@ def retrain_run(db: Database, name: str, run_id: int, verify: Callable[[str], st
                 for snap in snaps
                 if snap.iteration >= first_bad and (why := verify(snap.uri)) is not None
             )
+            gone = select(Snapshot.id).where(Snapshot.run_id == run_id, Snapshot.iteration >= first_bad)
+            s.execute(forget_starts(gone.scalar_subquery()))
             s.execute(delete(Snapshot).where(Snapshot.run_id == run_id, Snapshot.iteration >= first_bad))
             s.execute(
                 delete(TrainMetric).where(TrainMetric.run_id == run_id, TrainMetric.iteration >= first_bad)
@@ -449,17 +476,36 @@ def plan_delete(db: Database, name: str) -> DeletePlan:
             if shas
             else set()
         )
-        starts = s.scalars(  # objects other experiments' fine-tuned runs start from
-            select(Run.init_uri).where(Run.experiment_id != exp.id, Run.init_uri.is_not(None))
+        other_starts = {  # objects other experiments' fine-tuned runs start from
+            sha
+            for uri in s.scalars(
+                select(Run.init_uri).where(Run.experiment_id != exp.id, Run.init_uri.is_not(None))
+            )
+            if uri and (sha := sha256_of_uri(uri))
+        }
+        elsewhere |= shas & other_starts
+        # Objects this experiment's fine-tuned runs start from, kept when their own experiment was
+        # deleted: once no snapshot and no other run names them, they go with this experiment.
+        my_starts = {
+            sha: uri
+            for uri in s.scalars(
+                select(Run.init_uri).where(Run.experiment_id == exp.id, Run.init_uri.is_not(None))
+            )
+            if uri and (sha := sha256_of_uri(uri)) and sha not in shas
+        }
+        named = (
+            set(s.scalars(select(Snapshot.sha256).where(Snapshot.sha256.in_(list(my_starts)))))
+            if my_starts
+            else set()
         )
-        elsewhere |= {sha for uri in starts if uri and (sha := sha256_of_uri(uri)) in shas}
-    uris = {sha: uri for sha, uri in mine}
+        orphans = set(my_starts) - named - other_starts
+    uris = {sha: uri for sha, uri in mine} | my_starts
     return DeletePlan(
         experiment=name,
         runs=int(runs),
         snapshots=len(mine),
         evaluations=int(evaluations),
-        objects=tuple(sorted(uris[sha] for sha in shas - elsewhere)),
+        objects=tuple(sorted(uris[sha] for sha in (shas - elsewhere) | orphans)),
         shared=len(shas & elsewhere),
     )
 
@@ -468,29 +514,42 @@ def delete_experiment(db: Database, store: SnapshotStore, plan: DeletePlan) -> i
     """Delete the experiment's rows (runs, snapshots, evaluations, episodes, metrics, tags, notes, scheduler
     records), then the store objects no other experiment names; the number of objects removed.
 
-    Rows go first: an object left behind by a failure afterwards is unreferenced and harmless.
+    Rows go first: an object left behind by a failure afterwards is unreferenced and harmless. A
+    tuning study's Optuna study goes with its experiment, after the rows.
     """
     with db.session() as s:
         exp = get_experiment(s, plan.experiment)
+        study = s.get(TuningStudy, exp.id)
+        study_name = study.study_name if study is not None else None
         run_ids = select(Run.id).where(Run.experiment_id == exp.id).scalar_subquery()
         snap_ids = select(Snapshot.id).where(Snapshot.run_id.in_(run_ids)).scalar_subquery()
         eval_ids = select(Evaluation.id).where(Evaluation.snapshot_id.in_(snap_ids)).scalar_subquery()
         # explicit, child tables first: the same on every backend, whatever its foreign-key settings
         s.execute(delete(Episode).where(Episode.evaluation_id.in_(eval_ids)))
         s.execute(delete(Evaluation).where(Evaluation.snapshot_id.in_(snap_ids)))
+        s.execute(delete(EvaluationRequest).where(EvaluationRequest.experiment_id == exp.id))
         s.execute(delete(Tag).where(Tag.experiment_id == exp.id))
         s.execute(delete(Note).where(Note.experiment_id == exp.id))
+        s.execute(delete(TuningTrial).where(TuningTrial.experiment_id == exp.id))
+        s.execute(delete(TuningStudy).where(TuningStudy.experiment_id == exp.id))
+        s.execute(forget_starts(snap_ids))
         s.execute(delete(Snapshot).where(Snapshot.run_id.in_(run_ids)))
         s.execute(delete(TrainMetric).where(TrainMetric.run_id.in_(run_ids)))
         s.execute(delete(Run).where(Run.experiment_id == exp.id))
         s.execute(delete(SchedulerProcess).where(SchedulerProcess.experiment_id == exp.id))
+        s.execute(delete(ExperimentLease).where(ExperimentLease.experiment_id == exp.id))
         s.execute(delete(ExperimentTarget).where(ExperimentTarget.experiment_id == exp.id))
         s.execute(delete(Experiment).where(Experiment.id == exp.id))
         still = (
             set(s.scalars(select(Snapshot.uri).where(Snapshot.uri.in_(plan.objects))))
+            | set(s.scalars(select(Run.init_uri).where(Run.init_uri.in_(plan.objects))))
             if plan.objects
             else set()
         )
+    if study_name is not None:
+        from orchestrator.study_storage import delete_optuna_study
+
+        delete_optuna_study(db.url, study_name)
     removed = 0
     for uri in plan.objects:
         if uri not in still and store.delete(uri):

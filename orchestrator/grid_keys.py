@@ -89,6 +89,11 @@ class GridLimits:
                 raise SpecError(var, None, f"must be a number (got {strict_yaml.shorten(text)})") from None
         return cls(**values)
 
+    @classmethod
+    def none(cls) -> GridLimits:
+        """No limit: for re-reading a file whose experiment is already recorded."""
+        return cls(runs=2**63, train_steps=2**63, eval_steps=2**63)
+
     def refuse(self, path: str, key: str | None, what: str, value: int, name: str) -> None:
         limit = getattr(self, name)
         if value > limit:

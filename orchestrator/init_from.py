@@ -209,6 +209,13 @@ def _match_text(ref: InitRef) -> str:
 
 def _pick_run(ref: InitRef, runs: Sequence[_SourceRun], seed: int, path: str) -> _SourceRun:
     where, hint = f"{ref.where}.run", f"`orch status {ref.experiment}` lists its runs"
+    if ref.run is None and len(runs) > 1:
+        raise SpecError(
+            path,
+            where,
+            f"missing: experiment {ref.experiment!r} has {len(runs)} runs, not one",
+            hint="say which with run: (an id, a key, or training keys such as {seed: 0})",
+        )
     if isinstance(ref.run, int):
         found = [r for r in runs if r.id == ref.run]
     elif isinstance(ref.run, str):

@@ -8,11 +8,15 @@ runs attached, as `orch resume --wait` would (so it also continues the experimen
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from db.models import PROTOCOL
+from sqlalchemy import delete, select
+
+from db.models import PROTOCOL, Evaluation, EvaluationStatus, Run, Snapshot, TargetEnv
+from db.queries import get_experiment
 from db.selection import SelectionBuffer, selection_buffer
 from db.session import Database
 from orchestrator.errors import OrchError
@@ -53,6 +57,81 @@ def buffers(
     return full, val
 
 
+@dataclass(frozen=True)
+class LeftOut:
+    """A snapshot `orch select` could not score on a target, and why."""
+
+    snapshot_id: int
+    run_id: int
+    iteration: int
+    target: str
+    reason: str
+
+    def to_dict(self) -> dict[str, object]:
+        return dataclasses.asdict(self)
+
+
+def left_out(
+    database: Database, experiment: str, validation: Sequence[str], targets: Sequence[str], budgets: Budgets
+) -> list[LeftOut]:
+    """The snapshots whose select evaluation (validation at its budget, held-out at the protocol's) is
+    not ok: failed (the object could not be loaded) or not finite, with the evaluation's reason."""
+    wanted = [(budgets.validation, tuple(validation)), (budgets.heldout, tuple(targets))]
+    with database.session() as s:
+        exp = get_experiment(s, experiment)
+        rows = s.execute(
+            select(
+                Evaluation.snapshot_id,
+                Snapshot.run_id,
+                Snapshot.iteration,
+                TargetEnv.name,
+                Evaluation.purpose,
+                Evaluation.budget,
+                Evaluation.error,
+            )
+            .join(Snapshot, Snapshot.id == Evaluation.snapshot_id)
+            .join(Run, Run.id == Snapshot.run_id)
+            .join(TargetEnv, TargetEnv.id == Evaluation.target_env_id)
+            .where(Run.experiment_id == exp.id, Evaluation.status != EvaluationStatus.OK)
+            .order_by(Snapshot.run_id, Snapshot.iteration, TargetEnv.name)
+        ).all()
+    out = []
+    for sid, run_id, iteration, target, purpose, budget, error in rows:
+        for b, names in wanted:
+            if target in names and (purpose, budget) in ((b.purpose, b.key), (PROTOCOL, "")):
+                out.append(LeftOut(int(sid), int(run_id), int(iteration), str(target), str(error or "")))
+                break
+    return out
+
+
+def retry_recovered(
+    database: Database, store_url: str, experiment: str, candidates: Sequence[LeftOut]
+) -> int:
+    """Forget the failed select evaluations whose snapshot's object verifies now (it was repaired), so
+    that they are asked again; how many were forgotten."""
+    from db.store import SnapshotStore
+
+    store = SnapshotStore(store_url)
+    with database.session() as s:
+        exp = get_experiment(s, experiment)
+        rows = s.execute(
+            select(Evaluation.id, Snapshot.uri)
+            .join(Snapshot, Snapshot.id == Evaluation.snapshot_id)
+            .join(Run, Run.id == Snapshot.run_id)
+            .where(
+                Run.experiment_id == exp.id,
+                Evaluation.status == EvaluationStatus.FAILED,
+                Evaluation.purpose.in_((VALIDATION, HELDOUT)),
+                Evaluation.snapshot_id.in_([c.snapshot_id for c in candidates]),
+            )
+        ).all()
+    sound = [int(eid) for eid, uri in rows if store.verify(uri) is None]
+    if sound:
+        with database.session() as s:
+            s.execute(delete(Evaluation).where(Evaluation.id.in_(sound)))
+    return len(sound)
+
+
 def missing(buffer: SelectionBuffer, targets: Sequence[str]) -> dict[str, list[int]]:
     """target -> ids of the snapshots with no return on it in `buffer`."""
     return {t: [x.snapshot_id for x in buffer.snapshots if t not in x.returns] for t in targets}
@@ -70,7 +149,12 @@ def ensure_evaluations(
     train_cpus: int = 1,
     backend: object | None = None,
 ) -> int:
-    """Have every snapshot evaluated on `validation` and `targets`; how many evaluations were asked for."""
+    """Have every snapshot evaluated on `validation` and `targets`; how many evaluations were asked for.
+
+    A failed evaluation whose snapshot's object verifies again (it was repaired) is asked again."""
+    retry_recovered(
+        database, settings.store_url, experiment, left_out(database, experiment, validation, targets, budgets)
+    )
     full, val = buffers(database, experiment, validation, targets, budgets)
     asked = 0
     for budget, lacking in (

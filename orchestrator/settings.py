@@ -1,10 +1,10 @@
 """Where things are: flags, then environment variables, then the project found from the working directory.
 
 A project is a directory holding ``orch.db`` (the results database), ``orch-store/`` (snapshots) and
-``orch-logs/`` (scheduler logs). Like git with ``.git``, orch looks for ``orch.db`` in the working
-directory and then in each parent; the first one found is the project. With none found, the working
-directory is the project: ``orch submit`` creates ``orch.db`` there, and commands that only read say
-that there is no database and where they looked.
+``orch-logs/`` (scheduler logs, and TensorBoard event files in ``orch-logs/tb/``). Like git with
+``.git``, orch looks for ``orch.db`` in the working directory and then in each parent; the first one
+found is the project. With none found, the working directory is the project: ``orch submit`` creates
+``orch.db`` there, and commands that only read say that there is no database and where they looked.
 """
 
 from __future__ import annotations
@@ -16,11 +16,15 @@ from pathlib import Path
 DB_FILE = "orch.db"
 STORE_DIR = "orch-store"
 LOG_DIR = "orch-logs"
+TENSORBOARD_DIR = "tb"
+"""the log directory's folder of TensorBoard event files: one folder per experiment, one per run in it"""
 DEFAULT_DB_URL = f"sqlite:///{DB_FILE}"
 DEFAULT_STORE_URL = f"file://./{STORE_DIR}"
 DEFAULT_LOG_DIR = LOG_DIR
 
 SQLITE_PREFIX = "sqlite:///"
+OFF = frozenset({"0", "false", "no", "off"})
+"""values of a switch variable (ORCH_TENSORBOARD) that turn it off"""
 
 
 @dataclass(frozen=True)
@@ -32,6 +36,8 @@ class Settings:
     db_origin: str = "flag"
     """where db_url came from: "--db", "ORCH_DB_URL", "project" (an orch.db found walking up from the
     working directory) or "new" (no orch.db found: the working directory's, not created yet)"""
+    tensorboard: bool = True
+    """whether schedulers write TensorBoard event files (ORCH_TENSORBOARD=0 turns them off)"""
 
     @classmethod
     def resolve(
@@ -59,7 +65,13 @@ class Settings:
             ray_address=ray_address or os.environ.get("RAY_ADDRESS") or None,
             log_dir=log_dir.resolve(),
             db_origin=origin,
+            tensorboard=os.environ.get("ORCH_TENSORBOARD", "1").strip().lower() not in OFF,
         )
+
+    @property
+    def tensorboard_dir(self) -> Path | None:
+        """Where schedulers write TensorBoard event files, `<log dir>/tb`; None when they are off."""
+        return self.log_dir / TENSORBOARD_DIR if self.tensorboard else None
 
     @property
     def sqlite_path(self) -> Path | None:

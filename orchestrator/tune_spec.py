@@ -23,15 +23,15 @@ Every error names the file and the key (`SpecError`); nothing is written before 
 
 from __future__ import annotations
 
+import itertools
 import math
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from orchestrator.errors import SpecError
+from orchestrator.grid_keys import EVALUATE_KEYS, GridLimits
 from orchestrator.spec import (
     ALGORITHMS,
     NAME_RE,
@@ -45,19 +45,32 @@ from orchestrator.spec import (
     _unknown,
     recorded_config,
 )
+from workers import strict_yaml
+from workers.config import MAX_ITERATIONS, cross_key_problems, iteration_timesteps_of, iterations_of
 
 
-def _integer(lo: int | None = None) -> Any:
+def _integer(lo: int | None = None, hi: int | None = None, why: str = "") -> Any:
     def check(v: Any) -> int:
         if isinstance(v, float) and v.is_integer():
             v = int(v)
         if isinstance(v, bool) or not isinstance(v, int):
-            raise ValueError(f"expected an integer, got {v!r}")
+            raise ValueError(f"expected an integer, got {strict_yaml.quoted(v)}")
         if lo is not None and v < lo:
-            raise ValueError(f"must be >= {lo} (got {v!r})")
+            raise ValueError(f"must be >= {lo} (got {strict_yaml.quoted(v)})")
+        if hi is not None and v > hi:
+            reason = f": {why}" if why else ""
+            raise ValueError(f"must be <= {hi:,} (got {strict_yaml.quoted(v)}){reason}")
         return v
 
     return check
+
+
+MAX_SEED = 2**32 - 1
+"""Optuna's samplers seed numpy, which takes 32-bit seeds"""
+MAX_PARALLEL = 1024
+"""trials trained at once: each is a run with its own training job"""
+MAX_CORNERS = 4096
+"""corners of the search space checked against the cross-key limits (2^12: twelve searched keys)"""
 
 
 def _number() -> Any:
@@ -194,13 +207,17 @@ def parse_tune(
     *,
     base_dir: Path | None = None,
     available_algorithms: tuple[str, ...] | None = None,
+    limits: GridLimits | None = None,
 ) -> TuneSpec:
+    """A tune file, read as strictly as a grid file (no aliases, no key twice, bounded nesting) and
+    held to the same limits: every training key's range, the cross-key limits at every corner of the
+    search space, and the study's whole cost against `limits` (default `GridLimits.from_env()`; pass
+    `GridLimits.none()` to re-read a study already recorded)."""
+    limits = GridLimits.from_env() if limits is None else limits
     try:
-        raw = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
-        raise SpecError(path, None, f"malformed YAML{where}: {getattr(exc, 'problem', None) or ''}") from None
+        raw = strict_yaml.load(text)
+    except strict_yaml.StrictYAMLError as exc:
+        raise SpecError(path, None, f"malformed YAML: {exc}") from None
     if not isinstance(raw, dict):
         raise SpecError(path, None, "a tune file must be a mapping with name, search, validation, targets")
     _unknown(raw, TOP_KEYS, path, "")
@@ -225,7 +242,7 @@ def parse_tune(
 
     search = _parse_search(raw.get("search"), path, set(given))
     _check_algorithms(fixed, search, path, available_algorithms)
-    _check_batch_size(fixed, search, path)
+    largest = _check_corners(fixed, search, path)
 
     validation = _targets(raw.get("validation"), path, "validation", base_dir)
     targets = _targets(raw.get("targets"), path, "targets", base_dir)
@@ -248,7 +265,31 @@ def parse_tune(
     n_trials = _check(_integer(1), raw.get("n_trials"), path, "n_trials") if "n_trials" in raw else None
     if n_trials is None:
         raise SpecError(path, "n_trials", "missing: how many trials the study runs in all")
-    parallel = _check(_integer(1), raw.get("parallel", 1), path, "parallel")
+    limits.refuse(path, "n_trials", "the study's trials (each a run)", n_trials, "runs")
+    limits.refuse(
+        path,
+        "n_trials",
+        "the study's training env steps (n_trials x its largest trial's)",
+        n_trials * largest.train_steps,
+        "train_steps",
+    )
+    eval_steps = n_trials * (
+        largest.snapshots * len(validation) * objective.episodes * objective.steps_per_seed
+        + len(targets) * evaluate.episodes * evaluate.steps_per_seed
+    )
+    limits.refuse(
+        path,
+        "n_trials",
+        "the study's evaluation env steps (validation of every snapshot, held-out of the chosen)",
+        eval_steps,
+        "eval_steps",
+    )
+    parallel = _check(
+        _integer(1, MAX_PARALLEL, "each parallel trial is a training job"),
+        raw.get("parallel", 1),
+        path,
+        "parallel",
+    )
     sampler, sampler_seed = _parse_sampler(raw.get("sampler"), path)
     pruner, startup, warmup = _parse_pruner(raw.get("pruner"), path)
     return TuneSpec(
@@ -364,15 +405,46 @@ def _check_algorithms(
             )
 
 
-def _check_batch_size(fixed: Mapping[str, Any], search: tuple[Param, ...], path: str) -> None:
-    by_name = {p.name: p for p in search}
-    largest_batch = max(_values(by_name["batch_size"])) if "batch_size" in by_name else fixed["batch_size"]
-    if largest_batch is None:  # the minibatch is given in all (minibatch_size)
-        return
-    smallest_horizon = min(_values(by_name["horizon"])) if "horizon" in by_name else fixed["horizon"]
-    if largest_batch > smallest_horizon:
-        key = "search.batch_size" if "batch_size" in by_name else "train.batch_size"
-        raise SpecError(path, key, f"must be <= horizon ({largest_batch} > {smallest_horizon})")
+@dataclass(frozen=True)
+class TrialCost:
+    """The most one trial of a study can cost, over the corners of its search space."""
+
+    train_steps: int
+    snapshots: int
+
+
+def _corners(fixed: Mapping[str, Any], search: tuple[Param, ...]) -> Iterator[dict[str, Any]]:
+    """Every combination of each searched key's extremes (a categorical key's every choice) over the
+    fixed keys: the cross-key limits are monotone in each key, so a search space breaks one somewhere
+    only if it breaks it at a corner."""
+    names = [p.name for p in search]
+    options = [_values(p) for p in search]
+    for combo in itertools.product(*options):
+        yield {**fixed, **dict(zip(names, combo, strict=True))}
+
+
+def _check_corners(fixed: Mapping[str, Any], search: tuple[Param, ...], path: str) -> TrialCost:
+    """Refuse a search space with a corner the grid would refuse (batch_size > horizon, too many
+    samples or iterations per run, ...); the largest trial's env steps and snapshots."""
+    if math.prod(len(_values(p)) for p in search) > MAX_CORNERS:
+        raise SpecError(
+            path,
+            "search",
+            f"has more than {MAX_CORNERS:,} corners (extremes x choices) to check",
+            hint="search fewer keys or fewer choices at once",
+        )
+    searched = {p.name for p in search}
+    train_steps = snapshots = 0
+    for corner in _corners(fixed, search):
+        config = recorded_config(corner)
+        for key, problem in cross_key_problems(config):
+            at = ", ".join(f"{k}={param_label(corner[k])}" for k in sorted(searched))
+            where = f"search.{key}" if key in searched else f"train.{key}"
+            raise SpecError(path, where, f"{problem} at the search's corner {at}")
+        iterations = min(iterations_of(config), MAX_ITERATIONS)
+        train_steps = max(train_steps, iterations * iteration_timesteps_of(config))
+        snapshots = max(snapshots, math.ceil(iterations / config["snapshot_every"]))
+    return TrialCost(train_steps, snapshots)
 
 
 def _targets(raw: Any, path: str, key: str, base_dir: Path | None) -> tuple[str, ...]:
@@ -408,8 +480,13 @@ def _parse_objective(raw: Any, path: str) -> Objective:
     return Objective(
         metric=metric,
         threshold=threshold,
-        episodes=_check(_integer(1), raw.get("episodes", 4), path, "objective.episodes"),
-        steps_per_seed=_check(_integer(1), raw.get("steps_per_seed", 1000), path, "objective.steps_per_seed"),
+        episodes=_check(EVALUATE_KEYS["episodes"].check, raw.get("episodes", 4), path, "objective.episodes"),
+        steps_per_seed=_check(
+            EVALUATE_KEYS["steps_per_seed"].check,
+            raw.get("steps_per_seed", 1000),
+            path,
+            "objective.steps_per_seed",
+        ),
         deterministic=deterministic,
     )
 
@@ -425,7 +502,8 @@ def _parse_sampler(raw: Any, path: str) -> tuple[str, int]:
     kind = raw.get("type", "tpe")
     if kind not in SAMPLERS:
         raise SpecError(path, "sampler.type", f"must be one of {', '.join(SAMPLERS)} (got {kind!r})")
-    return kind, _check(_integer(0), raw.get("seed", 0), path, "sampler.seed")
+    seed = _check(_integer(0, MAX_SEED, "numpy takes 32-bit seeds"), raw.get("seed", 0), path, "sampler.seed")
+    return kind, seed
 
 
 def _parse_pruner(raw: Any, path: str) -> tuple[str, int, int]:
@@ -439,8 +517,18 @@ def _parse_pruner(raw: Any, path: str) -> tuple[str, int, int]:
     kind = raw.get("type", "median")
     if kind not in PRUNERS:
         raise SpecError(path, "pruner.type", f"must be one of {', '.join(PRUNERS)} (got {kind!r})")
-    startup = _check(_integer(0), raw.get("n_startup_trials", 2), path, "pruner.n_startup_trials")
-    warmup = _check(_integer(0), raw.get("n_warmup_steps", 0), path, "pruner.n_warmup_steps")
+    startup = _check(
+        _integer(0, GridLimits().runs, "no study has more trials"),
+        raw.get("n_startup_trials", 2),
+        path,
+        "pruner.n_startup_trials",
+    )
+    warmup = _check(
+        _integer(0, MAX_ITERATIONS, "no run has more iterations"),
+        raw.get("n_warmup_steps", 0),
+        path,
+        "pruner.n_warmup_steps",
+    )
     return kind, startup, warmup
 
 

@@ -16,7 +16,6 @@ scheduler continues the study: a trial is never asked twice, and `n_trials` coun
 
 from __future__ import annotations
 
-import functools
 import json
 import logging
 import math
@@ -31,52 +30,49 @@ from db.models import PROTOCOL, Experiment, Run, RunStatus, TuningStudy, TuningT
 from db.selection import SnapshotReturns, run_snapshot_returns
 from db.session import Database
 from orchestrator.errors import SpecError
+from orchestrator.grid_keys import GridLimits
 from orchestrator.selecting_jobs import HELDOUT
 from orchestrator.selection import choose, validation_score
 from orchestrator.spec import EvaluateSpec, GridSpec, run_key
-from orchestrator.tune_spec import CategoricalParam, FloatParam, IntParam, TuneSpec, parse_tune
+from orchestrator.study_storage import import_optuna, storage_for
+from orchestrator.tune_spec import MAX_SEED, CategoricalParam, FloatParam, IntParam, TuneSpec, parse_tune
 
 log = logging.getLogger("orch.tuning")
 
 SYNC_EVERY_S = 10.0
 """how often the tuner looks at the study with nothing new (every result makes it look at the next tick):
 for a finished run whose last evaluations failed, and the held-out step, to go on after STALL_S"""
+ASKS_PER_SYNC = 64
+"""rounds of asking and telling in one sync at most (see `Tuner.sync`)"""
 STALL_S = 600.0
 """how long a finished run may wait for its last validation results (or the study for its held-out ones)
 before the tuner goes on with what it has: an evaluation that failed is not waited for forever"""
 
 
-@functools.cache  # its verbosity is set once: setting it clears the logging module's caches
-def import_optuna() -> Any:
-    import optuna
+def make_sampler(spec: TuneSpec, asked: int) -> Any:
+    """The tune file's sampler for a study that has `asked` trials already.
 
-    optuna.logging.set_verbosity(optuna.logging.WARNING)
-    return optuna
-
-
-def storage_for(db_url: str) -> Any:
-    """Optuna's RDB storage on the experiment database (its tables sit beside ours)."""
+    A seeded sampler draws the same sequence every time it is built, so a resumed study would repeat
+    its first trials' parameters: it is seeded with `seed + asked` instead (the file's seed itself for a
+    new study, so a study is reproducible from its file)."""
     optuna = import_optuna()
-    kwargs: dict[str, Any] = {}
-    if db_url.startswith("sqlite"):
-        kwargs = {"connect_args": {"timeout": 30}}
-    return optuna.storages.RDBStorage(db_url, engine_kwargs=kwargs)
+    seed = (spec.sampler_seed + asked) % (MAX_SEED + 1)
+    if spec.sampler == "tpe":
+        return optuna.samplers.TPESampler(seed=seed)
+    return optuna.samplers.RandomSampler(seed=seed)
 
 
 def open_study(spec: TuneSpec, storage: Any) -> Any:
     """The study (created if new) with the sampler and pruner the tune file asks for."""
     optuna = import_optuna()
-    if spec.sampler == "tpe":
-        sampler = optuna.samplers.TPESampler(seed=spec.sampler_seed)
-    else:
-        sampler = optuna.samplers.RandomSampler(seed=spec.sampler_seed)
+    sampler = make_sampler(spec, 0)
     if spec.pruner == "median":
         pruner = optuna.pruners.MedianPruner(
             n_startup_trials=spec.pruner_startup_trials, n_warmup_steps=spec.pruner_warmup_steps
         )
     else:
         pruner = optuna.pruners.NopPruner()
-    return optuna.create_study(
+    study = optuna.create_study(
         study_name=spec.name,
         storage=storage,
         direction="maximize",
@@ -84,6 +80,10 @@ def open_study(spec: TuneSpec, storage: Any) -> Any:
         pruner=pruner,
         load_if_exists=True,
     )
+    asked = len(study.get_trials(deepcopy=False))
+    if asked:
+        study.sampler = make_sampler(spec, asked)
+    return study
 
 
 def suggest(trial: Any, spec: TuneSpec) -> dict[str, Any]:
@@ -135,6 +135,16 @@ def record_tune(db: Database, spec: TuneSpec) -> TuneOutcome:
                 f"study {spec.name!r} exists with another tune file",
                 hint=f"use a new name, or `orch resume {spec.name}` to continue it",
             )
+    # Optuna's study first: what can fail in building it fails before any row of ours is written.
+    optuna_study = open_study(spec, storage_for(db.url))
+    if exp is None and optuna_study.get_trials(deepcopy=False):
+        raise SpecError(
+            spec.path,
+            "name",
+            f"this database holds an Optuna study {spec.name!r} with trials but no experiment of that name",
+            hint=f"use a new name, or remove it with `optuna delete-study --study-name {spec.name} "
+            "--storage ORCH_DB_URL`",
+        )
     grid = GridSpec(
         path=spec.path,
         name=spec.name,
@@ -144,14 +154,13 @@ def record_tune(db: Database, spec: TuneSpec) -> TuneOutcome:
         evaluate=validation_protocol(spec),
         description=spec.description,
     )
-    outcome = record_grid(db, grid)
+    outcome = record_grid(db, grid, study=True)
     with db.session() as s:
         exp_id = s.scalar(select(Experiment.id).where(Experiment.name == spec.name))
         assert exp_id is not None
         if s.get(TuningStudy, exp_id) is None:
             s.add(TuningStudy(experiment_id=exp_id, study_name=spec.name, spec_yaml=spec.spec_yaml))
-    study = open_study(spec, storage_for(db.url))
-    return TuneOutcome(spec.name, outcome.created, len(study.trials))
+    return TuneOutcome(spec.name, outcome.created, len(optuna_study.get_trials(deepcopy=False)))
 
 
 def load_study_spec(db: Database, experiment: str) -> TuneSpec | None:
@@ -162,7 +171,7 @@ def load_study_spec(db: Database, experiment: str) -> TuneSpec | None:
             .join(Experiment, Experiment.id == TuningStudy.experiment_id)
             .where(Experiment.name == experiment)
         ).first()
-    return None if row is None else parse_tune(row[0], f"<study {experiment}>")
+    return None if row is None else parse_tune(row[0], f"<study {experiment}>", limits=GridLimits.none())
 
 
 def trial_value(snaps: list[SnapshotReturns], spec: TuneSpec) -> tuple[float, int] | None:
@@ -242,7 +251,10 @@ class Tuner:
         if self._done:
             return
         trials = self.study.get_trials(deepcopy=False)
-        for _ in range(self.spec.n_trials + 1):  # a new trial may reuse a finished run: advance it too
+        # A new trial may reuse a finished run: advance it too. At most ASKS_PER_SYNC rounds, so that a
+        # space of few configurations, whose every new trial is told at once, still hands the
+        # scheduler its loop back (cancel, heartbeats) between syncs.
+        for _ in range(min(self.spec.n_trials, ASKS_PER_SYNC) + 1):
             statuses, told = self._advance_all(ctl, trials)
             if told:
                 trials = self.study.get_trials(deepcopy=False)
@@ -310,23 +322,32 @@ class Tuner:
         return bool(trial.should_prune())
 
     def _fill(self, ctl: Any, trials: list[Any], statuses: dict[int, RunStatus]) -> bool:
-        """Ask for trials while fewer than `parallel` runs train; whether any was asked.
+        """Ask for trials while fewer than `parallel` trials wait on training; whether any was asked.
 
+        A trial counts while its run is pending or running, also when it shares that run with another
+        trial (it sampled the same configuration): so the study never has more than `parallel` trials
+        waiting on training, whatever the sampler repeats. A trial whose configuration finished
+        training before ends the asking, so that `sync` tells it before asking for more.
         `trials` and `statuses` (the running trials' runs) are as `_advance_all` left them."""
         optuna = import_optuna()
         mapping = self._mapping()
         asked = [t for t in trials if t.state != optuna.trial.TrialState.WAITING]
-        live_runs = {mapping[t.number] for t in asked if t.state == optuna.trial.TrialState.RUNNING}
-        active = {r for r in live_runs if statuses.get(r) in (RunStatus.PENDING, RunStatus.RUNNING)}
+        training = (RunStatus.PENDING, RunStatus.RUNNING)
+        waiting = sum(
+            1
+            for t in asked
+            if t.state == optuna.trial.TrialState.RUNNING and statuses.get(mapping[t.number]) in training
+        )
         count = len(asked)
-        while count < self.spec.n_trials and len(active) < self.spec.parallel:
+        while count < self.spec.n_trials and waiting < self.spec.parallel:
             trial = self.study.ask()
             count += 1
             params = suggest(trial, self.spec)
             run_id = self._run_for(ctl, trial.number, params)
-            if self._runs({run_id}).get(run_id) in (RunStatus.PENDING, RunStatus.RUNNING):
-                active.add(run_id)  # (a configuration trained before gives its finished run)
             log.info("trial %d: %s", trial.number, json.dumps(params, default=str))
+            if self._runs({run_id}).get(run_id) not in training:
+                break  # a configuration trained before: its finished run tells the trial
+            waiting += 1
         return count > len(asked)
 
     def _run_for(self, ctl: Any, number: int, params: Mapping[str, Any]) -> int:

@@ -16,6 +16,7 @@ from db.models import Experiment, TuningStudy, TuningTrial
 from db.selection import run_snapshot_returns
 from db.session import Database
 from orchestrator.analysis import Correlation, rank_correlation
+from orchestrator.grid_keys import GridLimits
 from orchestrator.selecting_jobs import HELDOUT
 from orchestrator.tune_spec import param_label, parse_tune
 
@@ -82,8 +83,8 @@ def study_data(db: Database, experiment: str) -> StudyData | None:
                 )
             ).all()
         )
-    spec = parse_tune(study_row.spec_yaml, f"<study {experiment}>")
-    from orchestrator.tuning import import_optuna, storage_for
+    spec = parse_tune(study_row.spec_yaml, f"<study {experiment}>", limits=GridLimits.none())
+    from orchestrator.study_storage import import_optuna, storage_for
 
     optuna = import_optuna()
     study = optuna.load_study(study_name=spec.name, storage=storage_for(db.url))

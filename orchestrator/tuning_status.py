@@ -9,8 +9,9 @@ from sqlalchemy import select
 
 from db.models import Experiment, ExperimentStatus, TuningStudy
 from db.session import Database
+from orchestrator.grid_keys import GridLimits
+from orchestrator.study_storage import import_optuna, storage_for
 from orchestrator.tune_spec import param_label, parse_tune
-from orchestrator.tuning import import_optuna, storage_for
 
 
 def resume_study(db: Database, experiment: str) -> bool:
@@ -70,10 +71,15 @@ def study_summary(db: Database, experiment: str) -> StudySummary | None:
         ).first()
     if row is None:
         return None
-    spec = parse_tune(row[0], f"<study {experiment}>")
+    spec = parse_tune(row[0], f"<study {experiment}>", limits=GridLimits.none())
     optuna = import_optuna()
     state = optuna.trial.TrialState
-    trials = optuna.load_study(study_name=spec.name, storage=storage_for(db.url)).get_trials(deepcopy=False)
+    try:
+        trials = optuna.load_study(study_name=spec.name, storage=storage_for(db.url)).get_trials(
+            deepcopy=False
+        )
+    except KeyError:  # the experiment's rows without Optuna's (a tune that failed half-way): no trials
+        trials = []
     complete = [t for t in trials if t.state == state.COMPLETE]
     best = max(complete, key=lambda t: (t.value, -t.number)) if complete else None
     return StudySummary(

@@ -164,6 +164,7 @@ BAD = [
     ("{experiment: src, run: {clip: 0.2, seed: 0}, role: adversary}", "init_from.role", "protagonist"),
     ("{experiment: src, run: {clip: 0.2, seed: 0}, iteration: first}", "init_from.iteration", "last"),
     ("{experiment: src, run: {lr_typo: 1}}", "init_from.run.lr_typo", "not a training key"),
+    ("{experiment: src}", "init_from.run", "has 4 runs, not one"),  # no run: on a source of several
 ]
 
 

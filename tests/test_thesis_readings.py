@@ -165,9 +165,9 @@ def test_a_grid_gives_the_minibatch_in_all_or_per_env() -> None:
     (per_env,) = parse_grid(GRID.format(extra="  batch_size: 32\n"), "g.yaml").runs
     assert "minibatch_size" not in per_env.config and minibatch_of(per_env.config) == 512
     assert per_env.key != run.key  # the same arithmetic, two ways of saying it: two runs
-    with pytest.raises(SpecError, match="train.minibatch_size.*batch_size"):
+    with pytest.raises(SpecError, match=r"train\.minibatch_size.*batch_size"):
         parse_grid(GRID.format(extra="  batch_size: 64\n  minibatch_size: 512\n"), "g.yaml")
-    with pytest.raises(SpecError, match="train.minibatch_size.*num_envs x horizon"):
+    with pytest.raises(SpecError, match=r"train\.minibatch_size.*num_envs x horizon"):
         parse_grid(GRID.format(extra="  minibatch_size: 40000\n"), "g.yaml")
 
 
@@ -177,7 +177,9 @@ def _dry_run(tmp_path: Path, grid: str) -> dict[str, object]:
     path = tmp_path / "g.yaml"
     path.write_text(grid)
     result = CliRunner().invoke(
-        app, ["submit", str(path), "--dry-run", "--json"], env={"ORCH_DB_URL": f"sqlite:///{tmp_path / 'x.db'}"}
+        app,
+        ["submit", str(path), "--dry-run", "--json"],
+        env={"ORCH_DB_URL": f"sqlite:///{tmp_path / 'x.db'}"},
     )
     assert result.exit_code == 0, result.output
     return json.loads(result.stdout)
@@ -207,7 +209,9 @@ def test_a_budget_of_protagonist_steps_gives_the_thesis_s_iterations() -> None:
     assert TrainConfig(**thesis, timesteps_counted="protagonist").iterations == 916
     assert TrainConfig(**{**thesis, "algorithm": "ppo"}).iterations == 916
     (rarl,) = parse_grid(
-        GRID.format(extra="  algorithm: acc-rarl\n  total_timesteps: 30_000_000\n  timesteps_counted: protagonist\n"),
+        GRID.format(
+            extra="  algorithm: acc-rarl\n  total_timesteps: 30_000_000\n  timesteps_counted: protagonist\n"
+        ),
         "g.yaml",
     ).runs
     assert rarl.total_iterations == 916
@@ -233,7 +237,11 @@ def test_the_adversary_pushes_the_body_named(body: str) -> None:
     env.reset(seed=0)
     env.step(np.array([0.0, 0.0, 0.0, 1.0, -1.0]))
     data = env.unwrapped.data
-    pushed = {env.unwrapped.model.body(i).name for i in range(env.unwrapped.model.nbody) if data.xfrc_applied[i].any()}
+    pushed = {
+        env.unwrapped.model.body(i).name
+        for i in range(env.unwrapped.model.nbody)
+        if data.xfrc_applied[i].any()
+    }
     assert pushed == {body}
     assert data.xfrc_applied[env.unwrapped.model.body(body).id, [0, 2]].tolist() == [5.0, -5.0]
 
@@ -255,7 +263,7 @@ def test_the_fast_path_pushes_the_torso_as_gymnasium_does() -> None:
 
 
 def test_an_unknown_body_is_refused_by_the_grid_and_by_make() -> None:
-    with pytest.raises(SpecError, match="train.adversary_body.*torso, thigh, leg, foot"):
+    with pytest.raises(SpecError, match=r"train\.adversary_body.*torso, thigh, leg, foot"):
         parse_grid(GRID.format(extra="  algorithm: acc-rarl\n  adversary_body: head\n"), "g.yaml")
     with pytest.raises(EnvParamError, match="adversary_body"):
         make("hopper", adversary=True, adversary_body="head")
@@ -292,7 +300,7 @@ def test_a_target_s_time_limit_ends_evaluation_episodes(tmp_path: Path) -> None:
 
 
 def test_the_time_limit_is_given_once() -> None:
-    with pytest.raises(SpecError, match="train.max_episode_steps.*time limit of its own"):
+    with pytest.raises(SpecError, match=r"train\.max_episode_steps.*time limit of its own"):
         parse_grid(
             GRID.format(extra="  max_episode_steps: 2048\n").replace(
                 "source: hopper", "source: hopper?max_episode_steps=1000"

@@ -475,7 +475,10 @@ def recorded_config(config: Mapping[str, Any]) -> dict[str, Any]:
     config = dict(config)
     if config["algorithm"] == "ppo":
         config.update(_defaults(RARL_ONLY_KEYS))
-    if _given(config, "minibatch_size") is not None and config["batch_size"] == _defaults(("batch_size",))["batch_size"]:
+    if (
+        _given(config, "minibatch_size") is not None
+        and config["batch_size"] == _defaults(("batch_size",))["batch_size"]
+    ):
         config["batch_size"] = None  # the minibatch is given in all: batch_size per env is not
     return without_added_defaults(config)
 
@@ -516,7 +519,9 @@ def cross_key_problems(config: Mapping[str, Any]) -> list[tuple[str, str]]:
                 f"{config['horizon']}): a minibatch is part of one rollout",
             )
         )
-    if _given(config, "max_episode_steps") is not None and "max_episode_steps=" in str(config.get("source", "")):
+    if _given(config, "max_episode_steps") is not None and "max_episode_steps=" in str(
+        config.get("source", "")
+    ):
         problems.append(
             (
                 "max_episode_steps",

@@ -9,6 +9,7 @@ policy's mean action clipped to the action bounds, until the episode ends or `st
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import subprocess
@@ -16,12 +17,19 @@ import sys
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 from workers.envs.render import BACKENDS, NO_GL_EXIT, NO_GL_HINT, NoGLBackendError
 
 FORMATS = (".mp4", ".gif")
+WRITE_FAILED_EXIT = 4
+"""the rendering child's exit code when the video could not be written (its one-line reason on stderr)"""
 FPS = 30
 """frames per second aimed at; frames are every k-th env step so that the video plays in real time"""
+
+
+class VideoWriteError(OSError):
+    """The video could not be written (a full disk, a path that cannot be a file): nothing was left."""
 
 
 @dataclass(frozen=True)
@@ -80,6 +88,9 @@ def render_video(
         proc = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
         if proc.returncode == 0:
             return Video(**json.loads(proc.stdout.strip().splitlines()[-1]))
+        if proc.returncode == WRITE_FAILED_EXIT:
+            lines = proc.stderr.strip().splitlines()
+            raise VideoWriteError(lines[-1] if lines else f"cannot write {out}")
         if proc.returncode != NO_GL_EXIT:
             raise RuntimeError(f"rendering failed with MUJOCO_GL={backend}: {proc.stderr.strip()[-2000:]}")
         tried.append(backend)
@@ -106,7 +117,6 @@ def _caption(frame, lines: Sequence[str]):  # type: ignore[no-untyped-def]
 
 
 def _rollout(args: dict) -> Video:  # type: ignore[type-arg]
-    import imageio.v2 as imageio
     import mujoco
     import numpy as np
 
@@ -150,16 +160,7 @@ def _rollout(args: dict) -> Video:  # type: ignore[type-arg]
             frame()
     renderer.close()
     env.close()
-    if out.suffix.lower() == ".gif":
-        images = [_caption(f, []) for f in frames]
-        images[0].save(
-            out, save_all=True, append_images=images[1:], duration=round(1000 / fps), loop=0, optimize=False
-        )
-    else:
-        # libx264 needs even sizes; macro_block_size=1 keeps ours as they are
-        with imageio.get_writer(out, fps=fps, codec="libx264", macro_block_size=1, quality=7) as writer:
-            for f in frames:
-                writer.append_data(f)
+    write_frames(frames, out, fps)
     return Video(
         path=str(out),
         frames=len(frames),
@@ -173,6 +174,50 @@ def _rollout(args: dict) -> Video:  # type: ignore[type-arg]
     )
 
 
+def write_frames(frames: Sequence[Any], out: Path, fps: float) -> None:
+    """Write `frames` (RGB arrays) to `out` as its suffix says, whole or not at all.
+
+    They go to a temporary file beside `out`, which is read back (every frame must be there) and only
+    then renamed to `out`, so a full disk or a killed process never leaves a file that looks written.
+    Raises VideoWriteError with the reason; the temporary file is removed.
+    """
+    import imageio.v2 as imageio
+
+    tmp = out.with_name(f".{out.stem}.{os.getpid()}.partial{out.suffix}")
+    try:
+        if out.suffix.lower() == ".gif":
+            images = [_caption(f, []) for f in frames]
+            images[0].save(
+                tmp,
+                save_all=True,
+                append_images=images[1:],
+                duration=round(1000 / fps),
+                loop=0,
+                optimize=False,
+            )
+            from PIL import Image
+
+            with Image.open(tmp) as written:
+                found = written.n_frames
+        else:
+            # libx264 needs even sizes; macro_block_size=1 keeps ours as they are
+            with imageio.get_writer(tmp, fps=fps, codec="libx264", macro_block_size=1, quality=7) as writer:
+                for f in frames:
+                    writer.append_data(f)
+            with imageio.get_reader(tmp) as reader:
+                found = reader.count_frames()
+        if found != len(frames):
+            raise VideoWriteError(f"cannot write {out}: {found} of its {len(frames)} frames read back")
+        os.replace(tmp, out)
+    except Exception as exc:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        if isinstance(exc, VideoWriteError):
+            raise
+        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc).splitlines()[0]
+        raise VideoWriteError(f"cannot write {out}: {reason}") from exc
+
+
 def main(argv: Sequence[str]) -> int:
     """Child-process entry: `python -m workers.video ARGS_JSON`; prints the Video as JSON."""
     args = json.loads(argv[0])
@@ -183,7 +228,12 @@ def main(argv: Sequence[str]) -> int:
     except Exception as e:  # any failure to get a GL context means "try the next backend"
         print(f"MUJOCO_GL={os.environ.get('MUJOCO_GL')}: {e}", file=sys.stderr)
         return NO_GL_EXIT
-    print(json.dumps(asdict(_rollout(args))))
+    try:
+        video = _rollout(args)
+    except VideoWriteError as exc:
+        print(str(exc), file=sys.stderr)
+        return WRITE_FAILED_EXIT
+    print(json.dumps(asdict(video)))
     return 0
 
 

@@ -83,6 +83,12 @@ def existing_database(settings: Settings) -> Database:
             else "check the URL"
         )
         raise BadInputError(f"no database at {settings.where()}", hint=hint)
+    path = settings.sqlite_path
+    if path is not None and path.stat().st_size == 0:  # opening it would write SQLite's header into it
+        raise BadInputError(
+            f"{path} is an empty file, not an orch database",
+            hint="remove it, or point --db / $ORCH_DB_URL at the project's orch.db",
+        )
     return Database(settings.db_url, create=False)
 
 

@@ -74,6 +74,10 @@ def submit_command(
         _dry_run(spec, settings, notes, json_output=json_output)
         return
     cluster = _cluster(address, settings, wait=wait)  # before anything is written
+    if cluster is None:  # a cluster's scheduler checks the store where its runs train
+        from db.store import SnapshotStore
+
+        SnapshotStore(settings.store_url).check_writable()
 
     from orchestrator.experiments import check_inits, record_grid
 
@@ -368,6 +372,10 @@ def resume_command(
     with naming_experiment(database, settings, experiment):
         _refuse_if_running(database, experiment)
     cluster = _cluster(address, settings, wait=wait)  # before anything is written
+    if cluster is None:  # a cluster's scheduler checks the store where its runs train
+        from db.store import SnapshotStore
+
+        SnapshotStore(settings.store_url).check_writable()
     console = out_console()
     for run_id in run:
         retrain = retrain_run(database, experiment, run_id, SnapshotStore(settings.store_url).verify)

@@ -43,12 +43,14 @@ def render_command(
     """A snapshot's deterministic rollout as a video, with the target and the return in each frame."""
     from db.results import find_snapshot
     from workers.envs.render import NoGLBackendError
-    from workers.video import FORMATS, render_video
+    from workers.video import FORMATS, VideoWriteError, render_video
 
     if output.suffix.lower() not in FORMATS:
         raise BadInputError(f"cannot write {output.name!r}: not a video file", hint="end it in .mp4 or .gif")
     if not output.parent.is_dir():
         raise BadInputError(f"cannot write {output}: no directory {output.parent}")
+    if output.is_dir():
+        raise BadInputError(f"cannot write {output}: it is a directory", hint="name a file in it")
     settings = settings_from(db, store)
     database = existing_database(settings)
     try:
@@ -73,6 +75,8 @@ def render_command(
         )
     except NoGLBackendError as exc:
         raise RenderError(str(exc)) from None
+    except VideoWriteError as exc:
+        raise RenderError(str(exc), hint="check the disk's free space and the path") from None
     ended = ", episode ended" if video.ended else ""
     out_console().print(
         f"{ref.run_key} iteration {ref.iteration} on [bold]{target}[/]: return {video.episode_return:.1f} "

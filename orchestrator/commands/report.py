@@ -16,6 +16,7 @@ from orchestrator.commands.common import (
     shows_errors,
 )
 from orchestrator.errors import BadInputError
+from orchestrator.files import write_whole
 
 X_HELP = (
     "x-axis of learning curves and buffer plots: iteration, steps (env steps) or time (training wall time)."
@@ -104,8 +105,5 @@ def report_command(
         results, threshold=threshold, reps=reps, x=x, table_options=options, extras=extras, **kwargs
     )
     path = output or Path(f"{'+'.join(experiments)}-report.html")
-    try:
-        path.write_text(page, encoding="utf-8")
-    except OSError as exc:
-        raise BadInputError(f"cannot write {path}: {exc.strerror or exc}") from None
+    write_whole(path, page.encode("utf-8"))
     out_console().print(f"report on [bold]{results.name}[/] written to {path} ({len(page) / 1e6:.1f} MB)")

@@ -10,6 +10,7 @@ from rich.table import Table
 from orchestrator.commands.common import (
     DbOption,
     StoreOption,
+    err_console,
     existing_database,
     out_console,
     print_json,
@@ -96,7 +97,22 @@ def select_command(
             hint=f"known experiments: {', '.join(names) or 'none'} (`orch status`)",
         )
     with database.session() as s:
-        protocol = EvaluateSpec.from_json(selection_buffer(s, experiment, ()).evaluate_json)
+        buffer = selection_buffer(s, experiment, ())
+    protocol = EvaluateSpec.from_json(buffer.evaluate_json)
+    if not buffer.snapshots:
+        raise BadInputError(
+            f"experiment {experiment!r} has no snapshots to choose from yet",
+            hint=f"`orch status {experiment}` shows its training",
+        )
+    unfinished = [r for r in buffer.runs if r.status in ("pending", "running")]
+    partial = (
+        f"experiment {experiment!r} is still training ({len(unfinished)} of {len(buffer.runs)} runs "
+        "unfinished): this chooses among the snapshots so far, and each run's 'last' is its newest yet"
+        if unfinished
+        else None
+    )
+    if partial:
+        err_console().print(f"[yellow]warning:[/] {partial}", markup=True, highlight=False)
     threshold = protocol.threshold
     if by == "threshold_area" and threshold is None:
         raise BadInputError(
@@ -104,7 +120,7 @@ def select_command(
             hint="add evaluate.threshold to its grid and submit it again, or use --by best",
         )
 
-    from orchestrator.selecting_jobs import Budgets, buffers, ensure_evaluations
+    from orchestrator.selecting_jobs import Budgets, buffers, ensure_evaluations, left_out
 
     budgets = Budgets.of(protocol, episodes)
     ensure_evaluations(
@@ -112,10 +128,18 @@ def select_command(
     )
     full, val = buffers(database, experiment, validation_names, target_names, budgets)
     report = build_selection(full, val, validation_names, target_names, by=by, threshold=threshold)
+    excluded = left_out(database, experiment, validation_names, target_names, budgets)
     if json_output:
-        print_json(report.to_dict())
+        print_json({**report.to_dict(), "left_out": [x.to_dict() for x in excluded], "partial": partial})
         return
     _print(report)
+    for x in excluded:
+        err_console().print(
+            f"left out: snapshot {x.snapshot_id} (run {x.run_id}, iteration {x.iteration}) on {x.target}: "
+            f"{x.reason}",
+            markup=False,
+            highlight=False,
+        )
 
 
 def _fmt(x: float) -> str:

@@ -13,15 +13,24 @@ class Control:
     (`picked_up`: look for new runs and evaluation requests; `stop_due`: apply stop requests)."""
 
     def __init__(
-        self, recorder: Recorder, *, picked_up: Callable[[], None], stop_due: Callable[[], None]
+        self,
+        recorder: Recorder,
+        *,
+        picked_up: Callable[[], None],
+        stop_due: Callable[[], None],
+        label: Callable[[int], str] | None = None,
     ) -> None:
         self._recorder = recorder
         self._picked_up = picked_up
         self._stop_due = stop_due
+        self._label = label or (lambda run_id: f"run {run_id}")
 
     @property
     def experiment(self) -> str:
         return self._recorder.name
+
+    def run_label(self, run_id: int) -> str:
+        return self._label(run_id)
 
     def add_runs(self, configs: Sequence[Mapping[str, object]]) -> list[int]:
         ids = self._recorder.add_runs(configs)

@@ -3,7 +3,8 @@
 A hook changes the experiment only through the `SchedulerControl` it is handed, whose calls the
 scheduler's recorder carries out, so the scheduler stays the only writer of the database (which SQLite
 needs). The scheduler keeps running while any hook says it has more work (`finished()` is False), even
-with no job in flight.
+with no job in flight. A hook may also only watch what is recorded: `orchestrator.scheduler.tensorboard`
+writes it as TensorBoard event files.
 """
 
 from __future__ import annotations
@@ -31,6 +32,22 @@ class EvaluationRecord:
     mean_return: float | None
     request_id: int | None
     """the evaluation request it answers; None for the experiment's own protocol"""
+    timesteps: int | None = None
+    """the snapshot's env steps"""
+
+
+@dataclass(frozen=True)
+class IterationRecord:
+    """One phase of a training iteration, as committed to `train_metrics`."""
+
+    run_id: int
+    iteration: int
+    phase: str
+    """"protagonist", or "adversary" for the RARL family's adversary update"""
+    timesteps: int
+    """env steps trained so far"""
+    metrics: Mapping[str, float | None]
+    """every metric recorded (the columns and `extra_json`): None where it is not finite"""
 
 
 class SchedulerControl(Protocol):
@@ -38,6 +55,10 @@ class SchedulerControl(Protocol):
 
     @property
     def experiment(self) -> str: ...
+
+    def run_label(self, run_id: int) -> str:
+        """The run as the scheduler shows it: its configuration's label and seed ("ppo clip=0.1 seed=0")."""
+        ...
 
     def add_runs(self, configs: Sequence[Mapping[str, object]]) -> list[int]:
         """Add runs (training configs, missing keys at their defaults) to the experiment: their ids, in
@@ -71,6 +92,11 @@ class SchedulerHook(Protocol):
         """After an evaluation row (and its episodes) is committed."""
         ...
 
+    def on_iterations(self, ctl: SchedulerControl, records: Sequence[IterationRecord]) -> None:
+        """After a training result's iterations (their metrics and snapshots) are committed. Optional:
+        a hook without it is not called."""
+        ...
+
     def on_run_ended(self, ctl: SchedulerControl, run_id: int, status: str) -> None:
         """After a run is marked finished, failed, pruned or cancelled."""
         ...
@@ -85,6 +111,11 @@ class SchedulerHook(Protocol):
         """Whether the hook has no more work: the scheduler ends once every hook has and no job runs."""
         ...
 
+    def on_stop(self, ctl: SchedulerControl) -> None:
+        """After the scheduler's last pass, however it ends (finished, cancelled, interrupted, or on an
+        error): release what the hook holds. Optional: a hook without it is not called."""
+        ...
+
 
 class BaseHook:
     """A hook that does nothing: subclass it and override what you need."""
@@ -95,6 +126,9 @@ class BaseHook:
     def on_evaluation(self, ctl: SchedulerControl, record: EvaluationRecord) -> None:
         pass
 
+    def on_iterations(self, ctl: SchedulerControl, records: Sequence[IterationRecord]) -> None:
+        pass
+
     def on_run_ended(self, ctl: SchedulerControl, run_id: int, status: str) -> None:
         pass
 
@@ -103,3 +137,6 @@ class BaseHook:
 
     def finished(self) -> bool:
         return True
+
+    def on_stop(self, ctl: SchedulerControl) -> None:
+        pass

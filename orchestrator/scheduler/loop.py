@@ -36,7 +36,8 @@ from orchestrator.scheduler.display import Display, LogDisplay
 from orchestrator.scheduler.evalqueue import EvalBatch, Queue
 from orchestrator.scheduler.hooks import SchedulerHook
 from orchestrator.scheduler.recorder import Recorder, RunStart
-from orchestrator.scheduler.rows import FinishedBatch
+from orchestrator.scheduler.registry import standard_hooks
+from orchestrator.scheduler.rows import FinishedBatch, iteration_records
 from orchestrator.scheduler.slots import SlotLimits, plan_slots, slot_limits
 from orchestrator.settings import Settings
 from orchestrator.spec import EvaluateSpec
@@ -104,8 +105,16 @@ class Scheduler:
         self.train_cpus = train_cpus
         self.backend: Backend = backend or RayBackend(settings.ray_address, train_cpus=train_cpus)
         self.recorder = reconnecting(Recorder(db, experiment, log_path=log_path))  # survives a DB restart
-        self.hooks = list(hooks)
-        self.control = Control(self.recorder, picked_up=self._poll, stop_due=self._stop_due)
+        self.hooks = [*hooks, *standard_hooks(settings, experiment)]
+        # on_iterations and on_stop came after the first hooks: one without them is not called
+        self._iteration_hooks = [h for h in self.hooks if hasattr(h, "on_iterations")]
+        self._stop_hooks = [h for h in self.hooks if hasattr(h, "on_stop")]
+        self.control = Control(
+            self.recorder,
+            picked_up=self._poll,
+            stop_due=self._stop_due,
+            label=lambda run_id: self.labels.get(run_id, f"run {run_id}"),
+        )
         self.training: dict[Future[list[IterationResult]], TrainingJob] = {}
         self.evaluating: dict[Future[list[SnapshotEvaluation]], EvalJob] = {}
         self.queue = Queue()
@@ -149,6 +158,17 @@ class Scheduler:
         self._evals_expected = counts.expected
         self._show_evaluations()
 
+    def _store_problem(self) -> str | None:
+        """Why the snapshot store cannot take this experiment's snapshots; None when it can."""
+        from db.objectfs import StoreError
+        from db.store import SnapshotStore
+
+        try:
+            SnapshotStore(self.settings.store_url).check_writable()
+        except StoreError as exc:
+            return str(exc)
+        return None
+
     def _protocol(self) -> Budget:
         e = self.evaluate
         return Budget(e.episodes, e.steps_per_seed, e.deterministic, PROTOCOL)
@@ -168,8 +188,13 @@ class Scheduler:
             raise
         finally:
             self.recorder.stop_heartbeat()
+            for hook in self._stop_hooks:
+                hook.on_stop(self.control)
 
     def _run(self) -> str:
+        if self.pending_runs and (unwritable := self._store_problem()) is not None:
+            self.display.message(f"{unwritable}; fix it, then `orch resume {self.name}`")
+            return self._finish(ExperimentStatus.FAILED)
         cpus = self.backend.start()
         limits = slot_limits(
             cpus,
@@ -304,6 +329,10 @@ class Scheduler:
             )
         node = self._node_quietly(job.node_ref)
         new_snaps = self.recorder.record_iterations(job.run_id, results, node)
+        if self._iteration_hooks and results:
+            records = iteration_records(job.run_id, results)
+            for hook in self._iteration_hooks:
+                hook.on_iterations(self.control, records)
         for r in results:
             log.info("%s", iteration_line(job.run_id, job.total_iterations, r))
         protocol = self._protocol()
@@ -380,7 +409,8 @@ class Scheduler:
                 self.display.message(
                     f"evaluation of snapshots {job.snapshot_ids} on {batch.target} failed: {why}"
                 )
-                self._evals_failed += len(batch.items)
+                if batch.budget.purpose == PROTOCOL:  # a request's asker reports its own failures
+                    self._evals_failed += len(batch.items)
                 continue
             request_ids = {item.snapshot_id: item.request_id for item in batch.items}
             finished.append(

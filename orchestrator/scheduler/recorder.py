@@ -35,6 +35,7 @@ from db.models import (
     SchedulerProcess,
     Snapshot,
     TrainMetric,
+    forget_starts,
     utcnow,
 )
 from db.queries import (
@@ -274,6 +275,7 @@ class Recorder:
                         select(Snapshot.id).where(Snapshot.run_id == run_id, Snapshot.iteration > resumed_at)
                     )
                 )
+                s.execute(forget_starts(list(dropped)))
                 s.execute(delete(Snapshot).where(Snapshot.id.in_(dropped)))
             # iterations after the snapshot are trained again; their old metrics go
             s.execute(

@@ -53,11 +53,14 @@ class RecordedEvaluations:
     written: int
     """evaluations recorded (whatever their status)"""
     failed: int
-    """of which failed: the snapshot could not be loaded"""
+    """of which failed, of the experiment's own protocol: the snapshot could not be loaded"""
     faults: tuple[str, ...]
     """one line per evaluation that is not ok: the snapshot and why"""
     records: tuple[EvaluationRecord, ...] = ()
     """the evaluations recorded, as hooks see them"""
+    failed_requested: int = 0
+    """of which failed, asked for with a budget of their own (`orch select`, a tuner): their asker
+    reports them, and they leave the experiment's status alone"""
 
 
 @dataclass(frozen=True)

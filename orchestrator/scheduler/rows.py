@@ -11,13 +11,14 @@ from typing import TYPE_CHECKING, Any
 from sqlalchemy import insert, select
 from sqlalchemy.orm import Session
 
-from db.models import Episode, Evaluation, EvaluationStatus, Role, Snapshot
+from db.models import PROTOCOL, Episode, Evaluation, EvaluationStatus, Role, Snapshot
 from orchestrator.additions import Budget
-from orchestrator.scheduler.hooks import EvaluationRecord
+from orchestrator.scheduler.hooks import EvaluationRecord, IterationRecord
 from orchestrator.scheduler.records import RecordedEvaluations
 
 if TYPE_CHECKING:  # annotations only: the workers' modules import torch
     from workers.evaluate import SnapshotEvaluation
+    from workers.train import IterationResult
 
 EvaluationKey = tuple[int, int, str, str]
 """an evaluation's natural key: (snapshot_id, target_env_id, purpose, budget key)"""
@@ -106,6 +107,7 @@ def write_evaluations(
             Snapshot.id,
             Snapshot.run_id,
             Snapshot.iteration,
+            Snapshot.timesteps,
             Evaluation.target_env_id,
             Evaluation.purpose,
             Evaluation.budget,
@@ -121,10 +123,10 @@ def write_evaluations(
         )
         .where(Snapshot.id.in_(ids))
     ).all()
-    snapshots = {int(row[0]): (int(row[1]), int(row[2])) for row in known}
+    snapshots = {int(row[0]): (int(row[1]), int(row[2]), int(row[3])) for row in known}
     existing = {
         (int(sid), int(tid), purpose, budget): (int(eid), mean, request_id, status, error)
-        for sid, _, _, tid, purpose, budget, eid, mean, request_id, status, error in known
+        for sid, _, _, _, tid, purpose, budget, eid, mean, request_id, status, error in known
         if eid is not None
     }
     seen: set[EvaluationKey] = set()
@@ -132,7 +134,7 @@ def write_evaluations(
     """(batch, snapshot id, evaluation id, mean return, request id) of each evaluation reported"""
     new_rows: list[dict[str, Any]] = []
     new_of: list[tuple[FinishedBatch, SnapshotEvaluation]] = []
-    failed = 0
+    failed = failed_requested = 0
     faults: list[str] = []
     for b in batches:
         for res in b.results:
@@ -144,7 +146,11 @@ def write_evaluations(
                 if key in reported:
                     continue
                 eid, mean, request_id, status, error = existing[key]
-                failed += status == EvaluationStatus.FAILED
+                if status == EvaluationStatus.FAILED:
+                    if b.budget.purpose == PROTOCOL:
+                        failed += 1
+                    else:
+                        failed_requested += 1
                 if status != EvaluationStatus.OK:
                     faults.append(f"on {b.target}: snapshot {res.snapshot_id}: {error}")
                 recorded.append((b, res.snapshot_id, eid, mean, request_id))
@@ -157,7 +163,10 @@ def write_evaluations(
                 values["error"] = (
                     f"{values['error']}; `orch resume {experiment} --run {run_id}` trains its run again"
                 )[:2000]
-                failed += 1
+                if b.budget.purpose == PROTOCOL:
+                    failed += 1
+                else:
+                    failed_requested += 1
             if values["status"] != EvaluationStatus.OK:
                 faults.append(f"on {b.target}: snapshot {res.snapshot_id}: {values['error']}")
             new_rows.append(values)
@@ -188,11 +197,26 @@ def write_evaluations(
             deterministic=b.budget.deterministic,
             mean_return=mean,
             request_id=request_id,
+            timesteps=snapshots[sid][2],
         )
         for b, sid, eid, mean, request_id in recorded
     )
     keys = {(sid, b.target_env_id, b.budget.purpose, b.budget.key) for b, sid, *_ in recorded}
-    return RecordedEvaluations(len(records), failed, tuple(faults), records), keys
+    return RecordedEvaluations(len(records), failed, tuple(faults), records, failed_requested), keys
+
+
+def iteration_records(run_id: int, results: Sequence[IterationResult]) -> tuple[IterationRecord, ...]:
+    """A training result's iterations as the recorder commits them: each metric finite or None."""
+    return tuple(
+        IterationRecord(
+            run_id=run_id,
+            iteration=r.iteration,
+            phase=r.phase,
+            timesteps=r.timesteps,
+            metrics={k: finite(v) for k, v in r.metrics.items() if k != "phase"},
+        )
+        for r in results
+    )
 
 
 EPISODE_COLUMNS = ("evaluation_id", "seed", "episode", "return", "length", "complete")

@@ -38,13 +38,13 @@ from workers.algos.batch import PPOBatch
 from workers.algos.common import (
     EnvStarts,
     assemble,
-    training_env_kwargs,
     explained_variance,
     iteration_schedule,
     make_adam,
     progress_metadata,
     progress_of,
     set_lr,
+    training_env_kwargs,
     update_before_batch,
 )
 from workers.algos.critics import (

@@ -12,7 +12,16 @@ from dataclasses import dataclass
 from typing import Any
 
 from workers.envs.errors import EnvParamError, shown
-from workers.envs.params import ParamValue, format_number, param_specs, validate_params
+from workers.envs.params import (
+    GYM_ALIASES,
+    GYM_ID_SHAPE,
+    ParamValue,
+    base_name,
+    format_number,
+    param_specs,
+    unknown_env,
+    validate_params,
+)
 
 _ALLOWED = re.compile(r"[A-Za-z0-9_.=?&-]+")
 MAX_NAME_LENGTH = 200
@@ -45,9 +54,11 @@ def _format_value(value: ParamValue) -> str:
 
 
 def target_spec(base: str, params: Mapping[str, Any]) -> TargetSpec:
-    """Validate `params` for `base` and build its TargetSpec; raises EnvParamError."""
+    """Validate `params` for `base` (a base env or its Gymnasium id, `Hopper-v5`) and build its
+    TargetSpec; raises EnvParamError."""
     if not isinstance(base, str):
         raise EnvParamError(f"env must be a string (got {shown(base)})")
+    base = base_name(base)
     coerced = validate_params(base, dict(params))
     spec = TargetSpec(base=base, params=tuple(sorted(coerced.items())))
     _check_name_chars(spec.name)
@@ -62,12 +73,16 @@ def canonical_name(base: str, params: Mapping[str, Any]) -> str:
 def parse_target(name: str) -> TargetSpec:
     """Parse a target name such as "hopper?torso_mass=6&gravity_scale=1.5"; raises EnvParamError.
 
-    Keys may come in any order and numbers in any decimal form; `.name` of the result is canonical.
+    Keys may come in any order and numbers in any decimal form, and the base may be given by its
+    Gymnasium id (`Hopper-v5?torso_mass=6`, `orch/Hopper-v5`); `.name` of the result is canonical.
     """
     if not isinstance(name, str):
         raise EnvParamError(f"target env name must be a string (got {shown(name)})")
-    _check_name_chars(name)
-    base, sep, query = name.partition("?")
+    given, sep, query = name.partition("?")
+    base = GYM_ALIASES.get(given, given)
+    if base == given and GYM_ID_SHAPE.fullmatch(given):  # `orch/Hopper-v4`: say what it is near
+        raise unknown_env(given)
+    _check_name_chars(base + sep + query, shown_as=name)
     param_specs(base)  # unknown base: a clear error before looking at parameters
     params: dict[str, str] = {}
     if sep:
@@ -83,12 +98,15 @@ def parse_target(name: str) -> TargetSpec:
     return target_spec(base, params)
 
 
-def _check_name_chars(name: str) -> None:
+def _check_name_chars(name: str, *, shown_as: str | None = None) -> None:
+    """EnvParamError unless `name` may be a path in the store; messages show `shown_as` (what was
+    written, where a Gymnasium id stood for the base) or else `name`."""
+    text = name if shown_as is None else shown_as
     if not name:
         raise EnvParamError("target env name is empty")
     if len(name) > MAX_NAME_LENGTH:
-        raise EnvParamError(f"target env name longer than {MAX_NAME_LENGTH} characters: {name[:60]!r}...")
+        raise EnvParamError(f"target env name longer than {MAX_NAME_LENGTH} characters: {text[:60]!r}...")
     if ".." in name or not _ALLOWED.fullmatch(name):
         raise EnvParamError(
-            f"target env name {name!r} may only use letters, digits and _ . = ? & - (no '..')"
+            f"target env name {text!r} may only use letters, digits and _ . = ? & - (no '..')"
         )

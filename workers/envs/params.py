@@ -5,6 +5,7 @@ Pure data and validation, no MuJoCo: grid validation imports this to fail at `or
 
 from __future__ import annotations
 
+import difflib
 import math
 import re
 from dataclasses import dataclass
@@ -188,10 +189,49 @@ PARAMS: dict[str, tuple[ParamSpec, ...]] = {
 }
 
 
+GYM_NAMESPACE = "orch"
+"""the Gymnasium namespace of the suite's own ids (`orch/Hopper-v5`, registered by workers.envs.gym_ids)"""
+GYM_IDS: dict[str, str] = {"hopper": "Hopper-v5", "humanoid": "Humanoid-v5"}
+"""the Gymnasium task each base env edits"""
+GYM_ALIASES: dict[str, str] = {
+    alias: base for base, gym_id in GYM_IDS.items() for alias in (gym_id, f"{GYM_NAMESPACE}/{gym_id}")
+}
+"""Gymnasium ids a name may use for its base: `Hopper-v5` and `orch/Hopper-v5` are `hopper`"""
+GYM_ID_SHAPE = re.compile(r"[A-Za-z][A-Za-z0-9_]*/[A-Za-z0-9_-]+-v[0-9]+")
+"""a namespaced Gymnasium id (`orch/Hopper-v4`): an unknown one is an unknown env, not a bad character"""
+
+
+def base_name(name: object) -> str:
+    """The base env `name` names: a base ("hopper") or one of its Gymnasium ids ("Hopper-v5",
+    "orch/Hopper-v5"); EnvParamError naming the nearest known base otherwise."""
+    if isinstance(name, str) and name in PARAMS:
+        return name
+    if isinstance(name, str) and name in GYM_ALIASES:
+        return GYM_ALIASES[name]
+    raise unknown_env(name)
+
+
+def unknown_env(name: object) -> EnvParamError:
+    """The error for an env name that is no base env: the known ones, and the nearest if one is near."""
+    message = f"unknown env {_shown(name)} (known: {', '.join(sorted(PARAMS))})"
+    nearest = nearest_base(name)
+    return EnvParamError(f"{message}; did you mean {nearest}?" if nearest else message)
+
+
+def nearest_base(name: object) -> str | None:
+    """The base env whose name or Gymnasium id is closest to `name` (case aside), if any is close."""
+    if not isinstance(name, str) or len(name) > 100:
+        return None
+    spellings = {base: base for base in PARAMS} | GYM_ALIASES
+    spellings = {spelling.lower(): base for spelling, base in spellings.items()}
+    close = difflib.get_close_matches(name.lower(), list(spellings), n=1, cutoff=0.6)
+    return spellings[close[0]] if close else None
+
+
 def param_specs(base: str) -> dict[str, ParamSpec]:
     """The parameters of `base` by name; EnvParamError for an unknown base."""
     if base not in PARAMS:
-        raise EnvParamError(f"unknown env {_shown(base)} (known: {', '.join(sorted(PARAMS))})")
+        raise unknown_env(base)
     return {p.name: p for p in PARAMS[base]}
 
 

@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING
 
 from workers.envs.errors import EnvParamError
 from workers.envs.names import TargetSpec, parse_target
-from workers.envs.params import MAX_EPISODE_STEPS, PARAMS, ParamSpec, ParamValue, format_number
+from workers.envs.params import GYM_IDS, MAX_EPISODE_STEPS, PARAMS, ParamSpec, ParamValue, format_number
 
 if TYPE_CHECKING:
     import gymnasium
@@ -49,7 +49,7 @@ class BaseEnv:
 BASES: dict[str, BaseEnv] = {
     "hopper": BaseEnv(
         name="hopper",
-        gym_id="Hopper-v5",
+        gym_id=GYM_IDS["hopper"],
         entry_point="workers.envs.hopper:TargetHopperEnv",
         adversary=AdversarySpec(
             body="foot",
@@ -64,7 +64,7 @@ BASES: dict[str, BaseEnv] = {
     ),
     "humanoid": BaseEnv(
         name="humanoid",
-        gym_id="Humanoid-v5",
+        gym_id=GYM_IDS["humanoid"],
         entry_point="workers.envs.humanoid:TargetHumanoidEnv",
         adversary=AdversarySpec(
             body="torso",
@@ -89,7 +89,9 @@ def _time_limit(target: TargetSpec, max_episode_steps: int | None) -> int | None
     """The episode time limit of `target` built with `max_episode_steps` (None: the v5 task's)."""
     named = target.as_dict().get(MAX_EPISODE_STEPS)
     if max_episode_steps is not None and not (
-        isinstance(max_episode_steps, int) and not isinstance(max_episode_steps, bool) and max_episode_steps >= 1
+        isinstance(max_episode_steps, int)
+        and not isinstance(max_episode_steps, bool)
+        and max_episode_steps >= 1
     ):
         raise EnvParamError(
             f"{target.base}: max_episode_steps must be a positive integer (got {max_episode_steps!r})"
@@ -141,7 +143,8 @@ def make(
     if adversary_body is not None:
         if adversary_body not in pushed.bodies:
             raise EnvParamError(
-                f"{target.base}: adversary_body must be one of {', '.join(pushed.bodies)} (got {adversary_body!r})"
+                f"{target.base}: adversary_body must be one of {', '.join(pushed.bodies)} "
+                f"(got {adversary_body!r})"
             )
         pushed = dataclasses.replace(pushed, body=adversary_body)
     return AdversaryWrapper(env, pushed, force)

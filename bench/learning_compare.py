@@ -28,6 +28,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.common import table, write_json
 
+ANY = "*"
+"""`--config *`: each file's one setting, whatever it is (comparing settings rather than codes)"""
 MEASURES = {"last_return": "last snapshot", "best_return": "best snapshot"}
 
 
@@ -43,11 +45,14 @@ def load(spec: str, config: str) -> tuple[str, dict[int, dict[str, Any]]]:
         raise SystemExit(f"error: expected NAME=FILE[,FILE...][:IMPL], got {spec!r}")
     by_seed: dict[int, dict[str, Any]] = {}
     for path in paths.split(","):
-        runs = [
-            r
-            for r in json.loads(Path(path).read_text())["runs"]
-            if r["run"].get("setting", r["run"]["config"]) == config
-        ]
+        every = json.loads(Path(path).read_text())["runs"]
+        settings = sorted({r["run"].get("setting", r["run"]["config"]) for r in every})
+        if config == ANY:
+            if len(settings) > 1:
+                raise SystemExit(f"error: {path} holds several settings ({', '.join(settings)}): name one")
+            runs = every
+        else:
+            runs = [r for r in every if r["run"].get("setting", r["run"]["config"]) == config]
         impls = sorted({r["run"]["impl"] for r in runs})
         if not impl and len(impls) > 1:
             raise SystemExit(
@@ -112,7 +117,8 @@ def main(argv: list[str] | None = None) -> int:
         "--config",
         default="thesis",
         help="the configuration compared, with its --set overrides as bench/learning.py labels it "
-        '(e.g. "thesis16 batch_size=32 reward_scale=0.1")',
+        '(e.g. "thesis16 batch_size=32 reward_scale=0.1"), or * for each file\'s one setting, to '
+        "compare settings with each other",
     )
     parser.add_argument("--bootstrap-reps", type=int, default=10_000)
     parser.add_argument("--json", type=Path, default=None)

@@ -12,13 +12,13 @@ import posixpath
 import struct
 import uuid
 from dataclasses import dataclass
-
-import torch
-from safetensors.torch import load as load_safetensors
-from safetensors.torch import save as save_safetensors
+from typing import TYPE_CHECKING
 
 from db.objectfs import StoreError, StoreUnreachable, open_filesystem
 from db.roles import Role as Role  # the workers import it from here, the one part of db they may import
+
+if TYPE_CHECKING:  # torch and safetensors load when tensors are read or written, not to name an object
+    import torch
 
 SUFFIX = ".safetensors"
 
@@ -149,6 +149,8 @@ class SnapshotStore:
     def get_tensors(self, uri: str) -> tuple[dict[str, torch.Tensor], dict[str, str]]:
         data = self.get(uri)
         try:
+            from safetensors.torch import load as load_safetensors
+
             return load_safetensors(data), _read_metadata(data)
         except Exception as exc:  # safetensors raises its own error type for anything malformed
             raise StoreError(f"snapshot {uri} is not a safetensors file: {exc}") from exc
@@ -161,6 +163,8 @@ def encode_tensors(tensors: dict[str, torch.Tensor], metadata: dict[str, str]) -
     same snapshot would get a new sha256 each time and a retried write would not be recognised. Here the
     header is rewritten with the metadata sorted; the tensor data is safetensors' own.
     """
+    from safetensors.torch import save as save_safetensors
+
     data = save_safetensors({k: v.detach().contiguous().cpu() for k, v in tensors.items()})
     (header_len,) = struct.unpack("<Q", data[:8])
     entries = json.loads(data[8 : 8 + header_len])

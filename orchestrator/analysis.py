@@ -12,12 +12,21 @@ import math
 import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
-import scipy.stats
 
 # Keys that only the RARL family uses: a PPO run carries their defaults, so they never label a PPO config.
 from orchestrator.spec import configuration_key, configuration_labels  # noqa: F401 (re-exported)
+
+
+def _stats() -> Any:
+    """scipy.stats, imported when a statistic is first computed (it takes about a second to import,
+    which a command that computes none should not pay)."""
+    import scipy.stats
+
+    return scipy.stats
+
 
 IQM_TRIM = 0.25
 """IQM: the mean of the middle 50%, i.e. trimmed by 25% at each end (scipy.stats.trim_mean, as rliable)"""
@@ -254,7 +263,7 @@ class Interval:
 def iqm(values: Sequence[float] | np.ndarray) -> float:
     """Interquartile mean: the mean of the middle 50% of the values (rliable's aggregate_iqm)."""
     x = np.asarray(values, dtype=np.float64).ravel()
-    return float(scipy.stats.trim_mean(x, IQM_TRIM)) if x.size else math.nan
+    return float(_stats().trim_mean(x, IQM_TRIM)) if x.size else math.nan
 
 
 def iqm_interval(
@@ -287,12 +296,12 @@ def iqm_interval(
     def statistic(*samples: np.ndarray, axis: int = -1) -> np.ndarray:
         batch = samples[0].shape[:-1]
         constant = np.broadcast_to(fixed, (*batch, fixed.size))
-        return scipy.stats.trim_mean(np.concatenate([*samples, constant], axis=-1), IQM_TRIM, axis=-1)
+        return _stats().trim_mean(np.concatenate([*samples, constant], axis=-1), IQM_TRIM, axis=-1)
 
     with warnings.catch_warnings():
         # identical resamples (e.g. equal scores) make a degenerate distribution: a zero-width interval
-        warnings.simplefilter("ignore", scipy.stats.DegenerateDataWarning)
-        result = scipy.stats.bootstrap(
+        warnings.simplefilter("ignore", _stats().DegenerateDataWarning)
+        result = _stats().bootstrap(
             varying,
             statistic,
             n_resamples=reps,
@@ -349,7 +358,7 @@ def permutation_test(
     def stat(groups: np.ndarray) -> np.ndarray:
         if statistic == "mean":
             return groups.mean(axis=-1)
-        return scipy.stats.trim_mean(groups, IQM_TRIM, axis=-1)
+        return _stats().trim_mean(groups, IQM_TRIM, axis=-1)
 
     observed = float(stat(x) - stat(y))
     total = math.comb(pooled.size, n)
@@ -392,5 +401,5 @@ def rank_correlation(source: Sequence[float], target: Sequence[float]) -> Correl
     n = int(x.size)
     if n < 3 or np.ptp(x) == 0 or np.ptp(y) == 0:
         return Correlation(math.nan, math.nan, n)
-    result = scipy.stats.spearmanr(x, y)
+    result = _stats().spearmanr(x, y)
     return Correlation(float(result.statistic), float(result.pvalue), n)

@@ -166,3 +166,39 @@ def test_an_empty_orch_db_is_named_and_left_empty(workdir: Path) -> None:
     assert result.exit_code == 2 and "is an empty file, not an orch database" in result.stderr
     assert (workdir / "orch.db").stat().st_size == 0
     assert sorted(p.name for p in workdir.iterdir()) == ["orch.db"]
+
+
+IMPORTS_AFTER = """
+import sys
+from typer.testing import CliRunner
+from orchestrator.cli import app
+result = CliRunner().invoke(app, sys.argv[1:])
+print(result.exit_code, sorted(m for m in ("torch", "ray", "mujoco") if m in sys.modules))
+"""
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["resume", "buf"],
+        ["select", "buf", "--validation", VALIDATION, "--targets", HEAVY, "--episodes", "1"],
+        ["status", "buf"],
+    ],
+    ids=["resume", "select", "status"],
+)
+def test_a_command_with_nothing_to_do_starts_no_ray_and_loads_no_torch(
+    args: list[str], workdir: Path
+) -> None:
+    """Their start-up is most of what such a command costs: torch, Ray and MuJoCo are seconds of it."""
+    import subprocess
+    import sys
+
+    db, settings = _trained(workdir)
+    ensure_evaluations(
+        db, settings, "buf", (VALIDATION,), (HEAVY,), BUDGETS, quiet=True, backend=InProcessBackend()
+    )
+    db.dispose()
+    done = subprocess.run(
+        [sys.executable, "-c", IMPORTS_AFTER, *args], capture_output=True, text=True, check=True
+    )
+    assert done.stdout.split(maxsplit=1) == ["0", "[]\n"], done.stdout + done.stderr

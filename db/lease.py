@@ -13,9 +13,13 @@ import os
 import socket
 from dataclasses import dataclass
 from datetime import datetime
+from typing import TYPE_CHECKING, Any, cast
 
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session
+
+if TYPE_CHECKING:
+    from sqlalchemy.engine import CursorResult
 
 from db.errors import DatabaseError
 from db.models import ExperimentLease, utcnow
@@ -88,11 +92,14 @@ def acquire(session: Session, experiment_id: int, experiment: str) -> int:
     if current.alive(now):
         raise LeaseHeldError(experiment, current.pid, current.host)
     token = current.token + 1
-    taken = session.execute(
-        update(ExperimentLease)
-        .where(ExperimentLease.experiment_id == experiment_id, ExperimentLease.token == current.token)
-        .values(token=token, **me)
-        .execution_options(synchronize_session=False)
+    taken = cast(  # an UPDATE's result: it has a rowcount
+        "CursorResult[Any]",
+        session.execute(
+            update(ExperimentLease)
+            .where(ExperimentLease.experiment_id == experiment_id, ExperimentLease.token == current.token)
+            .values(token=token, **me)
+            .execution_options(synchronize_session=False)
+        ),
     )
     if taken.rowcount != 1:
         raise LeaseHeldError(experiment, current.pid, current.host)
@@ -101,15 +108,18 @@ def acquire(session: Session, experiment_id: int, experiment: str) -> int:
 
 def confirm(session: Session, experiment_id: int, token: int) -> None:
     """Renew the lease as the transaction's first write; raises LeaseLostError if it is not ours."""
-    renewed = session.execute(
-        update(ExperimentLease)
-        .where(
-            ExperimentLease.experiment_id == experiment_id,
-            ExperimentLease.token == token,
-            ExperimentLease.released_at.is_(None),
-        )
-        .values(renewed_at=utcnow())
-        .execution_options(synchronize_session=False)
+    renewed = cast(  # an UPDATE's result: it has a rowcount
+        "CursorResult[Any]",
+        session.execute(
+            update(ExperimentLease)
+            .where(
+                ExperimentLease.experiment_id == experiment_id,
+                ExperimentLease.token == token,
+                ExperimentLease.released_at.is_(None),
+            )
+            .values(renewed_at=utcnow())
+            .execution_options(synchronize_session=False)
+        ),
     )
     if renewed.rowcount != 1:
         now = session.scalar(select(ExperimentLease).where(ExperimentLease.experiment_id == experiment_id))

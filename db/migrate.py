@@ -23,7 +23,7 @@ from alembic import command
 from alembic.config import Config
 from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
-from sqlalchemy import inspect, text
+from sqlalchemy import insert, inspect, text
 from sqlalchemy.engine import Connection, Engine
 
 from db.errors import NewerSchemaError, SchemaVersionError
@@ -81,7 +81,7 @@ def create_at_head(conn: Connection) -> None:
             view = view.replace("CREATE VIEW IF NOT EXISTS", "CREATE OR REPLACE VIEW")
         conn.execute(text(view))
     if conn.execute(text("SELECT count(*) FROM schema_info")).scalar() == 0:
-        conn.execute(SchemaInfo.__table__.insert().values(version=SCHEMA_VERSION))
+        conn.execute(insert(SchemaInfo).values(version=SCHEMA_VERSION))
     MigrationContext.configure(conn, opts=CONTEXT_OPTS).stamp(
         ScriptDirectory.from_config(alembic_config()), head_revision()
     )

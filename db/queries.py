@@ -8,7 +8,7 @@ import socket
 from dataclasses import dataclass, field
 from datetime import datetime
 
-from sqlalchemy import String, func, select, type_coerce
+from sqlalchemy import String, case, func, select, type_coerce
 from sqlalchemy.orm import Session
 
 from db.errors import NotFoundError
@@ -198,7 +198,7 @@ def run_infos(session: Session, experiment_id: int) -> tuple[RunInfo, ...]:
         Run.algorithm,
         Run.clip,
         Run.seed,
-        type_coerce(Run.status, String),  # stored as the enum's value (values_callable)
+        type_coerce(Run.status, String).label("status"),  # stored as the enum's value (values_callable)
         Run.attempts,
         Run.error,
         Run.iterations_done,
@@ -210,7 +210,7 @@ def run_infos(session: Session, experiment_id: int) -> tuple[RunInfo, ...]:
         Run.init_origin,
     )
     stmt = select(*columns).where(Run.experiment_id == experiment_id).order_by(Run.id)
-    return tuple(RunInfo(*row) for row in session.connection().execute(stmt))
+    return tuple(RunInfo(**row._mapping) for row in session.connection().execute(stmt))
 
 
 def experiment_summaries(
@@ -231,19 +231,21 @@ def experiment_summaries(
                 select(Run.status, func.count()).where(Run.experiment_id == exp.id).group_by(Run.status)
             )
         }
+        # A pruned run is over: its iterations never trained are not to come, so it counts what it did.
+        pruned = Run.status == RunStatus.PRUNED
         done, total, planned_snaps = session.execute(
             select(
                 func.coalesce(func.sum(Run.timesteps_done), 0),
-                func.coalesce(func.sum(Run.total_timesteps), 0),
-                func.coalesce(func.sum(Run.planned_snapshots), 0),
+                func.coalesce(func.sum(case((pruned, Run.timesteps_done), else_=Run.total_timesteps)), 0),
+                func.coalesce(func.sum(case((pruned, 0), else_=Run.planned_snapshots)), 0),
             ).where(Run.experiment_id == exp.id)
         ).one()
-        snapshots = session.scalar(
-            select(func.count())
+        snapshots, pruned_snaps = session.execute(
+            select(func.count(), func.coalesce(func.sum(case((pruned, 1), else_=0)), 0))
             .select_from(Snapshot)
             .join(Run, Run.id == Snapshot.run_id)
             .where(Run.experiment_id == exp.id, Snapshot.role == Role.PROTAGONIST)
-        )
+        ).one()
         targets = session.scalar(
             select(func.count()).select_from(ExperimentTarget).where(ExperimentTarget.experiment_id == exp.id)
         )
@@ -277,7 +279,7 @@ def experiment_summaries(
                 snapshots=int(snapshots or 0),
                 targets=int(targets or 0),
                 evaluations_done=evaluations,
-                evaluations_expected=int(max(planned_snaps, snapshots or 0) * (targets or 0)),
+                evaluations_expected=int(max(planned_snaps + pruned_snaps, snapshots or 0) * (targets or 0)),
                 scheduler=latest_scheduler(session, exp.id),
                 run_details=run_infos(session, exp.id) if with_runs else (),
                 evaluations_non_finite=by_eval_status.get(EvaluationStatus.NON_FINITE.value, 0),

@@ -315,7 +315,8 @@ def _server_stream(
                         conn.execute(text(f"SET LOCAL statement_timeout = {int(timeout_s * 1000)}"))
                     if parsed.get_driver_name() == "psycopg":
                         # the extended protocol: the server itself refuses a second statement
-                        result = conn.connection.driver_connection.cursor()
+                        driver: Any = conn.connection.driver_connection  # psycopg's, checked above
+                        result = driver.cursor()
                         result.execute(query, prepare=True)
                         columns = [d.name for d in result.description or ()]
                     else:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from dataclasses import dataclass
+from typing import cast
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session
@@ -134,8 +135,8 @@ def experiment_results(session: Session, name: str) -> ExperimentResults:
             timesteps=int(timesteps),
             target=str(target),
             episodes=int(episodes),
-            mean_return=float(mean),
-            std_return=float(std),
+            mean_return=float(cast(float, mean)),  # an ok evaluation has both
+            std_return=float(cast(float, std)),
             train_return=None if train_return is None else float(train_return),
             uri=str(uri),
         )
@@ -175,7 +176,8 @@ def experiment_results(session: Session, name: str) -> ExperimentResults:
             iteration=int(row[1]),
             phase=row[2].value if isinstance(row[2], Role) else str(row[2]),
             timesteps=int(row[3]),
-            values=dict(zip(TRAIN_METRIC_COLUMNS, row[4:-1], strict=True)) | _extra_metrics(row[-1]),
+            values=cast(dict[str, float | None], dict(zip(TRAIN_METRIC_COLUMNS, row[4:-1], strict=True)))
+            | _extra_metrics(row[-1]),
         )
         for row in session.execute(
             select(

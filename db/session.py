@@ -166,7 +166,7 @@ class _Reconnecting:
 
 
 def _sqlite_file_exists(database: str | None) -> bool:
-    return bool(database) and database != ":memory:" and os.path.exists(database)
+    return database is not None and database not in ("", ":memory:") and os.path.exists(database)
 
 
 def _connection_lost(exc: DBAPIError) -> bool:

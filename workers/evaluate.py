@@ -22,7 +22,7 @@ import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import ClassVar, Protocol
+from typing import ClassVar, Protocol, cast
 
 import gymnasium as gym
 import numpy as np
@@ -193,7 +193,7 @@ class StackedPolicies:
         layers: list[tuple[torch.Tensor, torch.Tensor] | nn.Module] = []
         for position, first in enumerate(nets[0]):
             if isinstance(first, nn.Linear):
-                linears = [net[position] for net in nets]
+                linears = [cast(nn.Linear, net[position]) for net in nets]
                 weight = torch.stack([lin.weight.detach() for lin in linears]).unsqueeze(1)
                 bias = torch.stack([lin.bias.detach() for lin in linears]).unsqueeze(1)
                 layers.append((weight.contiguous(), bias.contiguous()))
@@ -408,9 +408,9 @@ def run_streams(
     for s in range(num_policies):
         snapshot_rows: list[EpisodeResult] = []
         for i in range(episodes):
-            j = s * episodes + i
-            stream = finished[j] or [
-                EpisodeResult(i, 0, float(running_return[j]), int(running_length[j]), complete=False)
+            k = s * episodes + i
+            stream = finished[k] or [
+                EpisodeResult(i, 0, float(running_return[k]), int(running_length[k]), complete=False)
             ]
             snapshot_rows.extend(stream)
         rows.append(tuple(snapshot_rows))

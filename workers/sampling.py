@@ -166,7 +166,7 @@ class VecEnv:
         self._needs_reset = True
         self.envs: list[gym.Env] = []
         """the Gymnasium envs stepped one by one (empty on the fast path)"""
-        groups = []
+        groups: list[EnvGroup] = []
         for start in range(0, num_envs, GROUP_SIZE):
             rows = slice(start, min(start + GROUP_SIZE, num_envs))
             buffers = SliceBuffers(
@@ -198,7 +198,7 @@ class VecEnv:
     def _allocate(self, n: int, horizon: int | None) -> dict[str, np.ndarray]:
         arena = SharedArena()
         od, ad = self.obs_dim, self.act_dim
-        for name, shape, dtype in (
+        arrays: list[tuple[str, tuple[int, ...], type[np.generic]]] = [
             ("step_actions", (n, ad), np.float64),
             ("actions", (n, ad), np.float64),
             ("obs", (n, od), np.float64),
@@ -212,11 +212,10 @@ class VecEnv:
             ("episode_returns", (n,), np.float64),
             ("episode_lengths", (n,), np.int64),
             ("collect_seconds", (-(-n // GROUP_SIZE), 3), np.float64),
-        ):
-            arena.reserve(name, shape, dtype)
+        ]
         if horizon is not None:
             t = horizon
-            for name, shape, dtype in (
+            arrays += [
                 ("rollout.obs", (t, n, od), np.float64),
                 ("rollout.next_obs", (t, n, od), np.float64),
                 ("rollout.actions", (t, n, ad), np.float32),
@@ -228,8 +227,9 @@ class VecEnv:
                 ("rollout.episode_lengths", (t, n), np.int64),
                 ("learner.obs", (t * n, od), np.float32),
                 ("learner.returns", (t * n,), np.float32),
-            ):
-                arena.reserve(name, shape, dtype)
+            ]
+        for name, shape, dtype in arrays:
+            arena.reserve(name, shape, dtype)
         self._arena = arena  # keeps the mapping alive as long as the VecEnv
         return arena.allocate()
 

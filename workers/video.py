@@ -17,7 +17,7 @@ import sys
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from workers.envs.render import BACKENDS, NO_GL_EXIT, NO_GL_HINT, NoGLBackendError
 
@@ -107,7 +107,7 @@ def _caption(frame, lines: Sequence[str]):  # type: ignore[no-untyped-def]
         font = ImageFont.load_default(size=size)
     except TypeError:  # Pillow < 10.1 has one bitmap size
         font = ImageFont.load_default()
-    y = 4
+    y: float = 4
     for line in lines:
         box = draw.textbbox((6, y), line, font=font)
         draw.rectangle((box[0] - 3, box[1] - 2, box[2] + 3, box[3] + 2), fill=(0, 0, 0))
@@ -119,6 +119,7 @@ def _caption(frame, lines: Sequence[str]):  # type: ignore[no-untyped-def]
 def _rollout(args: dict) -> Video:  # type: ignore[type-arg]
     import mujoco
     import numpy as np
+    from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 
     from workers.envs import make
     from workers.policy import load_snapshot_policy
@@ -126,8 +127,9 @@ def _rollout(args: dict) -> Video:  # type: ignore[type-arg]
     target, out = args["target"], Path(args["out"])
     env = make(target)
     policy = load_snapshot_policy(args["store_url"], args["uri"], env=env)
-    model, data = env.unwrapped.model, env.unwrapped.data
-    dt = float(env.unwrapped.dt)
+    mujoco_env = cast(MujocoEnv, env.unwrapped)
+    model, data = mujoco_env.model, mujoco_env.data
+    dt = float(mujoco_env.dt)
     every = args["every"] or max(1, round(1.0 / (dt * args["fps"])))
     fps = 1.0 / (dt * every)
     width, height = args["width"], args["height"]
@@ -198,14 +200,14 @@ def write_frames(frames: Sequence[Any], out: Path, fps: float) -> None:
             from PIL import Image
 
             with Image.open(tmp) as written:
-                found = written.n_frames
+                found = int(getattr(written, "n_frames", 1))  # a GIF's frames (PIL's ImageFile lacks it)
         else:
             # libx264 needs even sizes; macro_block_size=1 keeps ours as they are
             with imageio.get_writer(tmp, fps=fps, codec="libx264", macro_block_size=1, quality=7) as writer:
                 for f in frames:
                     writer.append_data(f)
             with imageio.get_reader(tmp) as reader:
-                found = reader.count_frames()
+                found = cast(Any, reader).count_frames()  # the ffmpeg reader's
         if found != len(frames):
             raise VideoWriteError(f"cannot write {out}: {found} of its {len(frames)} frames read back")
         os.replace(tmp, out)

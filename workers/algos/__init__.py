@@ -6,6 +6,8 @@ from typing import NamedTuple, Protocol
 
 import torch
 
+from db.store import Role
+
 
 class PhaseMetrics(NamedTuple):
     """What one phase of a training iteration reports (one `train_metrics` row)."""
@@ -29,13 +31,13 @@ class Algorithm(Protocol):
     protagonist snapshot (`workers.finetune`): its policy, critic, normaliser (and Adam).
     """
 
-    roles: tuple[str, ...]
+    roles: tuple[Role, ...]
     iteration: int
     timesteps: int
 
     def iterate(self) -> list[PhaseMetrics]: ...
 
-    def state_tensors(self, role: str) -> tuple[dict[str, torch.Tensor], dict[str, str]]: ...
+    def state_tensors(self, role: Role = ...) -> tuple[dict[str, torch.Tensor], dict[str, str]]: ...
 
     def load_state(self, tensors: dict[str, torch.Tensor], metadata: dict[str, str]) -> None: ...
 

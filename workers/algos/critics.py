@@ -61,13 +61,13 @@ def _check(structure: str, phase: Role) -> None:
         raise ValueError(f"unknown phase {phase!r}: expected protagonist or adversary")
 
 
-def critics_of(structure: str) -> tuple[str, ...]:
+def critics_of(structure: str) -> tuple[Role, ...]:
     """The critics a structure has: sc-rarl only the protagonist's, the others both."""
     _check(structure, PROTAGONIST)
     return (PROTAGONIST,) if structure == "sc-rarl" else (PROTAGONIST, ADVERSARY)
 
 
-def critics_used(structure: str, phase: Role) -> tuple[str, ...]:
+def critics_used(structure: str, phase: Role) -> tuple[Role, ...]:
     """The critics whose values the phase's advantages need."""
     _check(structure, phase)
     if structure == "acc-rarl":
@@ -77,7 +77,7 @@ def critics_used(structure: str, phase: Role) -> tuple[str, ...]:
     return (phase,)
 
 
-def trained_critic(structure: str, phase: Role) -> str | None:
+def trained_critic(structure: str, phase: Role) -> Role | None:
     """The critic a phase trains: its own, except SC-RARL's adversary phase, which trains none."""
     _check(structure, phase)
     if structure == "sc-rarl" and phase == ADVERSARY:
@@ -86,7 +86,7 @@ def trained_critic(structure: str, phase: Role) -> str | None:
 
 
 def protagonist_baseline(
-    structure: str, phase: Role, critic_values: Mapping[str, CriticValues]
+    structure: str, phase: Role, critic_values: Mapping[Role, CriticValues]
 ) -> CriticValues:
     """b(s_t) and b(s_{t+1}) in the protagonist's reward scale (see the module table)."""
     _check(structure, phase)
@@ -106,7 +106,7 @@ def phase_targets(
     structure: str,
     phase: Role,
     rewards: torch.Tensor,
-    critic_values: Mapping[str, CriticValues],
+    critic_values: Mapping[Role, CriticValues],
     terminated: torch.Tensor,
     dones: torch.Tensor,
     gamma: float,

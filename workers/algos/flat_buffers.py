@@ -10,6 +10,7 @@ and resume see exactly what torch's Adam leaves and any update may take either b
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import cast
 
 import torch
 from torch import nn
@@ -24,6 +25,11 @@ def scalar(value: float) -> torch.Tensor:
     """A 0-dim float32 tensor: as an operand it gives the same result as the Python float (which torch
     casts to float32 anyway), without the per-op cast."""
     return torch.tensor(value, dtype=torch.float32)
+
+
+def first_linear(net: nn.Sequential) -> nn.Linear:
+    """`net`'s first layer: a Linear in the networks the manual update supports (it checks them)."""
+    return cast(nn.Linear, net[0])
 
 
 class FlatAdam:
@@ -83,7 +89,7 @@ class FlatAdam:
         ).unbind(0)
         self._taken = 0
 
-    def view(self, buffer: torch.Tensor, p: nn.Parameter) -> torch.Tensor:
+    def view(self, buffer: torch.Tensor, p: torch.Tensor) -> torch.Tensor:
         linear = self._packed_of.get(id(p))
         if linear is None:
             offset, numel = self._slices[id(p)]
@@ -149,7 +155,7 @@ class Workspace:
         """The buffer for `key`, whose last element is its shape."""
         buffer = self._buffers.get(key)
         if buffer is None:
-            buffer = self._buffers[key] = torch.empty(key[-1])
+            buffer = self._buffers[key] = torch.empty(cast(tuple[int, ...], key[-1]))
         return buffer
 
 

@@ -30,12 +30,13 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Sequence
+from typing import cast
 
 import torch
 from torch import nn
 
 from workers.algos.batch import PPOBatch
-from workers.algos.flat_buffers import FlatAdam, ShuffledBatch, Workspace, scalar
+from workers.algos.flat_buffers import FlatAdam, ShuffledBatch, Workspace, first_linear, scalar
 from workers.algos.networks import Critic, GaussianPolicy
 from workers.algos.policy_spec import Supports, UnsupportedPolicyError
 
@@ -65,7 +66,7 @@ def tanh_linears(mlp: nn.Module) -> list[nn.Linear] | None:
         return None
     if len(linears) < 2 or any(a.out_features != b.in_features for a, b in itertools.pairwise(linears)):
         return None
-    return linears
+    return cast(list[nn.Linear], linears)
 
 
 def supports(
@@ -108,10 +109,11 @@ def supports(
     states = [optimizer.state.get(p) for p in params]
     if not any(states):
         return True
-    if not all(s and set(s) == {"step", "exp_avg", "exp_avg_sq"} for s in states):
+    known = [s for s in states if s]
+    if len(known) != len(states) or not all(set(s) == {"step", "exp_avg", "exp_avg_sq"} for s in known):
         return False
-    return len({float(s["step"]) for s in states}) == 1 and all(
-        s["exp_avg"].shape == p.shape == s["exp_avg_sq"].shape for s, p in zip(states, params, strict=True)
+    return len({float(s["step"]) for s in known}) == 1 and all(
+        s["exp_avg"].shape == p.shape == s["exp_avg_sq"].shape for s, p in zip(known, params, strict=True)
     )
 
 
@@ -391,14 +393,16 @@ class ManualRun:
         # the write-back into the parameters and the optimizer state happens outside it.
         with torch.inference_mode():
             self.flats.append(
-                FlatAdam(list(policy.parameters()), optimizer, self.steps, [policy.mean_net[0]])
+                FlatAdam(list(policy.parameters()), optimizer, self.steps, [first_linear(policy.mean_net)])
             )
             workspace = Workspace()
             self.policy_step = PolicyStep(
                 policy, self.flats[0], workspace, rows, self.steps, clip, entropy_coef
             )
             if critic is not None:
-                flat = FlatAdam(list(critic.parameters()), optimizer, self.steps, [critic.value_net[0]])
+                flat = FlatAdam(
+                    list(critic.parameters()), optimizer, self.steps, [first_linear(critic.value_net)]
+                )
                 self.flats.append(flat)
                 critic_workspace = Workspace() if self.critic_apart else workspace
                 self.critic_step = CriticStep(critic, flat, critic_workspace, rows, self.steps, vf_coef)
@@ -474,7 +478,7 @@ def mean_actions(policy: GaussianPolicy, obs: torch.Tensor) -> torch.Tensor:
     params = list(policy.parameters())
     m, obs_dim = obs.shape
     with torch.inference_mode():
-        flat = FlatAdam(params, torch.optim.Adam(params), 1, [policy.mean_net[0]])
+        flat = FlatAdam(params, torch.optim.Adam(params), 1, [first_linear(policy.mean_net)])
         mlp = TanhMLP(linears, flat, Workspace(), m, transposed_out=True)
         x = torch.ones(m, obs_dim + 1)
         x[:, :obs_dim] = obs

@@ -27,7 +27,7 @@ from __future__ import annotations
 import math
 import time
 import uuid
-from typing import TYPE_CHECKING, NamedTuple
+from typing import TYPE_CHECKING, NamedTuple, cast
 
 import numpy as np
 import torch
@@ -61,6 +61,7 @@ from workers.algos.rewards import RewardScaling
 from workers.algos.rollout import actor_params, normalized_tensor, rollout_values
 from workers.algos.update import Backend, ppo_update
 from workers.envs import make as make_env
+from workers.envs.adversary import AdversaryWrapper
 from workers.finetune import load_start
 from workers.sampling import VecEnv
 from workers.snapshot import (
@@ -190,7 +191,7 @@ def load_adversary(store: SnapshotStore, uri: str) -> tuple[GaussianPolicy, Runn
 
 def adversary_env_dims(config: TrainConfig) -> tuple[int, int, float]:
     """(protagonist action dim, adversary action dim, force bound in use) of the config's source env."""
-    probe = make_env(config.source, **training_env_kwargs(config))
+    probe = cast(AdversaryWrapper, make_env(config.source, **training_env_kwargs(config)))
     try:
         return probe.protagonist_action_dim, probe.adversary_action_dim, probe.adversary_max_force
     finally:

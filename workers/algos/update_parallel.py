@@ -13,13 +13,13 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Callable, Sequence
-from typing import Any, NamedTuple, Protocol
+from typing import Any, NamedTuple, Protocol, cast
 
 import numpy as np
 import torch
 
 from workers.algos.batch import PPOBatch
-from workers.algos.flat_buffers import FlatAdam, Workspace, store_adam
+from workers.algos.flat_buffers import FlatAdam, Workspace, first_linear, store_adam
 from workers.algos.manual_update import CriticStep, ManualRun, critic_epochs, in_metric_order
 from workers.algos.networks import Critic, GaussianPolicy
 from workers.sampling import LearnerBuffers
@@ -172,7 +172,7 @@ def critic_job(
         if not states[0]
         else [
             (float(st["step"]), st["exp_avg"].numpy().copy(), st["exp_avg_sq"].numpy().copy())
-            for st in states
+            for st in cast(list[dict[str, torch.Tensor]], states)  # all set where the first is
         ],
         adam={"lr": group["lr"], "betas": tuple(group["betas"]), "eps": group["eps"]},
         rows=int(orders[0].numel()),
@@ -212,10 +212,10 @@ def run_critic_job(buffers: LearnerBuffers, job: CriticJob) -> CriticResult:
     orders = [torch.from_numpy(o) for o in job.orders]
     steps = len(orders) * len(minibatches)
     with torch.inference_mode():
-        flat = FlatAdam(params, optimizer, steps, packed=[critic.value_net[0]])
-        step = CriticStep(critic, flat, Workspace(), m, steps, job.vf_coef)
-        critic_epochs(step, flat, batch, orders, minibatches)
-        totals = step.totals()
+        flat = FlatAdam(params, optimizer, steps, packed=[first_linear(critic.value_net)])
+        critic_step = CriticStep(critic, flat, Workspace(), m, steps, job.vf_coef)
+        critic_epochs(critic_step, flat, batch, orders, minibatches)
+        totals = critic_step.totals()
     flat.write_back(optimizer)
     return CriticResult(
         params=[p.detach().numpy() for p in params],

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-from typing import Any, Protocol, SupportsFloat
+from typing import Any, Protocol, SupportsFloat, cast
 
 import gymnasium
 import mujoco
 import numpy as np
 from gymnasium import spaces
+from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
 
 
 class AdversarySpec(Protocol):
@@ -48,7 +49,8 @@ class AdversaryWrapper(gymnasium.Wrapper):
             high=np.concatenate([pro_space.high, self.adversary_action_space.high]),
             dtype=pro_space.dtype,
         )
-        model = env.unwrapped.model
+        self._mujoco = cast(MujocoEnv, env.unwrapped)
+        model = self._mujoco.model
         self._body_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, adversary.body)
         assert self._body_id >= 0, adversary.body
         self._axes = np.asarray(adversary.axes, dtype=int)
@@ -73,7 +75,7 @@ class AdversaryWrapper(gymnasium.Wrapper):
     def step(self, action: np.ndarray) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         protagonist, adversary = self.split_action(action)
         force = self.adversary_force(adversary)
-        xfrc = self.env.unwrapped.data.xfrc_applied
+        xfrc = self._mujoco.data.xfrc_applied
         xfrc[:] = 0.0
         xfrc[self._body_id, :3] = force
         obs, reward, terminated, truncated, info = self.env.step(protagonist)
@@ -83,5 +85,5 @@ class AdversaryWrapper(gymnasium.Wrapper):
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[Any, dict[str, Any]]:
-        self.env.unwrapped.data.xfrc_applied[:] = 0.0
+        self._mujoco.data.xfrc_applied[:] = 0.0
         return self.env.reset(seed=seed, options=options)

@@ -17,8 +17,9 @@ ids exist once this module is imported.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 import gymnasium
 from gymnasium.envs.registration import load_env_creator
@@ -40,15 +41,15 @@ class TargetCreator:
         name = canonical_name(self.base, params)
         return self.env_class()(target=name, render_mode=render_mode)
 
-    def env_class(self) -> type[gymnasium.Env]:
+    def env_class(self) -> Callable[..., gymnasium.Env]:
         """The env class `workers.envs.make` builds for the base (imported here: it imports MuJoCo)."""
-        return load_env_creator(BASES[self.base].entry_point)  # type: ignore[return-value]
+        return cast(Callable[..., gymnasium.Env], load_env_creator(BASES[self.base].entry_point))
 
     @property
     def metadata(self) -> dict[str, Any]:
         """The env class's metadata: `gymnasium.make` reads the render modes from it, as it does for
         the class entry point of `workers.envs.make`."""
-        return self.env_class().metadata
+        return cast(dict[str, Any], cast(Any, self.env_class()).metadata)  # the class's own
 
 
 hopper = TargetCreator("hopper")

@@ -11,6 +11,7 @@ import subprocess
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import cast
 
 BACKENDS = ("egl", "osmesa")
 NO_GL_EXIT = 3
@@ -55,6 +56,7 @@ def render_targets(names: Sequence[str], out_dir: Path) -> dict[str, Path]:
 
 def _render_all(out_dir: Path, names: Sequence[str]) -> None:
     import mujoco
+    from gymnasium.envs.mujoco.mujoco_env import MujocoEnv
     from PIL import Image
 
     from workers.envs.registry import make
@@ -62,7 +64,8 @@ def _render_all(out_dir: Path, names: Sequence[str]) -> None:
     renderer: mujoco.Renderer | None = None
     for name in names:
         env = make(name)
-        model, data = env.unwrapped.model, env.unwrapped.data
+        mujoco_env = cast(MujocoEnv, env.unwrapped)
+        model, data = mujoco_env.model, mujoco_env.data
         mujoco.mj_forward(model, data)
         if renderer is not None:
             renderer.close()

@@ -13,7 +13,7 @@ it is) and the env's own reward and termination parameters.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, cast
 
 import gymnasium as gym
 import mujoco
@@ -131,6 +131,8 @@ def fast_spec(env: gym.Env) -> FastSpec | None:
         elif type(inner) not in _HARMLESS_WRAPPERS:
             return None
         inner = inner.env
+    base: type[MujocoEnv]
+    names: tuple[str, ...]
     if isinstance(inner, HopperEnv):
         kind, base, names = "hopper", HopperEnv, _HOPPER_PARAMS
     elif isinstance(inner, HumanoidEnv):
@@ -152,11 +154,16 @@ def fast_spec(env: gym.Env) -> FastSpec | None:
         init_qpos=np.array(inner.init_qpos, dtype=np.float64),
         init_qvel=np.array(inner.init_qvel, dtype=np.float64),
         reset_noise_scale=float(inner._reset_noise_scale),
-        obs_dim=int(inner.observation_space.shape[0]),
-        act_dim=int(env.action_space.shape[0]),
+        obs_dim=int(_shape(inner.observation_space)[0]),
+        act_dim=int(_shape(env.action_space)[0]),
         params={name.lstrip("_"): getattr(inner, name) for name in names},
         adversary=adversary,
     )
+
+
+def _shape(space: gym.Space[Any]) -> tuple[int, ...]:
+    """A Box's shape (`fast_spec` is only reached with Box spaces)."""
+    return cast(tuple[int, ...], space.shape)
 
 
 def _same_behaviour(cls: type, base: type) -> bool:

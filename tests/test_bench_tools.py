@@ -331,3 +331,52 @@ def test_env_logic_times_the_observe_step_against_the_physics(tmp_path: Path, en
     assert summary["share_of_step"] == pytest.approx(
         summary["observe_step_us"] / (summary["observe_step_us"] + summary["physics_us"])
     )
+
+
+def test_learning_compare_compares_settings_one_per_file(tmp_path: Path) -> None:
+    def setting(path: Path, name: str, lasts: list[float]) -> str:
+        runs = [
+            {"run": {"impl": "orch", "config": "thesis16", "setting": name, "seed": s}, "last_return": x,
+             "best_return": x, "train_s": 1.0}
+            for s, x in enumerate(lasts)
+        ]  # fmt: skip
+        path.write_text(json.dumps({"runs": runs}))
+        return str(path)
+
+    a = setting(tmp_path / "a.json", "thesis16 batch_size=32", [1.0, 2.0])
+    b = setting(tmp_path / "b.json", "thesis16", [3.0, 4.0])
+    _, runs = learning_compare.load(f"a={a}", learning_compare.ANY)
+    assert sorted(runs) == [0, 1]
+    both = tmp_path / "both.json"
+    both.write_text(
+        json.dumps(
+            {"runs": json.loads(Path(a).read_text())["runs"] + json.loads(Path(b).read_text())["runs"]}
+        )
+    )
+    with pytest.raises(SystemExit, match="several settings"):
+        learning_compare.load(f"x={both}", learning_compare.ANY)
+    _, named = learning_compare.load(f"x={both}", "thesis16")  # or name the one wanted
+    assert [r["last_return"] for r in named.values()] == [3.0, 4.0]
+
+
+def test_readings_table_reads_each_seed_at_the_points_asked(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from bench import readings_table
+
+    def point(it: int, ret: float, heavy: float) -> dict[str, object]:
+        return {"iteration": it, "timesteps": it * 100, "eval_return": ret, "explained_variance": 0.5,
+                "targets": {"hopper?torso_mass=6": heavy}}  # fmt: skip
+
+    curve = [point(1, 100.0, 50.0), point(2, 3100.0, 900.0), point(3, 2000.0, 950.0)]
+    path = tmp_path / "r.json"
+    path.write_text(json.dumps({"runs": [{"run": {"seed": 0}, "curve": curve}]}))
+    assert (
+        readings_table.main(
+            [f"s={path}", "--at", "200", "--targets", "hopper?torso_mass=6", "--by-iteration", "2"]
+        )
+        == 0
+    )
+    out = capsys.readouterr().out
+    assert "900 (it 2)" in out  # the best at or before iteration 2, not the later 950
+    assert "200" in out and "0.50" in out  # source reached 3,000 at 200 steps; the early EV

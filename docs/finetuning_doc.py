@@ -9,8 +9,10 @@ left out, the same way when the doc is written and when it is checked:
 
 - the directory's path becomes /home/me/ft; the scheduler's pid, host and CPU count, heartbeat ages and
   file sizes become <pid>, <host>, <n>, <age>, <size>;
-- progress bars, the dry run's estimate table (measured step rates) and the provenance line (versions,
-  commit) are left out: a line `…` stands for the lines left out there.
+- the scheduler's log file's time stamp becomes <time>;
+- progress (the lines an attached scheduler prints per run and for evaluations as they go, or progress
+  bars), the dry run's estimate table (measured step rates) and the provenance line (versions, commit)
+  are left out: a line `…` stands for the lines left out there.
 
 The block after the `<!-- fine-tuning section of FILE -->` line is the fine-tuning table of the report
 page FILE as a Markdown table. Its metric cells are returns of real training, which differ from
@@ -50,6 +52,13 @@ SECTION = re.compile(
     r"<!-- fine-tuning section of (?P<page>[\w.-]+\.html) -->\n(?P<table>(?:\|.*\n)*)", re.MULTILINE
 )
 LEFT_OUT = "…"
+ESTIMATE_TITLE = "(dry run: nothing was written)"
+"""the end of the line over the dry run's estimate rows"""
+PROGRESS_LINE = re.compile(
+    r"^(run \d+( .*)?: (started at iteration [\d,]+/[\d,]+|iteration [\d,]+/[\d,]+|"
+    r"finished|failed|pruned|cancelled)|evaluations [\d,]+/[\d,]+)$"
+)
+"""a line of an attached scheduler's progress in a log (`orchestrator.progress.LineDisplay`)"""
 
 
 @dataclass(frozen=True)
@@ -84,14 +93,20 @@ def tidy(output: str, workdir: Path) -> str:
     text = re.sub(r"last heartbeat \S+ ago", "last heartbeat <age> ago", text)
     text = re.sub(r"\(\d[\d.,]* [kMG]?B\)", "(<size>)", text)
     text = re.sub(r"^submitted with orch .*?\son\s+\S+$", LEFT_OUT, text, flags=re.DOTALL | re.MULTILINE)
+    text = re.sub(r"-\d{8}-\d{6}\.log\b", "-<time>.log", text)
     lines: list[str] = []
+    in_estimate = False
     for line in text.splitlines():
-        left_out = (
-            "━" in line  # a progress bar
-            or any(c in line for c in "┌│├└")  # the dry run's estimate table
-            or line.startswith(("training rate:", "evaluation rate:"))
-            or line == LEFT_OUT
-        )
+        if in_estimate:  # the dry run's estimate rows, up to its last line
+            in_estimate = not line.startswith("evaluation rate:")
+            left_out = True
+        else:
+            in_estimate = line.endswith(ESTIMATE_TITLE)
+            left_out = (
+                "━" in line  # a progress bar
+                or PROGRESS_LINE.match(line) is not None
+                or line == LEFT_OUT
+            ) and not in_estimate
         if left_out:
             if not lines or lines[-1] != LEFT_OUT:
                 lines.append(LEFT_OUT)

@@ -32,6 +32,7 @@ from db.session import Database
 from orchestrator.errors import BadInputError
 from orchestrator.init_from import ResolvedInit
 from orchestrator.spec import TRAIN_KEYS, RunSpec, cross_key_problems, recorded_config, run_key
+from workers import strict_yaml
 
 PURPOSE_RE = re.compile(r"[a-z][a-z0-9_-]{0,31}")
 MAX_REQUEST_EPISODES = 10_000
@@ -42,8 +43,10 @@ def resolve_run(config: Mapping[str, Any], source: str) -> RunSpec:
     """A run from training keys (the others at their defaults), resolved as the grid resolves its runs."""
     unknown = sorted(set(config) - set(TRAIN_KEYS) - {"source"})
     if unknown:
+        nearest = strict_yaml.nearest(unknown[0], TRAIN_KEYS)
         raise BadInputError(
-            f"unknown training key {unknown[0]!r}", hint=f"known keys: {', '.join(sorted(TRAIN_KEYS))}"
+            f"unknown training key {unknown[0]!r}" + (f"; did you mean {nearest}?" if nearest else ""),
+            hint=f"known keys: {', '.join(sorted(TRAIN_KEYS))}",
         )
     if config.get("source", source) != source:
         raise BadInputError(f"source {config['source']!r} is not the experiment's ({source!r})")

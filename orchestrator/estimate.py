@@ -7,9 +7,8 @@ import time
 from collections import Counter
 from dataclasses import dataclass
 
-from rich.table import Table
-
 from orchestrator.commands.common import out_console, print_json
+from orchestrator.commands.tables import print_table
 from orchestrator.settings import Settings
 from orchestrator.spec import GridSpec
 from workers.config import RARL_ONLY_KEYS, adam_steps_of, minibatch_of, with_added_defaults
@@ -94,13 +93,19 @@ def recorded_train_rate(settings: Settings, source: str) -> float | None:
 
 
 def step_rates(grid: GridSpec, settings: Settings) -> StepRates:
-    env_rate = measure_env_rate(grid.source)
-    recorded = recorded_train_rate(settings, grid.source)
+    return source_rates(grid.source, settings)
+
+
+def source_rates(source: str, settings: Settings) -> StepRates:
+    """Training and evaluation env steps/s on `source`: recorded ones where earlier runs trained on it,
+    else measured here for half a second."""
+    env_rate = measure_env_rate(source)
+    recorded = recorded_train_rate(settings, source)
     if recorded is not None:
         train, basis = recorded, "median steps/s of earlier training iterations on this source env"
     else:
         train, basis = env_rate, "measured env + policy step rate (PPO updates not included: a lower bound)"
-    return StepRates(train, basis, env_rate, f"measured {grid.source} step rate with policy inference")
+    return StepRates(train, basis, env_rate, f"measured {source} step rate with policy inference")
 
 
 def _axes(grid: GridSpec) -> list[str]:
@@ -145,20 +150,16 @@ def update_layouts(grid: GridSpec) -> list[UpdateLayout]:
     return [UpdateLayout(m, n, steps, runs) for (m, n, steps), runs in sorted(counts.items())]
 
 
-def describe_grid(
-    grid: GridSpec, settings: Settings, *, json_output: bool, extra: dict[str, object] | None = None
-) -> None:
-    """Print what `grid` expands to and costs; `extra` is added to the JSON document."""
+def grid_estimate(grid: GridSpec, settings: Settings) -> dict[str, object]:
+    """What `grid` expands to and costs, as `orch submit --dry-run --json` prints it."""
     rates = step_rates(grid, settings)
     train_h = grid.train_timesteps / rates.train_steps_per_s / 3600
     eval_h = grid.eval_timesteps / rates.eval_steps_per_s / 3600
-    by_algo = Counter(r.algorithm for r in grid.runs)
-    layouts = update_layouts(grid)
-    data = {
+    return {
         "experiment": grid.name,
         "source": grid.source,
         "runs": len(grid.runs),
-        "runs_by_algorithm": dict(by_algo),
+        "runs_by_algorithm": dict(Counter(r.algorithm for r in grid.runs)),
         "axes": _axes(grid),
         "train_timesteps": grid.train_timesteps,
         "train_timesteps_protagonist": grid.protagonist_timesteps,
@@ -170,7 +171,7 @@ def describe_grid(
                 "adam_steps_per_iteration": u.adam_steps,
                 "runs": u.runs,
             }
-            for u in layouts
+            for u in update_layouts(grid)
         ],
         "snapshots": grid.snapshots,
         "targets": list(grid.evaluate.targets),
@@ -184,33 +185,61 @@ def describe_grid(
         "train_steps_per_s": round(rates.train_steps_per_s),
         "eval_steps_per_s": round(rates.eval_steps_per_s),
     }
+
+
+def core_time(hours: float) -> str:
+    """A cost in CPU time, in the unit that shows it: '12.50 core-hours', '4.2 core-minutes',
+    '35 core-seconds' (a tiny grid's cost is not '0.00 core-hours')."""
+    if hours >= 0.1:
+        return f"{hours:,.2f} core-hours"
+    if hours * 60 >= 1:
+        return f"{hours * 60:.1f} core-minutes"
+    return f"{max(hours * 3600, 1):.0f} core-seconds" if hours > 0 else "0 core-seconds"
+
+
+def describe_grid(
+    grid: GridSpec, settings: Settings, *, json_output: bool, extra: dict[str, object] | None = None
+) -> None:
+    """Print what `grid` expands to and costs; `extra` is added to the JSON document."""
+    data = grid_estimate(grid, settings)
     if json_output:
         print_json({**data, **(extra or {})})
         return
+    print_estimate(grid, data)
+
+
+def print_estimate(grid: GridSpec, data: dict[str, object]) -> None:
+    """The dry run's table of `grid_estimate`'s figures (plain aligned text when piped)."""
     console = out_console()
-    table = Table(title=f"{grid.name} (dry run: nothing was written)", show_header=False)
-    table.add_column(style="bold")
-    table.add_column()
-    table.add_row("source", grid.source)
-    table.add_row("runs", f"{len(grid.runs)} ({', '.join(f'{n} {a}' for a, n in sorted(by_algo.items()))})")
-    table.add_row("grid axes", ", ".join(data["axes"]) or "none")
+    by_algo: dict[str, int] = data["runs_by_algorithm"]  # type: ignore[assignment]
+    axes: list[str] = data["axes"]  # type: ignore[assignment]
+    train_h, eval_h = float(data["train_core_hours"]), float(data["eval_core_hours"])  # type: ignore[arg-type]
+    rows = [
+        ["source", grid.source],
+        ["runs", f"{len(grid.runs)} ({', '.join(f'{n} {a}' for a, n in sorted(by_algo.items()))})"],
+        ["grid axes", ", ".join(axes) or "none"],
+    ]
     steps = f"{grid.train_timesteps:,}"
     if grid.adversary_timesteps:
         steps += f" (protagonist {grid.protagonist_timesteps:,}, adversary {grid.adversary_timesteps:,})"
-    table.add_row("training env steps", steps)
+    rows.append(["training env steps", steps])
+    layouts = update_layouts(grid)
     for i, layout in enumerate(layouts):
         runs = f" ({layout.runs} runs)" if len(layouts) > 1 else ""
-        table.add_row("minibatch" if i == 0 else "", layout.text + runs)
-    table.add_row("snapshots", f"{grid.snapshots:,}")
-    table.add_row("targets", f"{len(grid.evaluate.targets)}: {', '.join(grid.evaluate.targets)}")
-    table.add_row(
-        "evaluation episodes",
-        f"{grid.eval_episodes:,} ({grid.evaluate.episodes} seeds x snapshots x targets)",
-    )
-    table.add_row("evaluation env steps", f"{grid.eval_timesteps:,}")
-    table.add_row("training", f"{train_h:,.2f} core-hours at {rates.train_steps_per_s:,.0f} steps/s")
-    table.add_row("evaluation", f"{eval_h:,.2f} core-hours at {rates.eval_steps_per_s:,.0f} steps/s")
-    table.add_row("total", f"{train_h + eval_h:,.2f} core-hours")
-    console.print(table)
-    console.print(f"training rate: {rates.train_basis}", style="dim")
-    console.print(f"evaluation rate: {rates.eval_basis}", style="dim")
+        rows.append(["minibatch" if i == 0 else "", layout.text + runs])
+    targets = grid.evaluate.targets
+    rows += [
+        ["snapshots", f"{grid.snapshots:,}"],
+        ["targets", f"{len(targets)}: {', '.join(targets)}"],
+        [
+            "evaluation episodes",
+            f"{grid.eval_episodes:,} ({grid.evaluate.episodes} seeds x snapshots x targets)",
+        ],
+        ["evaluation env steps", f"{grid.eval_timesteps:,}"],
+        ["training", f"{core_time(train_h)} at {data['train_steps_per_s']:,} steps/s"],
+        ["evaluation", f"{core_time(eval_h)} at {data['eval_steps_per_s']:,} steps/s"],
+        ["total", core_time(train_h + eval_h)],
+    ]
+    print_table(console, ["", ""], rows, title=f"{grid.name} (dry run: nothing was written)", header=False)
+    console.print(f"training rate: {data['train_rate_basis']}", style="dim", markup=False)
+    console.print(f"evaluation rate: {data['eval_rate_basis']}", style="dim", markup=False)

@@ -79,10 +79,11 @@ def parse_init_from(raw: Any, path: str, where: str) -> InitRef | None:
         )
     for k in raw:
         if k not in INIT_KEYS:
+            nearest = strict_yaml.nearest(k, INIT_KEYS)
             raise SpecError(
                 path,
                 f"{where}.{strict_yaml.shorten(str(k), 60)}",
-                "unknown key",
+                f"unknown key; did you mean {nearest}?" if nearest else "unknown key",
                 hint=f"known keys: {', '.join(INIT_KEYS)}",
             )
     experiment = raw.get("experiment")

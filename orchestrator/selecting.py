@@ -226,4 +226,45 @@ def build_selection(
     )
 
 
-__all__ = ["MEAN", "RULES", "CandidateRow", "SelectionReport", "build_selection"]
+RULE_TITLES = {
+    "validation": "validation-best",
+    "last": "last",
+    "source": "source-best",
+    "oracle": "oracle",
+}
+"""each rule's column, as `orch select` and the report's selection section show them"""
+
+
+def _shown(x: float | None) -> str:
+    return "–" if x is None or not math.isfinite(x) else f"{x:.0f}"
+
+
+def selection_rows(report: SelectionReport) -> list[list[str]]:
+    """One row per configuration and held-out target: its label, the target, each rule's pick as
+    'iteration: return (regret)' (the oracle's without a regret), and ρ of validation and target."""
+    rows = []
+    for row in report.configurations:
+        cells = [row.label, row.target]
+        for rule in RULE_TITLES:
+            p = row.picks.picks.get(rule)
+            if p is None:
+                cells.append("–")
+            elif rule == "oracle":
+                cells.append(f"{p.iteration}: {_shown(p.target_return)}")
+            else:
+                cells.append(f"{p.iteration}: {_shown(p.target_return)} ({_shown(p.regret)})")
+        rho = row.picks.validation_vs_target.rho
+        cells.append("–" if not math.isfinite(rho) else f"{rho:+.2f}")
+        rows.append(cells)
+    return rows
+
+
+__all__ = [
+    "MEAN",
+    "RULES",
+    "RULE_TITLES",
+    "CandidateRow",
+    "SelectionReport",
+    "build_selection",
+    "selection_rows",
+]

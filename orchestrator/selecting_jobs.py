@@ -9,8 +9,9 @@ runs attached, as `orch resume --wait` would (so it also continues the experimen
 from __future__ import annotations
 
 import dataclasses
+import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 from sqlalchemy import delete, select
@@ -19,8 +20,9 @@ from db.models import PROTOCOL, Evaluation, EvaluationStatus, Run, Snapshot, Tar
 from db.queries import get_experiment
 from db.selection import SelectionBuffer, selection_buffer
 from db.session import Database
-from orchestrator.errors import OrchError
+from orchestrator.errors import BadInputError, OrchError
 from orchestrator.experiments import Budget, request_evaluations
+from orchestrator.selecting import SelectionReport
 from orchestrator.settings import Settings
 from orchestrator.spec import EvaluateSpec
 
@@ -148,10 +150,12 @@ def ensure_evaluations(
     quiet: bool = False,
     train_cpus: int = 1,
     backend: object | None = None,
+    console: object | None = None,
 ) -> int:
     """Have every snapshot evaluated on `validation` and `targets`; how many evaluations were asked for.
 
-    A failed evaluation whose snapshot's object verifies again (it was repaired) is asked again."""
+    A scheduler run here shows its progress on `console` (default: stdout, stderr when `quiet`). A
+    failed evaluation whose snapshot's object verifies again (it was repaired) is asked again."""
     retry_recovered(
         database, settings.store_url, experiment, left_out(database, experiment, validation, targets, budgets)
     )
@@ -180,7 +184,15 @@ def ensure_evaluations(
                     break
                 time.sleep(POLL_S)
         else:
-            _run_attached(database, settings, experiment, quiet=quiet, train_cpus=train_cpus, backend=backend)
+            _run_attached(
+                database,
+                settings,
+                experiment,
+                quiet=quiet,
+                train_cpus=train_cpus,
+                backend=backend,
+                console=console,
+            )
     full, val = buffers(database, experiment, validation, targets, budgets)
     left = sum(len(ids) for ids in missing(val, validation).values()) + sum(
         len(ids) for ids in missing(full, targets).values()
@@ -211,19 +223,151 @@ def scheduler_alive(database: Database, experiment: str) -> bool:
 
 
 def _run_attached(
-    database: Database, settings: Settings, experiment: str, *, quiet: bool, train_cpus: int, backend: object
+    database: Database,
+    settings: Settings,
+    experiment: str,
+    *,
+    quiet: bool,
+    train_cpus: int,
+    backend: object,
+    console: object | None = None,
 ) -> None:
-    from orchestrator.commands.common import err_console, out_console
-    from orchestrator.progress import RichDisplay
-    from orchestrator.scheduler import Scheduler, hooks_for
+    from rich.console import Console
 
-    with RichDisplay(err_console() if quiet else out_console()) as display:
-        Scheduler(
-            database,
-            settings,
-            experiment,
-            display=display,
-            train_cpus=train_cpus,
-            hooks=hooks_for(database, experiment),
-            backend=backend,  # type: ignore[arg-type]
-        ).run()
+    from orchestrator.attached import run_attached
+    from orchestrator.progress import display_for
+
+    if not isinstance(console, Console):
+        console = Console(file=sys.stderr if quiet else sys.stdout, highlight=False, soft_wrap=True)
+    with display_for(console) as display:
+        run_attached(database, settings, experiment, display=display, train_cpus=train_cpus, backend=backend)
+
+
+# --- `orch select` as a whole -------------------------------------------------------------------
+
+
+def parse_targets(values: Sequence[str], option: str) -> tuple[str, ...]:
+    """Canonical target names from repeated and/or comma-separated values (BadInputError naming
+    `option` for one that does not parse)."""
+    from workers.envs import EnvParamError, parse_target
+
+    names: list[str] = []
+    for value in values:
+        for part in value.split(","):
+            part = part.strip()
+            if not part:
+                continue
+            try:
+                names.append(parse_target(part).name)
+            except EnvParamError as exc:
+                raise BadInputError(f"{option}: {exc}", hint=_target_hint()) from None
+    if not names:
+        raise BadInputError(f"{option}: give at least one target env", hint=_target_hint())
+    return tuple(dict.fromkeys(names))
+
+
+def _target_hint() -> str:
+    from workers.envs import describe
+
+    bases = ", ".join(e.name for e in describe())
+    return f"targets are {bases} with parameters, e.g. hopper?torso_mass=6 (see `orch envs`)"
+
+
+@dataclass(frozen=True)
+class SelectionOutcome:
+    """What `orch select` found: the picks, the snapshots it could not score, and a warning when the
+    experiment is still training."""
+
+    report: SelectionReport
+    left_out: list[LeftOut]
+    partial: str | None
+
+    def to_dict(self) -> dict[str, object]:
+        """The document `orch select --json` prints."""
+        return {
+            **self.report.to_dict(),
+            "left_out": [x.to_dict() for x in self.left_out],
+            "partial": self.partial,
+        }
+
+
+def check_selection(
+    validation: Sequence[str],
+    targets: Sequence[str],
+    by: str,
+    option_names: tuple[str, str] = ("--validation", "--targets"),
+) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """The canonical validation and held-out target names; BadInputError for a bad rule, a target
+    that does not parse, or a validation target that is also held out."""
+    from orchestrator.selection import BY
+
+    if by not in BY:
+        raise BadInputError(f"--by must be one of {', '.join(BY)} (got {by!r})")
+    validation_names = parse_targets(validation, option_names[0])
+    target_names = parse_targets(targets, option_names[1])
+    for v in validation_names:
+        if v in target_names:
+            raise BadInputError(
+                f"{option_names[0]} {v} is also a held-out target",
+                hint="validation and held-out targets differ",
+            )
+    return validation_names, target_names
+
+
+def run_selection(
+    database: Database,
+    settings: Settings,
+    experiment: str,
+    validation: Sequence[str],
+    targets: Sequence[str],
+    *,
+    episodes: int = 4,
+    by: str = "best",
+    display_console: object | None = None,
+    warn: Callable[[str], None] | None = None,
+    backend: object | None = None,
+) -> SelectionOutcome:
+    """Everything `orch select` does after reading its arguments: every snapshot evaluated on the
+    validation targets with `episodes` episodes and on the held-out targets with the experiment's
+    protocol (by its scheduler, here if none runs), then the picks. `warn` is told, before the
+    evaluations, when the experiment is still training."""
+    from db.queries import experiment_summaries
+    from orchestrator.selecting import build_selection
+
+    with database.session() as s:
+        names = [x.name for x in experiment_summaries(s)]
+    if experiment not in names:
+        raise BadInputError(
+            f"no experiment named {experiment!r}",
+            hint=f"known experiments: {', '.join(names) or 'none'} (`orch status`)",
+        )
+    with database.session() as s:
+        buffer = selection_buffer(s, experiment, ())
+    protocol = EvaluateSpec.from_json(buffer.evaluate_json)
+    if not buffer.snapshots:
+        raise BadInputError(
+            f"experiment {experiment!r} has no snapshots to choose from yet",
+            hint=f"`orch status {experiment}` shows its training",
+        )
+    unfinished = [r for r in buffer.runs if r.status in ("pending", "running")]
+    partial = (
+        f"experiment {experiment!r} is still training ({len(unfinished)} of {len(buffer.runs)} runs "
+        "unfinished): this chooses among the snapshots so far, and each run's 'last' is its newest yet"
+        if unfinished
+        else None
+    )
+    if partial and warn is not None:
+        warn(partial)
+    threshold = protocol.threshold
+    if by == "threshold_area" and threshold is None:
+        raise BadInputError(
+            f"--by threshold_area: experiment {experiment!r} has no threshold",
+            hint="add evaluate.threshold to its grid and submit it again, or use --by best",
+        )
+    budgets = Budgets.of(protocol, episodes)
+    ensure_evaluations(
+        database, settings, experiment, validation, targets, budgets, console=display_console, backend=backend
+    )
+    full, val = buffers(database, experiment, validation, targets, budgets)
+    report = build_selection(full, val, validation, targets, by=by, threshold=threshold)
+    return SelectionOutcome(report, left_out(database, experiment, validation, targets, budgets), partial)

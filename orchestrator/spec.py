@@ -255,7 +255,13 @@ def _unknown(d: Mapping[str, Any], allowed: set[str] | Mapping[str, Any], path: 
         if k not in allowed:
             options = ", ".join(sorted(allowed))
             shown = strict_yaml.shorten(str(k), 60)
-            raise SpecError(path, f"{prefix}{shown}", "unknown key", hint=f"known keys: {options}")
+            nearest = strict_yaml.nearest(k, allowed)
+            raise SpecError(
+                path,
+                f"{prefix}{shown}",
+                f"unknown key; did you mean {nearest}?" if nearest else "unknown key",
+                hint=f"known keys: {options}",
+            )
 
 
 def _expand_train(

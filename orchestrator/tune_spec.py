@@ -15,8 +15,8 @@ A tune file reads like a grid file with `search` in place of axes::
     evaluate: {episodes: 32, steps_per_seed: 1000}  # the full protocol on the held-out targets
     n_trials: 8
     parallel: 2
-    sampler: {type: tpe, seed: 0}
-    pruner: {type: median, n_startup_trials: 2}
+    sampler: {type: tpe, seed: 0}                # tpe, random or cmaes (CMA-ES)
+    pruner: {type: median, n_startup_trials: 2}  # median, successive_halving, hyperband or none
 
 Every error names the file and the key (`SpecError`); nothing is written before the whole file is valid.
 """
@@ -104,8 +104,24 @@ TOP_KEYS = {
     "pruner",
 }
 METRICS = ("best_snapshot", "threshold_area")
-SAMPLERS = ("tpe", "random")
-PRUNERS = ("median", "none")
+SAMPLERS = ("tpe", "random", "cmaes")
+PRUNERS = ("median", "successive_halving", "hyperband", "none")
+SAMPLER_KEYS = {
+    "tpe": {"type", "seed", "n_startup_trials"},
+    "random": {"type", "seed"},
+    "cmaes": {"type", "seed", "n_startup_trials"},
+}
+PRUNER_KEYS = {
+    "median": {"type", "n_startup_trials", "n_warmup_steps"},
+    "successive_halving": {"type", "min_resource", "reduction_factor", "min_early_stopping_rate"},
+    "hyperband": {"type", "min_resource", "max_resource", "reduction_factor"},
+    "none": {"type"},
+}
+SAMPLER_STARTUP = {"tpe": 10, "cmaes": 1}
+"""Optuna's default number of random trials before each modelling sampler takes over"""
+REDUCTION_FACTORS = {"successive_halving": 4, "hyperband": 3}
+"""Optuna's default reduction factor of each halving pruner"""
+AUTO = "auto"
 PARAM_TYPES = ("float", "int", "categorical")
 
 STRING_KEYS = frozenset(k for k, v in TRAIN_KEYS.items() if isinstance(v.default, str))
@@ -180,6 +196,49 @@ class TuneSpec:
     pruner_startup_trials: int = 2
     pruner_warmup_steps: int = 0
     description: str = ""
+    sampler_startup_trials: int | None = None
+    """trials the sampler draws at random before it models the others (None: Optuna's default, tpe 10 and
+    cmaes 1)"""
+    pruner_min_resource: int | None = None
+    """the halving pruners' first rung, in iterations (None: successive_halving estimates it, "auto")"""
+    pruner_max_resource: int | None = None
+    """hyperband's largest resource, in iterations: the longest trial's unless the file says"""
+    pruner_reduction_factor: int = 3
+    pruner_min_early_stopping_rate: int = 0
+
+    @property
+    def sampler_options(self) -> dict[str, Any]:
+        """The sampler as the tune file gives it, every option filled in (for the dry run)."""
+        options: dict[str, Any] = {"type": self.sampler, "seed": self.sampler_seed}
+        if self.sampler in SAMPLER_STARTUP:
+            startup = self.sampler_startup_trials
+            options["n_startup_trials"] = SAMPLER_STARTUP[self.sampler] if startup is None else startup
+        return options
+
+    @property
+    def pruner_options(self) -> dict[str, Any]:
+        """The pruner as the tune file gives it, every option filled in (for the dry run)."""
+        if self.pruner == "median":
+            return {
+                "type": "median",
+                "n_startup_trials": self.pruner_startup_trials,
+                "n_warmup_steps": self.pruner_warmup_steps,
+            }
+        if self.pruner == "successive_halving":
+            return {
+                "type": self.pruner,
+                "min_resource": AUTO if self.pruner_min_resource is None else self.pruner_min_resource,
+                "reduction_factor": self.pruner_reduction_factor,
+                "min_early_stopping_rate": self.pruner_min_early_stopping_rate,
+            }
+        if self.pruner == "hyperband":
+            return {
+                "type": self.pruner,
+                "min_resource": self.pruner_min_resource,
+                "max_resource": self.pruner_max_resource,
+                "reduction_factor": self.pruner_reduction_factor,
+            }
+        return {"type": self.pruner}
 
     def trial_config(self, params: Mapping[str, Any]) -> dict[str, Any]:
         """A trial's resolved run config: the fixed keys, the sampled ones, RARL keys reset for PPO."""
@@ -290,8 +349,8 @@ def parse_tune(
         path,
         "parallel",
     )
-    sampler, sampler_seed = _parse_sampler(raw.get("sampler"), path)
-    pruner, startup, warmup = _parse_pruner(raw.get("pruner"), path)
+    sampler = _parse_sampler(raw.get("sampler"), path, search)
+    pruner = _parse_pruner(raw.get("pruner"), path, largest.iterations)
     return TuneSpec(
         path=path,
         name=name,
@@ -305,12 +364,9 @@ def parse_tune(
         evaluate=evaluate,
         n_trials=n_trials,
         parallel=parallel,
-        sampler=sampler,
-        sampler_seed=sampler_seed,
-        pruner=pruner,
-        pruner_startup_trials=startup,
-        pruner_warmup_steps=warmup,
         description=description,
+        **sampler,
+        **pruner,
     )
 
 
@@ -411,6 +467,7 @@ class TrialCost:
 
     train_steps: int
     snapshots: int
+    iterations: int = 0
 
 
 def _corners(fixed: Mapping[str, Any], search: tuple[Param, ...]) -> Iterator[dict[str, Any]]:
@@ -434,7 +491,7 @@ def _check_corners(fixed: Mapping[str, Any], search: tuple[Param, ...], path: st
             hint="search fewer keys or fewer choices at once",
         )
     searched = {p.name for p in search}
-    train_steps = snapshots = 0
+    train_steps = snapshots = most_iterations = 0
     for corner in _corners(fixed, search):
         config = recorded_config(corner)
         for key, problem in cross_key_problems(config):
@@ -444,7 +501,13 @@ def _check_corners(fixed: Mapping[str, Any], search: tuple[Param, ...], path: st
         iterations = min(iterations_of(config), MAX_ITERATIONS)
         train_steps = max(train_steps, iterations * iteration_timesteps_of(config))
         snapshots = max(snapshots, math.ceil(iterations / config["snapshot_every"]))
-    return TrialCost(train_steps, snapshots)
+        most_iterations = max(most_iterations, iterations)
+    return TrialCost(train_steps, snapshots, most_iterations)
+
+
+def trial_cost(spec: TuneSpec) -> TrialCost:
+    """The most one trial of `spec` can cost (its largest corner): env steps, snapshots, iterations."""
+    return _check_corners(spec.fixed, spec.search, spec.path)
 
 
 def _targets(raw: Any, path: str, key: str, base_dir: Path | None) -> tuple[str, ...]:
@@ -491,45 +554,111 @@ def _parse_objective(raw: Any, path: str) -> Objective:
     )
 
 
-def _parse_sampler(raw: Any, path: str) -> tuple[str, int]:
+def _options(raw: Any, path: str, key: str, kinds: tuple[str, ...], default: str) -> dict[str, Any]:
+    """A sampler or pruner entry as a mapping with its type: `name` alone is `{type: name}`."""
     if raw is None:
-        return "tpe", 0
+        raw = {"type": default}
     if isinstance(raw, str):
         raw = {"type": raw}
     if not isinstance(raw, dict):
-        raise SpecError(path, "sampler", f"must be one of {', '.join(SAMPLERS)} or {{type, seed}}")
-    _unknown(raw, {"type", "seed"}, path, "sampler.")
-    kind = raw.get("type", "tpe")
-    if kind not in SAMPLERS:
-        raise SpecError(path, "sampler.type", f"must be one of {', '.join(SAMPLERS)} (got {kind!r})")
-    seed = _check(_integer(0, MAX_SEED, "numpy takes 32-bit seeds"), raw.get("seed", 0), path, "sampler.seed")
-    return kind, seed
+        raise SpecError(path, key, f"must be one of {', '.join(kinds)} or a mapping with `type`")
+    kind = raw.get("type", default)
+    if kind not in kinds:
+        nearest = strict_yaml.nearest(kind, kinds) if isinstance(kind, str) else None
+        raise SpecError(
+            path,
+            f"{key}.type",
+            f"must be one of {', '.join(kinds)} (got {strict_yaml.quoted(kind)})"
+            + (f"; did you mean {nearest}?" if nearest else ""),
+        )
+    return {**raw, "type": kind}
 
 
-def _parse_pruner(raw: Any, path: str) -> tuple[str, int, int]:
-    if raw is None:
-        return "median", 2, 0
-    if isinstance(raw, str):
-        raw = {"type": raw}
-    if not isinstance(raw, dict):
-        raise SpecError(path, "pruner", f"must be one of {', '.join(PRUNERS)} or {{type, n_startup_trials}}")
-    _unknown(raw, {"type", "n_startup_trials", "n_warmup_steps"}, path, "pruner.")
-    kind = raw.get("type", "median")
-    if kind not in PRUNERS:
-        raise SpecError(path, "pruner.type", f"must be one of {', '.join(PRUNERS)} (got {kind!r})")
-    startup = _check(
-        _integer(0, GridLimits().runs, "no study has more trials"),
-        raw.get("n_startup_trials", 2),
-        path,
-        "pruner.n_startup_trials",
+def _parse_sampler(raw: Any, path: str, search: tuple[Param, ...]) -> dict[str, Any]:
+    """The TuneSpec fields of the `sampler` entry."""
+    entry = _options(raw, path, "sampler", SAMPLERS, "tpe")
+    kind = entry["type"]
+    _unknown(entry, SAMPLER_KEYS[kind], path, "sampler.")
+    seed = _check(
+        _integer(0, MAX_SEED, "numpy takes 32-bit seeds"), entry.get("seed", 0), path, "sampler.seed"
     )
-    warmup = _check(
-        _integer(0, MAX_ITERATIONS, "no run has more iterations"),
-        raw.get("n_warmup_steps", 0),
+    startup = None
+    if "n_startup_trials" in entry:
+        startup = _check(
+            _integer(0, GridLimits().runs, "no study has more trials"),
+            entry["n_startup_trials"],
+            path,
+            "sampler.n_startup_trials",
+        )
+    numeric = [p.name for p in search if not isinstance(p, CategoricalParam)]
+    if kind == "cmaes" and len(numeric) < 2:
+        raise SpecError(
+            path,
+            "sampler.type",
+            "cmaes needs two or more float or int keys in `search` "
+            f"({len(numeric)} here: {', '.join(numeric) or 'none'}); with fewer it only draws at random",
+            hint="use tpe or random, or search more numeric keys",
+        )
+    return {"sampler": kind, "sampler_seed": seed, "sampler_startup_trials": startup}
+
+
+def _parse_pruner(raw: Any, path: str, iterations: int) -> dict[str, Any]:
+    """The TuneSpec fields of the `pruner` entry; `iterations` is the longest trial's (hyperband's
+    largest resource unless the file gives one)."""
+    entry = _options(raw, path, "pruner", PRUNERS, "median")
+    kind = entry["type"]
+    _unknown(entry, PRUNER_KEYS[kind], path, "pruner.")
+    fields: dict[str, Any] = {"pruner": kind}
+    if kind == "median":
+        fields["pruner_startup_trials"] = _check(
+            _integer(0, GridLimits().runs, "no study has more trials"),
+            entry.get("n_startup_trials", 2),
+            path,
+            "pruner.n_startup_trials",
+        )
+        fields["pruner_warmup_steps"] = _check(
+            _integer(0, MAX_ITERATIONS, "no run has more iterations"),
+            entry.get("n_warmup_steps", 0),
+            path,
+            "pruner.n_warmup_steps",
+        )
+        return fields
+    if kind == "none":
+        return fields
+    fields["pruner_reduction_factor"] = _check(
+        _integer(2, 1000, "each rung keeps 1/reduction_factor of the trials"),
+        entry.get("reduction_factor", REDUCTION_FACTORS[kind]),
         path,
-        "pruner.n_warmup_steps",
+        "pruner.reduction_factor",
     )
-    return kind, startup, warmup
+    resource = _integer(1, MAX_ITERATIONS, "no run has more iterations")
+    if kind == "successive_halving":
+        low = entry.get("min_resource", AUTO)
+        fields["pruner_min_resource"] = (
+            None if low == AUTO else _check(resource, low, path, "pruner.min_resource")
+        )
+        fields["pruner_min_early_stopping_rate"] = _check(
+            _integer(0, 64, "rungs past the 64th are never reached"),
+            entry.get("min_early_stopping_rate", 0),
+            path,
+            "pruner.min_early_stopping_rate",
+        )
+        return fields
+    low = _check(resource, entry.get("min_resource", 1), path, "pruner.min_resource")
+    high = entry.get("max_resource", AUTO)
+    high = iterations if high == AUTO else _check(resource, high, path, "pruner.max_resource")
+    if low > high:
+        raise SpecError(
+            path,
+            "pruner.min_resource",
+            f"{low:,} iterations is more than the largest resource ({high:,}"
+            + ("" if "max_resource" in entry else ": the longest trial's iterations")
+            + ")",
+            hint="a trial is pruned at rungs between min_resource and max_resource iterations",
+        )
+    fields["pruner_min_resource"] = low
+    fields["pruner_max_resource"] = high
+    return fields
 
 
 def param_label(value: Any) -> str:

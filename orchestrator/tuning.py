@@ -54,30 +54,56 @@ def make_sampler(spec: TuneSpec, asked: int) -> Any:
 
     A seeded sampler draws the same sequence every time it is built, so a resumed study would repeat
     its first trials' parameters: it is seeded with `seed + asked` instead (the file's seed itself for a
-    new study, so a study is reproducible from its file)."""
+    new study, so a study is reproducible from its file). CMA-ES keeps its search state in the study's
+    storage, so a resumed one goes on from where it was; its categorical keys (CMA-ES samples numbers
+    only) are drawn by a random sampler seeded the same way."""
     optuna = import_optuna()
     seed = (spec.sampler_seed + asked) % (MAX_SEED + 1)
+    startup = {} if spec.sampler_startup_trials is None else {"n_startup_trials": spec.sampler_startup_trials}
     if spec.sampler == "tpe":
-        return optuna.samplers.TPESampler(seed=seed)
+        return optuna.samplers.TPESampler(seed=seed, **startup)
+    if spec.sampler == "cmaes":
+        return optuna.samplers.CmaEsSampler(
+            seed=seed,
+            independent_sampler=optuna.samplers.RandomSampler(seed=seed),
+            warn_independent_sampling=False,
+            **startup,
+        )
     return optuna.samplers.RandomSampler(seed=seed)
+
+
+def make_pruner(spec: TuneSpec) -> Any:
+    """The tune file's pruner. A trial's steps are its snapshots' iterations, so the halving pruners'
+    resources are iterations."""
+    optuna = import_optuna()
+    if spec.pruner == "median":
+        return optuna.pruners.MedianPruner(
+            n_startup_trials=spec.pruner_startup_trials, n_warmup_steps=spec.pruner_warmup_steps
+        )
+    if spec.pruner == "successive_halving":
+        return optuna.pruners.SuccessiveHalvingPruner(
+            min_resource="auto" if spec.pruner_min_resource is None else spec.pruner_min_resource,
+            reduction_factor=spec.pruner_reduction_factor,
+            min_early_stopping_rate=spec.pruner_min_early_stopping_rate,
+        )
+    if spec.pruner == "hyperband":
+        return optuna.pruners.HyperbandPruner(
+            min_resource=spec.pruner_min_resource or 1,
+            max_resource="auto" if spec.pruner_max_resource is None else spec.pruner_max_resource,
+            reduction_factor=spec.pruner_reduction_factor,
+        )
+    return optuna.pruners.NopPruner()
 
 
 def open_study(spec: TuneSpec, storage: Any) -> Any:
     """The study (created if new) with the sampler and pruner the tune file asks for."""
     optuna = import_optuna()
-    sampler = make_sampler(spec, 0)
-    if spec.pruner == "median":
-        pruner = optuna.pruners.MedianPruner(
-            n_startup_trials=spec.pruner_startup_trials, n_warmup_steps=spec.pruner_warmup_steps
-        )
-    else:
-        pruner = optuna.pruners.NopPruner()
     study = optuna.create_study(
         study_name=spec.name,
         storage=storage,
         direction="maximize",
-        sampler=sampler,
-        pruner=pruner,
+        sampler=make_sampler(spec, 0),
+        pruner=make_pruner(spec),
         load_if_exists=True,
     )
     asked = len(study.get_trials(deepcopy=False))
@@ -119,10 +145,9 @@ class TuneOutcome:
     trials: int
 
 
-def record_tune(db: Database, spec: TuneSpec) -> TuneOutcome:
-    """Record the tuning experiment (no runs yet: the tuner adds them) and create its study."""
-    from orchestrator.experiments import record_grid
-
+def check_name(db: Database, spec: TuneSpec) -> bool:
+    """Whether the study `spec` names exists already; SpecError if its name is taken by a grid, by a
+    study with another tune file, or by an Optuna study with trials and no experiment. Reads only."""
     with db.session() as s:
         exp = s.scalar(select(Experiment).where(Experiment.name == spec.name))
         study = None if exp is None else s.get(TuningStudy, exp.id)
@@ -135,16 +160,43 @@ def record_tune(db: Database, spec: TuneSpec) -> TuneOutcome:
                 f"study {spec.name!r} exists with another tune file",
                 hint=f"use a new name, or `orch resume {spec.name}` to continue it",
             )
+        if exp is None and _optuna_trials(s, spec.name):
+            raise SpecError(
+                spec.path,
+                "name",
+                f"this database holds an Optuna study {spec.name!r} with trials but no experiment of that "
+                "name",
+                hint=f"use a new name, or remove it with `optuna delete-study --study-name {spec.name} "
+                "--storage ORCH_DB_URL`",
+            )
+    return exp is not None
+
+
+def _optuna_trials(session: Any, name: str) -> int:
+    """Trials of Optuna's study `name` in this database, read from its tables (0 without them): reading
+    through Optuna's storage would create its tables."""
+    from sqlalchemy import inspect, text
+
+    if not inspect(session.connection()).has_table("studies"):
+        return 0
+    return int(
+        session.execute(
+            text(
+                "SELECT count(*) FROM trials t JOIN studies s ON s.study_id = t.study_id "
+                "WHERE s.study_name = :name"
+            ),
+            {"name": name},
+        ).scalar_one()
+    )
+
+
+def record_tune(db: Database, spec: TuneSpec) -> TuneOutcome:
+    """Record the tuning experiment (no runs yet: the tuner adds them) and create its study."""
+    from orchestrator.experiments import record_grid
+
+    check_name(db, spec)
     # Optuna's study first: what can fail in building it fails before any row of ours is written.
     optuna_study = open_study(spec, storage_for(db.url))
-    if exp is None and optuna_study.get_trials(deepcopy=False):
-        raise SpecError(
-            spec.path,
-            "name",
-            f"this database holds an Optuna study {spec.name!r} with trials but no experiment of that name",
-            hint=f"use a new name, or remove it with `optuna delete-study --study-name {spec.name} "
-            "--storage ORCH_DB_URL`",
-        )
     grid = GridSpec(
         path=spec.path,
         name=spec.name,

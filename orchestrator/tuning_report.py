@@ -5,10 +5,12 @@ from __future__ import annotations
 
 import html
 import math
+import warnings
 from dataclasses import dataclass
 from datetime import datetime
 from typing import Any
 
+import plotly.colors
 import plotly.graph_objects as go
 from sqlalchemy import select
 
@@ -19,6 +21,7 @@ from orchestrator.analysis import Correlation, rank_correlation
 from orchestrator.grid_keys import GridLimits
 from orchestrator.selecting_jobs import HELDOUT
 from orchestrator.tune_spec import param_label, parse_tune
+from orchestrator.tuning_status import chosen_snapshots
 
 TEMPLATE = "plotly_white"
 STATE_COLORS = {"COMPLETE": "#2c6fbb", "PRUNED": "#e08a00", "FAIL": "#b22", "RUNNING": "#999"}
@@ -48,7 +51,7 @@ class StudyData:
     targets: tuple[str, ...]
     trials: tuple[TrialRow, ...]
     importances: dict[str, float]
-    """parameter -> importance (Optuna's fANOVA), empty with fewer than two varied complete trials"""
+    """parameter -> importance (Optuna's PED-ANOVA), empty with fewer than two varied complete trials"""
     chosen_run_id: int | None
     chosen_iteration: int | None
     chosen_returns: dict[str, dict[str, float]]
@@ -119,24 +122,20 @@ def study_data(db: Database, experiment: str) -> StudyData | None:
         len({str(t.params.get(p.name)) for t in complete}) > 1 for p in spec.search
     ):
         try:
-            importances = dict(optuna.importance.get_param_importances(study))
+            with warnings.catch_warnings():  # "quantiles select the same trials": the caveat says so
+                warnings.simplefilter("ignore", UserWarning)
+                importances = dict(
+                    optuna.importance.get_param_importances(
+                        study, evaluator=optuna.importance.PedAnovaImportanceEvaluator()
+                    )
+                )
         except (RuntimeError, ValueError):  # e.g. every complete trial with the same values
             importances = {}
     chosen: dict[str, dict[str, float]] = {}
-    snaps = returns.get(study_row.chosen_run_id or -1, [])
-    if snaps:
-        picks = {
-            "chosen": next((x for x in snaps if x.iteration == study_row.chosen_iteration), None),
-            "last": snaps[-1],
-            "source-best": max(
-                (x for x in snaps if x.train_return is not None),
-                key=lambda x: x.train_return or 0.0,
-                default=None,
-            ),
-        }
-        for label, x in picks.items():
-            if x is not None and x.returns:
-                chosen[label] = {**dict(x.returns), "iteration": float(x.iteration)}
+    picks = chosen_snapshots(returns.get(study_row.chosen_run_id or -1, []), study_row.chosen_iteration)
+    for label, x in picks.items():
+        if x.returns:
+            chosen[label] = {**dict(x.returns), "iteration": float(x.iteration)}
     return StudyData(
         name=spec.name,
         validation=spec.validation,
@@ -149,15 +148,34 @@ def study_data(db: Database, experiment: str) -> StudyData | None:
     )
 
 
-def _layout(fig: go.Figure, title: str, **kw: Any) -> go.Figure:
-    fig.update_layout(template=TEMPLATE, title=title, height=380, margin={"t": 50, "l": 60, "r": 20}, **kw)
+def _layout(fig: go.Figure, title: str, subtitle: str | None = None, **kw: Any) -> go.Figure:
+    """Shared looks. The title is left-aligned and a subtitle (a correlation, a caveat) goes on a line
+    of its own under it: Plotly's toolbar takes the figure's top right corner, where a long centred
+    title would run under it."""
+    heading: dict[str, Any] = {"text": title, "x": 0.01, "xanchor": "left", "font": {"size": 15}}
+    if subtitle:
+        heading["subtitle"] = {"text": subtitle, "font": {"size": 12}}
+    fig.update_layout(
+        template=TEMPLATE,
+        title=heading,
+        height=380,
+        margin={"t": 80 if subtitle else 50, "l": 60, "r": 20},
+        **kw,
+    )
     return fig
 
 
+TRIAL_COLORS = tuple(plotly.colors.qualitative.Plotly)
+"""one colour per trial (cycled), so that trials in the same state are told apart"""
+STATE_DASH = {"COMPLETE": "solid", "PRUNED": "dash", "FAIL": "dot", "RUNNING": "dashdot"}
+"""a trial's state as its line's pattern"""
+
+
 def trials_figure(data: StudyData) -> go.Figure:
-    """Each trial's validation curve (its intermediate values), coloured by its state."""
+    """Each trial's validation curve (its intermediate values): a colour per trial, its state as the
+    line's pattern (complete solid, pruned dashed, failed dotted, running dash-dotted)."""
     fig = go.Figure()
-    for t in data.trials:
+    for n, t in enumerate(data.trials):
         its = sorted(t.intermediate)
         fig.add_trace(
             go.Scatter(
@@ -165,7 +183,11 @@ def trials_figure(data: StudyData) -> go.Figure:
                 y=[t.intermediate[i] for i in its],
                 mode="lines+markers",
                 name=f"trial {t.number} ({t.state.lower()})",
-                line={"color": STATE_COLORS.get(t.state, "#999"), "width": 1.5},
+                line={
+                    "color": TRIAL_COLORS[n % len(TRIAL_COLORS)],
+                    "width": 2 if t.state == "COMPLETE" else 1.5,
+                    "dash": STATE_DASH.get(t.state, "solid"),
+                },
                 marker={"size": 4},
                 hovertext=", ".join(f"{k}={param_label(v)}" for k, v in t.params.items()),
             )
@@ -207,12 +229,28 @@ def history_figure(data: StudyData) -> go.Figure:
     return _layout(fig, "Trials over time", xaxis_title="completed at", yaxis_title="objective (validation)")
 
 
+IMPORTANCE_TRIALS = 10
+"""complete trials under which the importances are marked rough: PED-ANOVA (Optuna's own default, named
+so that the label stays true whatever Optuna's default becomes; fANOVA would need scikit-learn) sets
+the best 10% of the trials against all of them, one trial under ten"""
+
+
+def importance_caveat(data: StudyData) -> str:
+    """How many trials the importances come from, and whether that is too few to read much into."""
+    n = sum(t.state == "COMPLETE" for t in data.trials)
+    text = f"from {n} complete trial{'s' if n != 1 else ''}"
+    if n < IMPORTANCE_TRIALS:
+        text += f": rough with fewer than {IMPORTANCE_TRIALS}, read them as a hint only"
+    return text
+
+
 def importance_figure(data: StudyData) -> go.Figure | None:
     if not data.importances:
         return None
     names = list(data.importances)[::-1]
     fig = go.Figure(go.Bar(x=[data.importances[n] for n in names], y=names, orientation="h"))
-    return _layout(fig, "Parameter importances (fANOVA)", xaxis_title="importance")
+    caveat = importance_caveat(data)
+    return _layout(fig, "Parameter importances (PED-ANOVA)", caveat, xaxis_title="importance")
 
 
 def validation_vs_target_figure(data: StudyData) -> go.Figure | None:
@@ -232,7 +270,8 @@ def validation_vs_target_figure(data: StudyData) -> go.Figure | None:
     )
     return _layout(
         fig,
-        f"Validation vs held-out return per trial (Spearman ρ = {rho}, n = {c.n})",
+        "Validation vs held-out return per trial",
+        f"Spearman ρ = {rho} over n = {c.n} trial" + ("" if c.n == 1 else "s"),
         xaxis_title="objective on validation",
         yaxis_title="held-out return of its chosen snapshot",
     )
@@ -280,11 +319,14 @@ def _section(page: Any) -> str | None:
     return "".join(
         [
             heading("tuning", f"Tuning: study {data.name}"),
-            f"<p>{done} trials done of {len(data.trials)} asked; validation on "
+            f"<p>{done} trial{'' if done == 1 else 's'} done of {len(data.trials)} asked; validation on "
             f"{html.escape(', '.join(data.validation))}, held out: {html.escape(', '.join(data.targets))}. "
             f"Rank correlation of the trials' validation objective and their chosen snapshot's held-out "
-            f"return: ρ = {rho} over {c.n} trials.</p>",
+            f"return: ρ = {rho} over {c.n} trial{'' if c.n == 1 else 's'}.</p>",
             chosen_html(data),
+            f"<p class='note'>Parameter importances {html.escape(importance_caveat(data))}.</p>"
+            if data.importances
+            else "",
             "<div class='grid'>",
             page.add(history_figure(data)),
             page.add(trials_figure(data)),

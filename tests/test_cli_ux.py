@@ -368,10 +368,12 @@ def test_compare_shows_configurations_differences_and_group_results(project: Pat
     assert result.exit_code == 0, result.output
     data = json.loads(result.stdout)
     assert {"clip", "lr", "num_envs"} <= set(data["differing_keys"]) and "seed" not in data["differing_keys"]
-    assert data["groups"] == ["all targets", "perturbed"]
+    # honest evaluates hopper alone: the overall column is over the targets both evaluate, not each one's own
+    assert data["groups"] == ["shared targets", "perturbed"]
     rows = {(r["experiment"], r["differing"]["clip"]): r for r in data["configurations"]}
     assert set(rows) == {("quickstart", 0.01), ("quickstart", 0.2), ("honest", 0.2)}
     assert rows[("honest", 0.2)]["results"] == {}
+    assert rows[("quickstart", 0.2)]["results"]["shared targets"]["targets"] == 1
     q = rows[("quickstart", 0.2)]["results"]["perturbed"]
     assert q["targets"] == 2 and 1 <= q["best_iteration"] <= 5 and q["best"] >= q["last"]
     expected = orch(

@@ -142,12 +142,19 @@ def test_every_base_has_an_id_and_registering_again_changes_nothing() -> None:
     assert {base: gymnasium.spec(gym_ids.gym_id(base)) for base in GYM_IDS} == specs
 
 
-def test_gymnasium_imports_the_module_from_the_id() -> None:
+@pytest.mark.parametrize("module", ["workers.envs.gym_ids", "orch"])
+def test_gymnasium_imports_the_module_from_the_id(module: str) -> None:
     code = (
         "import gymnasium, sys\n"
-        "env = gymnasium.make('workers.envs.gym_ids:orch/Hopper-v5', torso_mass=6)\n"
+        f"env = gymnasium.make('{module}:orch/Hopper-v5', torso_mass=6)\n"
         "assert env.unwrapped.target.name == 'hopper?torso_mass=6', env.unwrapped.target\n"
     )
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+
+
+def test_importing_orch_registers_the_ids() -> None:
+    code = "import gymnasium, orch\nassert gymnasium.make('orch/Humanoid-v5', morphology='tall')\n"
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
 

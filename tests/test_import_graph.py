@@ -1,6 +1,7 @@
 """The packages' import rules, over every import in the source (also those inside functions and
 `TYPE_CHECKING` blocks):
 
+    orch          (the Python API) may import orchestrator, workers and db; nothing imports it
     orchestrator  may import workers and db
     workers       may import db.store only (never the database, never the orchestrator)
     db            imports neither orchestrator nor workers
@@ -16,8 +17,9 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("orchestrator", "workers", "db")
+PACKAGES = ("orch", "orchestrator", "workers", "db")
 ALLOWED = {
+    "orch": ("orch", "orchestrator", "workers", "db"),
     "orchestrator": ("orchestrator", "workers", "db"),
     "workers": ("workers", "db.store"),
     "db": ("db",),
@@ -121,6 +123,11 @@ def test_there_are_no_import_cycles() -> None:
         ("workers.sampling", "orchestrator.spec", False),
         ("db.models", "workers.snapshot", False),
         ("orchestrator.scheduler", "workers.train", True),
+        ("orch._api", "orchestrator.actions", True),
+        ("orch._api", "db.readonly", True),
+        ("orchestrator.commands.status", "orch._api", False),
+        ("workers.train", "orch", False),
+        ("db.queries", "orch", False),
     ],
 )
 def test_the_rules_read_as_documented(importer: str, imported: str, ok: bool) -> None:
@@ -147,3 +154,17 @@ def test_the_graph_sees_imports_in_functions_and_type_checking_blocks(tmp_path: 
     )
     known = {"db.models": Path(), "orchestrator.spec": Path(), "workers.example": source}
     assert imports_of("workers.example", source, known) == {"db.models", "orchestrator.spec"}
+
+
+def test_the_api_package_is_seen_and_nothing_imports_it() -> None:
+    edges = graph()
+    assert "orch" in edges and "orch._api" in edges  # its modules are checked like the others
+    assert {"orchestrator.actions", "orchestrator.project"} <= edges["orch._api"]
+    importers = sorted(
+        m
+        for m, targets in edges.items()
+        if not m.startswith("orch.") and m != "orch"
+        for t in targets
+        if t == "orch" or t.startswith("orch.")
+    )
+    assert importers == []

@@ -117,10 +117,11 @@ def test_one_number_format(value: float | None, text: str) -> None:
 
 
 def test_tables_and_hovers_use_it(results_db: Database) -> None:
-    assert fmt_pm(2903.04, 11.7404) == "2903 ± 11.74"  # as the thesis's Table 5.3
+    assert fmt_pm(2903.04, 11.7404) == "2903 ± 12"  # the mean to its std's second significant digit
+    assert fmt_pm(239.0, 0.5939) == "239.0 ± 0.6"  # never mixed: not "239 ± 0.5939"
     data = prepare(_results(results_db))
     hover = _line(target_figure(data, HOPPER), "ppo clip=0.01").customdata[2]
-    assert hover == f"iteration 30: 290 ± {fmt((10**2 + 40**2) ** 0.5)} (episodes) ± 40 (seeds, n=2)"
+    assert hover == "iteration 30: 290 ± 41 (episodes) ± 40 (seeds, n=2)"  # one decimal place for all
 
 
 # ------------------------------------------------------------------------------------ several experiments

@@ -106,8 +106,8 @@ def test_rarl_keys_and_algorithms_can_be_searched() -> None:
         ("[0.0, 0.001]", "[]", "search.entropy_coef.choices"),
         ("metric: best_snapshot", "metric: threshold_area", "objective.threshold"),
         ("metric: best_snapshot", "metric: sharpe", "objective.metric"),
-        ("type: tpe", "type: cmaes", "sampler.type"),
-        ("type: median", "type: hyperband", "pruner.type"),
+        ("type: tpe", "type: annealing", "sampler.type"),
+        ("type: median", "type: patient", "pruner.type"),
         ("  num_envs: 2\n", "  num_envs: 2\n  clip: 0.2\n", "search.clip"),  # in train and search
         ("  num_envs: 2\n", "  num_envs: [2, 4]\n", "train.num_envs"),  # no axes
         ("  algorithm: ppo\n", "  algorithm: trpo\n", "train.algorithm"),

@@ -7,6 +7,8 @@ refuses each of these with a `StrictYAMLError` whose message is one line with th
 
 from __future__ import annotations
 
+import difflib
+from collections.abc import Iterable
 from typing import Any
 
 import yaml
@@ -30,6 +32,15 @@ def shorten(text: str, limit: int = MAX_SHOWN) -> str:
 def quoted(value: object) -> str:
     """A value as an error message quotes it: its repr on one line, cut to 60 characters."""
     return shorten(repr(value), 60)
+
+
+def nearest(word: object, known: Iterable[str]) -> str | None:
+    """The known name closest to a mistyped `word` (`cilp` -> `clip`, case aside), if one is close."""
+    if not isinstance(word, str) or len(word) > 100:
+        return None
+    spellings = {k.lower(): k for k in known}
+    close = difflib.get_close_matches(word.lower(), list(spellings), n=1, cutoff=0.6)
+    return spellings[close[0]] if close else None
 
 
 class _Loader(yaml.SafeLoader):

@@ -82,13 +82,13 @@ def delete_command(
 ) -> None:
     """Delete an experiment: its rows and the snapshot objects no other experiment uses."""
     from db.store import SnapshotStore
-    from orchestrator.commands.experiments import _refuse_if_running
+    from orchestrator.actions import refuse_if_running
     from orchestrator.experiments import delete_experiment, plan_delete
 
     settings = settings_from(db, store)
     database = _writable(settings)
     with naming_experiment(database, settings, experiment):
-        _refuse_if_running(database, experiment)
+        refuse_if_running(database, experiment)
         plan = plan_delete(database, experiment)
     console = out_console()
     summary = (

@@ -5,20 +5,19 @@ from __future__ import annotations
 import functools
 import json
 import sys
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
-from typing import TYPE_CHECKING, Any, TypeVar
+from collections.abc import Callable
+from typing import Any, TypeVar
 
 import typer
 from rich.console import Console
 from typer.core import TyperArgument, TyperCommand, TyperGroup, TyperOption
 
-from db.errors import NotFoundError
-from orchestrator.errors import BadInputError, describe_error
+from orchestrator.errors import describe_error
+from orchestrator.project import existing_database as existing_database  # the commands' names for them
+from orchestrator.project import experiment_names as experiment_names
+from orchestrator.project import naming_experiment as naming_experiment
+from orchestrator.project import unknown_experiment as unknown_experiment
 from orchestrator.settings import Settings
-
-if TYPE_CHECKING:
-    from db.session import Database
 
 F = TypeVar("F", bound=Callable[..., Any])
 
@@ -26,6 +25,10 @@ DbOption = typer.Option(
     None,
     "--db",
     help="Database URL (default: $ORCH_DB_URL, else the nearest orch.db in this directory or a parent).",
+)
+WAIT_HELP = (
+    "Run the scheduler here until the experiment ends: progress bars on a terminal, a line per event "
+    "when the output is a log or a pipe."
 )
 StoreOption = typer.Option(
     None,
@@ -70,56 +73,6 @@ def shows_errors(fn: F) -> F:
 
 def settings_from(db: str | None, store: str | None = None) -> Settings:
     return Settings.resolve(db_url=db, store_url=store)
-
-
-def existing_database(settings: Settings) -> Database:
-    """The database a reading command reads; exit 2 naming the URL when there is none (none is created)."""
-    from db.session import Database
-
-    if not settings.database_exists():
-        hint = (
-            "run orch in the project directory (where `orch submit` was run), or give --db / $ORCH_DB_URL"
-            if settings.db_origin == "new"
-            else "check the URL"
-        )
-        raise BadInputError(f"no database at {settings.where()}", hint=hint)
-    path = settings.sqlite_path
-    if path is not None and path.stat().st_size == 0:  # opening it would write SQLite's header into it
-        raise BadInputError(
-            f"{path} is an empty file, not an orch database",
-            hint="remove it, or point --db / $ORCH_DB_URL at the project's orch.db",
-        )
-    return Database(settings.db_url, create=False)
-
-
-def experiment_names(database: Database) -> list[str]:
-    from sqlalchemy import select
-
-    from db.models import Experiment
-
-    with database.session() as s:
-        return list(s.scalars(select(Experiment.name).order_by(Experiment.id)))
-
-
-def unknown_experiment(database: Database, settings: Settings, name: str) -> BadInputError:
-    """'no experiment named X in URL', with the names the database does have."""
-    names = experiment_names(database)
-    shown = ", ".join(names[:20]) + (f", ... ({len(names)} in all)" if len(names) > 20 else "")
-    hint = f"experiments there: {shown}" if names else "that database has no experiments yet"
-    return BadInputError(
-        f"no experiment named {name!r} in {settings.db_url}", hint=hint + "; `orch status` lists them"
-    )
-
-
-@contextmanager
-def naming_experiment(database: Database, settings: Settings, name: str) -> Iterator[None]:
-    """Turn 'no experiment named X' from the layers below into a message naming the database."""
-    try:
-        yield
-    except NotFoundError as exc:
-        if f"no experiment named {name!r}" not in str(exc):
-            raise
-        raise unknown_experiment(database, settings, name) from None
 
 
 COMPACT_JSON_BYTES = 1_000_000

@@ -18,11 +18,13 @@ from orchestrator.commands.common import (
     settings_from,
     shows_errors,
 )
-from orchestrator.commands.tables import plural, print_table
+from orchestrator.commands.tables import plural, print_table, print_text
 from orchestrator.errors import BadInputError
 from workers.config import with_added_defaults
 
 ALL_TARGETS = "all targets"
+SHARED_TARGETS = "shared targets"
+"""the overall group of experiments whose targets differ: the targets every one of them evaluates"""
 
 
 @dataclass(frozen=True)
@@ -49,6 +51,9 @@ def compare(results: list[Any]) -> tuple[list[str], list[ConfigurationRow], list
 
     A group's result for a configuration: at each iteration the mean over the group's targets of the
     mean over seeds of each snapshot's mean return; `best` is its maximum, `last` its last iteration.
+    The first group is over every target ("all targets") when the experiments evaluate the same ones;
+    when they differ, over the targets they all evaluate ("shared targets"), so that no experiment's
+    mean over its own targets stands beside another's over others.
     """
     from orchestrator.spec import configuration_key, configuration_labels
 
@@ -73,9 +78,10 @@ def compare(results: list[Any]) -> tuple[list[str], list[ConfigurationRow], list
     for row, label in zip(rows, configuration_labels(configs), strict=True):
         row.label = label
 
-    group_names: list[str] = [ALL_TARGETS]
+    overall, shared = overall_group(results)
+    group_names: list[str] = [overall]
     for res in results:
-        groups = {ALL_TARGETS: tuple(res.targets), **res.groups}
+        groups = {overall: tuple(res.targets) if overall == ALL_TARGETS else shared, **res.groups}
         group_names.extend(g for g in res.groups if g not in group_names)
         curve: dict[tuple[int, str], dict[int, float]] = defaultdict(dict)
         """(run, target) -> iteration -> the snapshot's mean return"""
@@ -89,6 +95,15 @@ def compare(results: list[Any]) -> tuple[list[str], list[ConfigurationRow], list
                 if result is not None:
                     row.groups[gname] = result
     return differing, rows, group_names
+
+
+def overall_group(results: list[Any]) -> tuple[str, tuple[str, ...]]:
+    """("all targets", ()) when every experiment evaluates the same targets, else ("shared targets",
+    the targets all of them evaluate, in the first experiment's order)."""
+    if all(set(r.targets) == set(results[0].targets) for r in results):
+        return ALL_TARGETS, ()
+    shared = tuple(t for t in results[0].targets if all(t in r.targets for r in results))
+    return SHARED_TARGETS, shared
 
 
 def _group_result(
@@ -200,3 +215,19 @@ def compare_command(
         ],
         title="mean return over each group's targets: best @iteration (last iteration's)",
     )
+    overall, shared = overall_group(results)
+    if overall == SHARED_TARGETS:
+        over = (
+            f"the {plural(len(shared), 'target')} they all evaluate ({', '.join(shared)})"
+            if shared
+            else "the targets they all evaluate, and there are none"
+        )
+        others = "; ".join(
+            f"{r.name} also evaluates {', '.join(t for t in r.targets if t not in shared)}"
+            for r in results
+            if any(t not in shared for t in r.targets)
+        )
+        print_text(
+            console,
+            f"the experiments evaluate different targets: {SHARED_TARGETS} is the mean over {over}; {others}",
+        )

@@ -2,15 +2,16 @@
 
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
 from typing import Any
 
 import typer
 from rich.console import Console
-from rich.table import Table
 
 from orchestrator.commands.common import fail, out_console, print_json
+from orchestrator.commands.tables import print_table
 from workers.config import ADVERSARY_FORCE_RANGE
 from workers.envs import describe
 from workers.envs.registry import format_default
@@ -52,34 +53,49 @@ def _document(sets: list[TargetSet], sets_dir: Path) -> dict[str, Any]:
 
 
 def _print_tables(console: Console, sets: list[TargetSet], sets_dir: Path) -> None:
-    envs = Table(title="Base envs and parameters (name: base?key=value&key=value, keys sorted)")
-    for column in ("env", "parameter", "type", "default", "valid", "meaning"):
-        envs.add_column(column, overflow="fold")
+    """The envs' parameters and the named sets: tables that fit the terminal, plain text when piped."""
+    rows = []
     for info in describe():
-        envs.add_row(info.name, "", "", "", "", f"Gymnasium {info.gym_id}", end_section=False)
+        rows.append([info.name, "", "", "", "", f"Gymnasium {info.gym_id}"])
         for p in info.params:
-            default = format_default(p.default) + (f" {p.unit}" if p.unit and p.default else "")
+            default = shown_default(p.default) + (f" {p.unit}" if p.unit and p.default is not None else "")
             valid = p.valid_range + (f" {p.unit}" if p.unit else "")
-            envs.add_row("", p.name, p.type, default, valid, f"{p.doc} (range: {p.why})" if p.why else p.doc)
-        envs.add_row(
-            "",
-            "adversary",
-            f"{info.adversary_dim}-D force",
-            f"{format_default(info.adversary_default_max_force)} N",
-            ADVERSARY_FORCE_RANGE.text.removesuffix(" or null") + " N",
-            info.adversary_doc,
-            end_section=True,
+            meaning = f"{p.doc} (range: {p.why})" if p.why else p.doc
+            rows.append([info.name, p.name, p.type, default, valid, meaning])
+        rows.append(
+            [
+                info.name,
+                "adversary",
+                f"{info.adversary_dim}-D force",
+                f"{shown_default(info.adversary_default_max_force)} N",
+                ADVERSARY_FORCE_RANGE.text.removesuffix(" or null") + " N",
+                info.adversary_doc,
+            ]
         )
-    console.print(envs)
-
-    named = Table(title=f"Named target sets ({sets_dir})")
-    for column in ("set", "targets", "description"):
-        named.add_column(column, overflow="fold")
-    for s in sets:
-        named.add_row(s.name, "\n".join(s.names), s.description, end_section=True)
-    console.print(named)
+    print_table(
+        console,
+        ["env", "parameter", "type", "default", "valid", "meaning"],
+        rows,
+        title="Base envs and parameters (name: base?key=value&key=value, keys sorted)",
+    )
+    console.print("", markup=False)
     if not sets:
-        console.print(f"no target sets in {sets_dir}")
+        console.print(f"no target sets in {sets_dir}", markup=False)
+        return
+    print_table(
+        console,
+        ["set", "targets", "description"],
+        [[s.name, ", ".join(s.names), s.description] for s in sets],
+        title=f"Named target sets ({sets_dir})",
+    )
+
+
+def shown_default(value: float | str | None) -> str:
+    """A default as a person reads it: at most 5 significant digits (3.6652 kg, as the README's tables
+    write it, not 3.6651914291880923), whole numbers without a decimal point, none as "-"."""
+    if isinstance(value, float) and math.isfinite(value) and not value.is_integer():
+        return f"{value:.5g}"
+    return format_default(value)
 
 
 def _render(sets: list[TargetSet], out_dir: Path) -> None:

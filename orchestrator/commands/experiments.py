@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import os
-import socket
 from pathlib import Path
 
 import typer
 
 from orchestrator.commands.common import (
+    WAIT_HELP,
     DbOption,
     StoreOption,
     err_console,
@@ -37,22 +36,16 @@ AddressOption = typer.Option(
 )
 
 
-def _database(settings: Settings):  # type: ignore[no-untyped-def]
-    from db.session import Database
-
-    return Database(settings.db_url)
-
-
 def _available_algorithms() -> tuple[str, ...]:
-    from workers.config import IMPLEMENTED_ALGORITHMS
+    from orchestrator.actions import available_algorithms
 
-    return tuple(IMPLEMENTED_ALGORITHMS)
+    return available_algorithms()
 
 
 @shows_errors
 def submit_command(
     grid: Path = typer.Argument(..., help="Grid file (YAML).", show_default=False),
-    wait: bool = typer.Option(False, "--wait", help="Run the scheduler here and show progress bars."),
+    wait: bool = typer.Option(False, "--wait", help=WAIT_HELP),
     dry_run: bool = typer.Option(
         False,
         "--dry-run",
@@ -65,26 +58,17 @@ def submit_command(
     store: str | None = StoreOption,
 ) -> None:
     """Record an experiment from a grid file and start its work."""
-    from orchestrator.spec import load_grid
+    from orchestrator import actions
 
-    spec = load_grid(grid, available_algorithms=_available_algorithms())
+    spec = actions.grid_spec(grid)
     settings = settings_from(db, store)
-    notes = rounding_notes(spec)
     if dry_run:
-        _dry_run(spec, settings, notes, json_output=json_output)
+        _dry_run(spec, actions.plan_submit(spec, settings), settings, json_output=json_output)
         return
-    cluster = _cluster(address, settings, wait=wait)  # before anything is written
-    if cluster is None:  # a cluster's scheduler checks the store where its runs train
-        from db.store import SnapshotStore
-
-        SnapshotStore(settings.store_url).check_writable()
-
-    from orchestrator.experiments import check_inits, record_grid
-
-    if not settings.database_exists():
-        check_inits(None, spec, settings.store_url)  # a grid that starts from snapshots needs their database
-    database = _database(settings)
-    outcome = record_grid(database, spec, store_url=settings.store_url)
+    notes = actions.rounding_notes(spec)
+    cluster = actions.check_cluster(address, settings, wait=wait)  # before anything is written
+    actions.check_store(settings, cluster)
+    database, outcome = actions.record_submission(spec, settings)
     console = out_console()
     summary = {
         "experiment": outcome.experiment,
@@ -119,88 +103,39 @@ def submit_command(
         if not json_output:
             _say_whats_next(database, settings, spec.name)
         return
-    job = _start_scheduler(
+    started = start_scheduler(
         database, settings, spec.name, wait=wait, quiet=json_output, train_cpus=train_cpus, cluster=cluster
     )
-    if json_output and job is not None:  # the JSON waits for the job's id
-        print_json({**summary, "ray_job": {"id": job.job_id, "address": job.address}})
+    if json_output and started.job is not None:  # the JSON waits for the job's id
+        print_json({**summary, "ray_job": {"id": started.job.job_id, "address": started.job.address}})
 
 
-def rounding_notes(spec) -> list[str]:  # type: ignore[no-untyped-def]
-    """One line per requested total_timesteps that training rounds up to whole iterations."""
-    from workers.config import counted_timesteps_of
-
-    seen: dict[tuple[int, int, int], int] = {}
-    for r in spec.runs:
-        asked = int(r.config["total_timesteps"])
-        counted = counted_timesteps_of(r.config)
-        if counted * r.total_iterations != asked:
-            seen.setdefault((asked, counted * r.total_iterations, r.total_timesteps), counted)
-    notes = []
-    for (asked, actual, total), per in seen.items():
-        iterations = plural(actual // per, "iteration")
-        if actual == total:
-            notes.append(
-                f"total_timesteps {asked:,} is rounded up to whole iterations: {actual:,} env steps "
-                f"({iterations} of {per:,} steps)"
-            )
-        else:
-            notes.append(
-                f"total_timesteps {asked:,} (protagonist steps) is rounded up to whole iterations: "
-                f"{actual:,} protagonist env steps ({iterations} of {per:,}), {total:,} env steps in all"
-            )
-    return notes
-
-
-def _dry_run(spec, settings: Settings, notes: list[str], *, json_output: bool) -> None:  # type: ignore[no-untyped-def]
+def _dry_run(spec, plan, settings: Settings, *, json_output: bool) -> None:  # type: ignore[no-untyped-def]
+    """Print what `plan_submit` found: the grid's estimate, its notes, and for an existing name which
+    runs would be new."""
     from orchestrator.estimate import describe_grid
-    from orchestrator.experiments import check_inits, plan_resubmit, refuse_changed
 
-    plan = None
-    if settings.database_exists():
-        database = existing_database(settings)
-        try:
-            plan = plan_resubmit(database, spec)
-            if plan is not None:
-                refuse_changed(spec, plan.changed)
-            inits = check_inits(database, spec, settings.store_url)
-        finally:
-            database.dispose()
-    else:
-        inits = check_inits(None, spec, settings.store_url)
     if json_output:
-        extra = {"notes": notes, "database": settings.db_url, "exists": plan is not None}
-        if inits:
-            extra["init_from"] = {
-                key: {"snapshot_id": i.snapshot_id, "origin": i.origin} for key, i in inits.items()
-            }
-        if plan is not None:
-            extra.update(
-                {
-                    "new_run_keys": list(plan.new),
-                    "existing_run_keys": list(plan.existing),
-                    "new_targets": list(plan.new_targets),
-                }
-            )
-        describe_grid(spec, settings, json_output=True, extra=extra)
+        describe_grid(spec, settings, json_output=True, extra=plan.to_dict())
         return
     describe_grid(spec, settings, json_output=False)
     console = out_console()
-    for note in notes:
+    for note in plan.notes:
         console.print(note, markup=False)
-    for key, init in inits.items():
+    for key, init in plan.inits.items():
         console.print(f"run {key} would start from snapshot {init.snapshot_id}: {init.origin}", markup=False)
-    if plan is None:
+    existing = plan.existing
+    if existing is None:
         console.print(f"new experiment; it would be recorded in {settings.db_url}", markup=False)
         return
     console.print(
-        f"experiment {spec.name} exists in {settings.db_url}: {plural(len(plan.new), 'run')} would be new, "
-        f"{len(plan.existing):,} exist; {plural(len(plan.new_targets), 'new target')}",
+        f"experiment {spec.name} exists in {settings.db_url}: {plural(len(existing.new), 'run')} would be "
+        f"new, {len(existing.existing):,} exist; {plural(len(existing.new_targets), 'new target')}",
         markup=False,
     )
     from orchestrator.spec import configuration_labels
 
-    new = set(plan.new)
+    new = set(existing.new)
     labels = configuration_labels([r.config for r in spec.runs])
     rows = [
         [r.key, label, str(r.seed), "new" if r.key in new else "exists"]
@@ -227,61 +162,7 @@ def _say_whats_next(database, settings: Settings, name: str) -> None:  # type: i
         )
 
 
-def _live_scheduler(database, name: str):  # type: ignore[no-untyped-def]
-    from db.queries import experiment_summaries
-
-    with database.session() as s:
-        sched = experiment_summaries(s, name)[0].scheduler
-    if sched is None or not sched.alive:
-        return None
-    if sched.host == socket.gethostname() and not _pid_alive(sched.pid):
-        return None
-    return sched
-
-
-def _refuse_if_running(database, name: str) -> None:  # type: ignore[no-untyped-def]
-    """Exit 2 if a live scheduler holds the experiment's lease (the scheduler itself checks again)."""
-    from db.lease import LeaseHeldError, holder
-    from db.queries import get_experiment
-
-    with database.session() as s:
-        current = holder(s, get_experiment(s, name).id)
-    if current is not None and current.alive():
-        raise LeaseHeldError(name, current.pid, current.host)
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    try:  # a killed process nobody has reaped yet is a zombie: dead for our purposes
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except (FileNotFoundError, IndexError):
-        return True
-
-
-def _cluster(address: str | None, settings: Settings, *, wait: bool):  # type: ignore[no-untyped-def]
-    """With --address: the cluster's job server, checked to be there (exit 2 if not); else None."""
-    if address is None:
-        return None
-    from orchestrator.errors import BadInputError
-    from orchestrator.scheduler.cluster import check_reachable_settings, connect, normalise_address
-
-    if wait:
-        raise BadInputError(
-            "--wait runs the scheduler here and --address runs it on the cluster: give one of them",
-            hint="with --address, `orch status EXPERIMENT --watch` follows the experiment from here",
-        )
-    url = normalise_address(address)
-    check_reachable_settings(settings)
-    return url, connect(url)
-
-
-def _start_scheduler(  # type: ignore[no-untyped-def]
+def start_scheduler(  # type: ignore[no-untyped-def]
     database,
     settings: Settings,
     name: str,
@@ -291,67 +172,62 @@ def _start_scheduler(  # type: ignore[no-untyped-def]
     train_cpus: int = 1,
     cluster=None,
 ):  # type: ignore[no-untyped-def]
-    """Start the experiment's scheduler: here (--wait), detached here, or as a Ray job (its `RayJob`)."""
-    _refuse_if_running(database, name)
+    """Start the experiment's scheduler (here with --wait, detached, or as a Ray job) and say so; a
+    scheduler run here that does not finish the experiment exits 1 (130 when interrupted)."""
+    from orchestrator import actions
+    from orchestrator.progress import display_for
+
     console = out_console()
-    if cluster is not None:
-        from orchestrator.scheduler.cluster import submit_scheduler
-
-        address, client = cluster
-        job, started = submit_scheduler(client, address, settings, name, train_cpus=train_cpus)
-        if not started:
-            err_console().print(
-                f"the Ray job {job.job_id} has not started its scheduler yet; "
-                f"`ray job status --address {address} {job.job_id}` says why",
-                markup=False,
-            )
-        if not quiet:
-            console.print(f"scheduler submitted as Ray job {job.job_id} on {address}", markup=False)
-            console.print(f"its output: `{job.logs_command}`", markup=False)
-            console.print(
-                f"follow it with `orch status {name}`; results go to {settings.db_url}", markup=False
-            )
-        return job
     if not wait:
-        from orchestrator.scheduler import spawn_detached
-
-        log_path = spawn_detached(settings, name, train_cpus=train_cpus)
-        if not quiet:
-            console.print(f"scheduler started in the background; log: {log_path}")
+        started = actions.start_scheduler(
+            database, settings, name, wait=False, train_cpus=train_cpus, cluster=cluster
+        )
+        if started.job is not None:
+            job = started.job
+            if not started.job_started:
+                err_console().print(
+                    f"the Ray job {job.job_id} has not started its scheduler yet; "
+                    f"`ray job status --address {job.address} {job.job_id}` says why",
+                    markup=False,
+                )
+            if not quiet:
+                console.print(f"scheduler submitted as Ray job {job.job_id} on {job.address}", markup=False)
+                console.print(f"its output: `{job.logs_command}`", markup=False)
+                console.print(
+                    f"follow it with `orch status {name}`; results go to {settings.db_url}", markup=False
+                )
+        elif not quiet:
+            console.print(f"scheduler started in the background; log: {started.log_path}")
             console.print(f"follow it with `orch status {name}`; results go to {settings.db_url}")
-        return None
-
-    from orchestrator.progress import RichDisplay
-    from orchestrator.scheduler import Scheduler
-    from orchestrator.scheduler.registry import hooks_for
-
-    hooks = hooks_for(database, name)
-    with RichDisplay(err_console() if quiet else console) as display:
+        return started
+    with display_for(err_console() if quiet else console) as display:
         try:
-            status = Scheduler(
-                database, settings, name, display=display, train_cpus=train_cpus, hooks=hooks
-            ).run()
+            started = actions.start_scheduler(
+                database, settings, name, wait=True, display=display, train_cpus=train_cpus
+            )
         except KeyboardInterrupt:
             display.message(f"interrupted; `orch resume {name}` continues where it stopped")
             raise typer.Exit(130) from None
     if not quiet:
-        _print_results_location(settings, name, status)
-    if status != "finished":
+        _print_results_location(settings, name, started)
+    if started.status != "finished":
         raise typer.Exit(1)
-    return None
+    return started
 
 
-def _print_results_location(settings: Settings, name: str, status: str) -> None:
+def _print_results_location(settings: Settings, name: str, started) -> None:  # type: ignore[no-untyped-def]
     console = out_console()
     console.print(f"results: {settings.db_url} (snapshots in {settings.store_url})")
     console.print(f"  orch status {name}")
     console.print(f"  orch sql \"SELECT * FROM buffer_results WHERE experiment='{name}' LIMIT 5\"")
+    if started.log_path is not None:
+        console.print(f"  its log: {started.log_path}", markup=False)
 
 
 @shows_errors
 def resume_command(
     experiment: str = typer.Argument(..., help="The experiment to continue."),
-    wait: bool = typer.Option(False, "--wait", help="Run the scheduler here and show progress bars."),
+    wait: bool = typer.Option(False, "--wait", help=WAIT_HELP),
     train_cpus: int = TrainCpusOption,
     run: list[int] = typer.Option(
         [],
@@ -364,34 +240,28 @@ def resume_command(
     store: str | None = StoreOption,
 ) -> None:
     """Continue unfinished work (after a crash, a reboot or a cancel)."""
-    from db.store import SnapshotStore
-    from orchestrator.experiments import prepare_resume, retrain_run
+    from orchestrator import actions
 
     settings = settings_from(db, store)
     database = existing_database(settings)
     with naming_experiment(database, settings, experiment):
-        _refuse_if_running(database, experiment)
-    cluster = _cluster(address, settings, wait=wait)  # before anything is written
-    if cluster is None:  # a cluster's scheduler checks the store where its runs train
-        from db.store import SnapshotStore
-
-        SnapshotStore(settings.store_url).check_writable()
+        actions.refuse_if_running(database, experiment)
+    cluster = actions.check_cluster(address, settings, wait=wait)  # before anything is written
+    actions.check_store(settings, cluster)
     console = out_console()
-    for run_id in run:
-        retrain = retrain_run(database, experiment, run_id, SnapshotStore(settings.store_url).verify)
+    plan = actions.prepare_resume(database, settings, experiment, run)
+    for retrain in plan.retrained:
         for why in retrain.dropped:
-            console.print(f"run {run_id}: dropped {why}")
-        console.print(f"run {run_id}: trains again after iteration {retrain.from_iteration}")
-    runs, evals = prepare_resume(database, experiment)
-    from orchestrator.tuning_status import resume_study
-
-    if runs == 0 and evals == 0 and not resume_study(database, experiment):
+            console.print(f"run {retrain.run_id}: dropped {why}")
+        console.print(f"run {retrain.run_id}: trains again after iteration {retrain.from_iteration}")
+    if plan.nothing_to_do:
         console.print(f"experiment {experiment}: nothing left to do")
         return
     console.print(
-        f"experiment {experiment}: {plural(runs, 'run')} to continue, {plural(evals, 'evaluation')} to do"
+        f"experiment {experiment}: {plural(plan.runs, 'run')} to continue, "
+        f"{plural(plan.evaluations, 'evaluation')} to do"
     )
-    _start_scheduler(database, settings, experiment, wait=wait, train_cpus=train_cpus, cluster=cluster)
+    start_scheduler(database, settings, experiment, wait=wait, train_cpus=train_cpus, cluster=cluster)
 
 
 @shows_errors
@@ -400,12 +270,12 @@ def cancel_command(
     db: str | None = DbOption,
 ) -> None:
     """Stop an experiment's work; finished results stay. `orch resume` starts it again."""
-    from orchestrator.experiments import request_cancel
+    from orchestrator.actions import cancel
 
     settings = settings_from(db)
     database = existing_database(settings)
     with naming_experiment(database, settings, experiment):
-        outcome = request_cancel(database, experiment)
+        outcome = cancel(database, experiment)
     console = out_console()
     if not outcome.changed:
         console.print(
@@ -413,9 +283,8 @@ def cancel_command(
             + ("; its results stay as they are" if outcome.status == "finished" else "")
         )
         return
-    live = _live_scheduler(database, experiment)
     console.print(
         f"experiment {experiment} cancelled: {plural(outcome.runs_stopped, 'unfinished run')} stopped"
     )
-    if live is not None:
-        console.print(f"its scheduler (pid {live.pid}) stops its jobs within a few seconds")
+    if outcome.scheduler_pid is not None:
+        console.print(f"its scheduler (pid {outcome.scheduler_pid}) stops its jobs within a few seconds")

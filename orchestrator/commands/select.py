@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 
 import typer
-from rich.table import Table
+from rich.console import Console
 
 from orchestrator.commands.common import (
     DbOption,
@@ -17,40 +17,15 @@ from orchestrator.commands.common import (
     settings_from,
     shows_errors,
 )
-from orchestrator.errors import BadInputError
-
-RULE_TITLES = {
-    "validation": "validation-best",
-    "last": "last",
-    "source": "source-best",
-    "oracle": "oracle (needs the target)",
-}
+from orchestrator.commands.tables import print_table, print_text
+from orchestrator.selecting import RULE_TITLES, selection_rows
 
 
 def parse_targets(values: list[str], option: str) -> tuple[str, ...]:
     """Canonical target names from repeated and/or comma-separated option values."""
-    from workers.envs import EnvParamError, parse_target
+    from orchestrator.selecting_jobs import parse_targets as parse
 
-    names: list[str] = []
-    for value in values:
-        for part in value.split(","):
-            part = part.strip()
-            if not part:
-                continue
-            try:
-                names.append(parse_target(part).name)
-            except EnvParamError as exc:
-                raise BadInputError(f"{option}: {exc}", hint=_target_hint()) from None
-    if not names:
-        raise BadInputError(f"{option}: give at least one target env", hint=_target_hint())
-    return tuple(dict.fromkeys(names))
-
-
-def _target_hint() -> str:
-    from workers.envs import describe
-
-    bases = ", ".join(e.name for e in describe())
-    return f"targets are {bases} with parameters, e.g. hopper?torso_mass=6 (see `orch envs`)"
+    return parse(values, option)
 
 
 @shows_errors
@@ -72,68 +47,27 @@ def select_command(
 ) -> None:
     """Evaluate every snapshot on the validation targets with a few episodes, pick, and compare on the
     held-out targets: the pick's return, the last and the source-best snapshot's, the oracle's, regrets."""
-    from db.queries import experiment_summaries
-    from db.selection import selection_buffer
-    from orchestrator.selecting import build_selection
-    from orchestrator.selection import BY
-    from orchestrator.spec import EvaluateSpec
+    from orchestrator.selecting_jobs import check_selection, run_selection
 
-    if by not in BY:
-        raise BadInputError(f"--by must be one of {', '.join(BY)} (got {by!r})")
-    validation_names = parse_targets(validation, "--validation")
-    target_names = parse_targets(targets, "--targets")
-    for v in validation_names:
-        if v in target_names:
-            raise BadInputError(
-                f"--validation {v} is also a held-out target", hint="validation and held-out targets differ"
-            )
+    validation_names, target_names = check_selection(validation, targets, by)
     settings = settings_from(db, store)
     database = existing_database(settings)
-    with database.session() as s:
-        names = [x.name for x in experiment_summaries(s)]
-    if experiment not in names:
-        raise BadInputError(
-            f"no experiment named {experiment!r}",
-            hint=f"known experiments: {', '.join(names) or 'none'} (`orch status`)",
-        )
-    with database.session() as s:
-        buffer = selection_buffer(s, experiment, ())
-    protocol = EvaluateSpec.from_json(buffer.evaluate_json)
-    if not buffer.snapshots:
-        raise BadInputError(
-            f"experiment {experiment!r} has no snapshots to choose from yet",
-            hint=f"`orch status {experiment}` shows its training",
-        )
-    unfinished = [r for r in buffer.runs if r.status in ("pending", "running")]
-    partial = (
-        f"experiment {experiment!r} is still training ({len(unfinished)} of {len(buffer.runs)} runs "
-        "unfinished): this chooses among the snapshots so far, and each run's 'last' is its newest yet"
-        if unfinished
-        else None
+    outcome = run_selection(
+        database,
+        settings,
+        experiment,
+        validation_names,
+        target_names,
+        episodes=episodes,
+        by=by,
+        display_console=err_console() if json_output else out_console(),
+        warn=lambda text: err_console().print(f"[yellow]warning:[/] {text}", markup=True, highlight=False),
     )
-    if partial:
-        err_console().print(f"[yellow]warning:[/] {partial}", markup=True, highlight=False)
-    threshold = protocol.threshold
-    if by == "threshold_area" and threshold is None:
-        raise BadInputError(
-            f"--by threshold_area: experiment {experiment!r} has no threshold",
-            hint="add evaluate.threshold to its grid and submit it again, or use --by best",
-        )
-
-    from orchestrator.selecting_jobs import Budgets, buffers, ensure_evaluations, left_out
-
-    budgets = Budgets.of(protocol, episodes)
-    ensure_evaluations(
-        database, settings, experiment, validation_names, target_names, budgets, quiet=json_output
-    )
-    full, val = buffers(database, experiment, validation_names, target_names, budgets)
-    report = build_selection(full, val, validation_names, target_names, by=by, threshold=threshold)
-    excluded = left_out(database, experiment, validation_names, target_names, budgets)
     if json_output:
-        print_json({**report.to_dict(), "left_out": [x.to_dict() for x in excluded], "partial": partial})
+        print_json(outcome.to_dict())
         return
-    _print(report)
-    for x in excluded:
+    print_selection(out_console(), outcome.report)
+    for x in outcome.left_out:
         err_console().print(
             f"left out: snapshot {x.snapshot_id} (run {x.run_id}, iteration {x.iteration}) on {x.target}: "
             f"{x.reason}",
@@ -142,39 +76,24 @@ def select_command(
         )
 
 
-def _fmt(x: float) -> str:
-    return "–" if x is None or not math.isfinite(x) else f"{x:.0f}"
-
-
-def _print(report) -> None:  # type: ignore[no-untyped-def]
-    console = out_console()
-    table = Table(
+def print_selection(console: Console, report) -> None:  # type: ignore[no-untyped-def]
+    """The picks as a table that fits the terminal (plain aligned text when piped), then what it means."""
+    print_table(
+        console,
+        ["configuration", "target", *RULE_TITLES.values(), "ρ"],
+        selection_rows(report),
         title=f"{report.experiment}: snapshots chosen on {', '.join(report.validation)}",
-        caption="return on the held-out target (regret: the oracle's return minus the pick's); "
-        f"source-best by {report.source_from.replace('_', ' ')}",
     )
-    table.add_column("configuration", overflow="fold")
-    table.add_column("target", overflow="fold")
-    for title in RULE_TITLES.values():
-        table.add_column(f"{title}\niteration: return (regret)", overflow="fold")
-    table.add_column("ρ validation/target")
-    for row in report.configurations:
-        cells = []
-        for rule in RULE_TITLES:
-            p = row.picks.picks.get(rule)
-            if p is None:
-                cells.append("–")
-            elif rule == "oracle":
-                cells.append(f"{p.iteration}: {_fmt(p.target_return)}")
-            else:
-                cells.append(f"{p.iteration}: {_fmt(p.target_return)} ({_fmt(p.regret)})")
-        rho = row.picks.validation_vs_target.rho
-        table.add_row(row.label, row.target, *cells, "–" if not math.isfinite(rho) else f"{rho:+.2f}")
-    console.print(table)
+    print_text(
+        console,
+        "each rule's pick as iteration: return on the held-out target (regret: the oracle's return minus "
+        f"the pick's); source-best by {report.source_from.replace('_', ' ')}; the oracle needs the target; "
+        "ρ: rank correlation of validation and target return over the configuration's snapshots",
+    )
     for target, c in report.correlation.items():
         rho = "–" if not math.isfinite(c.rho) else f"{c.rho:+.2f}"
-        console.print(f"rank correlation of validation and {target} return over {c.n} snapshots: {rho}")
+        print_text(console, f"rank correlation of validation and {target} return over {c.n} snapshots: {rho}")
     if report.chosen_configuration is not None:
-        console.print(
-            f"configuration chosen on validation ({report.by}): [bold]{report.chosen_configuration}[/]"
+        print_text(
+            console, f"configuration chosen on validation ({report.by}): {report.chosen_configuration}"
         )

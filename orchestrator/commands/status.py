@@ -9,6 +9,7 @@ import typer
 from rich.console import Console
 
 from orchestrator import provenance
+from orchestrator.actions import ENDED
 from orchestrator.commands.common import (
     DbOption,
     existing_database,
@@ -21,8 +22,6 @@ from orchestrator.commands.common import (
 from orchestrator.commands.tables import print_table
 from orchestrator.errors import BadInputError
 from orchestrator.scheduler.cluster import RayJob
-
-ENDED = ("finished", "failed", "cancelled", "interrupted")
 
 
 @shows_errors
@@ -39,7 +38,7 @@ def status_command(
     db: str | None = DbOption,
 ) -> None:
     """Runs by state, progress, evaluations done/total, and whether the scheduler is alive."""
-    from db.queries import experiment_summaries
+    from orchestrator.actions import read_status
 
     settings = settings_from(db)
     if watch and experiment is None:
@@ -50,23 +49,15 @@ def status_command(
             with naming_experiment(database, settings, experiment):
                 _watch(database, experiment, interval, json_output=json_output)
             return
-        with naming_experiment(database, settings, experiment or ""), database.session() as s:
-            summaries = experiment_summaries(s, experiment, with_runs=experiment is not None)
-        annotations = _annotations(database, [x.id for x in summaries])
-        studies = _studies(database, [x.name for x in summaries])
+        with naming_experiment(database, settings, experiment or ""):
+            report = read_status(database, experiment)
     finally:
         database.dispose()
     if json_output:
-        data = [
-            {
-                **_with_ray_job(x.to_dict()),
-                **annotations.get(x.id, {"tags": [], "notes": []}),
-                **({"study": studies[x.name].to_dict()} if x.name in studies else {}),
-            }
-            for x in summaries
-        ]
+        data = report.documents()
         print_json(data[0] if experiment is not None else data)
         return
+    summaries, annotations = report.summaries, report.annotations
     console = out_console()
     if not summaries:
         console.print(
@@ -76,25 +67,11 @@ def status_command(
     _print_summaries(console, settings.db_url, summaries, annotations)
     if experiment is not None:
         _print_runs(console, summaries[0], annotations.get(summaries[0].id, {}))
-    for study in studies.values():
+    for study in report.studies.values():
         console.print(study.line(), markup=False)
     for x in summaries:
         if status_text(x) == "interrupted":
             console.print(f"{x.name} was interrupted: `orch resume {x.name}` continues it", markup=False)
-
-
-def _studies(database, names: list[str]) -> dict[str, Any]:  # type: ignore[no-untyped-def]
-    """The studies among the experiments; the tuning modules (optuna, scipy) load only if there is one."""
-    from sqlalchemy import select
-
-    from db.models import TuningStudy
-
-    with database.session() as s:
-        if s.scalar(select(TuningStudy.experiment_id).limit(1)) is None:
-            return {}
-    from orchestrator.tuning_status import study_summaries
-
-    return study_summaries(database, names)
 
 
 def _print_summaries(
@@ -137,7 +114,7 @@ def _print_runs(console: Console, x: Any, annotation: dict[str, Any]) -> None:
             r.status,
             f"{r.iterations_done:,}/{r.total_iterations:,}",
             str(r.attempts),
-            " ".join((r.error or "").split())[:80],
+            _error_cell(r.error, console.is_terminal),
         ]
         for r, label in zip(x.run_details, labels, strict=True)
     ]
@@ -178,13 +155,15 @@ def _print_runs(console: Console, x: Any, annotation: dict[str, Any]) -> None:
         )
 
 
-def _with_ray_job(summary: dict[str, Any]) -> dict[str, Any]:
-    """The summary's scheduler with the Ray job it runs as (None for a scheduler started otherwise)."""
-    sched = summary.get("scheduler")
-    if isinstance(sched, dict):
-        job = RayJob.parse(sched.get("log_path"))
-        sched["ray_job"] = None if job is None else {"id": job.job_id, "address": job.address}
-    return summary
+ERROR_CELL = 80
+"""characters of a run's error a terminal's table shows (`orch status EXP | cat` shows it whole)"""
+
+
+def _error_cell(error: str | None, terminal: bool) -> str:
+    text = " ".join((error or "").split())
+    if terminal and len(text) > ERROR_CELL:
+        return text[: ERROR_CELL - 1] + "…"
+    return text
 
 
 def _snapshot_tag_lines(annotation: dict[str, Any]) -> list[str]:
@@ -194,38 +173,6 @@ def _snapshot_tag_lines(annotation: dict[str, Any]) -> list[str]:
     for snap, tags in sorted(annotation.get("snapshot_tags", {}).items()):
         lines.append(f"snapshot {snap} tags: {', '.join(tags)}")
     return lines
-
-
-def _annotations(database, experiment_ids: list[int]) -> dict[int, dict[str, Any]]:  # type: ignore[no-untyped-def]
-    """Tags and notes of each experiment; empty for a database made before they existed."""
-    from sqlalchemy import inspect, select
-
-    from db.models import Note, Tag
-
-    if not experiment_ids or not inspect(database.engine).has_table("tags"):
-        return {}
-    out: dict[int, dict[str, Any]] = {
-        i: {"tags": [], "snapshot_tags": {}, "notes": []} for i in experiment_ids
-    }
-    with database.session() as s:
-        for exp_id, snap, name in s.execute(
-            select(Tag.experiment_id, Tag.snapshot_id, Tag.name)
-            .where(Tag.experiment_id.in_(experiment_ids))
-            .order_by(Tag.name)
-        ):
-            if snap is None:
-                out[exp_id]["tags"].append(name)
-            else:
-                out[exp_id]["snapshot_tags"].setdefault(snap, []).append(name)
-        for exp_id, snap, text, created in s.execute(
-            select(Note.experiment_id, Note.snapshot_id, Note.text, Note.created_at)
-            .where(Note.experiment_id.in_(experiment_ids))
-            .order_by(Note.id)
-        ):
-            out[exp_id]["notes"].append(
-                {"snapshot_id": snap, "text": text, "created_at": created.isoformat()}
-            )
-    return out
 
 
 def evaluation_faults(x: Any) -> str:

@@ -33,23 +33,39 @@ def print_table(
     title: str | None = None,
     right: Sequence[str] = (),
     expanded: bool | None = None,
+    header: bool = True,
 ) -> None:
     """Print `rows` (already formatted as strings) under `columns` in the form the console suits.
 
     `right` names columns aligned to the right (numbers); `expanded` forces (True) or forbids (False)
     the one-record-per-block form on a terminal; None chooses it when the table does not fit.
+    `header=False` prints no header line: a table of `name  value` rows, whose first column names
+    each row (the expanded form then shows each row as `name | value`).
     """
     if title:  # on a line of its own: a long URL in it stays whole
         _line(console, title)
     if not console.is_terminal:
-        _print_plain(console, columns, rows, right=right)
+        _print_plain(console, columns, rows, right=right, header=header)
         return
     if expanded is None:
-        expanded = bool(columns) and min_width(columns, rows) > console.width
-    if expanded:
+        expanded = bool(columns) and (
+            min_width(columns, rows) > console.width or squeezed(columns, rows, console.width)
+        )
+    if expanded and not header:
+        _print_pairs(console, rows)
+    elif expanded:
         _print_expanded(console, columns, rows)
     else:
-        console.print(_rich_table(columns, rows, right=right, width=console.width))
+        console.print(_rich_table(columns, rows, right=right, width=console.width, header=header))
+
+
+def print_text(console: Console, text: str, *, style: str | None = None) -> None:
+    """A paragraph: on a terminal wrapped between words to its width, piped one line (never cut)."""
+    lines = [text]
+    if console.is_terminal:
+        lines = textwrap.wrap(text, console.width, break_on_hyphens=False, break_long_words=False) or [""]
+    for line in lines:
+        console.print(line, markup=False, highlight=False, soft_wrap=True, emoji=False, style=style)
 
 
 def min_width(columns: Sequence[str], rows: Sequence[Sequence[str]]) -> int:
@@ -61,11 +77,23 @@ def min_width(columns: Sequence[str], rows: Sequence[Sequence[str]]) -> int:
     return sum(longest) + 3 * len(columns) - 3  # three spaces between columns, none at the edges
 
 
-def _rich_table(
-    columns: Sequence[str], rows: Sequence[Sequence[str]], *, right: Sequence[str], width: int
-) -> Table:
-    """A table with the column widths chosen here: the widest columns give way first, down to their
-    longest word, so Rich never has to break a word."""
+READABLE = 20
+"""a column of long text is not narrowed below this many characters: under it a sentence is a word
+per line, and the table is shown one record per block instead"""
+
+
+def squeezed(columns: Sequence[str], rows: Sequence[Sequence[str]], width: int) -> bool:
+    """Whether fitting the table into `width` would narrow a column of long text (READABLE characters
+    or more) below READABLE: a sentence cut into a column of single words."""
+    natural, widths = _fitted_widths(columns, rows, width)
+    return any(w < READABLE <= n for w, n in zip(widths, natural, strict=True))
+
+
+def _fitted_widths(
+    columns: Sequence[str], rows: Sequence[Sequence[str]], width: int
+) -> tuple[list[int], list[int]]:
+    """(natural widths, widths fitted into `width`): the widest columns give way first, down to their
+    longest word, so no word is ever broken."""
     cells = [list(columns), *(list(r) for r in rows)]
     natural = [
         max(len(line) for row in cells for line in (row[i].splitlines() or [""])) for i in range(len(columns))
@@ -80,7 +108,21 @@ def _rich_table(
         widest = max(shrinkable, key=lambda i: widths[i])
         widths[widest] -= 1
         excess -= 1
-    table = Table(box=box.SIMPLE_HEAD, show_edge=False, pad_edge=False)
+    return natural, widths
+
+
+def _rich_table(
+    columns: Sequence[str],
+    rows: Sequence[Sequence[str]],
+    *,
+    right: Sequence[str],
+    width: int,
+    header: bool = True,
+) -> Table:
+    """A table with the column widths chosen here (`_fitted_widths`), so Rich never has to break a
+    word."""
+    _, widths = _fitted_widths(columns, rows, width)
+    table = Table(box=box.SIMPLE_HEAD, show_edge=False, pad_edge=False, show_header=header)
     for name, w in zip(columns, widths, strict=True):
         table.add_column(name, justify="right" if name in right else "left", overflow="fold", width=w)
     for row in rows:
@@ -89,9 +131,17 @@ def _rich_table(
 
 
 def _print_plain(
-    console: Console, columns: Sequence[str], rows: Sequence[Sequence[str]], *, right: Sequence[str]
+    console: Console,
+    columns: Sequence[str],
+    rows: Sequence[Sequence[str]],
+    *,
+    right: Sequence[str],
+    header: bool = True,
 ) -> None:
-    cells = [[_one_line(c) for c in columns], *([_one_line(c) for c in row] for row in rows)]
+    cells = [[_one_line(c) for c in columns]] if header else []
+    cells += [[_one_line(c) for c in row] for row in rows]
+    if not cells:
+        return
     widths = [max(len(r[i]) for r in cells) for i in range(len(columns))]
     for row in cells:
         parts = [
@@ -111,11 +161,31 @@ def _print_expanded(console: Console, columns: Sequence[str], rows: Sequence[Seq
             lines = [
                 piece
                 for part in (value.splitlines() or [""])
-                for piece in (textwrap.wrap(part, value_width, break_on_hyphens=False) or [""])
+                for piece in (
+                    textwrap.wrap(part, value_width, break_on_hyphens=False, break_long_words=False) or [""]
+                )
             ]
             _line(console, f"{name.ljust(label_width)} | {lines[0]}".rstrip())
             for more in lines[1:]:
                 _line(console, f"{' ' * label_width} | {more}".rstrip())
+
+
+def _print_pairs(console: Console, rows: Sequence[Sequence[str]]) -> None:
+    """`name | value` lines of a header-less table too wide for the terminal, values wrapped at spaces."""
+    label_width = max((len(r[0]) for r in rows), default=0)
+    value_width = max(console.width - label_width - 3, 16)
+    for name, *values in rows:
+        value = "  ".join(values)
+        lines = [
+            piece
+            for part in (value.splitlines() or [""])
+            for piece in (
+                textwrap.wrap(part, value_width, break_on_hyphens=False, break_long_words=False) or [""]
+            )
+        ]
+        _line(console, f"{name.ljust(label_width)} | {lines[0]}".rstrip())
+        for more in lines[1:]:
+            _line(console, f"{' ' * label_width} | {more}".rstrip())
 
 
 def _one_line(value: str) -> str:

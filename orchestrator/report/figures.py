@@ -12,7 +12,7 @@ from plotly.subplots import make_subplots
 
 from orchestrator import analysis as an
 from orchestrator.report.data import Configuration, ReportData, _source_of
-from orchestrator.report.numbers import fmt
+from orchestrator.report.numbers import fmt, fmt_spread
 
 TRAIN_METRICS = (
     ("train_return", "training return"),
@@ -72,6 +72,10 @@ def _layout(fig: go.Figure, title: str, height: int, *, side_legend: bool = Fals
     return fig
 
 
+def _targets(n: int) -> str:
+    return f"{n} target" + ("" if n == 1 else "s")
+
+
 def _tick(name: str) -> str:
     """A target's name broken after "?" and "&", so that many fit side by side under bars."""
     return name.replace("?", "?<br>").replace("&", "&<br>")
@@ -128,7 +132,9 @@ def target_figure(data: ReportData, target: str) -> go.Figure:
             )
             kinds.append("seeds")
         hover = [
-            f"{_x_hover(data, int(it), xi)}: {fmt(m)} ± {fmt(se)} (episodes) ± {fmt(ss)} (seeds, n={n})"
+            "{}: {} ± {} (episodes) ± {} (seeds, n={})".format(
+                _x_hover(data, int(it), xi), *fmt_spread(m, se, ss), n
+            )
             for it, xi, m, se, ss, n in zip(
                 its, x, mean, episodes.std[keep], seeds.std[keep], seeds.n[keep], strict=True
             )
@@ -264,7 +270,7 @@ def group_heatmap(data: ReportData, areas: dict[tuple[str, str], an.Interval] | 
     fig = go.Figure(
         go.Heatmap(
             z=z0,
-            x=[f"{g} ({len(data.groups.get(g, (g,)))} targets)" if g in data.groups else g for g in groups],
+            x=[f"{g} ({_targets(len(data.groups[g]))})" if g in data.groups else g for g in groups],
             y=[c.label for c in data.configs],
             text=t0,
             texttemplate="%{text}",

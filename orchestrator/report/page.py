@@ -323,6 +323,11 @@ DEFAULT_SECTIONS: tuple[Section, ...] = (
 # ------------------------------------------------------------------------------------ the page
 
 
+def _count(n: int, word: str) -> str:
+    """'1 target', '3 targets'."""
+    return f"{n:,} {word}{'' if n == 1 else 's'}"
+
+
 def render(
     data: ReportData,
     *,
@@ -374,8 +379,8 @@ def render(
 <body data-figures="{len(page.figures)}">
 <h1>{html.escape(r.name)}</h1>
 <p class="meta">source <b>{html.escape(r.source)}</b> · status {html.escape(r.status)} ·
-{len(data.configs)} configurations × {len(seeds)} seed{"s" if len(seeds) != 1 else ""} ({len(r.runs)} runs) ·
-{len(data.targets)} targets · {r.evaluations_done}/{r.evaluations_expected} evaluations
+{_count(len(data.configs), "configuration")} × {_count(len(seeds), "seed")} ({_count(len(r.runs), "run")}) ·
+{_count(len(data.targets), "target")} · {r.evaluations_done}/{r.evaluations_expected} evaluations
 {f"of {r.episodes_per_evaluation} episodes" if r.episodes_per_evaluation else ""} ·
 threshold {"—" if data.threshold is None else f"{data.threshold:g}"} · generated {when}</p>
 {f'<p class="meta">groups: {groups_text}</p>' if groups_text else ""}

@@ -11,6 +11,7 @@ import re
 from dataclasses import dataclass
 from typing import Any, Literal
 
+from workers import strict_yaml
 from workers.envs.errors import EnvParamError
 from workers.envs.errors import shown as _shown
 
@@ -241,8 +242,10 @@ def validate_params(base: str, params: dict[str, Any]) -> dict[str, ParamValue]:
     out: dict[str, ParamValue] = {}
     for key, value in params.items():
         if not isinstance(key, str) or key not in specs:
+            nearest = strict_yaml.nearest(key, specs)
             raise EnvParamError(
                 f"{base}: unknown parameter {_shown(key)} (known: {', '.join(sorted(specs))})"
+                + (f"; did you mean {nearest}?" if nearest else "")
             )
         out[key] = specs[key].coerce(base, value)
     return out

@@ -108,7 +108,11 @@ def read_target_set(path: Path) -> TargetSet:
         raise TargetSetError(f"{path}: a target set is a mapping with 'name' and 'targets'")
     unknown = sorted(set(map(str, doc)) - _SET_KEYS)
     if unknown:
-        raise TargetSetError(f"{path}: unknown key {shown(unknown[0])} (allowed: description, name, targets)")
+        nearest = strict_yaml.nearest(unknown[0], _SET_KEYS)
+        raise TargetSetError(
+            f"{path}: unknown key {shown(unknown[0])} (allowed: description, name, targets)"
+            + (f"; did you mean {nearest}?" if nearest else "")
+        )
     name = doc.get("name", path.stem)
     if not isinstance(name, str) or not _SET_NAME.fullmatch(name) or name != path.stem:
         raise TargetSetError(

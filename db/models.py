@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import enum
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from typing import Any
 
 from sqlalchemy import (
@@ -29,7 +29,7 @@ SCHEMA_VERSION = 2
 
 
 def utcnow() -> datetime:
-    return datetime.now(timezone.utc).replace(tzinfo=None)
+    return datetime.now(UTC).replace(tzinfo=None)
 
 
 class ExperimentStatus(str, enum.Enum):
@@ -208,6 +208,10 @@ class ExperimentTarget(Base):
 
 PROTOCOL = "protocol"
 """evaluations.purpose of the experiment's own evaluations (its evaluate: section)"""
+VALIDATION = "validation"
+"""evaluations.purpose of `orch select`'s validation evaluations (a budget of their own)"""
+HELDOUT = "heldout"
+"""evaluations.purpose of held-out evaluations the protocol does not make (select's, a study's chosen)"""
 
 
 class EvaluationRequest(Base):

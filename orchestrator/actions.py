@@ -318,7 +318,7 @@ def start_scheduler(
         job, started = submit_scheduler(client, address, settings, name, train_cpus=train_cpus)
         return Started("cluster", job=job, job_started=started)
     if not wait:
-        from orchestrator.scheduler import spawn_detached
+        from orchestrator.scheduler.daemon import spawn_detached
 
         return Started("detached", log_path=spawn_detached(settings, name, train_cpus=train_cpus))
     from orchestrator.attached import run_attached

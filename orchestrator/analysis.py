@@ -19,6 +19,9 @@ import numpy as np
 # Keys that only the RARL family uses: a PPO run carries their defaults, so they never label a PPO config.
 from orchestrator.spec import configuration_key, configuration_labels  # noqa: F401 (re-exported)
 
+Numbers = Sequence[float] | np.ndarray
+"""a sequence of numbers: a list, or a 1-D numpy array"""
+
 
 def _stats() -> Any:
     """scipy.stats, imported when a statistic is first computed (it takes about a second to import,
@@ -168,7 +171,7 @@ def mean_over_targets(curves: Sequence[Curve]) -> Curve:
 # ---------------------------------------------------------------------------------- threshold area
 
 
-def threshold_area(iterations: Sequence[float], returns: Sequence[float], threshold: float) -> float:
+def threshold_area(iterations: Numbers, returns: Numbers, threshold: float) -> float:
     """Area between the curve and the threshold where the curve is above it, per iteration.
 
     The curve is the straight-line interpolation between snapshots (as plotted); the area is the
@@ -392,7 +395,7 @@ class Correlation:
     n: int
 
 
-def rank_correlation(source: Sequence[float], target: Sequence[float]) -> Correlation:
+def rank_correlation(source: Numbers, target: Numbers) -> Correlation:
     """Does a snapshot's source return rank it on the target? Spearman's ρ over the pairs (§5.3)."""
     x = np.asarray(source, dtype=np.float64)
     y = np.asarray(target, dtype=np.float64)

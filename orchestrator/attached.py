@@ -25,7 +25,9 @@ def run_attached(
 ) -> tuple[str, Path]:
     """Run the experiment's scheduler in this process until the experiment ends: its status, and the
     log file under the log directory that holds its log lines (as a detached scheduler's does)."""
-    from orchestrator.scheduler import Scheduler, hooks_for, log_file_for
+    from orchestrator.scheduler.daemon import log_file_for
+    from orchestrator.scheduler.loop import Scheduler
+    from orchestrator.scheduler.registry import hooks_for
 
     log_path = log_file_for(settings, name)
     with _AlsoToFile(log_path):

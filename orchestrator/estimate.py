@@ -6,6 +6,7 @@ import itertools
 import time
 from collections import Counter
 from dataclasses import dataclass
+from typing import cast
 
 from orchestrator.commands.common import out_console, print_json
 from orchestrator.commands.tables import print_table
@@ -35,8 +36,8 @@ def measure_env_rate(name: str, seconds: float = MEASURE_S) -> float:
     from workers.envs import make
 
     env = make(name)
-    obs_dim = env.observation_space.shape[0]
-    act_dim = env.action_space.shape[0]
+    obs_dim = cast(tuple[int, ...], env.observation_space.shape)[0]  # Boxes, both
+    act_dim = cast(tuple[int, ...], env.action_space.shape)[0]
     rng = np.random.default_rng(0)
     sizes = (obs_dim, 64, 64, act_dim)
     layers = [

@@ -7,8 +7,13 @@ import json
 import re
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any, cast
 
 from sqlalchemy import delete, func, select, update
+
+if TYPE_CHECKING:
+    from sqlalchemy.engine import CursorResult
+    from sqlalchemy.orm import Session
 
 from db.errors import DatabaseUnavailable, DuplicateError
 from db.models import (
@@ -291,7 +296,7 @@ def prepare_resume(db: Database, name: str) -> tuple[int, int]:
             .where(Run.experiment_id == exp.id, Run.status.in_(UNFINISHED))
             .values(status=RunStatus.PENDING, attempts=0, error=None, stop_status=None, stop_reason=None)
         )
-        runs = int(result.rowcount or 0)
+        runs = int(cast("CursorResult[Any]", result).rowcount or 0)  # an UPDATE's result
         evaluations = len(pending_evaluations(s, exp.id)) + len(pending_requests(s, exp.id))
         exp.status = ExperimentStatus.PENDING if runs or evaluations else ExperimentStatus.FINISHED
         return runs, evaluations
@@ -377,7 +382,7 @@ def request_cancel(db: Database, name: str) -> CancelOutcome:
             .where(Run.experiment_id == exp.id, Run.status.in_((RunStatus.PENDING, RunStatus.RUNNING)))
             .values(status=RunStatus.CANCELLED)
         )
-        return CancelOutcome(before, int(result.rowcount or 0))
+        return CancelOutcome(before, int(cast("CursorResult[Any]", result).rowcount or 0))
 
 
 # --- tags, notes, deleting ---------------------------------------------------------------------------
@@ -385,7 +390,7 @@ def request_cancel(db: Database, name: str) -> CancelOutcome:
 TAG_RE = re.compile(r"[A-Za-z0-9_.:-]{1,64}")
 
 
-def _snapshot_of(s, exp: Experiment, snapshot_id: int | None) -> int | None:  # type: ignore[no-untyped-def]
+def _snapshot_of(s: Session, exp: Experiment, snapshot_id: int | None) -> int | None:
     if snapshot_id is None:
         return None
     found = s.scalar(

@@ -8,7 +8,7 @@ agree; `python -m orchestrator.grid_keys` prints them).
 from __future__ import annotations
 
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 from orchestrator.errors import SpecError
@@ -123,7 +123,7 @@ def _param_default(value: object) -> str:
     return f"{value:.5g}" if isinstance(value, float) else _default(value)
 
 
-def _rows(header: tuple[str, ...], rows: list[tuple[object, ...]]) -> list[str]:
+def _rows(header: tuple[str, ...], rows: Sequence[tuple[object, ...]]) -> list[str]:
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     lines.extend("| " + " | ".join(_cell(c) for c in row) + " |" for row in rows)
     return lines

@@ -19,7 +19,7 @@ import json
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, cast
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session
@@ -337,7 +337,9 @@ class _Fit:
 
             env = make(source)
             try:
-                self._dims[source] = (int(env.observation_space.shape[0]), int(env.action_space.shape[0]))
+                obs_shape = cast(tuple[int, ...], env.observation_space.shape)  # Boxes, both
+                act_shape = cast(tuple[int, ...], env.action_space.shape)
+                self._dims[source] = (int(obs_shape[0]), int(act_shape[0]))
             finally:
                 env.close()
         return self._dims[source]

@@ -81,7 +81,7 @@ def _labels(configs: Sequence[Mapping[str, Any]]) -> list[str]:
                 continue
             v = c.get(k)
             if k == "init_from":
-                parts.append(f"from={init_label(v)}")
+                parts.append(f"from={init_label(v) if isinstance(v, Mapping) else v}")
             else:
                 parts.append(f"{k}={v:g}" if isinstance(v, float) else f"{k}={v}")
         labels.append(" ".join(parts))

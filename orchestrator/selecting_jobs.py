@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 from sqlalchemy import delete, select
 
-from db.models import PROTOCOL, Evaluation, EvaluationStatus, Run, Snapshot, TargetEnv
+from db.models import HELDOUT, PROTOCOL, VALIDATION, Evaluation, EvaluationStatus, Run, Snapshot, TargetEnv
 from db.queries import get_experiment
 from db.selection import SelectionBuffer, selection_buffer
 from db.session import Database
@@ -26,8 +26,6 @@ from orchestrator.selecting import SelectionReport
 from orchestrator.settings import Settings
 from orchestrator.spec import EvaluateSpec
 
-VALIDATION = "validation"
-HELDOUT = "heldout"
 POLL_S = 1.0
 
 

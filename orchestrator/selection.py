@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from orchestrator.analysis import Correlation, rank_correlation, threshold_area
+from orchestrator.analysis import Correlation, Numbers, rank_correlation, threshold_area
 
 RULES = ("validation", "last", "source", "oracle")
 ORACLE = "oracle"
@@ -68,10 +68,10 @@ def _argmax(values: np.ndarray) -> int | None:
 
 
 def pick_snapshots(
-    iterations: Sequence[int],
-    validation: Sequence[float],
-    source: Sequence[float],
-    target: Sequence[float],
+    iterations: Sequence[int] | np.ndarray,
+    validation: Numbers,
+    source: Numbers,
+    target: Numbers,
 ) -> SnapshotPicks:
     """Every rule's pick among K snapshots.
 
@@ -109,7 +109,7 @@ def pick_snapshots(
 
 
 def validation_score(
-    iterations: Sequence[int], validation: Sequence[float], by: str, threshold: float | None = None
+    iterations: Sequence[int] | np.ndarray, validation: Numbers, by: str, threshold: float | None = None
 ) -> float:
     """A candidate set's (a configuration's) score on validation, for choosing among configurations.
 
@@ -124,7 +124,7 @@ def validation_score(
     if by == "threshold_area":
         if threshold is None:
             raise ValueError("threshold_area needs a threshold")
-        return threshold_area(iterations, val, threshold)
+        return threshold_area(np.asarray(iterations, dtype=np.float64), val, threshold)
     raise ValueError(f"by must be one of {', '.join(BY)} (got {by!r})")
 
 

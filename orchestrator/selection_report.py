@@ -18,12 +18,12 @@ from typing import Any
 
 from sqlalchemy import select
 
-from db.models import PROTOCOL, Evaluation, Run, Snapshot, TargetEnv
+from db.models import HELDOUT, PROTOCOL, VALIDATION, Evaluation, Run, Snapshot, TargetEnv
 from db.queries import get_experiment
 from db.session import Database
 from orchestrator.additions import Budget
 from orchestrator.selecting import RULE_TITLES, SelectionReport, build_selection, selection_rows
-from orchestrator.selecting_jobs import HELDOUT, VALIDATION, Budgets, buffers
+from orchestrator.selecting_jobs import Budgets, buffers
 from orchestrator.spec import EvaluateSpec
 
 BUDGET_KEY = re.compile(r"e(?P<episodes>\d+)-s(?P<steps>\d+)-(?P<mode>det|sto)")
@@ -88,11 +88,14 @@ def _fully_evaluated(db: Database, experiment: str, heldout: Budget) -> list[str
 
 def selection_data(db: Database, experiment: str) -> SelectionData | None:
     """Every choice on validation the experiment's results allow; None without validation results."""
+    asked = _validation_budgets(db, experiment)
+    if not asked:  # most experiments: nothing more to read
+        return None
     with db.session() as s:
         exp = get_experiment(s, experiment)
         protocol, source = EvaluateSpec.from_json(exp.evaluate_json), exp.source
     choices = []
-    for validation, budget in _validation_budgets(db, experiment):
+    for validation, budget in asked:
         if budget.steps_per_seed != protocol.steps_per_seed or budget.deterministic != protocol.deterministic:
             continue  # not `orch select`'s: it validates with the protocol's steps and actions
         budgets = Budgets.of(protocol, budget.episodes)

@@ -26,12 +26,12 @@ from typing import Any
 
 from sqlalchemy import select
 
-from db.models import PROTOCOL, Experiment, Run, RunStatus, TuningStudy, TuningTrial, utcnow
+from db.models import HELDOUT, PROTOCOL, Experiment, Run, RunStatus, TuningStudy, TuningTrial, utcnow
 from db.selection import SnapshotReturns, run_snapshot_returns
 from db.session import Database
 from orchestrator.errors import SpecError
 from orchestrator.grid_keys import GridLimits
-from orchestrator.selecting_jobs import HELDOUT
+from orchestrator.scheduler.hooks import BaseHook
 from orchestrator.selection import choose, validation_score
 from orchestrator.spec import EvaluateSpec, GridSpec, run_key
 from orchestrator.study_storage import import_optuna, storage_for
@@ -248,7 +248,7 @@ def _validated(snaps: list[SnapshotReturns], spec: TuneSpec) -> tuple[list[int],
     return its, vals
 
 
-class Tuner:
+class Tuner(BaseHook):
     """The scheduler hook that runs a study. See the module docstring."""
 
     def __init__(self, db: Database, experiment: str, spec: TuneSpec) -> None:

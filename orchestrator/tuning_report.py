@@ -8,18 +8,17 @@ import math
 import warnings
 from dataclasses import dataclass
 from datetime import datetime
-from typing import Any
+from typing import Any, cast
 
 import plotly.colors
 import plotly.graph_objects as go
 from sqlalchemy import select
 
-from db.models import Experiment, TuningStudy, TuningTrial
+from db.models import HELDOUT, Experiment, TuningStudy, TuningTrial
 from db.selection import run_snapshot_returns
 from db.session import Database
 from orchestrator.analysis import Correlation, rank_correlation
 from orchestrator.grid_keys import GridLimits
-from orchestrator.selecting_jobs import HELDOUT
 from orchestrator.tune_spec import param_label, parse_tune
 from orchestrator.tuning_status import chosen_snapshots
 
@@ -203,7 +202,8 @@ def trials_figure(data: StudyData) -> go.Figure:
 def history_figure(data: StudyData) -> go.Figure:
     """Trials over time: each finished trial's objective at its completion, and the best so far."""
     done = sorted(
-        (t for t in data.trials if t.completed is not None and t.value is not None), key=lambda t: t.completed
+        (t for t in data.trials if t.completed is not None and t.value is not None),
+        key=lambda t: cast(datetime, t.completed),  # the ones with a completion time
     )
     best, line = -math.inf, []
     for t in done:

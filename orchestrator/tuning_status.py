@@ -218,8 +218,8 @@ class StudyResult:
 def study_result(db: Database, experiment: str) -> StudyResult | None:
     """The study's result as it stands (a finished study's chosen snapshot with its held-out returns);
     None for an experiment that is not a study."""
+    from db.models import HELDOUT
     from db.selection import run_snapshot_returns
-    from orchestrator.selecting_jobs import HELDOUT
 
     summary = study_summary(db, experiment)
     if summary is None:

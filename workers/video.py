@@ -97,7 +97,8 @@ def render_video(
     raise NoGLBackendError(NO_GL_HINT.format(tried=", ".join(tried)))
 
 
-def _caption(frame, lines: Sequence[str]):  # type: ignore[no-untyped-def]
+def _caption(frame: Any, lines: Sequence[str]) -> Any:
+    """`frame` (an RGB array) as a PIL image with `lines` drawn in its top-left corner."""
     from PIL import Image, ImageDraw, ImageFont
 
     image = Image.fromarray(frame)
@@ -116,7 +117,7 @@ def _caption(frame, lines: Sequence[str]):  # type: ignore[no-untyped-def]
     return image
 
 
-def _rollout(args: dict) -> Video:  # type: ignore[type-arg]
+def _rollout(args: dict[str, Any]) -> Video:
     import mujoco
     import numpy as np
     from gymnasium.envs.mujoco.mujoco_env import MujocoEnv

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import sys
+from typing import TYPE_CHECKING
 
 import typer
 
@@ -18,12 +19,16 @@ from orchestrator.commands.common import (
 from orchestrator.commands.tables import plural
 from orchestrator.errors import BadInputError
 
+if TYPE_CHECKING:
+    from db.session import Database
+    from orchestrator.settings import Settings
+
 SnapshotOption = typer.Option(
     None, "--snapshot", help="A snapshot id of the experiment (buffer_results.snapshot_id) instead of it."
 )
 
 
-def _writable(settings):  # type: ignore[no-untyped-def]
+def _writable(settings: Settings) -> Database:
     """The existing database, with the tables this version adds created if it predates them."""
     from db.session import Database
 

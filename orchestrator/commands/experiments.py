@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 
@@ -20,6 +21,11 @@ from orchestrator.commands.common import (
 )
 from orchestrator.commands.tables import plural, print_table
 from orchestrator.settings import Settings
+
+if TYPE_CHECKING:
+    from db.session import Database
+    from orchestrator.actions import Cluster, Started, SubmitPlan
+    from orchestrator.spec import GridSpec
 
 TrainCpusOption = typer.Option(
     1,
@@ -110,7 +116,7 @@ def submit_command(
         print_json({**summary, "ray_job": {"id": started.job.job_id, "address": started.job.address}})
 
 
-def _dry_run(spec, plan, settings: Settings, *, json_output: bool) -> None:  # type: ignore[no-untyped-def]
+def _dry_run(spec: GridSpec, plan: SubmitPlan, settings: Settings, *, json_output: bool) -> None:
     """Print what `plan_submit` found: the grid's estimate, its notes, and for an existing name which
     runs would be new."""
     from orchestrator.estimate import describe_grid
@@ -144,7 +150,7 @@ def _dry_run(spec, plan, settings: Settings, *, json_output: bool) -> None:  # t
     print_table(console, ["run key", "configuration", "seed", "state"], rows)
 
 
-def _say_whats_next(database, settings: Settings, name: str) -> None:  # type: ignore[no-untyped-def]
+def _say_whats_next(database: Database, settings: Settings, name: str) -> None:
     from db.queries import experiment_summaries
 
     with database.session() as s:
@@ -162,16 +168,16 @@ def _say_whats_next(database, settings: Settings, name: str) -> None:  # type: i
         )
 
 
-def start_scheduler(  # type: ignore[no-untyped-def]
-    database,
+def start_scheduler(
+    database: Database,
     settings: Settings,
     name: str,
     *,
     wait: bool,
     quiet: bool = False,
     train_cpus: int = 1,
-    cluster=None,
-):  # type: ignore[no-untyped-def]
+    cluster: Cluster | None = None,
+) -> Started:
     """Start the experiment's scheduler (here with --wait, detached, or as a Ray job) and say so; a
     scheduler run here that does not finish the experiment exits 1 (130 when interrupted)."""
     from orchestrator import actions
@@ -215,7 +221,7 @@ def start_scheduler(  # type: ignore[no-untyped-def]
     return started
 
 
-def _print_results_location(settings: Settings, name: str, started) -> None:  # type: ignore[no-untyped-def]
+def _print_results_location(settings: Settings, name: str, started: Started) -> None:
     console = out_console()
     console.print(f"results: {settings.db_url} (snapshots in {settings.store_url})")
     console.print(f"  orch status {name}")

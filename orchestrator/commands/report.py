@@ -102,9 +102,16 @@ def report_command(
 
         sections = add_section(sections or DEFAULT_SECTIONS, VIDEO_SECTION, before="transfer")
         extras = {**(extras or {}), "videos": best_snapshot_videos(results, settings.store_url)}
-    kwargs = {"sections": sections} if sections is not None else {}
+    from orchestrator.report import DEFAULT_SECTIONS as DEFAULT_REPORT_SECTIONS
+
     page = build_report(
-        results, threshold=threshold, reps=reps, x=x, table_options=options, extras=extras, **kwargs
+        results,
+        threshold=threshold,
+        reps=reps,
+        x=x,
+        table_options=options,
+        extras=extras,
+        sections=DEFAULT_REPORT_SECTIONS if sections is None else sections,
     )
     path = output or Path(f"{'+'.join(experiments)}-report.html")
     write_whole(path, page.encode("utf-8"))

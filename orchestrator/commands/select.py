@@ -18,7 +18,7 @@ from orchestrator.commands.common import (
     shows_errors,
 )
 from orchestrator.commands.tables import print_table, print_text
-from orchestrator.selecting import RULE_TITLES, selection_rows
+from orchestrator.selecting import RULE_TITLES, SelectionReport, selection_rows
 
 
 def parse_targets(values: list[str], option: str) -> tuple[str, ...]:
@@ -76,7 +76,7 @@ def select_command(
         )
 
 
-def print_selection(console: Console, report) -> None:  # type: ignore[no-untyped-def]
+def print_selection(console: Console, report: SelectionReport) -> None:
     """The picks as a table that fits the terminal (plain aligned text when piped), then what it means."""
     print_table(
         console,

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import time
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import typer
 from rich.console import Console
@@ -22,6 +22,9 @@ from orchestrator.commands.common import (
 from orchestrator.commands.tables import print_table
 from orchestrator.errors import BadInputError
 from orchestrator.scheduler.cluster import RayJob
+
+if TYPE_CHECKING:
+    from db.session import Database
 
 
 @shows_errors
@@ -216,7 +219,7 @@ def scheduler_text(sched: Any) -> str:
 MAX_LIVE_RUNS = 20
 
 
-def live_view(database, name: str) -> tuple[str, list[str], list[str], list[list[str]]]:  # type: ignore[no-untyped-def]
+def live_view(database: Database, name: str) -> tuple[str, list[str], list[str], list[list[str]]]:
     """(status, header lines, columns, rows) of one refresh of `orch status EXP --watch`."""
     from db.queries import experiment_summaries, latest_train_metrics
 
@@ -261,7 +264,7 @@ def _duration(seconds: float) -> str:
     return f"{s}s"
 
 
-def _watch(database, name: str, interval: float, *, json_output: bool) -> None:  # type: ignore[no-untyped-def]
+def _watch(database: Database, name: str, interval: float, *, json_output: bool) -> None:
     console = out_console()
     last: Any = None
     while True:

@@ -381,9 +381,9 @@ def train_figure(data: ReportData) -> go.Figure | None:
             runs = []
             for run_id in cfg.run_ids:
                 pts = [
-                    (r.iteration, r.values[metric])
+                    (r.iteration, value)
                     for r in data.train_by_run.get((run_id, phase), [])
-                    if r.values.get(metric) is not None
+                    if (value := r.values.get(metric)) is not None
                 ]
                 if pts:
                     runs.append(an.RunEvaluations.of([p[0] for p in pts], [float(p[1]) for p in pts]))

@@ -51,7 +51,7 @@ def _curve(data: ReportData, cfg: Configuration, target: str) -> tuple[list[floa
 
 def metrics(data: ReportData) -> list[tuple[Configuration, Configuration | None, TransferMetrics | None]]:
     target = training_target(data)
-    out = []
+    out: list[tuple[Configuration, Configuration | None, TransferMetrics | None]] = []
     for tuned, twin in pairs(data):
         if twin is None or target is None:
             out.append((tuned, twin, None))

@@ -12,7 +12,7 @@ from __future__ import annotations
 import html
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from functools import cached_property
 
 import plotly.graph_objects as go
@@ -337,7 +337,7 @@ def render(
     extras: dict[str, object] | None = None,
 ) -> str:
     r = data.results
-    when = (generated_at or datetime.now(timezone.utc)).strftime("%Y-%m-%d %H:%M UTC")
+    when = (generated_at or datetime.now(UTC)).strftime("%Y-%m-%d %H:%M UTC")
     page = Page(data, table_options or TableOptions(), dict(extras or {}))
     notes = []
     if r.evaluations_done < r.evaluations_expected:

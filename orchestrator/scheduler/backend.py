@@ -12,7 +12,7 @@ import logging
 import os
 import socket
 from collections.abc import Sequence
-from typing import TYPE_CHECKING, Any, Generic, Protocol, TypeVar
+from typing import TYPE_CHECKING, Any, Generic, Protocol, TypeVar, cast
 
 from orchestrator.errors import OrchError
 
@@ -208,14 +208,14 @@ class RayBackend:
     def result(self, future: Future[T], timeout: float | None = None) -> T:
         import ray
 
-        value: T = ray.get(future.ref, timeout=timeout)
+        value: T = ray.get(cast(Any, future.ref), timeout=timeout)  # an ObjectRef of a T
         return value
 
     def kill(self, trainer: TrainerHandle) -> None:
         import ray
 
         try:
-            ray.kill(trainer, no_restart=True)
+            ray.kill(cast(Any, trainer), no_restart=True)  # a TrainerHandle is an actor handle
         except Exception:
             pass
 
@@ -244,7 +244,8 @@ class RayBackend:
             from ray._private.worker import global_worker
 
             me = ray.get_runtime_context().get_node_id()
-            nodes = global_worker.gcs_client.get_all_node_info(timeout=ALIVE_TIMEOUT_S)
+            gcs = cast(Any, global_worker).gcs_client  # a private attribute Ray's stubs leave out
+            nodes = gcs.get_all_node_info(timeout=ALIVE_TIMEOUT_S)
         except Exception:
             return False
         for node_id, info in nodes.items():
@@ -274,7 +275,7 @@ def _ray_remote_classes(train_cpus: int, eval_cpus: int) -> tuple[Any, Any]:
     from workers.node import node_identity
     from workers.train import Trainer
 
-    class TrainerActor(Trainer):  # type: ignore[misc]
+    class TrainerActor(Trainer):
         def node(self) -> str:
             return node_identity()
 

@@ -16,7 +16,7 @@ import time
 from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any, cast
 
 from db.lease import HEARTBEAT_EVERY_S, LeaseLostError
 from db.models import PROTOCOL, ExperimentStatus, RunStatus
@@ -234,10 +234,10 @@ class Scheduler:
                     continue
                 finished_evals: list[EvalJob] = []
                 for fut in self.backend.wait(futures, timeout=1.0):
-                    if fut in self.training:
-                        self._on_training_result(self.training.pop(fut))  # type: ignore[call-overload]
+                    if fut in self.training:  # a future of one of the two dicts: its own type there
+                        self._on_training_result(self.training.pop(cast(Any, fut)))
                     else:
-                        finished_evals.append(self.evaluating.pop(fut))  # type: ignore[call-overload]
+                        finished_evals.append(self.evaluating.pop(cast(Any, fut)))
                 self._on_eval_results(finished_evals)
         except KeyboardInterrupt:  # runs in flight go back to pending: `orch resume` continues them
             self._stop_all(RunStatus.PENDING)

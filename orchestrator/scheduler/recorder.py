@@ -16,7 +16,7 @@ import threading
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from sqlalchemy import delete, func, insert, select
 from sqlalchemy.orm import Session
@@ -361,7 +361,7 @@ class Recorder:
                 )
             )
         }
-        rows = []
+        rows: list[dict[str, Any]] = []
         for snap in snaps:
             key = (Role(snap.role), snap.iteration)
             if key in existing:
@@ -382,7 +382,7 @@ class Recorder:
         if rows:
             ids = s.scalars(insert(Snapshot).returning(Snapshot.id, sort_by_parameter_order=True), rows).all()
             for sid, row in zip(ids, rows, strict=True):
-                existing[(row["role"], row["iteration"])] = (int(sid), row["uri"])
+                existing[(Role(row["role"]), int(row["iteration"]))] = (int(sid), str(row["uri"]))
         protagonist = sorted({snap.iteration for snap in snaps if Role(snap.role) == Role.PROTAGONIST})
         found = [existing[(Role.PROTAGONIST, i)] for i in protagonist]
         return [(sid, uri) for sid, uri in found if sid not in self._reported_snapshots]

@@ -1,20 +1,24 @@
-# The reference Hopper result: PPO and ACC-RARL at the thesis's full scale (16 envs x 1.875M steps =
-# 30M env steps, clip 0.3, lr 3e-4, batch 512 per env, constant schedules), every 10th-iteration
-# snapshot evaluated on the source and on torso masses 1..8 with 32 seeded streams of 2048 steps.
-# 60M training and 81M evaluation env steps (PPO 92 snapshots x 9 envs, ACC-RARL 46): about 1 h 45 min
-# on 2 cores with nothing else running, at the training and evaluation rates BENCHMARKS.md records.
+# The reference Hopper result: PPO and ACC-RARL at the thesis's full scale (16 envs x 2048 steps, clip
+# 0.3, lr 3e-4, constant schedules) with the readings that reproduce its source-task learning
+# (docs/thesis.md, "The thesis's readings"): Table 5.1's minibatch of 512 read as the minibatch in all
+# (32 per env), rewards scaled by 0.1 for the critic as Baselines' 16-process ppo1 scripts do, and the
+# thesis's budget of 1.875M protagonist steps per env: 916 iterations for both algorithms (ACC-RARL's
+# adversary rollouts come on top). Every 10th-iteration snapshot is evaluated on the source and on torso
+# masses 1..8 with 32 seeded streams of 2048 steps (v5's 1000-step time limit).
 #   orch submit configs/reference-hopper.yaml
 #   orch report reference-hopper --x steps
-#   orch report reference-hopper --config acc-rarl --iterations 150,170
+#   orch report reference-hopper --config acc-rarl --iterations 150,170    # Table 5.3
 name: reference-hopper
 description: >-
-  Hopper PPO and ACC-RARL at 30M env steps each, every 10th snapshot on the source and torso masses 1-8.
+  Hopper PPO and ACC-RARL at the thesis's scale and budget (916 iterations each), every 10th snapshot
+  on the source and torso masses 1-8.
 source: hopper
 train:
   algorithm: [ppo, acc-rarl]
   iterations_pro: 1
   iterations_adv: 1
-  adversary_max_force: null           # the env's default: 5 N on the foot (docs/envs.md)
+  adversary_body: foot                # orch's default body
+  adversary_max_force: 1.25           # the original RARL code's bound of 5 x rllab-adv's adv_fraction 0.25
   seed: 0
   clip: 0.3
   clip_schedule: constant
@@ -22,11 +26,13 @@ train:
   lr_schedule: constant
   num_envs: 16
   horizon: 2048
-  batch_size: 512                     # per env: minibatches of 8,192, 4 per epoch
+  minibatch_size: 512                 # in all (Table 5.1's b): 32 per env, 64 Adam steps an epoch
   epochs: 10
   gamma: 0.99
   lam: 0.95
-  total_timesteps: 30_000_000         # PPO 916 iterations; ACC-RARL 458 of two rollouts each
+  reward_scale: 0.1                   # the critic learns rewards x 0.1 (ppo1's RewScale); returns stay the env's
+  timesteps_counted: protagonist      # 30M protagonist steps: 916 iterations for PPO and for ACC-RARL
+  total_timesteps: 30_000_000
   snapshot_every: 10
 evaluate:
   episodes: 32                        # seeds 0..31

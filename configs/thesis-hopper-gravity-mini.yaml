@@ -1,6 +1,6 @@
 # thesis-hopper-gravity.yaml (Figs. 5.24-5.30) at laptop scale: the same 22 runs as
-# thesis-hopper-morphology-mini.yaml (equal budgets of 163,840 env steps, 5 snapshots per RARL run,
-# 10 for PPO), evaluated under 0.5, 1.5 and 1.75 g with 4 episodes of 1000 steps. It CAN show the
+# thesis-hopper-morphology-mini.yaml (40 iterations and 5 snapshots per run), evaluated under 0.5,
+# 1.5 and 1.75 g with 4 episodes of 1000 steps. It CAN show the
 # buffer plots per gravity and the best-iterations table; it CANNOT show which method is best
 # (policies that barely hop, one seed, 4 episodes).
 #   orch submit configs/thesis-hopper-gravity-mini.yaml --wait
@@ -12,7 +12,8 @@ source: hopper
 train:
   iterations_pro: 1
   iterations_adv: 1
-  adversary_max_force: null
+  adversary_body: foot                # orch's default body
+  adversary_max_force: 1.25           # the original RARL code's bound of 5 x rllab-adv's adv_fraction 0.25
   seed: 0
   clip: 0.3
   clip_schedule: constant
@@ -20,11 +21,13 @@ train:
   lr_schedule: constant
   num_envs: 4
   horizon: 512
-  batch_size: 128
+  minibatch_size: 512                 # in all, as the full grid (here 4 minibatches an epoch)
   epochs: 10
   gamma: 0.99
   lam: 0.95
-  total_timesteps: 163_840
+  reward_scale: 0.1                   # the critic learns rewards x 0.1 (ppo1's RewScale); returns stay the env's
+  timesteps_counted: protagonist      # as the full grid: 40 iterations for every run
+  total_timesteps: 81_920
   snapshot_every: 8
 variants:
   - {algorithm: ppo}

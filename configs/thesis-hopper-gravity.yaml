@@ -1,5 +1,5 @@
 # Thesis §5.5.1, Figs. 5.24-5.30: the §5.3.1 policy buffer (PPO and the 21 RARL variants, trained as in
-# thesis-hopper-morphology.yaml, equal budgets of 30M env steps) evaluated under 0.5, 1.5 and 1.75
+# thesis-hopper-morphology.yaml, 916 iterations each) evaluated under 0.5, 1.5 and 1.75
 # times Earth's gravity, every 10th snapshot, 32 seeded episodes of 2048 steps. The thesis reuses the
 # morphology experiment's buffer; here it is its own grid (the same runs, retrained; or submit the
 # morphology grid with these targets added to evaluate both at once).
@@ -13,7 +13,8 @@ source: hopper
 train:
   iterations_pro: 1
   iterations_adv: 1
-  adversary_max_force: null
+  adversary_body: foot                # orch's default body
+  adversary_max_force: 1.25           # the original RARL code's bound of 5 x rllab-adv's adv_fraction 0.25
   seed: 0
   clip: 0.3
   clip_schedule: constant
@@ -21,11 +22,13 @@ train:
   lr_schedule: constant
   num_envs: 16
   horizon: 2048
-  batch_size: 512
+  minibatch_size: 512                 # in all (Table 5.1's b): 32 per env, 64 Adam steps an epoch
   epochs: 10
   gamma: 0.99
   lam: 0.95
-  total_timesteps: 30_000_000         # equal budgets, as thesis-hopper-morphology
+  reward_scale: 0.1                   # the critic learns rewards x 0.1 (ppo1's RewScale); returns stay the env's
+  timesteps_counted: protagonist      # 916 iterations for every run, as thesis-hopper-morphology
+  total_timesteps: 30_000_000
   snapshot_every: 10
 variants:                             # the 22 runs of §5.3.1
   - {algorithm: ppo}

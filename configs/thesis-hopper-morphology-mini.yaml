@@ -1,18 +1,19 @@
-# The §5.3.1 comparison of thesis-hopper-morphology.yaml (same 22 runs, same targets, same groups, the
-# same equal-budget reading) scaled down to about 20 minutes on a 2-core machine: the layout of
-# Figs. 5.4-5.14 and Table 5.3, not their numbers. It CAN show that every variant runs end to end and
+# The §5.3.1 comparison of thesis-hopper-morphology.yaml (same 22 runs, targets, groups, readings and
+# budget reading: 40 iterations for every run) scaled down to about 20 minutes on a 2-core machine:
+# the layout of Figs. 5.4-5.14 and Table 5.3, not their numbers. It CAN show that every variant runs end to end and
 # how the report reads; it CANNOT show which method transfers best (5 snapshots of 40 RARL
 # iterations, 4 episodes, one seed: policies that barely hop). More: docs/rarl.md, docs/thesis.md.
 #   orch submit configs/thesis-hopper-morphology-mini.yaml --wait
 name: thesis-hopper-morphology-mini
 description: >-
   §5.3.1 Hopper morphology at laptop scale: the grid of thesis-hopper-morphology with 4 envs x 512
-  steps and 164k env steps per run; a smoke test of the comparison, not a reproduction.
+  steps and 40 iterations per run; a smoke test of the comparison, not a reproduction.
 source: hopper
 train:
   iterations_pro: 1                   # Fig. 3.7, as the original RARL code
   iterations_adv: 1
-  adversary_max_force: null           # the env's default: 5 N on the foot (docs/envs.md)
+  adversary_body: foot                # orch's default body
+  adversary_max_force: 1.25           # the original RARL code's bound of 5 x rllab-adv's adv_fraction 0.25
   seed: 0
   clip: 0.3                           # §5.2: best on the Hopper source task
   clip_schedule: constant
@@ -20,15 +21,16 @@ train:
   lr_schedule: constant
   num_envs: 4
   horizon: 512
-  batch_size: 128                     # per env: 4 minibatches per epoch, as the full grid
+  minibatch_size: 512                 # in all, as the full grid (here 4 minibatches an epoch)
   epochs: 10
   gamma: 0.99
   lam: 0.95
-  # equal budgets: RARL 40 iterations of a protagonist and an adversary rollout, PPO 80 of 4 x 512 steps
-  total_timesteps: 163_840
-  snapshot_every: 8                   # 5 snapshots per RARL run, 10 for PPO
+  reward_scale: 0.1                   # the critic learns rewards x 0.1 (ppo1's RewScale); returns stay the env's
+  timesteps_counted: protagonist      # as the full grid: 40 iterations for every run
+  total_timesteps: 81_920
+  snapshot_every: 8                   # 5 snapshots per run
 variants:                             # the grid is the union of these sub-grids (22 runs)
-  - {algorithm: ppo}                                                      # 80 iterations
+  - {algorithm: ppo}                                                      # 40 iterations
   - {algorithm: [rarl, sc-rarl, acc-rarl]}                               # plain
   - {algorithm: [rarl, sc-rarl, acc-rarl], entropy_coef: 0.001}          # entropy bonus: protagonist
   - {algorithm: [rarl, sc-rarl, acc-rarl], adversary_entropy_coef: 0.001}  # entropy bonus: adversary

@@ -16,7 +16,8 @@ source: hopper
 train:
   iterations_pro: 1                   # Fig. 3.7, as the original RARL code
   iterations_adv: 1
-  adversary_max_force: null           # the env's default: 5 N on the foot (docs/envs.md)
+  adversary_body: foot                # orch's default body
+  adversary_max_force: 1.25           # the original RARL code's bound of 5 x rllab-adv's adv_fraction 0.25
   seed: 0
   clip: 0.3                           # §5.2: best on the Hopper source task
   clip_schedule: constant
@@ -24,15 +25,16 @@ train:
   lr_schedule: constant
   num_envs: 16
   horizon: 2048
-  batch_size: 512                     # per env, as ppo1's optim_batchsize per MPI process
+  minibatch_size: 512                 # in all (Table 5.1's b): 32 per env, 64 Adam steps an epoch
   epochs: 10
   gamma: 0.99
   lam: 0.95
-  # Equal budgets, the thesis's "over a total of 30 million timesteps" (1.875M steps per env x 16 envs)
-  # for every run: PPO 916 iterations of 32,768 steps, RARL 458 of a protagonist and an adversary
-  # rollout (65,536 steps). The equal-iterations reading (RARL 916 iterations too, as its buffer plots
-  # reach ~900) is this grid with total_timesteps: 60_000_000 here and the PPO variant's
-  # total_timesteps: 30_000_000 kept: docs/thesis.md.
+  reward_scale: 0.1                   # the critic learns rewards x 0.1 (ppo1's RewScale); returns stay the env's
+  # The thesis's budget, "1.875M timesteps from each of 16 processes" for the protagonist of every run:
+  # 916 iterations each (PPO's of 32,768 steps; the RARL family's of a protagonist and an adversary
+  # rollout, 65,536), as its "2002 different policies" (22 runs x 91 snapshots) and its discussion of
+  # RARL's 800th iteration say. Equal env steps instead: timesteps_counted: all (docs/thesis.md).
+  timesteps_counted: protagonist
   total_timesteps: 30_000_000
   snapshot_every: 10
 variants:                             # the grid is the union of these sub-grids (22 runs)

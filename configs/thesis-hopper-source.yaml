@@ -1,7 +1,9 @@
 # Thesis §5.2, Fig. 5.3: learning curves of PPO and RARL / SC-RARL / ACC-RARL on the standard Hopper,
-# each over a total of 30M env steps (the equal-budget reading, docs/thesis.md), the §5.2 Hopper
-# optimum (clip 0.3, lr 3e-4, batch 512 per env), 16 envs x 2048 steps. Evaluated on the source env
-# only: the training curves and the source-return curve of every 10th snapshot.
+# each over 1.875M protagonist steps per env (916 iterations; the RARL family's adversary rollouts come
+# on top), the §5.2 Hopper optimum (clip 0.3, lr 3e-4, a minibatch of 512 in all), 16 envs x 2048
+# steps, rewards scaled by 0.1 for the critic: the readings that reproduce the thesis's source-task
+# learning (docs/thesis.md). Evaluated on the source env only: the training curves and the
+# source-return curve of every 10th snapshot.
 #   orch submit configs/thesis-hopper-source.yaml --dry-run
 #   orch report thesis-hopper-source --x steps                # Fig. 5.3 over env steps
 name: thesis-hopper-source
@@ -13,7 +15,8 @@ train:
   algorithm: [ppo, rarl, sc-rarl, acc-rarl]
   iterations_pro: 1
   iterations_adv: 1
-  adversary_max_force: null           # the env's default: 5 N on the foot (docs/envs.md)
+  adversary_body: foot                # orch's default body
+  adversary_max_force: 1.25           # the original RARL code's bound of 5 x rllab-adv's adv_fraction 0.25
   seed: 0
   clip: 0.3
   clip_schedule: constant
@@ -21,11 +24,13 @@ train:
   lr_schedule: constant
   num_envs: 16
   horizon: 2048
-  batch_size: 512
+  minibatch_size: 512                 # in all (Table 5.1's b): 32 per env, 64 Adam steps an epoch
   epochs: 10
   gamma: 0.99
   lam: 0.95
-  total_timesteps: 30_000_000         # PPO 916 iterations, RARL 458 (two rollouts each)
+  reward_scale: 0.1                   # the critic learns rewards x 0.1 (ppo1's RewScale); returns stay the env's
+  timesteps_counted: protagonist      # 30M protagonist steps: 916 iterations for every algorithm
+  total_timesteps: 30_000_000
   snapshot_every: 10
 evaluate:
   episodes: 32                        # seeds 0..31

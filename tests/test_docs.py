@@ -167,7 +167,7 @@ def commands() -> list[Command]:
     for b in blocks():
         if b.lang not in ("bash", "console", "") or (b.lang == "" and b.file in NOT_COMMANDS):
             continue
-        for n, raw in enumerate(b.body.splitlines()):
+        for n, raw in _logical_lines(b.body):
             line = raw.strip()
             if b.lang == "console":
                 if not line.startswith("$ "):
@@ -180,6 +180,23 @@ def commands() -> list[Command]:
             starts = [k for k, w in enumerate(words) if w == "orch" and words[k + 1 : k + 2] != ["orch"]]
             if starts:
                 out.append(Command(f"{b.file}:{b.line + n + 1}", words[starts[0] :]))
+    return out
+
+
+def _logical_lines(body: str) -> list[tuple[int, str]]:
+    """A block's lines with each `\\`-continued command joined into one, numbered by its first."""
+    out: list[tuple[int, str]] = []
+    pending: tuple[int, str] | None = None
+    for n, raw in enumerate(body.splitlines()):
+        start, text = pending if pending is not None else (n, "")
+        text += raw.rstrip()
+        if text.endswith("\\"):
+            pending = (start, text[:-1] + " ")
+            continue
+        pending = None
+        out.append((start, text))
+    if pending is not None:
+        out.append(pending)
     return out
 
 

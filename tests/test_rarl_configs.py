@@ -30,9 +30,12 @@ def test_full_grid_is_the_thesis_s_22_runs() -> None:
     for run in spec.runs:
         config = TrainConfig.from_dict(run.config)
         assert (config.num_envs, config.horizon, config.snapshot_every) == (16, 2048, 10)
-        # equal budgets of 30M env steps: an RARL iteration is two rollouts, a PPO iteration one
+        # equal iterations: 30M protagonist steps for every run (an RARL iteration's adversary
+        # rollout comes on top), 916 iterations each
         assert run.config["total_timesteps"] == 30_000_000
-        assert run.total_iterations == (916 if run.algorithm == "ppo" else 458)
+        if run.algorithm != "ppo":  # an RARL-only key
+            assert run.config["timesteps_counted"] == "protagonist"
+        assert run.total_iterations == 916
     for structure in ("rarl", "sc-rarl", "acc-rarl"):
         seven = {
             (
@@ -61,9 +64,10 @@ def test_mini_grid_runs_the_same_comparison_smaller() -> None:
     assert variants(mini) == variants(full)
     assert mini.evaluate.targets == full.evaluate.targets
     assert mini.evaluate.groups == full.evaluate.groups
-    assert mini.train_timesteps == 22 * 163_840  # equal budgets: PPO 80 x 2048; RARL 40 x (2 x 2048)
-    assert mini.snapshots == 10 + 21 * 5
-    assert mini.eval_timesteps == (10 + 21 * 5) * 8 * 4 * 1000
+    # equal iterations, 40 each: PPO 40 x 2048 env steps; RARL 40 x (2 x 2048)
+    assert mini.train_timesteps == 81_920 + 21 * 163_840
+    assert mini.snapshots == 22 * 5
+    assert mini.eval_timesteps == 22 * 5 * 8 * 4 * 1000
 
 
 @pytest.mark.parametrize("name", ["thesis-hopper-morphology", "thesis-hopper-morphology-mini"])

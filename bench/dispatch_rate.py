@@ -166,7 +166,11 @@ def trivial_backend() -> Any:
         def start(self) -> float:
             import ray
 
-            self._actor_cls = ray.remote(num_cpus=1, max_restarts=0)(TrivialTrainer)
+            from workers.train import TrainerHost
+
+            # the real actor (a warm pool's TrainerHost) around the trivial trainer
+            self._actor_cls = ray.remote(num_cpus=1, max_restarts=0)(TrainerHost)
+            self._trainer_factory = TrivialTrainer
             self._eval_fn = ray.remote(num_cpus=1, max_retries=2)(trivial_evaluate)
             return float(ray.cluster_resources().get("CPU", 1.0))
 

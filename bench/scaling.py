@@ -2,6 +2,7 @@
 
     nice -n 10 python bench/scaling.py                 # 3 short Hopper runs + their evaluations, ~5 min
     nice -n 10 python bench/scaling.py --runs 4 --iterations 4 --cpus 2 --repeat 2
+    nice -n 10 python bench/scaling.py --baseline      # each setup also as before the warm pool
 
 Each setup is a fresh cluster of `ray start` nodes on this machine (`tests/services.ray_cluster`: own
 temp dirs and ports, stopped by their process groups): one node with `--cpus` CPUs, then two nodes
@@ -17,7 +18,14 @@ Figures per setup:
 - **idle fraction**: 1 - busy / (CPUs x makespan).
 - **ideal**: the makespan no schedule can beat with this work on these CPUs: the larger of busy / CPUs
   and the longest run's own chain (its iterations one after another, then its last evaluation), and
-  the idle fraction at that makespan.
+  the idle fraction at that makespan. An actor of the warm pool trains several runs: its calls are cut
+  into runs at its constructor and at each `begin` (the next run's start).
+- **actors**: the training actor processes started; **runs per actor**: how many runs they trained.
+
+`--baseline` runs every setup a second time the way the scheduler ran before its warm pool and
+work-conserving slots (`RayBackend(reuse_trainers=False)`: a fresh actor per run; and at most
+CPUs - 1 training jobs, one CPU kept for evaluation), right after the first, so the two are measured
+on the same machine minutes apart: `baseline_makespan_ratio` is the new makespan over the baseline's.
 
 `makespan_ratio` is the two-node makespan over the one-node one (1.0: a second node costs nothing). On
 a machine that other work loads, the figures move with it (the load averages are kept with them). The
@@ -90,11 +98,42 @@ def job_spans(evaluations: int, timeout_s: float = 60.0) -> list[dict[str, Any]]
 
 
 def is_evaluation(ev: dict[str, Any]) -> bool:
-    """An evaluation task's event ("task::evaluate"; an actor call's is "task::TrainerActor.NAME")."""
+    """An evaluation task's event ("task::evaluate"; an actor call's is "task::TrainerHost.NAME")."""
     return str(ev.get("cat")) == "task::evaluate"
 
 
-def run_setup(nodes: int, cpus: int, args: argparse.Namespace, work: Path) -> dict[str, Any]:
+RUN_STARTS = ("__init__", "begin")
+"""the actor calls that start a run on a training actor: its constructor, and each later run's `begin`"""
+
+
+def run_chains(spans: list[dict[str, Any]]) -> list[float]:
+    """Each run's chain: the seconds of its actor's calls from its start to the next run's start on
+    the same actor (an actor of the warm pool trains several runs one after another)."""
+    by_actor: dict[str, list[dict[str, Any]]] = defaultdict(list)
+    for ev in spans:
+        if not is_evaluation(ev):
+            by_actor[f"{ev.get('pid')}/{ev.get('tid')}"].append(ev)
+    chains: list[float] = []
+    for events in by_actor.values():
+        for ev in sorted(events, key=lambda e: float(e["ts"])):
+            if not chains or str(ev.get("cat")).rpartition(".")[2] in RUN_STARTS:
+                chains.append(0.0)
+            chains[-1] += ev["dur"] / 1e6
+    return chains
+
+
+def runs_per_actor(spans: list[dict[str, Any]]) -> list[int]:
+    """How many runs each training actor process started (its constructor's and its `begin`s)."""
+    counts: dict[str, int] = defaultdict(int)
+    for ev in spans:
+        if not is_evaluation(ev) and str(ev.get("cat")).rpartition(".")[2] in RUN_STARTS:
+            counts[f"{ev.get('pid')}"] += 1
+    return sorted(counts.values(), reverse=True)
+
+
+def run_setup(
+    nodes: int, cpus: int, args: argparse.Namespace, work: Path, *, baseline: bool = False
+) -> dict[str, Any]:
     import ray
     from services import ray_cluster
     from sqlalchemy import text
@@ -131,9 +170,13 @@ def run_setup(nodes: int, cpus: int, args: argparse.Namespace, work: Path) -> di
             runtime_env={"env_vars": {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}},
         )
         try:
-            backend = RayBackend(cluster.address)
+            backend = RayBackend(cluster.address, reuse_trainers=not baseline)
+            # the baseline keeps a CPU for evaluation, as the default slots did before
+            limit = max(1, cpus - 1) if baseline else None
             t0 = time.perf_counter()
-            status = Scheduler(db, settings, "scaling", display=Quiet(), backend=backend).run()
+            status = Scheduler(
+                db, settings, "scaling", display=Quiet(), backend=backend, max_training_jobs=limit
+            ).run()
             makespan = time.perf_counter() - t0
             with db.session() as s:
                 nodes_used = s.execute(text("SELECT count(DISTINCT node) FROM evaluations")).scalar_one()
@@ -146,18 +189,20 @@ def run_setup(nodes: int, cpus: int, args: argparse.Namespace, work: Path) -> di
     shutil.rmtree(root, ignore_errors=True)
     busy = sum(ev["dur"] for ev in spans) / 1e6
     by_kind: dict[str, float] = defaultdict(float)
-    chains: dict[str, float] = defaultdict(float)
     for ev in spans:
-        kind = "evaluate" if is_evaluation(ev) else "train"
-        by_kind[kind] += ev["dur"] / 1e6
-        if kind == "train":  # an actor's calls, one after another: one run's chain
-            chains[f"{ev.get('pid')}/{ev.get('tid')}"] += ev["dur"] / 1e6
+        by_kind["evaluate" if is_evaluation(ev) else "train"] += ev["dur"] / 1e6
     longest_eval = max((ev["dur"] / 1e6 for ev in spans if is_evaluation(ev)), default=0.0)
-    longest_chain = max(chains.values(), default=0.0) + longest_eval
+    chains = run_chains(spans)
+    longest_chain = max(chains, default=0.0) + longest_eval
     ideal = max(busy / cpus, longest_chain)
+    per_actor = runs_per_actor(spans)
     return {
         "nodes": nodes,
         "cpus": cpus,
+        "baseline": baseline,
+        "actors": len(per_actor),
+        "runs_per_actor": per_actor,
+        "run_chains": len(chains),
         "status": status,
         "makespan_s": round(makespan, 1),
         "busy_core_s": round(busy, 1),
@@ -184,6 +229,11 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=4)
     p.add_argument("--steps-per-seed", type=int, default=300)
     p.add_argument("--repeat", type=int, default=1, help="one-node and two-node setups, alternating")
+    p.add_argument(
+        "--baseline",
+        action="store_true",
+        help="each setup again as before the warm pool: a fresh actor per run, a CPU kept for evaluation",
+    )
     p.add_argument("--json", type=Path, help="also write the figures here")
     args = p.parse_args()
     if args.cpus % 2:
@@ -195,17 +245,33 @@ def main() -> None:
     try:
         for _ in range(args.repeat):
             for nodes in (1, 2):
-                setups.append(run_setup(nodes, args.cpus, args, work))
-                print(json.dumps(setups[-1]), flush=True)
+                for baseline in (False, True) if args.baseline else (False,):
+                    setups.append(run_setup(nodes, args.cpus, args, work, baseline=baseline))
+                    print(json.dumps(setups[-1]), flush=True)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     result["setups"] = setups
-    one = [s["makespan_s"] for s in setups if s["nodes"] == 1]
-    two = [s["makespan_s"] for s in setups if s["nodes"] == 2]
+    new = [s for s in setups if not s["baseline"]]
+    one = [s["makespan_s"] for s in new if s["nodes"] == 1]
+    two = [s["makespan_s"] for s in new if s["nodes"] == 2]
     result["makespan_ratio"] = round(sum(two) / sum(one), 3)
-    keys = ["nodes", "makespan_s", "busy_core_s", "idle_fraction", "ideal_makespan_s", "ideal_idle_fraction"]
+    old = [s["makespan_s"] for s in setups if s["baseline"]]
+    if old:
+        result["baseline_makespan_ratio"] = round(sum(s["makespan_s"] for s in new) / sum(old), 3)
+    keys = [
+        "nodes",
+        "baseline",
+        "makespan_s",
+        "busy_core_s",
+        "idle_fraction",
+        "ideal_makespan_s",
+        "ideal_idle_fraction",
+        "actors",
+    ]
     print(table([*keys, "eval nodes"], [[s[k] for k in keys] + [s["evaluation_nodes"]] for s in setups]))
     print(f"makespan ratio (two nodes / one): {result['makespan_ratio']}")
+    if old:
+        print(f"makespan ratio (warm pool, work-conserving / baseline): {result['baseline_makespan_ratio']}")
     if args.json:
         from bench.common import write_json
 

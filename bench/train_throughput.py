@@ -16,6 +16,10 @@ per env, 10 epochs, tanh 2x64, clip 0.2), all measured in one run on this machin
   (c) orch       `workers.train.Trainer` run directly, `--scheduler-runs` + 1 times
   (d) scheduler  the same job through `orch submit --wait` on a fresh local Ray, `--scheduler-runs`
                  times (default 2), each between two direct runs
+  (e) compute    the compute-bound limit (`bench/compute_limit.py`): (a)'s stepping plus the matrix
+                 products an iteration cannot skip (the rollout's policy means and critic values, the
+                 update's forward and backward passes), each timed on its shapes on this machine right
+                 after the direct runs; `fraction_of_compute_limit` compares (c) with it
 
 Steps/s are env steps over whole iterations (rollout and update) after `--warmup` iterations, timed
 over `--iterations`. For (d) the iteration boundaries are the moments the scheduler has written each
@@ -51,7 +55,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench.common import ROOT, machine, table, write_json
 
 THESIS = dict(num_envs=16, horizon=2048, batch_size=64, epochs=10, clip=0.2, lr=3e-4, gamma=0.99, lam=0.95)
-TARGETS = {"ratio_vs_sb3": 3.0, "fraction_of_limit": 0.85, "scheduler_overhead": 0.10}
+TARGETS = {
+    "ratio_vs_sb3": 3.0,
+    "fraction_of_limit": 0.85,
+    "fraction_of_compute_limit": 0.90,
+    "scheduler_overhead": 0.10,
+}
 
 
 def usable_cpus() -> int:
@@ -280,6 +289,8 @@ def measure_orch(
             if between is not None:
                 between()
         env_processes, fast = vec_env.processes, vec_env.fast
+        policy = trainer.algorithm.policy
+        network = {"obs_dim": policy.obs_dim, "act_dim": policy.act_dim, "hidden": list(policy.hidden)}
     steps = iterations * config.iteration_timesteps
     n = float(iterations)
     rollout = sum(r["rollout_s"] for r in rows) / n
@@ -309,7 +320,34 @@ def measure_orch(
         "cpu_s": cpu,
         "processes": env_processes,
         "fast_path": fast,
+        "network": network,
         "profile": profile,
+    }
+
+
+def measure_compute_floor(orch: dict[str, Any], horizon: int, minibatch: int) -> dict[str, Any]:
+    """The matrix products one iteration of the measured job cannot skip (`bench.compute_limit`),
+    each timed on this machine now: seconds per iteration by part, and their floating-point work."""
+    from bench import compute_limit as cl
+
+    net = orch["network"]
+    products = cl.iteration_products(
+        obs_dim=net["obs_dim"],
+        act_dim=net["act_dim"],
+        hidden=net["hidden"],
+        num_envs=THESIS["num_envs"],
+        horizon=horizon,
+        minibatch=minibatch,
+        epochs=THESIS["epochs"],
+        processes=orch["processes"],
+    )
+    timed = cl.measure(products, threads=usable_cpus())
+    parts = cl.floor_seconds(products, timed)
+    return {
+        "matmul_s": sum(parts.values()),
+        "parts_s": parts,
+        "gflop": cl.flops(products) / 1e9,
+        "shapes": len(timed),
     }
 
 
@@ -658,6 +696,8 @@ def main(argv: list[str] | None = None) -> int:
                         results["orch_1"]["processes"],
                     ),
                 )
+    print(f"[{time.strftime('%H:%M:%S')}] the compute floor: the iteration's matrix products ...", flush=True)
+    floor = measure_compute_floor(results["orch_1"], horizon, THESIS["num_envs"] * THESIS["batch_size"])
     if "sb3" not in args.skip:
         results["sb3_dummy"] = _run(
             "sb3 DummyVecEnv", lambda: measure_sb3(env_name, "dummy", its, warm, horizon)
@@ -672,7 +712,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"[{time.strftime('%H:%M:%S')}] memory of a 16-env {memory_env} job ...", flush=True)
             memory.append(measure_memory(memory_env, horizon))
 
-    summary = _summary(results, memory, meta)
+    summary = _summary(results, memory, meta, floor)
     _print_report(results, memory, summary)
     if args.json is not None:
         write_json(args.json, {"meta": meta, "results": results, "memory": memory, "summary": summary})
@@ -681,7 +721,10 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _summary(
-    results: dict[str, dict[str, Any]], memory: list[dict[str, Any]], meta: dict[str, Any]
+    results: dict[str, dict[str, Any]],
+    memory: list[dict[str, Any]],
+    meta: dict[str, Any],
+    floor: dict[str, Any],
 ) -> dict[str, Any]:
     limit = _combined(results, *_runs(results, "limit"))
     orch = _combined(results, *_runs(results, "orch"))
@@ -692,8 +735,17 @@ def _summary(
     # Were the rollout at the limit, the time spent not stepping would still cap the fraction at this.
     rollout_at_limit = results["orch_1"]["steps_per_iteration"] / limit
     not_stepping = profile["iteration_s"] - profile["rollout_s"]
+    from bench.compute_limit import compute_limit
+
+    per_iteration = results["orch_1"]["steps_per_iteration"]
+    compute = compute_limit(per_iteration, limit, floor["matmul_s"])
     summary = {
         "limit_steps_per_s": limit,
+        "compute_limit_steps_per_s": compute,
+        "fraction_of_compute_limit": orch / compute,
+        "compute_floor_matmul_s": floor["matmul_s"],
+        "compute_floor_parts_s": floor["parts_s"],
+        "compute_floor_gflop": floor["gflop"],
         "sb3_steps_per_s": sb3,
         "orch_steps_per_s": orch,
         "orch_via_scheduler_steps_per_s": via,
@@ -777,6 +829,13 @@ def _print_report(
         ["iteration", p["iteration_s"]],
     ]
     print(table(["part", "seconds"], [[a, f"{b:.3f}"] for a, b in prof_rows]))
+    parts = ", ".join(f"{k} {v:.3f} s" for k, v in summary["compute_floor_parts_s"].items())
+    print(
+        f"compute-bound limit: {summary['compute_limit_steps_per_s']:,.0f} steps/s (stepping at the limit "
+        f"plus {summary['compute_floor_matmul_s']:.3f} s of matrix products an iteration: {parts}; "
+        f"{summary['compute_floor_gflop']:.1f} GFLOP); "
+        f"orch at {summary['fraction_of_compute_limit']:.1%} of it"
+    )
     print(
         f"rollout at {summary['rollout_fraction_of_limit']:.0%} of the limit; with the rollout at the limit, "
         f"the time without stepping caps the fraction at {summary['fraction_bound_by_update']:.0%}"

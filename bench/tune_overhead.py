@@ -124,9 +124,19 @@ def timeline_backend(cpus: float) -> Any:
             self._note("start", self._names[id(handle)])
             return handle
 
+        def _ended(self, trainer: Any) -> None:
+            # a run ends once: released to the pool, or killed (an idle actor's later kill is no end)
+            name = self._names.pop(id(trainer), None)
+            if name is not None:
+                self._note("end", name)
+
+        def release(self, trainer: Any) -> None:
+            self._ended(trainer)
+            super().release(trainer)
+
         def kill(self, trainer: Any) -> None:
             super().kill(trainer)
-            self._note("end", self._names.get(id(trainer), "train?"))
+            self._ended(trainer)
 
         def submit_evaluation(self, store_url: str, snapshots: Sequence[Any], target: str, *a: Any) -> Any:
             self._count += 1

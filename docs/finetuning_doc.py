@@ -54,6 +54,8 @@ SECTION = re.compile(
 LEFT_OUT = "…"
 ESTIMATE_TITLE = "(dry run: nothing was written)"
 """the end of the line over the dry run's estimate rows"""
+ESTIMATE_END = "rates of "
+"""the start of the estimate's last line (the machine its rates were measured on, their cache)"""
 PROGRESS_LINE = re.compile(
     r"^(run \d+( .*)?: (started at iteration [\d,]+/[\d,]+|iteration [\d,]+/[\d,]+|"
     r"finished|failed|pruned|cancelled)|evaluations [\d,]+/[\d,]+)$"
@@ -98,7 +100,7 @@ def tidy(output: str, workdir: Path) -> str:
     in_estimate = False
     for line in text.splitlines():
         if in_estimate:  # the dry run's estimate rows, up to its last line
-            in_estimate = not line.startswith("evaluation rate:")
+            in_estimate = not line.startswith(ESTIMATE_END)
             left_out = True
         else:
             in_estimate = line.endswith(ESTIMATE_TITLE)

@@ -88,18 +88,22 @@ class Submission:
         return asdict(self)
 
 
-def plan_submit(grid: GridInput, *, db: str | None = None, store: str | None = None) -> dict[str, Any]:
-    """What submitting `grid` would do, checked exactly as `submit` checks it; writes nothing.
+def plan_submit(
+    grid: GridInput, *, db: str | None = None, store: str | None = None, train_cpus: int = 1
+) -> dict[str, Any]:
+    """What submitting `grid` would do, checked exactly as `submit` checks it; writes nothing to the
+    database.
 
     `grid` is a grid file's path or the mapping the file would hold. The document `orch submit
-    --dry-run --json` prints: runs, env steps, snapshots, core-hours, and for an experiment of that name
-    which runs would be new."""
+    --dry-run --json` prints: runs, env steps, snapshots, core-hours, the wall time on this machine
+    with `train_cpus` CPUs a training job (`wall_time`, and the measured rates it rests on in
+    `estimate_basis`), and for an experiment of that name which runs would be new."""
     from orchestrator.estimate import grid_estimate
 
     spec = actions.grid_spec(grid)
     settings = _settings(db, store)
     plan = actions.plan_submit(spec, settings)
-    return {**grid_estimate(spec, settings), **plan.to_dict()}
+    return {**grid_estimate(spec, settings, train_cpus=train_cpus), **plan.to_dict()}
 
 
 def submit(

@@ -1,15 +1,32 @@
-"""`orch submit --dry-run`: what a grid expands to and what it will cost."""
+"""`orch submit --dry-run`: what a grid expands to and what it will cost.
+
+Costs are priced from this machine's measured rates (`orchestrator.calibration`: recorded runs, a
+cache, a short calibration), and the whole grid's wall time from the slot plan the scheduler follows
+(`wall_estimate`), with a range."""
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import time
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import cast
 
+from orchestrator.calibration import (
+    CACHE_ENV,
+    Cache,
+    Layout,
+    Rate,
+    evaluation_rates,
+    startup_seconds,
+    training_rates,
+    usable_cpus,
+)
 from orchestrator.commands.common import out_console, print_json
 from orchestrator.commands.tables import print_table
+from orchestrator.scheduler.slots import slot_limits
 from orchestrator.settings import Settings
 from orchestrator.spec import GridSpec
 from workers.config import RARL_ONLY_KEYS, adam_steps_of, minibatch_of, with_added_defaults
@@ -93,10 +110,6 @@ def recorded_train_rate(settings: Settings, source: str) -> float | None:
     return rates[len(rates) // 2] if rates else None
 
 
-def step_rates(grid: GridSpec, settings: Settings) -> StepRates:
-    return source_rates(grid.source, settings)
-
-
 def source_rates(source: str, settings: Settings) -> StepRates:
     """Training and evaluation env steps/s on `source`: recorded ones where earlier runs trained on it,
     else measured here for half a second."""
@@ -151,11 +164,189 @@ def update_layouts(grid: GridSpec) -> list[UpdateLayout]:
     return [UpdateLayout(m, n, steps, runs) for (m, n, steps), runs in sorted(counts.items())]
 
 
-def grid_estimate(grid: GridSpec, settings: Settings) -> dict[str, object]:
+# --- the whole grid's wall time, from the slot plan -----------------------------------------------------
+
+MIN_SPREAD = 0.25
+"""the range printed is at least ±25%: a shared machine's speed drifts by 10-20% within minutes
+(BENCHMARKS.md), more than one calibration sees"""
+
+
+@dataclass(frozen=True)
+class RunCost:
+    """One run's work, in seconds of its own job."""
+
+    train_s: float
+    """its training job's wall time: its start and every iteration, at `train_cpus` CPUs"""
+    last_eval_s: float
+    """one evaluation job of its last snapshot on one target (the end of its chain)"""
+
+
+@dataclass(frozen=True)
+class WallPlan:
+    """A grid's work as the scheduler would lay it out on this machine."""
+
+    cpus: int
+    train_cpus: int
+    runs: tuple[RunCost, ...]
+    eval_core_s: float
+    """every evaluation's CPU-seconds (an evaluation job holds one CPU)"""
+    startup_s: float = 0.0
+    """a job process's start and imports, paid once per worker of the pool (they start together)"""
+    spread: float = 0.0
+    """the measurements' relative spread (the largest of the rates used)"""
+
+
+@dataclass(frozen=True)
+class WallEstimate:
+    seconds: float
+    low_s: float
+    high_s: float
+    spread: float
+    """the range's half-width, relative: max(MIN_SPREAD, the measurements' spread)"""
+    work_s: float
+    """every job's CPU-seconds over the CPUs: the machine never idles"""
+    training_s: float
+    """the runs alone on the training slots, in order (no more jobs than slots at a time)"""
+    chain_s: float
+    """the longest run, then its last evaluation: what no number of CPUs shortens"""
+    bound: str
+    """which of the three sets the estimate: 'work', 'training slots' or 'longest run'"""
+    training_slots: int
+
+    def to_dict(self) -> dict[str, object]:
+        """Seconds to a tenth, the spread to three places."""
+        d = dataclasses.asdict(self)
+        return {k: round(v, 3 if k == "spread" else 1) if isinstance(v, float) else v for k, v in d.items()}
+
+
+def list_makespan(durations: Sequence[float], slots: int) -> float:
+    """When the last of `durations` ends on `slots` slots, each taken in order by the first slot to
+    free: the scheduler starts the runs in the grid's order whenever a training slot frees."""
+    ends = [0.0] * max(1, slots)
+    for d in durations:
+        i = ends.index(min(ends))
+        ends[i] += d
+    return max(ends)
+
+
+def wall_estimate(plan: WallPlan) -> WallEstimate:
+    """The grid's wall time on `plan.cpus` CPUs with the work-conserving slots: training and
+    evaluation in parallel, no CPU idle while work waits (`orchestrator.scheduler.slots`), so the
+    largest of three floors — the CPU-seconds over the CPUs, the runs on the training slots, the
+    longest run's chain — plus the workers' start-up; a range of ±`spread`."""
+    limits = slot_limits(plan.cpus, plan.train_cpus)
+    train_core_s = sum(r.train_s for r in plan.runs) * plan.train_cpus
+    bounds = {
+        "work": (train_core_s + plan.eval_core_s) / limits.slots,
+        "training slots": list_makespan([r.train_s for r in plan.runs], limits.max_training),
+        "longest run": max((r.train_s + r.last_eval_s for r in plan.runs), default=0.0),
+    }
+    bound = max(bounds, key=lambda k: bounds[k])
+    seconds = plan.startup_s + bounds[bound]
+    spread = max(MIN_SPREAD, plan.spread)
+    return WallEstimate(
+        seconds=seconds,
+        low_s=seconds * (1 - spread),
+        high_s=seconds * (1 + spread),
+        spread=spread,
+        work_s=bounds["work"],
+        training_s=bounds["training slots"],
+        chain_s=bounds["longest run"],
+        bound=bound,
+        training_slots=limits.max_training,
+    )
+
+
+def base_env(target: str) -> str:
+    """The env a target name is built on: 'hopper?torso_mass=6' -> 'hopper'."""
+    return target.split("?", 1)[0]
+
+
+@dataclass(frozen=True)
+class GridRates:
+    """The rates a grid is priced at: per training layout, per evaluated env, and the start-up."""
+
+    train: dict[Layout, Rate]
+    evaluate: dict[str, Rate]
+    startup_s: float
+    cache: str
+    machine: str
+
+
+def grid_rates(grid: GridSpec, settings: Settings, train_cpus: int) -> GridRates:
+    """Measured rates for every layout and env of `grid`: recorded, cached or calibrated
+    (`orchestrator.calibration`); the cache file keeps what was found."""
+    cache = Cache.here()
+    configs: dict[Layout, dict[str, object]] = {}
+    for run in grid.runs:
+        configs.setdefault(Layout.of_config(run.config, train_cpus), run.config)
+    e = grid.evaluate
+    envs = sorted({base_env(t) for t in e.targets})
+    rates = GridRates(
+        train=training_rates(configs, settings, cache),
+        evaluate=evaluation_rates(envs, e.episodes, e.batch, cache),
+        startup_s=startup_seconds(cache),
+        cache=str(cache.path),
+        machine=cache.key,
+    )
+    cache.save()
+    return rates
+
+
+def wall_plan(grid: GridSpec, rates: GridRates, cpus: int, train_cpus: int) -> WallPlan:
+    """`grid`'s runs and evaluations in seconds at `rates` (`wall_estimate` lays them out)."""
+    e = grid.evaluate
+    steps = e.episodes * e.steps_per_seed
+    per_snapshot = {t: _evaluation_s(rates.evaluate[base_env(t)], steps) for t in e.targets}
+    last_eval = max(per_snapshot.values(), default=0.0)
+    runs = []
+    eval_core_s = 0.0
+    for run in grid.runs:
+        rate = rates.train[Layout.of_config(run.config, train_cpus)]
+        runs.append(RunCost(rate.start_s + run.total_timesteps / rate.steps_per_s, last_eval))
+        eval_core_s += run.snapshots * sum(per_snapshot.values())
+    used = [*rates.train.values(), *rates.evaluate.values()]
+    return WallPlan(
+        cpus=cpus,
+        train_cpus=train_cpus,
+        runs=tuple(runs),
+        eval_core_s=eval_core_s,
+        startup_s=rates.startup_s,
+        spread=max((r.spread for r in used), default=0.0),
+    )
+
+
+def _evaluation_s(rate: Rate, steps: int) -> float:
+    """One snapshot's evaluation on one target: its set-up, then its streams' steps."""
+    return rate.start_s + steps / rate.steps_per_s
+
+
+def _rate_doc(rate: Rate) -> dict[str, object]:
+    return {
+        "steps_per_s": round(rate.steps_per_s),
+        "spread": round(rate.spread, 3),
+        "basis": rate.basis,
+        "detail": rate.detail,
+        "measured_at": rate.measured_at,
+        "samples": rate.samples,
+    }
+
+
+def grid_estimate(grid: GridSpec, settings: Settings, *, train_cpus: int = 1) -> dict[str, object]:
     """What `grid` expands to and costs, as `orch submit --dry-run --json` prints it."""
-    rates = step_rates(grid, settings)
-    train_h = grid.train_timesteps / rates.train_steps_per_s / 3600
-    eval_h = grid.eval_timesteps / rates.eval_steps_per_s / 3600
+    rates = grid_rates(grid, settings, train_cpus)
+    cpus = usable_cpus()
+    plan = wall_plan(grid, rates, cpus, train_cpus)
+    wall = wall_estimate(plan)
+    train_s = sum(r.train_s for r in plan.runs)
+    runs_of = Counter(Layout.of_config(r.config, train_cpus) for r in grid.runs)
+    steps_of = Counter[Layout]()
+    for r in grid.runs:
+        steps_of[Layout.of_config(r.config, train_cpus)] += r.total_timesteps
+    train_rate = grid.train_timesteps / sum(steps_of[k] / v.steps_per_s for k, v in rates.train.items())
+    eval_rate = grid.eval_timesteps / plan.eval_core_s if plan.eval_core_s else 0.0
+    train_h = train_s * train_cpus / 3600
+    eval_h = plan.eval_core_s / 3600
     return {
         "experiment": grid.name,
         "source": grid.source,
@@ -181,11 +372,43 @@ def grid_estimate(grid: GridSpec, settings: Settings) -> dict[str, object]:
         "train_core_hours": round(train_h, 6),
         "eval_core_hours": round(eval_h, 6),
         "core_hours": round(train_h + eval_h, 6),
-        "train_rate_basis": rates.train_basis,
-        "eval_rate_basis": rates.eval_basis,
-        "train_steps_per_s": round(rates.train_steps_per_s),
-        "eval_steps_per_s": round(rates.eval_steps_per_s),
+        "train_rate_basis": _basis_text([rates.train[k] for k in runs_of]),
+        "eval_rate_basis": _basis_text(list(rates.evaluate.values())),
+        "train_steps_per_s": round(train_rate),
+        "eval_steps_per_s": round(eval_rate),
+        "wall_time": {**wall.to_dict(), "cpus": cpus, "train_cpus": train_cpus},
+        "estimate_basis": {
+            "machine": rates.machine,
+            "cache": rates.cache,
+            "startup_s": round(rates.startup_s, 2),
+            "train": [
+                {"layout": dataclasses.asdict(layout), "runs": runs_of[layout], **_rate_doc(rate)}
+                for layout, rate in rates.train.items()
+            ],
+            "evaluate": [{"env": env, **_rate_doc(rate)} for env, rate in rates.evaluate.items()],
+        },
     }
+
+
+def _basis_text(rates: Sequence[Rate]) -> str:
+    """What the rates rest on, in words: one rate's detail, or how many of each basis."""
+    if not rates:
+        return "nothing to measure"
+    if len(rates) == 1:
+        return rates[0].detail
+    kinds = Counter(r.basis for r in rates)
+    return ", ".join(f"{n} layouts {basis}" for basis, n in sorted(kinds.items()))
+
+
+def duration(seconds: float) -> str:
+    """A wall time in the unit that shows it: '40 s', '12 min', '3.4 h', '2.1 days'."""
+    if seconds < 100:
+        return f"{max(seconds, 1):.0f} s"
+    if seconds < 100 * 60:
+        return f"{seconds / 60:.0f} min"
+    if seconds < 48 * 3600:
+        return f"{seconds / 3600:.1f} h"
+    return f"{seconds / 86400:.1f} days"
 
 
 def core_time(hours: float) -> str:
@@ -199,10 +422,15 @@ def core_time(hours: float) -> str:
 
 
 def describe_grid(
-    grid: GridSpec, settings: Settings, *, json_output: bool, extra: dict[str, object] | None = None
+    grid: GridSpec,
+    settings: Settings,
+    *,
+    json_output: bool,
+    extra: dict[str, object] | None = None,
+    train_cpus: int = 1,
 ) -> None:
     """Print what `grid` expands to and costs; `extra` is added to the JSON document."""
-    data = grid_estimate(grid, settings)
+    data = grid_estimate(grid, settings, train_cpus=train_cpus)
     if json_output:
         print_json({**data, **(extra or {})})
         return
@@ -240,7 +468,44 @@ def print_estimate(grid: GridSpec, data: dict[str, object]) -> None:
         ["training", f"{core_time(train_h)} at {data['train_steps_per_s']:,} steps/s"],
         ["evaluation", f"{core_time(eval_h)} at {data['eval_steps_per_s']:,} steps/s"],
         ["total", core_time(train_h + eval_h)],
+        ["wall time", wall_text(cast(dict[str, object], data["wall_time"]))],
     ]
     print_table(console, ["", ""], rows, title=f"{grid.name} (dry run: nothing was written)", header=False)
-    console.print(f"training rate: {data['train_rate_basis']}", style="dim", markup=False)
-    console.print(f"evaluation rate: {data['eval_rate_basis']}", style="dim", markup=False)
+    basis = cast(dict[str, object], data["estimate_basis"])
+    for entry in cast(list[dict[str, object]], basis["train"]):
+        shape = cast(dict[str, object], entry["layout"])
+        console.print(
+            f"training rate, {layout_text(shape)}: {entry['steps_per_s']:,} steps/s, {entry['detail']}",
+            style="dim",
+            markup=False,
+        )
+    for entry in cast(list[dict[str, object]], basis["evaluate"]):
+        console.print(
+            f"evaluation rate, {entry['env']}: {entry['steps_per_s']:,} steps/s, {entry['detail']}",
+            style="dim",
+            markup=False,
+        )
+    console.print(
+        f"rates of {basis['machine']}, cached in {basis['cache']} ({CACHE_ENV} moves it)",
+        style="dim",
+        markup=False,
+    )
+
+
+def layout_text(layout: dict[str, object]) -> str:
+    """A layout as the dry run names it: 'hopper, 16 envs x 2048 steps, minibatch 1024, 10 epochs, ppo'."""
+    return (
+        f"{layout['source']}, {layout['num_envs']} envs x {layout['horizon']} steps, minibatch "
+        f"{layout['minibatch']}, {layout['epochs']} epochs, {layout['family']}"
+        + (f", {layout['train_cpus']} CPUs a job" if layout["train_cpus"] != 1 else "")
+    )
+
+
+def wall_text(wall: dict[str, object]) -> str:
+    """'about 12 min (9 min to 15 min) on 2 CPUs, bound by the work'."""
+    seconds, low, high = (float(cast(float, wall[k])) for k in ("seconds", "low_s", "high_s"))
+    bound = {"work": "the CPU work", "training slots": "the training slots", "longest run": "the longest run"}
+    return (
+        f"about {duration(seconds)} ({duration(low)} to {duration(high)}) on {wall['cpus']} CPUs, "
+        f"bound by {bound.get(str(wall['bound']), str(wall['bound']))}"
+    )

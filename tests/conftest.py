@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 from services import S3_ENV, PostgresServer, S3Server, postgres_server, s3_server
 
+import orchestrator.calibration as calibration
 from db.session import Database
 from db.store import SnapshotStore
 
@@ -63,3 +64,38 @@ def s3() -> Iterator[S3Server]:
                     os.environ.pop(k, None)
                 else:
                     os.environ[k] = v
+
+
+# --- the dry run's calibration -----------------------------------------------------------------------
+
+REAL_MEASUREMENTS = {
+    name: getattr(calibration, name) for name in ("measure_training", "measure_evaluation", "measure_startup")
+}
+"""the calibration's real timing functions (a test puts them back with `real_measurements`)"""
+STAND_IN_TRAIN_STEPS_PER_S = 20_000.0
+STAND_IN_EVAL_STEPS_PER_S = 30_000.0
+STAND_IN_STARTUP_S = 2.0
+
+
+@pytest.fixture(autouse=True)
+def _calibration_stand_ins(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch) -> None:
+    """No test times this machine for a dry run (seconds of CPU a layout) or reads or writes the
+    user's calibration cache: each test has a cache file of its own, and the timing functions are
+    stand-ins with fixed rates."""
+    monkeypatch.setenv(calibration.CACHE_ENV, str(tmp_path_factory.mktemp("calibration") / "cache.json"))
+    monkeypatch.setattr(
+        calibration, "measure_training", lambda config, train_cpus: ([STAND_IN_TRAIN_STEPS_PER_S], 0.1)
+    )
+    monkeypatch.setattr(
+        calibration,
+        "measure_evaluation",
+        lambda env, episodes, snapshots: ([STAND_IN_EVAL_STEPS_PER_S], 0.01),
+    )
+    monkeypatch.setattr(calibration, "measure_startup", lambda: STAND_IN_STARTUP_S)
+
+
+@pytest.fixture
+def real_measurements(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The calibration's real timing functions, for a test of them."""
+    for name, fn in REAL_MEASUREMENTS.items():
+        monkeypatch.setattr(calibration, name, fn)

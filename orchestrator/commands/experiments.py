@@ -69,7 +69,8 @@ def submit_command(
     spec = actions.grid_spec(grid)
     settings = settings_from(db, store)
     if dry_run:
-        _dry_run(spec, actions.plan_submit(spec, settings), settings, json_output=json_output)
+        plan = actions.plan_submit(spec, settings)
+        _dry_run(spec, plan, settings, json_output=json_output, train_cpus=train_cpus)
         return
     notes = actions.rounding_notes(spec)
     cluster = actions.check_cluster(address, settings, wait=wait)  # before anything is written
@@ -116,15 +117,17 @@ def submit_command(
         print_json({**summary, "ray_job": {"id": started.job.job_id, "address": started.job.address}})
 
 
-def _dry_run(spec: GridSpec, plan: SubmitPlan, settings: Settings, *, json_output: bool) -> None:
-    """Print what `plan_submit` found: the grid's estimate, its notes, and for an existing name which
-    runs would be new."""
+def _dry_run(
+    spec: GridSpec, plan: SubmitPlan, settings: Settings, *, json_output: bool, train_cpus: int = 1
+) -> None:
+    """Print what `plan_submit` found: the grid's estimate (with `train_cpus` CPUs a training job),
+    its notes, and for an existing name which runs would be new."""
     from orchestrator.estimate import describe_grid
 
     if json_output:
-        describe_grid(spec, settings, json_output=True, extra=plan.to_dict())
+        describe_grid(spec, settings, json_output=True, extra=plan.to_dict(), train_cpus=train_cpus)
         return
-    describe_grid(spec, settings, json_output=False)
+    describe_grid(spec, settings, json_output=False, train_cpus=train_cpus)
     console = out_console()
     for note in plan.notes:
         console.print(note, markup=False)

@@ -4,6 +4,11 @@ The scheduler never touches Ray itself. It starts training actors, queues their 
 its calls in the order they were queued), submits evaluation batches and waits for whichever result is
 ready first, all through `Backend`. `orchestrator.scheduler.inprocess` runs the same jobs in this process
 for tests.
+
+Training actors are reused across runs (a warm pool): an actor whose run finished is `release`d, keeps
+its process (its imports done, its CPUs held) and trains the next run `start_trainer` is asked for; one
+that failed or was stopped is killed, and a new one takes its place. The scheduler retires idle actors
+when evaluation needs their CPUs (`orchestrator.scheduler.slots`).
 """
 
 from __future__ import annotations
@@ -11,6 +16,7 @@ from __future__ import annotations
 import logging
 import os
 import socket
+import time
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any, Generic, Protocol, TypeVar, cast
 
@@ -27,6 +33,9 @@ ALIVE_TIMEOUT_S = 3.0
 """how long `RayBackend.alive` waits for Ray's control store (GCS) to answer"""
 DEAD_AFTER_S = 15.0
 """a backend that fails its liveness check for this long is gone"""
+IDLE_TRAINER_S = 30.0
+"""an actor left idle this long is retired even when nothing else wants its CPUs (on a shared cluster,
+other experiments may)"""
 
 
 class Future(Generic[T]):
@@ -63,7 +72,21 @@ class Backend(Protocol):
         self, config: TrainConfig, store_url: str, resume_uri: str | None, init: InitFrom | None = None
     ) -> TrainerHandle:
         """A training actor for one run (continuing after the snapshot at `resume_uri` if given, else
-        starting from another run's snapshot if `init` is given: a fine-tuned run)."""
+        starting from another run's snapshot if `init` is given: a fine-tuned run): an idle one of the
+        pool if there is one, else a new one."""
+        ...
+
+    def release(self, trainer: TrainerHandle) -> None:
+        """The actor's run finished and nothing is queued on it: keep it, idle, for the next run."""
+        ...
+
+    def idle_trainers(self) -> int:
+        """How many released actors wait for a run (each holding its CPUs)."""
+        ...
+
+    def retire_idle(self, count: int | None = None, *, idle_for_s: float = 0.0) -> int:
+        """Stop up to `count` idle actors (all if None), those idle for `idle_for_s` at least, the
+        longest idle first; how many were stopped."""
         ...
 
     def run_iteration(self, trainer: TrainerHandle) -> Future[list[IterationResult]]:
@@ -96,7 +119,7 @@ class Backend(Protocol):
         ...
 
     def kill(self, trainer: TrainerHandle) -> None:
-        """Stop the actor now, dropping its queued calls; never raises."""
+        """Stop the actor now, dropping its queued calls (it is not reused); never raises."""
         ...
 
     def cancel(self, future: Future[object]) -> None:
@@ -137,13 +160,28 @@ class LivenessWatch:
 
 
 class RayBackend:
-    """Jobs as Ray actors (training) and tasks (evaluation), on local Ray or the cluster at `address`."""
+    """Jobs as Ray actors (training) and tasks (evaluation), on local Ray or the cluster at `address`.
 
-    def __init__(self, address: str | None, *, train_cpus: int = 1, eval_cpus: int = 1) -> None:
+    Training actors are `workers.train.TrainerHost`s, reused across runs unless `reuse_trainers` is
+    False (then every run has a fresh actor, as before the pool: for comparisons).
+    """
+
+    def __init__(
+        self,
+        address: str | None,
+        *,
+        train_cpus: int = 1,
+        eval_cpus: int = 1,
+        reuse_trainers: bool = True,
+    ) -> None:
         self.address = address
         self.train_cpus = train_cpus
         self.eval_cpus = eval_cpus
+        self.reuse_trainers = reuse_trainers
         self._owns_ray = False
+        self._trainer_factory: Any = None
+        """what a TrainerHost builds for each run (None: `workers.train.Trainer`)"""
+        self._idle: list[_IdleActor] = []
 
     def start(self) -> float:
         import ray
@@ -163,6 +201,7 @@ class RayBackend:
         return float(ray.cluster_resources().get("CPU", 1.0))
 
     def shutdown(self) -> None:
+        self.retire_idle()  # on a cluster that outlives this scheduler, their CPUs go back now
         if self._owns_ray:
             import ray
 
@@ -172,8 +211,37 @@ class RayBackend:
     def start_trainer(
         self, config: TrainConfig, store_url: str, resume_uri: str | None, init: InitFrom | None = None
     ) -> TrainerHandle:
-        handle: TrainerHandle = self._actor_cls.remote(config, store_url, resume_uri, init)
+        while self._idle:
+            idle = self._idle.pop()  # the most recently released: the warmest
+            if _still_alive(idle):
+                idle.actor.begin.remote(config, store_url, resume_uri, init)
+                reused: TrainerHandle = idle.actor
+                return reused
+            self.kill(idle.actor)
+        handle: TrainerHandle = self._actor_cls.remote(
+            self._trainer_factory, config, store_url, resume_uri, init
+        )
         return handle
+
+    def release(self, trainer: TrainerHandle) -> None:
+        if not self.reuse_trainers:
+            self.kill(trainer)
+            return
+        # the run's trainer closes (its env processes exit) while the actor waits for the next run
+        ended = cast(Any, trainer).end.remote()
+        self._idle.append(_IdleActor(trainer, ended, time.monotonic()))
+
+    def idle_trainers(self) -> int:
+        return len(self._idle)
+
+    def retire_idle(self, count: int | None = None, *, idle_for_s: float = 0.0) -> int:
+        now = time.monotonic()
+        due = [i for i in self._idle if now - i.since >= idle_for_s]  # oldest first, as released
+        due = due if count is None else due[:count]
+        for idle in due:
+            self._idle.remove(idle)
+            _exit_gracefully(idle.actor)
+        return len(due)
 
     def run_iteration(self, trainer: TrainerHandle) -> Future[list[IterationResult]]:
         return Future(trainer.run_iterations.remote(1))  # type: ignore[attr-defined]
@@ -214,6 +282,7 @@ class RayBackend:
     def kill(self, trainer: TrainerHandle) -> None:
         import ray
 
+        self._idle = [i for i in self._idle if i.actor is not trainer]
         try:
             ray.kill(cast(Any, trainer), no_restart=True)  # a TrainerHandle is an actor handle
         except Exception:
@@ -254,6 +323,45 @@ class RayBackend:
         return False
 
 
+class _IdleActor:
+    """A released actor of the pool: its handle, the call that ended its last run, since when idle."""
+
+    __slots__ = ("actor", "ended", "since")
+
+    def __init__(self, actor: Any, ended: Any, since: float) -> None:
+        self.actor, self.ended, self.since = actor, ended, since
+
+
+def _exit_gracefully(actor: Any) -> None:
+    """Let an idle actor exit after its queued calls (its run's `end`), so that it reports its last
+    task events (what `ray.timeline()` shows) before its CPUs go back; kill it if that cannot be
+    queued. Never raises."""
+    import ray
+
+    try:
+        actor.__ray_terminate__.remote()
+    except Exception:
+        try:
+            ray.kill(actor, no_restart=True)
+        except Exception:
+            pass
+
+
+def _still_alive(idle: _IdleActor) -> bool:
+    """Whether an idle actor can take a run: False once the call that ended its last run failed (the
+    actor died while idle). A call still running says nothing yet: the next run queues behind it."""
+    import ray
+
+    ready, _ = ray.wait([idle.ended], timeout=0)
+    if not ready:
+        return True
+    try:
+        ray.get(idle.ended, timeout=0)
+    except Exception:
+        return False
+    return True
+
+
 def node_name() -> str:
     """This host, and the Ray node id where Ray runs here."""
     host = socket.gethostname()
@@ -272,22 +380,35 @@ def _ray_remote_classes(train_cpus: int, eval_cpus: int) -> tuple[Any, Any]:
     import ray
 
     from workers.evaluate import evaluate
-    from workers.node import node_identity
-    from workers.train import Trainer
-
-    class TrainerActor(Trainer):
-        def node(self) -> str:
-            return node_identity()
-
-        def pid(self) -> int:
-            return os.getpid()
+    from workers.train import TrainerHost
 
     # a training job steps its envs in as many processes as it has CPUs (workers.envgroups)
     actor_cls = ray.remote(
         num_cpus=train_cpus,
         max_restarts=0,
         runtime_env={"env_vars": {"ORCH_ENV_THREADS": str(train_cpus)}},
-    )(TrainerActor)
+    )(TrainerHost)
 
     eval_fn = ray.remote(num_cpus=eval_cpus, max_retries=2)(evaluate)
     return actor_cls, eval_fn
+
+
+def release_trainer(backend: Backend, trainer: TrainerHandle) -> None:
+    """`backend.release(trainer)`; a backend without a pool (a test's partial fake) kills it."""
+    release = getattr(backend, "release", None)
+    if release is None:
+        backend.kill(trainer)
+    else:
+        release(trainer)
+
+
+def idle_trainers(backend: Backend) -> int:
+    """`backend.idle_trainers()`; none for a backend without a pool."""
+    count = getattr(backend, "idle_trainers", None)
+    return 0 if count is None else int(count())
+
+
+def retire_idle(backend: Backend, count: int | None = None, *, idle_for_s: float = 0.0) -> int:
+    """`backend.retire_idle(...)`; nothing for a backend without a pool."""
+    retire = getattr(backend, "retire_idle", None)
+    return 0 if retire is None else int(retire(count, idle_for_s=idle_for_s))

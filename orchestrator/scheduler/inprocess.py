@@ -3,12 +3,14 @@
 Calls run lazily, when the scheduler waits for them, oldest first, an actor's in the order they were
 queued (as Ray runs an actor's calls from one caller), so a test sees exactly which calls were queued
 when. By default the real `Trainer` and `evaluate` run; `trainer_factory` and `evaluate_fn` swap in
-scripted fakes.
+scripted fakes. Actors are pooled as the Ray backend pools them (`reuse_trainers=False`: a fresh one
+per run): a released actor takes the next run, which it builds at its next call ("begin").
 """
 
 from __future__ import annotations
 
 import itertools
+import time
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -69,6 +71,10 @@ class InProcessTrainer:
     killed: bool = False
     calls: list[str] = field(default_factory=list)
     """the name of every call queued on the actor, in order"""
+    runs: int = 1
+    """runs given to this actor, the current one included"""
+    idle_since: float | None = None
+    """when it was released (None: it has a run)"""
 
     def run_until(self, call: _Call) -> None:
         while not call.done and self.queue:
@@ -83,11 +89,16 @@ class InProcessBackend:
         cpus: float = 2.0,
         trainer_factory: TrainerFactory | None = None,
         evaluate_fn: EvaluateFn | None = None,
+        reuse_trainers: bool = True,
     ) -> None:
         self.cpus = cpus
         self.trainer_factory = trainer_factory
         self.evaluate_fn = evaluate_fn
+        self.reuse_trainers = reuse_trainers
         self.trainers: list[InProcessTrainer] = []
+        """every actor started, in order (a reused one once)"""
+        self.idle: list[InProcessTrainer] = []
+        """released actors, oldest first"""
         self.cancelled: list[Future[object]] = []
 
     def start(self) -> float:
@@ -106,9 +117,40 @@ class InProcessBackend:
 
             factory = Trainer
         args = (config, store_url, resume_uri) if init is None else (config, store_url, resume_uri, init)
-        actor = InProcessTrainer(make=lambda: factory(*args))
+        chosen = factory
+
+        def make() -> TrainerLike:
+            return chosen(*args)
+
+        if self.idle:
+            actor = self.idle.pop()  # the most recently released, as the Ray backend takes
+            actor.make, actor.trainer, actor.idle_since = make, None, None
+            actor.runs += 1
+            actor.calls.append("begin")
+            return actor
+        actor = InProcessTrainer(make=make)
         self.trainers.append(actor)
         return actor
+
+    def release(self, trainer: TrainerHandle) -> None:
+        actor = _actor(trainer)
+        if not self.reuse_trainers:
+            self.kill(actor)
+            return
+        _close(actor)  # Ray's actor closes it in a queued call; nothing is queued here behind it
+        actor.idle_since = time.monotonic()
+        self.idle.append(actor)
+
+    def idle_trainers(self) -> int:
+        return len(self.idle)
+
+    def retire_idle(self, count: int | None = None, *, idle_for_s: float = 0.0) -> int:
+        now = time.monotonic()
+        due = [a for a in self.idle if a.idle_since is not None and now - a.idle_since >= idle_for_s]
+        due = due if count is None else due[:count]
+        for actor in due:
+            self.kill(actor)
+        return len(due)
 
     def _queue(self, actor: InProcessTrainer, name: str, fn: Callable[[], object]) -> _Call:
         call = _Call(fn, actor)
@@ -174,10 +216,9 @@ class InProcessBackend:
     def kill(self, trainer: TrainerHandle) -> None:
         actor = _actor(trainer)
         actor.killed = True
-        close = getattr(actor.trainer, "close", None)
-        if close is not None:
-            close()
-        actor.trainer = None
+        if actor in self.idle:
+            self.idle.remove(actor)
+        _close(actor)
 
     def cancel(self, future: Future[object]) -> None:
         self.cancelled.append(future)
@@ -187,6 +228,14 @@ class InProcessBackend:
 
     def alive(self) -> bool:
         return True
+
+
+def _close(actor: InProcessTrainer) -> None:
+    """Close the actor's current trainer, if it built one."""
+    close = getattr(actor.trainer, "close", None)
+    if close is not None:
+        close()
+    actor.trainer = None
 
 
 def _actor(trainer: TrainerHandle) -> InProcessTrainer:

@@ -24,12 +24,16 @@ from db.queries import RequestedEvaluation
 from db.session import Database, reconnecting
 from orchestrator.additions import Budget
 from orchestrator.scheduler.backend import (
+    IDLE_TRAINER_S,
     Backend,
     BackendDeadError,
     Future,
     LivenessWatch,
     RayBackend,
     TrainerHandle,
+    idle_trainers,
+    release_trainer,
+    retire_idle,
 )
 from orchestrator.scheduler.control import Control
 from orchestrator.scheduler.display import Display, LogDisplay
@@ -199,7 +203,6 @@ class Scheduler:
         limits = slot_limits(
             cpus,
             self.train_cpus,
-            has_targets=bool(self.targets),
             max_training_jobs=self.max_training_jobs,
             max_eval_jobs=self.max_eval_jobs,
         )
@@ -255,27 +258,36 @@ class Scheduler:
         return self._finish(self._final_status())
 
     def _fill(self, limits: SlotLimits) -> None:
-        """Start what the free slots allow: training first, then evaluation batches."""
+        """Start what the free slots allow (`plan_slots`): training on the CPUs evaluation does not
+        ask for, on idle actors first; then evaluation batches, retiring idle actors whose CPUs they
+        need."""
+        eval_batches = self.queue.batches(self.evaluate.batch)
         plan = plan_slots(
             limits,
             training=len(self.training),
             evaluating=len(self.evaluating),
             pending_runs=len(self.pending_runs),
-            eval_batches=0,
+            eval_batches=eval_batches,
+            idle_trainers=idle_trainers(self.backend),
         )
         started = 0
         while started < plan.train and self.pending_runs:
             if self._start_run(self.pending_runs.popleft()):
                 started += 1
-        plan = plan_slots(
+        plan = plan_slots(  # again with what did start (a run may have had nothing left to do)
             limits,
             training=len(self.training),
             evaluating=len(self.evaluating),
             pending_runs=0,
-            eval_batches=self.queue.batches(self.evaluate.batch),
+            eval_batches=eval_batches,
+            idle_trainers=idle_trainers(self.backend),
         )
+        if plan.retire:
+            retire_idle(self.backend, plan.retire)
         for _ in range(plan.evaluate):
             self._submit_eval()
+        if not self.pending_runs:
+            retire_idle(self.backend, idle_for_s=IDLE_TRAINER_S)
 
     # --- training -------------------------------------------------------------------------------
     def _start_run(self, run_id: int) -> bool:
@@ -369,7 +381,11 @@ class Scheduler:
             self._end_run(job, RunStatus.FAILED, kill=False)
 
     def _end_run(self, job: TrainingJob, status: RunStatus, *, kill: bool = True) -> None:
-        if kill:
+        """Record the run's end; its actor goes back to the pool when the run finished with nothing
+        queued on it, else it is killed (`kill=False`: the caller has)."""
+        if kill and status == RunStatus.FINISHED and job.ahead is None:
+            release_trainer(self.backend, job.actor)
+        elif kill:
             self.backend.kill(job.actor)
         self.recorder.end_run(job.run_id, status)
         self.display.run_ended(job.run_id, status.value)

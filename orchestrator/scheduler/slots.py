@@ -1,7 +1,17 @@
 """Slot planning: how many jobs to start, from the CPUs and what is running. Pure functions.
 
-Training fills its slots first (an actor holds its CPUs for the whole run); evaluation takes the rest,
-with one extra job queued so that no CPU waits on a round trip.
+Planning is work-conserving: no CPU is kept idle while there is work for it. Evaluation has the CPUs
+it asks for (one per evaluation batch waiting or running); training takes every other CPU, so a
+machine with nothing to evaluate trains on all of its CPUs, and as snapshots queue, the CPUs that
+training jobs free when their runs end go to evaluation instead of the next run. A training job is
+never stopped for evaluation (its actor holds its CPUs for the whole run), and one always runs while
+runs are pending, so training never starves.
+
+Trainer actors that finished a run may wait, still holding their CPUs, for the next run (the
+backend's warm pool): a pending run takes one of them before a new actor is started, and one is
+retired (its CPUs given back) as soon as an evaluation would otherwise wait for its CPUs.
+Evaluation may have one job queued past the free CPUs, so that no CPU waits on a round trip, but
+never behind an idle actor.
 """
 
 from __future__ import annotations
@@ -22,51 +32,73 @@ class SlotLimits:
 @dataclass(frozen=True)
 class SlotPlan:
     train: int
-    """training jobs to start now"""
+    """training jobs to start now (on idle actors first)"""
     evaluate: int
     """evaluation batches to submit now (after the training jobs above have started)"""
+    retire: int = 0
+    """idle actors to stop now, so that the evaluations above get their CPUs"""
 
 
 def slot_limits(
     cpus: float,
     train_cpus: int,
     *,
-    has_targets: bool,
     max_training_jobs: int | None = None,
     max_eval_jobs: int | None = None,
 ) -> SlotLimits:
-    """By default one training slot is left to evaluation when there is anything to evaluate."""
+    """The machine's slots; by default as many training jobs as their CPUs fit, and as many
+    evaluation jobs as there are CPUs (what runs at a time is `plan_slots`' to decide)."""
     slots = max(1, int(cpus))
-    train_slots = max(1, slots // train_cpus)
-    default_train = max(1, train_slots - 1) if has_targets and train_slots > 1 else train_slots
     return SlotLimits(
         slots=slots,
         train_cpus=train_cpus,
-        max_training=max_training_jobs or default_train,
+        max_training=max_training_jobs or max(1, slots // train_cpus),
         max_evaluating=max_eval_jobs or slots,
     )
 
 
 def plan_slots(
-    limits: SlotLimits, *, training: int, evaluating: int, pending_runs: int, eval_batches: int
+    limits: SlotLimits,
+    *,
+    training: int,
+    evaluating: int,
+    pending_runs: int,
+    eval_batches: int,
+    idle_trainers: int = 0,
 ) -> SlotPlan:
-    """What to start with `training` actors and `evaluating` batches running.
+    """What to start with `training` runs training, `evaluating` batches submitted, `eval_batches`
+    batches waiting and `idle_trainers` actors idle (each holding `train_cpus` CPUs).
 
     A training job may always start when none is running (even past the CPUs: the run must progress).
     """
-    busy = training * limits.train_cpus + evaluating
+    tc = limits.train_cpus
+    eval_demand = min(evaluating + eval_batches, limits.max_evaluating)
+    train_room = limits.slots - eval_demand
+    """CPUs training may hold: those evaluation does not ask for"""
+    busy = (training + idle_trainers) * tc + evaluating
+    idle = idle_trainers
     train = 0
-    while (
-        train < pending_runs
-        and training + train < limits.max_training
-        and (busy + limits.train_cpus <= limits.slots or training + train == 0)
-    ):
+    while train < pending_runs and training + train < limits.max_training:
+        running = training + train
+        if running > 0 and (running + 1) * tc > train_room:
+            break
+        if idle > 0:  # a warm actor: its CPUs are held already
+            idle -= 1
+        elif busy + tc <= limits.slots or running == 0:
+            busy += tc
+        else:
+            break
         train += 1
-        busy += limits.train_cpus
+    wanted = max(0, min(eval_batches, limits.max_evaluating - evaluating))
+    retire = 0
+    # an idle actor's CPUs go back as soon as a job waits for them: an evaluation planned here, or
+    # one submitted earlier (more jobs than CPUs)
+    while idle > 0 and (wanted > limits.slots - busy or busy > limits.slots):
+        idle -= 1
+        retire += 1
+        busy -= tc
     evaluate = 0
-    while (
-        evaluate < eval_batches and evaluating + evaluate < limits.max_evaluating and busy < limits.slots + 1
-    ):
+    while evaluate < wanted and busy < limits.slots + 1:
         evaluate += 1
         busy += 1
-    return SlotPlan(train=train, evaluate=evaluate)
+    return SlotPlan(train=train, evaluate=evaluate, retire=retire)

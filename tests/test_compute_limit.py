@@ -1,0 +1,67 @@
+"""bench/compute_limit: the products a PPO iteration cannot skip, counted by hand on a tiny network,
+and the limit they set."""
+
+from __future__ import annotations
+
+import pytest
+
+from bench import compute_limit as cl
+
+
+def tiny() -> list[cl.Product]:
+    # obs 2 -> 3 -> act 1 (the critic 2 -> 3 -> 1); 4 envs x 2 steps in 2 processes; minibatch 4, 1 epoch
+    return cl.iteration_products(
+        obs_dim=2, act_dim=1, hidden=[3], num_envs=4, horizon=2, minibatch=4, epochs=1, processes=2
+    )
+
+
+def test_the_products_of_one_iteration_by_part_shape_and_count() -> None:
+    by_part: dict[str, list[tuple[tuple[int, int, int], int]]] = {}
+    for p in tiny():
+        by_part.setdefault(p.part, []).append((p.shape, p.count))
+    # each process computes the means of its 2 envs, at each of the 2 steps
+    assert by_part["rollout policy"] == [((2, 2, 3), 2), ((2, 3, 1), 2)]
+    # the critic's values of the 8 collected observations, once
+    assert by_part["rollout values"] == [((8, 2, 3), 1), ((8, 3, 1), 1)]
+    # 2 minibatch steps; per net: forward, weight gradients, the second layer's input gradient
+    per_net = [((4, 2, 3), 2), ((4, 3, 1), 2), ((2, 4, 3), 2), ((3, 4, 1), 2), ((4, 1, 3), 2)]
+    assert by_part["update"] == per_net + per_net
+    assert {p.library for p in tiny() if p.part == "rollout policy"} == {"numpy"}
+
+
+def test_the_floating_point_work_worked_out_by_hand() -> None:
+    # rollout policy 2 x 2 x (2*2*3 + 2*3*1) = 72; values 2 x (8*2*3 + 8*3*1) = 144;
+    # update 2 steps x 2 nets x 2 x (4*2*3 + 4*3*1 + 2*4*3 + 3*4*1 + 4*1*3) = 672
+    assert cl.flops(tiny()) == 72 + 144 + 672
+
+
+def test_the_floor_sums_each_part_at_its_measured_times_and_sets_the_limit() -> None:
+    products = tiny()
+    timed = {(p.shape, p.library): 1e-3 for p in products}
+    parts = cl.floor_seconds(products, timed)
+    assert parts == pytest.approx({"rollout policy": 4e-3, "rollout values": 2e-3, "update": 20e-3})
+    # 8 steps at 100 steps/s take 0.08 s; with 0.02 s of products the iteration takes 0.1 s
+    assert cl.compute_limit(8, 100.0, 0.02) == pytest.approx(80.0)
+
+
+def test_a_minibatch_larger_than_the_batch_is_the_whole_batch() -> None:
+    products = cl.iteration_products(
+        obs_dim=2, act_dim=1, hidden=[3], num_envs=4, horizon=2, minibatch=100, epochs=3, processes=1
+    )
+    update = [p for p in products if p.part == "update"]
+    assert {p.count for p in update} == {3} and update[0].shape == (8, 2, 3)
+
+
+def test_bad_dimensions_are_refused() -> None:
+    with pytest.raises(ValueError, match="positive"):
+        cl.iteration_products(
+            obs_dim=2, act_dim=1, hidden=[3], num_envs=0, horizon=2, minibatch=4, epochs=1, processes=1
+        )
+
+
+@pytest.mark.parametrize("library", ["torch", "numpy"])
+def test_a_product_is_timed_in_its_library(library: str) -> None:
+    seconds = cl.time_product((16, 64, 64), library, threads=1, min_s=0.001, repeats=2)
+    assert 0 < seconds < 0.01
+    with pytest.raises(ValueError, match="unknown library"):
+        cl.time_product((1, 1, 1), "jax", threads=1)

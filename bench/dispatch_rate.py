@@ -266,8 +266,8 @@ def forget_evaluations(db: Any) -> None:
 def bench_database(url: str, root: Path, args: argparse.Namespace) -> dict:
     from db.session import Database
     from orchestrator.experiments import record_grid
+    from orchestrator.grid.spec import load_grid
     from orchestrator.settings import Settings
-    from orchestrator.spec import load_grid
 
     settings = Settings.resolve(db_url=url, store_url=f"file://{root / 'store'}", cwd=root)
     db = Database(url)
@@ -310,7 +310,7 @@ PROFILE_PARTS = {
     "recorder: evaluations (rows built, inserted, committed)": ("recorder.py", ("record_evaluations",)),
     "recorder: iterations": ("recorder.py", ("record_iterations",)),
     "recorder: the rest (polls, run status, load)": ("recorder.py", None),
-    "  of which episode rows inserted": ("rows.py", ("insert_episodes",)),
+    "  of which episode rows inserted": ("bulk_rows.py", ("insert_episodes",)),
     "  of which commit": ("session.py", ("commit",)),
     "ray.wait": ("worker.py", ("wait",)),
     "ray.get (result fetched, unpickled)": ("worker.py", ("get",)),

@@ -229,7 +229,7 @@ def _trained_as(variant: str, algorithm: Any, seed: int) -> Iterator[None]:
 
 
 def train_config(spec: RunSpec) -> Any:
-    from workers.train import TrainConfig
+    from workers.config import TrainConfig
 
     params = train_params(spec.config) | dict(spec.overrides)
     if "collection-normalizer" in VARIANTS[spec.variant]:

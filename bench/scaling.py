@@ -140,10 +140,10 @@ def run_setup(
 
     from db.session import Database
     from orchestrator.experiments import record_grid
+    from orchestrator.grid.spec import load_grid
     from orchestrator.scheduler import Scheduler
     from orchestrator.scheduler.backend import RayBackend
     from orchestrator.settings import Settings
-    from orchestrator.spec import load_grid
 
     root = Path(tempfile.mkdtemp(prefix=f"orch-scale-{nodes}-", dir=work))
     load_before = [round(x, 2) for x in os.getloadavg()]

@@ -75,7 +75,8 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
 
     from db.session import Database
     from orchestrator.experiments import record_grid
-    from orchestrator.spec import configuration_labels, load_grid
+    from orchestrator.grid.labels import configuration_labels
+    from orchestrator.grid.spec import load_grid
 
     load_times, record_times, again_times, label_times = [], [], [], []
     with tempfile.TemporaryDirectory() as tmp:

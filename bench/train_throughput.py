@@ -227,7 +227,7 @@ def _timed(module: Any, name: str, totals: dict[str, float]) -> Iterator[None]:
 
 def bench_config(env_name: str, iterations: int, **overrides: Any) -> Any:
     """The training benches' `TrainConfig`: THESIS on `env_name` for `iterations` iterations."""
-    from workers.train import TrainConfig
+    from workers.config import TrainConfig
 
     params = {**THESIS, **overrides}
     per_iteration = params["num_envs"] * params["horizon"]

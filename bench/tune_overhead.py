@@ -293,14 +293,14 @@ def run_side(
     settings = Settings.resolve(db_url, f"file://{root / 'store'}", cwd=root)
     db = Database(db_url)
     if kind == "study":
-        from orchestrator.tuning import record_tune
+        from orchestrator.tune.tuner import record_tune
 
         record_tune(db, spec)
     else:
-        from orchestrator.additions import resolve_run
         from orchestrator.experiments import record_grid
-        from orchestrator.spec import GridSpec
-        from orchestrator.tuning import validation_protocol
+        from orchestrator.grid.additions import resolve_run
+        from orchestrator.grid.spec import GridSpec
+        from orchestrator.tune.tuner import validation_protocol
 
         assert trial_configs is not None
         runs = tuple(resolve_run(c, spec.source) for c in trial_configs)
@@ -368,7 +368,7 @@ def main(argv: list[str] | None = None) -> int:
 
     import ray
 
-    from orchestrator.tune_spec import parse_tune
+    from orchestrator.tune.spec import parse_tune
 
     info = machine()
     tmp = Path(tempfile.mkdtemp(prefix="tune-overhead-"))
@@ -387,7 +387,7 @@ def main(argv: list[str] | None = None) -> int:
     # process's imports done and Ray's task workers started (the side run first would pay for them).
     warm_spec = parse_tune(tune_yaml("warm-up", 1, int(cpus), args.episodes, args.steps), "warm-up")
     run_side("grid", tmp / "warm-up", "warm-up", warm_spec, [dict(TRAIN)], set(), cpus, False)
-    import orchestrator.tuning  # noqa: F401  (the study's modules, imported by the grid's path too)
+    import orchestrator.tune.tuner  # noqa: F401  (the study's modules, imported by the grid's path too)
 
     pairs: list[dict[str, Any]] = []
     reference: tuple[list[dict[str, Any]], set[tuple[str, int]]] | None = None

@@ -46,7 +46,7 @@ def build(db_url: str, name: str | None = None) -> None:
     )
     from db.session import Database
     from orchestrator.experiments import record_grid
-    from orchestrator.spec import load_grid
+    from orchestrator.grid.spec import load_grid
 
     grid = load_grid(GRID)
     if name is not None:

@@ -22,9 +22,9 @@ if TYPE_CHECKING:
 
     from db.session import Database
     from orchestrator.scheduler.display import Display
-    from orchestrator.selecting import CandidateRow, SelectionReport
-    from orchestrator.selecting_jobs import LeftOut
-    from orchestrator.tuning_status import StudyResult
+    from orchestrator.select.jobs import LeftOut
+    from orchestrator.select.numbers import CandidateRow, SelectionReport
+    from orchestrator.tune.status import StudyResult
 
 DEFAULT_TIMEOUT_S = 60.0
 """how long a query may run, as `orch sql --timeout`'s default"""
@@ -98,7 +98,7 @@ def plan_submit(
     --dry-run --json` prints: runs, env steps, snapshots, core-hours, the wall time on this machine
     with `train_cpus` CPUs a training job (`wall_time`, and the measured rates it rests on in
     `estimate_basis`), and for an experiment of that name which runs would be new."""
-    from orchestrator.estimate import grid_estimate
+    from orchestrator.grid.estimate import grid_estimate
 
     spec = actions.grid_spec(grid)
     settings = _settings(db, store)
@@ -286,9 +286,9 @@ def tune(
     recorded before continues. Returns where it stands: with `wait=True` once it ended, its best trial,
     parameters, chosen snapshot and held-out returns (`.to_dict()` for all of it)."""
     from db.session import Database
-    from orchestrator.selecting_jobs import scheduler_alive
-    from orchestrator.tuning import record_tune
-    from orchestrator.tuning_status import study_result
+    from orchestrator.select.jobs import scheduler_alive
+    from orchestrator.tune.status import study_result
+    from orchestrator.tune.tuner import record_tune
 
     spec = actions.tune_spec(tune)
     settings = _settings(db, store)
@@ -312,7 +312,7 @@ def study(experiment: str, *, db: str | None = None) -> optuna.Study:
     from sqlalchemy import select as select_rows
 
     from db.models import Experiment, TuningStudy
-    from orchestrator.study_storage import import_optuna, storage_for
+    from orchestrator.tune.storage import import_optuna, storage_for
 
     settings = _settings(db)
     with _reading(settings) as database:
@@ -395,7 +395,7 @@ def select(
     experiment's protocol, where not done yet), then each rule's pick and regret on the held-out
     targets. Targets are names (`"hopper?torso_mass=6"`), a list of them or comma-separated; a warning
     is issued when the experiment is still training."""
-    from orchestrator.selecting_jobs import check_selection, run_selection
+    from orchestrator.select.jobs import check_selection, run_selection
 
     if episodes < 1:
         raise BadInputError(f"episodes must be at least 1 (got {episodes})")

@@ -23,11 +23,11 @@ if TYPE_CHECKING:
     from db.queries import ExperimentSummary
     from db.session import Database
     from orchestrator.experiments import ResubmitPlan, Retrain, SubmitOutcome
-    from orchestrator.init_from import ResolvedInit
+    from orchestrator.grid.init_from import ResolvedInit
+    from orchestrator.grid.spec import GridSpec
     from orchestrator.scheduler.cluster import RayJob
     from orchestrator.scheduler.display import Display
-    from orchestrator.spec import GridSpec
-    from orchestrator.tune_spec import TuneSpec
+    from orchestrator.tune.spec import TuneSpec
 
 GridInput = str | os.PathLike[str] | Mapping[str, Any]
 """a grid or tune file's path, or the same document as a mapping (what the YAML file would hold)"""
@@ -48,7 +48,7 @@ def available_algorithms() -> tuple[str, ...]:
 
 def grid_spec(grid: GridInput) -> GridSpec:
     """A validated grid from its file or from the mapping its file would hold (SpecError if invalid)."""
-    from orchestrator.spec import load_grid, parse_grid
+    from orchestrator.grid.spec import load_grid, parse_grid
 
     if isinstance(grid, Mapping):
         text = yaml_of(grid, "<grid>")
@@ -58,7 +58,7 @@ def grid_spec(grid: GridInput) -> GridSpec:
 
 def tune_spec(tune: GridInput) -> TuneSpec:
     """A validated tune file from its path or from the mapping the file would hold."""
-    from orchestrator.tune_spec import load_tune, parse_tune
+    from orchestrator.tune.spec import load_tune, parse_tune
 
     if isinstance(tune, Mapping):
         text = yaml_of(tune, "<tune>")
@@ -357,7 +357,7 @@ def prepare_resume(
     from db.store import SnapshotStore
     from orchestrator.experiments import prepare_resume as queue_unfinished
     from orchestrator.experiments import retrain_run
-    from orchestrator.tuning_status import resume_study
+    from orchestrator.tune.status import resume_study
 
     store = SnapshotStore(settings.store_url)
     retrained = [retrain_run(database, experiment, run_id, store.verify) for run_id in retrain]
@@ -464,7 +464,7 @@ def _studies(database: Database, names: list[str]) -> dict[str, Any]:
     with database.session() as s:
         if s.scalar(select(TuningStudy.experiment_id).limit(1)) is None:
             return {}
-    from orchestrator.tuning_status import study_summaries
+    from orchestrator.tune.status import study_summaries
 
     return study_summaries(database, names)
 
@@ -517,7 +517,7 @@ def _annotations(database: Database, experiment_ids: list[int]) -> dict[int, dic
 
 def describe_param(param: Any) -> str:
     """A searched key as the dry run shows it: 'float in [0.01, 0.3], log', 'one of ppo, rarl'."""
-    from orchestrator.tune_spec import CategoricalParam, IntParam, param_label
+    from orchestrator.tune.spec import CategoricalParam, IntParam, param_label
 
     if isinstance(param, CategoricalParam):
         return "one of " + ", ".join(param_label(c) for c in param.choices)
@@ -536,19 +536,19 @@ def plan_searched(spec: TuneSpec) -> set[str]:
 def tune_plan(spec: TuneSpec, settings: Settings) -> dict[str, Any]:
     """What `orch tune` would do with `spec`, checked exactly as it checks (against the database if
     there is one) and costed at most; writes nothing. The document `orch tune --dry-run --json` prints."""
-    from orchestrator.estimate import source_rates
+    from orchestrator.grid.estimate import source_rates
     from orchestrator.project import existing_database
-    from orchestrator.tune_spec import trial_cost
+    from orchestrator.tune.spec import trial_cost
 
     exists, summary = False, None
     if settings.database_exists():
-        from orchestrator.tuning import check_name
+        from orchestrator.tune.tuner import check_name
 
         database = existing_database(settings)
         try:
             exists = check_name(database, spec)
             if exists:
-                from orchestrator.tuning_status import study_summary
+                from orchestrator.tune.status import study_summary
 
                 summary = study_summary(database, spec.name)
         finally:

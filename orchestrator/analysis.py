@@ -17,7 +17,6 @@ from typing import Any
 import numpy as np
 
 # Keys that only the RARL family uses: a PPO run carries their defaults, so they never label a PPO config.
-from orchestrator.spec import configuration_key, configuration_labels  # noqa: F401 (re-exported)
 
 Numbers = Sequence[float] | np.ndarray
 """a sequence of numbers: a list, or a 1-D numpy array"""

@@ -39,15 +39,16 @@ from db.models import (
 from db.queries import get_experiment, pending_evaluations, pending_requests
 from db.session import Database
 from db.store import SnapshotStore, sha256_of_uri
+from db.writes import Unfenced, exclusive, unfenced
 from orchestrator import provenance
-from orchestrator.additions import Budget as Budget
-from orchestrator.additions import _add_pending_runs
-from orchestrator.additions import add_runs as add_runs
-from orchestrator.additions import request_evaluations as request_evaluations
-from orchestrator.additions import request_stop as request_stop
 from orchestrator.errors import BadInputError, SpecError
-from orchestrator.init_from import ResolvedInit, resolve_inits
-from orchestrator.spec import EvaluateSpec, GridSpec
+from orchestrator.grid.additions import Budget as Budget
+from orchestrator.grid.additions import _add_pending_runs
+from orchestrator.grid.additions import add_runs as add_runs
+from orchestrator.grid.additions import request_evaluations as request_evaluations
+from orchestrator.grid.additions import request_stop as request_stop
+from orchestrator.grid.init_from import ResolvedInit, resolve_inits
+from orchestrator.grid.spec import EvaluateSpec, GridSpec
 
 UNFINISHED = (RunStatus.PENDING, RunStatus.RUNNING, RunStatus.FAILED, RunStatus.CANCELLED)
 
@@ -177,7 +178,7 @@ def record_grid(
 
     A grid with `init_from:` needs `store_url` (default: the settings'), to check each starting
     snapshot against its run before anything is written. `study`: the grid is a tuning study's own
-    (`orchestrator.tuning.record_tune`); any other grid is refused under a study's name, whose runs
+    (`orchestrator.tune.tuner.record_tune`); any other grid is refused under a study's name, whose runs
     are its trials. Two submits of one grid at once both succeed: the one that loses the race to
     insert reads what the other wrote, as a submit of an existing grid does.
     """
@@ -195,7 +196,7 @@ def record_grid(
 def _record(db: Database, grid: GridSpec, inits: dict[str, ResolvedInit], study: bool) -> SubmitOutcome:
     from workers.envs import parse_target
 
-    with db.session() as s:
+    with unfenced(db, Unfenced.FIRST_ROWS) as s:
         exp = s.scalar(select(Experiment).where(Experiment.name == grid.name))
         created = exp is None
         if exp is not None and not study and s.get(TuningStudy, exp.id) is not None:
@@ -289,7 +290,7 @@ def prepare_resume(db: Database, name: str) -> tuple[int, int]:
 
     With nothing left to do the experiment is marked finished.
     """
-    with db.session() as s:
+    with exclusive(db, name) as s:
         exp = get_experiment(s, name)
         result = s.execute(
             update(Run)
@@ -318,7 +319,7 @@ def retrain_run(db: Database, name: str, run_id: int, verify: Callable[[str], st
     again from its last snapshot before the first one that does not verify (`verify(uri)`: None when
     the object is sound, else why not). That snapshot and every later one (with their evaluations
     and metrics) are dropped, so training writes them again and they are evaluated again."""
-    with db.session() as s:
+    with exclusive(db, name) as s:
         exp = get_experiment(s, name)
         run = s.get(Run, run_id)
         if run is None or run.experiment_id != exp.id:
@@ -371,7 +372,7 @@ def request_cancel(db: Database, name: str) -> CancelOutcome:
 
     A finished or already cancelled experiment is left as it is.
     """
-    with db.session() as s:
+    with unfenced(db, Unfenced.REQUEST) as s:
         exp = get_experiment(s, name)
         before = exp.status.value
         if exp.status in (ExperimentStatus.FINISHED, ExperimentStatus.CANCELLED):
@@ -414,7 +415,7 @@ def set_tags(
     for tag in tags:
         if not TAG_RE.fullmatch(tag):
             raise BadInputError(f"bad tag {tag[:80]!r}", hint="a tag is 1-64 letters, digits, and _ . : -")
-    with db.session() as s:
+    with unfenced(db, Unfenced.ANNOTATION) as s:
         exp = get_experiment(s, name)
         snap = _snapshot_of(s, exp, snapshot_id)
         where = (Tag.experiment_id == exp.id) & (
@@ -433,7 +434,7 @@ def set_tags(
 def add_note(db: Database, name: str, text: str, *, snapshot_id: int | None = None) -> None:
     if not text.strip():
         raise BadInputError("the note is empty")
-    with db.session() as s:
+    with unfenced(db, Unfenced.ANNOTATION) as s:
         exp = get_experiment(s, name)
         s.add(Note(experiment_id=exp.id, snapshot_id=_snapshot_of(s, exp, snapshot_id), text=text.strip()))
 
@@ -522,7 +523,7 @@ def delete_experiment(db: Database, store: SnapshotStore, plan: DeletePlan) -> i
     Rows go first: an object left behind by a failure afterwards is unreferenced and harmless. A
     tuning study's Optuna study goes with its experiment, after the rows.
     """
-    with db.session() as s:
+    with exclusive(db, plan.experiment) as s:
         exp = get_experiment(s, plan.experiment)
         study = s.get(TuningStudy, exp.id)
         study_name = study.study_name if study is not None else None
@@ -552,7 +553,7 @@ def delete_experiment(db: Database, store: SnapshotStore, plan: DeletePlan) -> i
             else set()
         )
     if study_name is not None:
-        from orchestrator.study_storage import delete_optuna_study
+        from orchestrator.tune.storage import delete_optuna_study
 
         delete_optuna_study(db.url, study_name)
     removed = 0

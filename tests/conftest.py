@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 from services import S3_ENV, PostgresServer, S3Server, postgres_server, s3_server
 
-import orchestrator.calibration as calibration
+import orchestrator.grid.calibration as calibration
 from db.session import Database
 from db.store import SnapshotStore
 

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from orchestrator import analysis as an
+from orchestrator.grid.labels import configuration_key, configuration_labels
 
 
 def run(iterations, mean, std=None, episodes=None) -> an.RunEvaluations:  # type: ignore[no-untyped-def]
@@ -220,8 +221,8 @@ def test_rank_correlation_undefined(x: list[float], y: list[float]) -> None:
 
 def test_configurations_ignore_the_seed_and_are_labelled_by_what_varies() -> None:
     base = {"algorithm": "ppo", "clip": 0.01, "lr": 3e-4, "seed": 0, "adversary_entropy_coef": 0.0}
-    assert an.configuration_key(base) == an.configuration_key({**base, "seed": 5})
-    assert an.configuration_key(base) != an.configuration_key({**base, "clip": 0.2})
+    assert configuration_key(base) == configuration_key({**base, "seed": 5})
+    assert configuration_key(base) != configuration_key({**base, "clip": 0.2})
     configs = [
         base,
         {**base, "clip": 0.2},
@@ -229,19 +230,19 @@ def test_configurations_ignore_the_seed_and_are_labelled_by_what_varies() -> Non
     ]
     # clip varies within PPO, so it labels every configuration; the RARL-only key only follows the
     # algorithm here (one RARL configuration), so it adds nothing
-    assert an.configuration_labels(configs) == [
+    assert configuration_labels(configs) == [
         "ppo clip=0.01",
         "ppo clip=0.2",
         "rarl clip=0.01",
     ]
-    assert an.configuration_labels([base]) == ["ppo"]
+    assert configuration_labels([base]) == ["ppo"]
 
 
 def test_labels_of_the_thesis_variants_name_what_is_switched_on() -> None:
-    from orchestrator.spec import load_grid
+    from orchestrator.grid.spec import load_grid
 
     grid = load_grid(Path(__file__).parent.parent / "configs" / "thesis-hopper-morphology.yaml")
-    labels = an.configuration_labels([r.config for r in grid.runs])
+    labels = configuration_labels([r.config for r in grid.runs])
     assert len(set(labels)) == 22
     for expected in (
         "ppo",

@@ -19,7 +19,7 @@ import orch
 from db.session import Database
 from orchestrator.cli import app
 from orchestrator.scheduler.inprocess import InProcessBackend
-from orchestrator.tune_spec import parse_tune
+from orchestrator.tune.spec import parse_tune
 
 ROOT = Path(__file__).resolve().parent.parent
 

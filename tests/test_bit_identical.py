@@ -30,8 +30,9 @@ import pytest
 import torch
 
 from workers.algos.update import Backend
+from workers.config import TrainConfig
 from workers.evaluate import SnapshotToEvaluate, evaluate
-from workers.train import TrainConfig, Trainer
+from workers.train import Trainer
 
 SHORT = {"num_envs": 16, "horizon": 64, "batch_size": 16, "epochs": 2, "snapshot_every": 3}
 """16 envs (two groups: two env processes) x 64 steps, 4 minibatches, 2 epochs"""

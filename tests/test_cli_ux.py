@@ -30,8 +30,8 @@ from db.session import Database
 from db.store import SnapshotStore
 from orchestrator.cli import app
 from orchestrator.experiments import record_grid
+from orchestrator.grid.spec import parse_grid
 from orchestrator.settings import Settings
-from orchestrator.spec import parse_grid
 
 ROOT = Path(__file__).resolve().parent.parent
 ANSI = re.compile(r"\x1b\[[0-9;?]*[A-Za-z]")

@@ -54,7 +54,7 @@ from db.session import Database
 from orchestrator.experiments import record_grid
 from orchestrator.scheduler import Scheduler
 from orchestrator.settings import Settings
-from orchestrator.spec import load_grid
+from orchestrator.grid.spec import load_grid
 
 settings = Settings.resolve()
 db = Database(settings.db_url)

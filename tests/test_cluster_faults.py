@@ -29,7 +29,7 @@ from typer.testing import CliRunner
 
 from db.session import Database
 from orchestrator.cli import app
-from orchestrator.spec import load_grid
+from orchestrator.grid.spec import load_grid
 
 pytestmark = pytest.mark.slow
 

@@ -35,8 +35,8 @@ from typer.testing import CliRunner
 
 import orch
 from orchestrator.cli import app
-from orchestrator.spec import parse_grid
-from orchestrator.tune_spec import parse_tune
+from orchestrator.grid.spec import parse_grid
+from orchestrator.tune.spec import parse_tune
 
 try:  # Typer carries its own copy of click from 0.24 on
     from typer._click.exceptions import UsageError
@@ -107,7 +107,7 @@ def test_every_yaml_block_is_what_orch_reads(block: Block) -> None:
         parsed = parse_grid(yaml.safe_dump(grid, sort_keys=False), block.where, base_dir=ROOT / "configs")
         assert {r.algorithm for r in parsed.runs} == {"ppo", "rarl", "sc-rarl", "acc-rarl"}
     elif set(doc) == {"init_from"}:
-        from orchestrator.init_from import parse_init_from
+        from orchestrator.grid.init_from import parse_init_from
 
         assert parse_init_from(doc["init_from"], block.where, "init_from") is not None
     elif {"name", "targets"} <= set(doc) and "train" not in doc:
@@ -353,7 +353,7 @@ def test_the_rarl_docs_queries_run(quickstart: Path) -> None:
 
 def test_the_tuning_docs_query_runs_on_a_study(tmp_path: Path) -> None:
     from db.session import Database
-    from orchestrator.tuning import Tuner, record_tune
+    from orchestrator.tune.tuner import Tuner, record_tune
 
     db = Database(f"sqlite:///{tmp_path / 'orch.db'}")
     spec = parse_tune((ROOT / "configs" / "tune-quickstart.yaml").read_text(), "tune-quickstart.yaml")

@@ -189,9 +189,9 @@ class KillFirstTrainer:
 
 def test_killed_training_worker_restarts_from_its_last_snapshot(workdir: Path) -> None:
     from orchestrator.experiments import record_grid
+    from orchestrator.grid.spec import load_grid
     from orchestrator.scheduler import Scheduler
     from orchestrator.settings import Settings
-    from orchestrator.spec import load_grid
 
     settings = Settings.resolve()
     db = Database(settings.db_url)

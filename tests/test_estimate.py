@@ -19,13 +19,14 @@ import pytest
 from conftest import STAND_IN_EVAL_STEPS_PER_S, STAND_IN_STARTUP_S, STAND_IN_TRAIN_STEPS_PER_S
 from typer.testing import CliRunner
 
-import orchestrator.calibration as calibration
+import orchestrator.grid.calibration as calibration
 from db.models import Run, RunStatus, TrainMetric
 from db.roles import Role
 from db.session import Database
-from orchestrator.calibration import Cache, Layout, Rate, relative_spread
 from orchestrator.cli import app
-from orchestrator.estimate import (
+from orchestrator.experiments import record_grid
+from orchestrator.grid.calibration import Cache, Layout, Rate, relative_spread
+from orchestrator.grid.estimate import (
     MIN_SPREAD,
     RunCost,
     WallPlan,
@@ -33,9 +34,8 @@ from orchestrator.estimate import (
     list_makespan,
     wall_estimate,
 )
-from orchestrator.experiments import record_grid
+from orchestrator.grid.spec import load_grid
 from orchestrator.settings import Settings
-from orchestrator.spec import load_grid
 
 ROOT = Path(__file__).resolve().parent.parent
 GRID = """
@@ -337,10 +337,10 @@ def test_a_warm_dry_run_measures_nothing_and_imports_no_torch(workdir: Path) -> 
     assert warm.exit_code == 0, warm.output
     code = (
         "import json, sys, time; t = time.perf_counter()\n"
-        "from orchestrator.estimate import grid_estimate\n"
+        "from orchestrator.grid.estimate import grid_estimate\n"
         "from orchestrator.settings import Settings\n"
-        "from orchestrator.spec import load_grid\n"
-        "import orchestrator.calibration as c\n"
+        "from orchestrator.grid.spec import load_grid\n"
+        "import orchestrator.grid.calibration as c\n"
         "def refuse(*a, **k): raise AssertionError('measured with a warm cache')\n"
         "c.measure_training = c.measure_evaluation = c.measure_startup = refuse\n"
         f"grid_estimate(load_grid({str(grid)!r}), Settings.resolve())\n"

@@ -508,7 +508,8 @@ def test_training_on_the_fast_path_gives_the_same_networks(
     import torch
 
     import workers.algos.ppo as ppo
-    from workers.train import TrainConfig, Trainer
+    from workers.config import TrainConfig
+    from workers.train import Trainer
 
     config = TrainConfig(num_envs=2, horizon=64, batch_size=16, total_timesteps=3 * 128, snapshot_every=10)
     weights = []

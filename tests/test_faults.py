@@ -58,7 +58,7 @@ def test_a_diverged_policy_is_recorded_and_the_experiment_finishes(workdir: Path
     from db.models import Role, Snapshot
     from db.store import SnapshotStore
     from orchestrator.experiments import record_grid
-    from orchestrator.spec import load_grid
+    from orchestrator.grid.spec import load_grid
     from workers.algos.networks import GaussianPolicy
     from workers.algos.normalizer import RunningMeanStd
     from workers.snapshot import policy_state, write_snapshot
@@ -129,7 +129,7 @@ def test_resume_run_refuses_a_run_of_another_experiment(workdir: Path) -> None:
     path = workdir / "one.yaml"
     path.write_text(GRID.format(name="one", steps=128, targets="[hopper]"))
     from orchestrator.experiments import record_grid
-    from orchestrator.spec import load_grid
+    from orchestrator.grid.spec import load_grid
 
     db = Database(os.environ["ORCH_DB_URL"])
     try:

@@ -11,8 +11,8 @@ import pytest
 from typer.testing import CliRunner
 
 from orchestrator.errors import MAX_MESSAGE, SpecError
-from orchestrator.grid_keys import EVALUATE_KEYS, GridLimits, key_tables
-from orchestrator.spec import TRAIN_KEYS, parse_grid
+from orchestrator.grid.keys import EVALUATE_KEYS, GridLimits, key_tables
+from orchestrator.grid.spec import TRAIN_KEYS, parse_grid
 from workers.config import TrainConfig, grid_keys
 from workers.envs.params import PARAMS
 
@@ -267,7 +267,7 @@ def test_trainconfig_refuses_what_the_grid_refuses(name: str) -> None:
 def test_spec_does_not_import_torch() -> None:
     import subprocess
 
-    code = "import sys, orchestrator.spec, orchestrator.grid_keys; sys.exit('torch' in sys.modules)"
+    code = "import sys, orchestrator.grid.spec, orchestrator.grid.keys; sys.exit('torch' in sys.modules)"
     assert subprocess.run([sys.executable, "-c", code], check=False).returncode == 0
 
 
@@ -275,7 +275,7 @@ def test_readme_key_tables_are_the_generated_ones() -> None:
     readme = (ROOT / "README.md").read_text()
     found = re.search(r"<!-- key tables:[^\n]*-->\n(.*?)<!-- end of key tables -->", readme, re.S)
     assert found, "README.md lost its key-table markers"
-    assert found.group(1) == key_tables(), "regenerate with `python -m orchestrator.grid_keys`"
+    assert found.group(1) == key_tables(), "regenerate with `python -m orchestrator.grid.keys`"
     for key in [*TRAIN_KEYS, *EVALUATE_KEYS, "vf_coef"]:
         assert f"| `{key}` |" in found.group(1), key
     for params in PARAMS.values():

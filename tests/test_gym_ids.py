@@ -16,7 +16,7 @@ import pytest
 
 import workers.envs.gym_ids as gym_ids
 from orchestrator.errors import SpecError
-from orchestrator.spec import parse_grid
+from orchestrator.grid.spec import parse_grid
 from workers.envs import EnvParamError, canonical_name, make, parse_target, target_spec
 from workers.envs.params import GYM_IDS, PARAMS
 from workers.envs.sets import expand_target_entry

@@ -19,11 +19,11 @@ from db.session import Database
 from db.store import SnapshotStore
 from orchestrator.cli import app
 from orchestrator.experiments import record_grid
+from orchestrator.grid.spec import EvaluateSpec, load_grid, parse_grid
 from orchestrator.scheduler import Scheduler
 from orchestrator.scheduler.inprocess import InProcessBackend
-from orchestrator.selecting_jobs import Budgets, ensure_evaluations, left_out
+from orchestrator.select.jobs import Budgets, ensure_evaluations, left_out
 from orchestrator.settings import Settings
-from orchestrator.spec import EvaluateSpec, load_grid, parse_grid
 from tests.factories import no_room_past
 from tests.test_select_jobs import GRID, HEAVIER, HEAVY, VALIDATION, Quiet
 

@@ -21,9 +21,9 @@ from db.store import SnapshotStore
 from orchestrator.cli import app
 from orchestrator.errors import SpecError
 from orchestrator.experiments import delete_experiment, plan_delete, record_grid
-from orchestrator.spec import parse_grid
-from orchestrator.tune_spec import parse_tune
-from orchestrator.tuning import Tuner, record_tune
+from orchestrator.grid.spec import parse_grid
+from orchestrator.tune.spec import parse_tune
+from orchestrator.tune.tuner import Tuner, record_tune
 from tests.test_tuning import TUNE, start
 
 SMALL_SPACE = TUNE.replace("entropy_coef: [0.0, 0.01, 0.5]", "entropy_coef: [0.0, 0.01]")

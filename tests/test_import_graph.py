@@ -6,7 +6,15 @@
     workers       may import db.store only (never the database, never the orchestrator)
     db            imports neither orchestrator nor workers
 
-and no module imports itself through others (no import cycles).
+and no module imports itself through others (no import cycles). Inside orchestrator, its subsystems:
+
+    grid          (grid files) imports no other subsystem but scheduler.slots (the dry run's slot plan)
+    select        imports neither tune, scheduler, commands nor cli
+    tune          imports neither commands nor cli
+    scheduler     imports grid and, in registry.py alone (the hooks an experiment runs with), tune;
+                  never select, report, commands or cli
+    report        imports neither tune, select, scheduler, commands nor cli
+    commands      are imported by cli.py and each other only
 """
 
 from __future__ import annotations
@@ -74,6 +82,64 @@ def allowed(importer: str, imported: str) -> bool:
     return any(imported == rule or imported.startswith(rule + ".") for rule in rules)
 
 
+FORBIDDEN: dict[str, tuple[str, ...]] = {
+    "orchestrator.grid": ("select", "tune", "scheduler", "report", "commands", "cli"),
+    "orchestrator.select": ("tune", "scheduler", "commands", "cli"),
+    "orchestrator.tune": ("commands", "cli"),
+    "orchestrator.scheduler": ("select", "tune", "report", "commands", "cli"),
+    "orchestrator.report": ("tune", "select", "scheduler", "commands", "cli"),
+}
+EXCEPTIONS = {
+    ("orchestrator.grid.estimate", "orchestrator.scheduler.slots"),
+    ("orchestrator.scheduler.registry", "orchestrator.tune.tuner"),
+}
+"""(importer, imported) pairs the subsystem rules allow by name"""
+
+
+def subsystem_allowed(importer: str, imported: str) -> bool:
+    if (importer, imported) in EXCEPTIONS:
+        return True
+    if imported.startswith(("orchestrator.commands", "orchestrator.cli")) and not importer.startswith(
+        ("orchestrator.commands", "orchestrator.cli")
+    ):
+        return False
+    for owner, banned in FORBIDDEN.items():
+        if importer == owner or importer.startswith(owner + "."):
+            return not any(
+                imported == f"orchestrator.{b}" or imported.startswith(f"orchestrator.{b}.") for b in banned
+            )
+    return True
+
+
+def test_orchestrators_subsystems_import_only_what_they_may() -> None:
+    violations = sorted(
+        f"{importer} imports {imported}"
+        for importer, targets in graph().items()
+        if importer.startswith("orchestrator.")
+        for imported in targets
+        if not subsystem_allowed(importer, imported)
+    )
+    assert violations == []
+
+
+@pytest.mark.parametrize(
+    "importer, imported, ok",
+    [
+        ("orchestrator.grid.estimate", "orchestrator.scheduler.slots", True),
+        ("orchestrator.grid.estimate", "orchestrator.commands.common", False),
+        ("orchestrator.grid.spec", "orchestrator.scheduler.loop", False),
+        ("orchestrator.scheduler.registry", "orchestrator.tune.tuner", True),
+        ("orchestrator.scheduler.loop", "orchestrator.tune.tuner", False),
+        ("orchestrator.select.jobs", "orchestrator.attached", True),
+        ("orchestrator.report.page", "orchestrator.select.section", False),
+        ("orchestrator.actions", "orchestrator.commands.common", False),
+        ("orchestrator.commands.tune", "orchestrator.tune.spec", True),
+    ],
+)
+def test_the_subsystem_rules_read_as_documented(importer: str, imported: str, ok: bool) -> None:
+    assert subsystem_allowed(importer, imported) is ok
+
+
 def test_packages_import_only_what_they_may() -> None:
     violations = sorted(
         f"{importer} imports {imported}"
@@ -120,7 +186,7 @@ def test_there_are_no_import_cycles() -> None:
     [
         ("workers.train", "db.store", True),
         ("workers.train", "db.models", False),
-        ("workers.sampling", "orchestrator.spec", False),
+        ("workers.sampling", "orchestrator.grid.spec", False),
         ("db.models", "workers.snapshot", False),
         ("orchestrator.scheduler", "workers.train", True),
         ("orch._api", "orchestrator.actions", True),
@@ -150,10 +216,10 @@ def test_the_graph_sees_imports_in_functions_and_type_checking_blocks(tmp_path: 
     source.write_text(
         "from typing import TYPE_CHECKING\n"
         "if TYPE_CHECKING:\n    from db.models import Run\n"
-        "def f():\n    import orchestrator.spec\n"
+        "def f():\n    import orchestrator.grid.spec\n"
     )
-    known = {"db.models": Path(), "orchestrator.spec": Path(), "workers.example": source}
-    assert imports_of("workers.example", source, known) == {"db.models", "orchestrator.spec"}
+    known = {"db.models": Path(), "orchestrator.grid.spec": Path(), "workers.example": source}
+    assert imports_of("workers.example", source, known) == {"db.models", "orchestrator.grid.spec"}
 
 
 def test_the_api_package_is_seen_and_nothing_imports_it() -> None:

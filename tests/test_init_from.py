@@ -18,10 +18,10 @@ from db.session import Database
 from db.store import SnapshotStore
 from orchestrator.cli import app
 from orchestrator.experiments import check_inits, plan_delete, record_grid
+from orchestrator.grid.spec import parse_grid
 from orchestrator.scheduler import Scheduler
 from orchestrator.scheduler.inprocess import InProcessBackend
 from orchestrator.settings import Settings
-from orchestrator.spec import parse_grid
 from workers.algos.networks import Critic, GaussianPolicy
 from workers.algos.normalizer import RunningMeanStd
 from workers.snapshot import module_tensors, policy_state, write_snapshot
@@ -324,8 +324,9 @@ def test_a_fine_tuned_run_starts_from_its_snapshot_end_to_end(workdir: Path) -> 
 
 
 def test_an_rarl_run_starts_its_protagonist_from_a_ppo_snapshot(tmp_path: Path) -> None:
+    from workers.config import TrainConfig
     from workers.finetune import InitFrom
-    from workers.train import TrainConfig, Trainer
+    from workers.train import Trainer
 
     store_url = f"file://{tmp_path / 'store'}"
     uri = snapshot_object(SnapshotStore(store_url))

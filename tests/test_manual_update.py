@@ -516,7 +516,7 @@ def test_ppo_and_rarl_updates_take_the_manual_backend() -> None:
     """The optimizers PPO and every RARL structure build are ones the manual backend covers: it runs
     (it refuses what it does not support), and `auto` chooses it."""
     from workers.algos.rarl import RARL
-    from workers.train import TrainConfig
+    from workers.config import TrainConfig
 
     config = TrainConfig(num_envs=2, horizon=32, batch_size=16, total_timesteps=64, snapshot_every=10)
     algo = ppo.PPO(config, backend="manual")

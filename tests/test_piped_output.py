@@ -18,8 +18,8 @@ from test_tuning import TUNE, ScriptedScheduler
 
 from db.session import Database
 from orchestrator.progress import LineDisplay, RichDisplay, display_for
-from orchestrator.tune_spec import parse_tune
-from orchestrator.tuning import Tuner, record_tune
+from orchestrator.tune.spec import parse_tune
+from orchestrator.tune.tuner import Tuner, record_tune
 
 ROOT = Path(__file__).resolve().parent.parent
 QUICKSTART = ROOT / "configs" / "quickstart.yaml"

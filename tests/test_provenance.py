@@ -16,8 +16,8 @@ from db.session import Database
 from orchestrator import provenance
 from orchestrator.cli import app
 from orchestrator.experiments import record_grid
+from orchestrator.grid.spec import load_grid
 from orchestrator.settings import Settings
-from orchestrator.spec import load_grid
 
 GRID = """
 name: prov

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from orchestrator.spec import load_grid
+from orchestrator.grid.spec import load_grid
 
 SCRIPT = Path(__file__).resolve().parent.parent / "docs" / "queries_doc.py"
 

@@ -13,8 +13,9 @@ from db.store import SnapshotStore
 from workers.algos.critics import ADVERSARY, PROTAGONIST, critics_of, trained_critic
 from workers.algos.ppo import PPOBatch, ppo_update
 from workers.algos.rarl import RARL, PhaseIteration, load_adversary, summarize_phase
+from workers.config import RARL_ALGORITHMS, TrainConfig
 from workers.snapshot import load_policy
-from workers.train import RARL_ALGORITHMS, TrainConfig, Trainer, train
+from workers.train import Trainer, train
 
 TINY = TrainConfig(
     algorithm="rarl",

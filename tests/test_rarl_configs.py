@@ -7,8 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from orchestrator.spec import GridSpec, load_grid
-from workers.train import IMPLEMENTED_ALGORITHMS, TrainConfig
+from orchestrator.grid.spec import GridSpec, load_grid
+from workers.config import IMPLEMENTED_ALGORITHMS, TrainConfig
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 VARIANT_KEYS = ("algorithm", "entropy_coef", "adversary_entropy_coef", "curriculum")

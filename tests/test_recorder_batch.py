@@ -17,14 +17,14 @@ from sqlalchemy import text
 from db.errors import DatabaseUnavailable
 from db.models import PROTOCOL
 from db.session import Database, reconnecting
-from orchestrator.additions import Budget
 from orchestrator.experiments import record_grid
+from orchestrator.grid.additions import Budget
+from orchestrator.grid.spec import load_grid
 from orchestrator.scheduler import Scheduler
+from orchestrator.scheduler.bulk_rows import FinishedBatch
 from orchestrator.scheduler.inprocess import InProcessBackend
 from orchestrator.scheduler.recorder import Recorder
-from orchestrator.scheduler.rows import FinishedBatch
 from orchestrator.settings import Settings
-from orchestrator.spec import load_grid
 from workers.evaluate import EpisodeResult, SnapshotEvaluation
 from workers.train import IterationResult, SnapshotRecord
 

@@ -10,10 +10,10 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-import orchestrator.estimate
+import orchestrator.grid.estimate
 from orchestrator.cli import app
-from orchestrator.spec import load_grid
-from workers.train import IMPLEMENTED_ALGORITHMS
+from orchestrator.grid.spec import load_grid
+from workers.config import IMPLEMENTED_ALGORITHMS
 
 GRID = Path(__file__).resolve().parent.parent / "configs" / "reference-hopper.yaml"
 
@@ -41,7 +41,7 @@ def test_the_reference_grid_is_the_thesis_setting_at_full_scale() -> None:
 def test_the_reference_grid_validates_through_the_dry_run(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setattr(orchestrator.estimate, "measure_env_rate", lambda env, seconds=0.0: 1000.0)
+    monkeypatch.setattr(orchestrator.grid.estimate, "measure_env_rate", lambda env, seconds=0.0: 1000.0)
     db = tmp_path / "orch.db"
     result = CliRunner().invoke(app, ["submit", str(GRID), "--dry-run", "--json", "--db", f"sqlite:///{db}"])
     assert result.exit_code == 0, result.output + result.stderr

@@ -23,8 +23,9 @@ from db.models import (
 )
 from db.results import experiment_results
 from db.session import Database
-from orchestrator import analysis as an
 from orchestrator.cli import app
+from orchestrator.grid.labels import configuration_key
+from orchestrator.grid.spec import EvaluateSpec
 from orchestrator.report import (
     build_report,
     correlations,
@@ -32,7 +33,6 @@ from orchestrator.report import (
     prepare,
     threshold_areas,
 )
-from orchestrator.spec import EvaluateSpec
 
 HOPPER, HEAVY, LOW_G = "hopper", "hopper?torso_mass=6", "hopper?gravity_scale=1.5"
 ITERATIONS = (10, 20, 30, 40)
@@ -151,7 +151,7 @@ def _results(database: Database, name: str = "synthetic"):  # type: ignore[no-un
 
 
 def _key(clip: float) -> str:
-    return an.configuration_key({"algorithm": "ppo", "clip": clip, "lr": 3e-4, "source": HOPPER})
+    return configuration_key({"algorithm": "ppo", "clip": clip, "lr": 3e-4, "source": HOPPER})
 
 
 def test_read_model_has_runs_evaluations_and_train_metrics(results_db: Database) -> None:

@@ -166,7 +166,7 @@ def test_submit_with_a_bad_address_writes_nothing_and_exits_2(
 def test_resume_with_a_bad_address_changes_nothing(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     from db.session import Database
     from orchestrator.experiments import record_grid
-    from orchestrator.spec import load_grid
+    from orchestrator.grid.spec import load_grid
 
     monkeypatch.chdir(tmp_path)
     monkeypatch.delenv("ORCH_DB_URL", raising=False)
@@ -185,8 +185,8 @@ def test_resume_with_a_bad_address_changes_nothing(tmp_path: Path, monkeypatch: 
 def test_waiting_for_the_job_reports_a_scheduler_that_ended_at_once(tmp_path: Path) -> None:
     from db.session import Database
     from orchestrator.experiments import record_grid
+    from orchestrator.grid.spec import load_grid
     from orchestrator.scheduler.cluster import SchedulerJobError
-    from orchestrator.spec import load_grid
 
     (tmp_path / "grid.yaml").write_text(GRID)
     settings = Settings(f"sqlite:///{tmp_path / 'orch.db'}", f"file://{tmp_path}/store", None, tmp_path)
@@ -213,7 +213,7 @@ def test_status_shows_the_ray_job_a_scheduler_runs_as(workdir: Path) -> None:
     from db.models import Experiment, SchedulerProcess
     from db.session import Database
     from orchestrator.experiments import record_grid
-    from orchestrator.spec import load_grid
+    from orchestrator.grid.spec import load_grid
 
     (workdir / "grid.yaml").write_text(GRID)
     db = Database(f"sqlite:///{workdir / 'orch.db'}")

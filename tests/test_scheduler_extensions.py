@@ -12,11 +12,11 @@ from sqlalchemy import text
 from db.session import Database
 from orchestrator.errors import BadInputError
 from orchestrator.experiments import add_runs, record_grid, request_evaluations, request_stop
+from orchestrator.grid.spec import load_grid, parse_grid
 from orchestrator.scheduler import BaseHook, EvaluationRecord, Scheduler, SchedulerControl
 from orchestrator.scheduler.inprocess import InProcessBackend
 from orchestrator.scheduler.registry import hooks_for
 from orchestrator.settings import Settings
-from orchestrator.spec import load_grid, parse_grid
 
 TRAIN = {"num_envs": 2, "horizon": 32, "batch_size": 32, "epochs": 1, "total_timesteps": 192}
 GRID = """

@@ -17,12 +17,13 @@ from db.queries import experiment_summaries
 from db.session import Database
 from db.store import SnapshotStore
 from orchestrator.experiments import record_grid, retrain_run
+from orchestrator.grid.spec import load_grid
 from orchestrator.scheduler import Scheduler
 from orchestrator.scheduler.inprocess import InProcessBackend
 from orchestrator.settings import Settings
-from orchestrator.spec import load_grid
+from workers.config import TrainConfig
 from workers.envs import make
-from workers.train import TrainConfig, Trainer
+from workers.train import Trainer
 
 GRID = """
 name: faults

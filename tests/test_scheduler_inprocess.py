@@ -10,10 +10,10 @@ from sqlalchemy import text
 
 from db.session import Database
 from orchestrator.experiments import record_grid
+from orchestrator.grid.spec import load_grid
 from orchestrator.scheduler import Scheduler
 from orchestrator.scheduler.inprocess import InProcessBackend
 from orchestrator.settings import Settings
-from orchestrator.spec import load_grid
 
 GRID = """
 name: {name}

@@ -24,8 +24,8 @@ from db.queries import SchedulerInfo
 from db.session import Database
 from orchestrator.cli import app
 from orchestrator.experiments import record_grid
+from orchestrator.grid.spec import load_grid
 from orchestrator.scheduler.recorder import Recorder
-from orchestrator.spec import load_grid
 from workers.train import IterationResult
 
 GRID = """

@@ -14,9 +14,9 @@ from sqlalchemy import text
 
 from db.session import Database
 from orchestrator.experiments import record_grid
+from orchestrator.grid.spec import load_grid
 from orchestrator.scheduler import Future, Scheduler
 from orchestrator.settings import Settings
-from orchestrator.spec import load_grid
 from workers.train import IterationResult
 
 GRID = """

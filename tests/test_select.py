@@ -23,9 +23,9 @@ from db.models import (
 from db.selection import selection_buffer
 from db.session import Database
 from orchestrator.cli import app
-from orchestrator.selecting import build_selection
-from orchestrator.selecting_jobs import Budgets, buffers
-from orchestrator.spec import EvaluateSpec
+from orchestrator.grid.spec import EvaluateSpec
+from orchestrator.select.jobs import Budgets, buffers
+from orchestrator.select.numbers import build_selection
 
 SOURCE, HEAVY, HEAVIER, VALIDATION = (
     "hopper",

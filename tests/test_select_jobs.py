@@ -9,12 +9,12 @@ from sqlalchemy import text
 
 from db.session import Database
 from orchestrator.experiments import record_grid
+from orchestrator.grid.spec import EvaluateSpec, load_grid
 from orchestrator.scheduler import Scheduler
 from orchestrator.scheduler.inprocess import InProcessBackend
-from orchestrator.selecting import build_selection
-from orchestrator.selecting_jobs import Budgets, buffers, ensure_evaluations
+from orchestrator.select.jobs import Budgets, buffers, ensure_evaluations
+from orchestrator.select.numbers import build_selection
 from orchestrator.settings import Settings
-from orchestrator.spec import EvaluateSpec, load_grid
 
 GRID = """
 name: buf

@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from orchestrator.selection import choose, mean_over_targets, pick_snapshots, validation_score
+from orchestrator.select.rules import choose, mean_over_targets, pick_snapshots, validation_score
 
 # A buffer whose returns are known: five snapshots. The source return climbs, the target return peaks
 # early (the thesis's concave target curve) and validation, nearer the target, peaks one snapshot later.

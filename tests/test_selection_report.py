@@ -12,7 +12,7 @@ from typer.testing import CliRunner
 
 from db.session import Database
 from orchestrator.cli import app
-from orchestrator.selection_report import selection_data
+from orchestrator.select.section import selection_data
 
 
 def report(db: Database, tmp_path: Path) -> str:

@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 
 from orchestrator.errors import SpecError
-from orchestrator.spec import TRAIN_KEYS, load_grid, parse_grid, run_key
+from orchestrator.grid.spec import TRAIN_KEYS, load_grid, parse_grid, run_key
 
 GRID = """
 name: g
@@ -90,7 +90,7 @@ def test_rarl_only_keys_do_not_split_ppo_runs() -> None:
 def test_every_train_key_is_a_trainconfig_field() -> None:
     import dataclasses
 
-    from workers.train import TrainConfig
+    from workers.config import TrainConfig
 
     fields = {f.name for f in dataclasses.fields(TrainConfig)}
     assert set(TRAIN_KEYS) | {"source"} == fields
@@ -100,7 +100,7 @@ def test_every_train_key_is_a_trainconfig_field() -> None:
 
 
 def test_grid_configs_build_trainconfigs() -> None:
-    from workers.train import TrainConfig
+    from workers.config import TrainConfig
 
     for run in parse_grid(GRID, "g.yaml").runs:
         assert TrainConfig.from_dict(run.config).clip == run.clip
@@ -187,8 +187,8 @@ def test_yaml_scientific_notation_without_dot_is_a_number() -> None:
 
 def test_every_algorithm_submit_accepts_is_one_the_workers_build() -> None:
     from orchestrator.commands.experiments import _available_algorithms
-    from workers.config import ALGORITHMS, RARL_ALGORITHMS
-    from workers.train import TrainConfig, make_algorithm
+    from workers.config import ALGORITHMS, RARL_ALGORITHMS, TrainConfig
+    from workers.train import make_algorithm
 
     available = _available_algorithms()
     assert set(available) <= set(ALGORITHMS) and "ppo" in available
@@ -253,7 +253,7 @@ def test_bad_variants_name_the_variant_and_key(tail: str, key: str) -> None:
 
 
 def test_runs_differing_only_by_seed_share_one_label() -> None:
-    from orchestrator.spec import configuration_labels
+    from orchestrator.grid.labels import configuration_labels
 
     runs = parse_grid(GRID, "g.yaml").runs
     labels = dict(
@@ -265,7 +265,7 @@ def test_runs_differing_only_by_seed_share_one_label() -> None:
 
 
 def test_colliding_configurations_are_numbered_to_the_last_and_seeds_share_the_number() -> None:
-    from orchestrator.spec import configuration_labels
+    from orchestrator.grid.labels import configuration_labels
 
     # chi applies only to the PS-Curriculum: without it these configurations differ in no labelled key
     configs = [
@@ -277,7 +277,7 @@ def test_colliding_configurations_are_numbered_to_the_last_and_seeds_share_the_n
 
 
 def test_labels_are_linear_in_the_runs() -> None:
-    from orchestrator.spec import configuration_labels
+    from orchestrator.grid.labels import configuration_labels
 
     configs = [{"algorithm": "ppo", "clip": 0.1 + i % 10 / 100, "seed": i} for i in range(20_000)]
     labels = configuration_labels(configs)  # quadratic (labels.count per label) took minutes here

@@ -15,13 +15,13 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 
 from db.session import Database
 from orchestrator.experiments import record_grid
+from orchestrator.grid.spec import load_grid
 from orchestrator.scheduler import Scheduler
 from orchestrator.scheduler import tensorboard as tb
 from orchestrator.scheduler.hooks import EvaluationRecord, IterationRecord
 from orchestrator.scheduler.inprocess import InProcessBackend
 from orchestrator.scheduler.registry import standard_hooks
 from orchestrator.settings import Settings
-from orchestrator.spec import load_grid
 
 GRID = """
 name: tb-exp

@@ -16,7 +16,7 @@ import torch
 from typer.testing import CliRunner
 
 from orchestrator.errors import SpecError
-from orchestrator.spec import parse_grid
+from orchestrator.grid.spec import parse_grid
 from workers.algos import ppo as ppo_module
 from workers.algos.normalizer import RunningMeanStd
 from workers.algos.rewards import REWARD_CLIP, RewardScaling, normalize_rewards

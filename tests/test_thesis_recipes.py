@@ -10,10 +10,10 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-import orchestrator.estimate
+import orchestrator.grid.estimate
 from orchestrator.cli import app
-from orchestrator.spec import GridSpec, load_grid
-from workers.train import IMPLEMENTED_ALGORITHMS
+from orchestrator.grid.spec import GridSpec, load_grid
+from workers.config import IMPLEMENTED_ALGORITHMS
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
 RECIPES = sorted(p.stem for p in CONFIGS.glob("thesis-*.yaml"))
@@ -74,7 +74,7 @@ def test_every_thesis_experiment_has_a_full_and_a_mini_recipe() -> None:
 def test_recipe_validates_through_the_dry_run(
     name: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    monkeypatch.setattr(orchestrator.estimate, "measure_env_rate", lambda env, seconds=0.0: 1000.0)
+    monkeypatch.setattr(orchestrator.grid.estimate, "measure_env_rate", lambda env, seconds=0.0: 1000.0)
     db = tmp_path / "orch.db"
     result = CliRunner().invoke(
         app, ["submit", str(CONFIGS / f"{name}.yaml"), "--dry-run", "--json", "--db", f"sqlite:///{db}"]

@@ -19,9 +19,9 @@ from orchestrator.experiments import prepare_resume
 from orchestrator.scheduler import loop
 from orchestrator.scheduler.inprocess import InProcessBackend
 from orchestrator.settings import Settings
-from orchestrator.tune_spec import parse_tune
-from orchestrator.tuning import Tuner, record_tune
-from orchestrator.tuning_status import study_summary
+from orchestrator.tune.spec import parse_tune
+from orchestrator.tune.status import study_summary
+from orchestrator.tune.tuner import Tuner, record_tune
 
 
 def orch(*args: str, columns: int = 100) -> object:

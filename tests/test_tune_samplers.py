@@ -11,8 +11,8 @@ from test_tuning import TUNE, ScriptedScheduler
 
 from db.session import Database
 from orchestrator.errors import SpecError
-from orchestrator.tune_spec import parse_tune
-from orchestrator.tuning import Tuner, make_pruner, make_sampler, open_study, record_tune
+from orchestrator.tune.spec import parse_tune
+from orchestrator.tune.tuner import Tuner, make_pruner, make_sampler, open_study, record_tune
 
 EIGHT_ITERATIONS = (
     TUNE.replace("parallel: 2", "parallel: 1")

@@ -12,8 +12,8 @@ from db.session import Database
 from orchestrator.scheduler import Scheduler, hooks_for
 from orchestrator.scheduler.inprocess import InProcessBackend
 from orchestrator.settings import Settings
-from orchestrator.tune_spec import parse_tune
-from orchestrator.tuning import Tuner, record_tune
+from orchestrator.tune.spec import parse_tune
+from orchestrator.tune.tuner import Tuner, record_tune
 
 TUNE = """
 name: tiny

@@ -5,7 +5,7 @@ from pathlib import Path
 import pytest
 
 from orchestrator.errors import SpecError
-from orchestrator.tune_spec import CategoricalParam, FloatParam, IntParam, load_tune, parse_tune
+from orchestrator.tune.spec import CategoricalParam, FloatParam, IntParam, load_tune, parse_tune
 
 TUNE = """
 name: t

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import optuna
 import pytest
@@ -21,10 +22,10 @@ from db.models import (
     TuningTrial,
 )
 from db.session import Database
-from orchestrator import tuning
-from orchestrator.spec import RunSpec, run_key
-from orchestrator.tune_spec import parse_tune
-from orchestrator.tuning import HELDOUT, Tuner, record_tune
+from orchestrator.grid.spec import RunSpec, run_key
+from orchestrator.tune import tuner as tuning
+from orchestrator.tune.spec import parse_tune
+from orchestrator.tune.tuner import HELDOUT, Tuner, record_tune
 
 TUNE = """
 name: study
@@ -58,7 +59,13 @@ class ScriptedScheduler:
         self.stopped: list[int] = []
         self.heldout_requests: list[tuple[list[int], list[str], dict]] = []
 
-    # the ctl the hook gets
+    # the ctl the hook gets (this scripted scheduler holds no lease: its writes are plain sessions)
+    def write(self) -> Any:
+        return self.db.session()
+
+    def confirm_lease(self) -> None:
+        pass
+
     def add_runs(self, configs: list[dict]) -> list[int]:
         ids = []
         with self.db.session() as s:
@@ -344,7 +351,7 @@ def test_a_bad_tune_file_exits_2_and_writes_nothing(workdir: Path, old: str, new
 
 
 def test_the_report_data_of_a_study(db: Database) -> None:
-    from orchestrator.tuning_report import (
+    from orchestrator.tune.report import (
         chosen_html,
         history_figure,
         importance_figure,
@@ -375,7 +382,7 @@ def test_the_report_data_of_a_study(db: Database) -> None:
 
 def test_a_trial_value_ignores_snapshots_without_a_finite_validation_return() -> None:
     from db.selection import SnapshotReturns
-    from orchestrator.tuning import trial_value
+    from orchestrator.tune.tuner import trial_value
 
     spec = parse_tune(TUNE, "study.yaml")
 

@@ -8,8 +8,8 @@ from typing import Any
 
 import pytest
 
-from orchestrator.labels import configuration_labels
-from orchestrator.spec import parse_grid
+from orchestrator.grid.labels import configuration_labels
+from orchestrator.grid.spec import parse_grid
 from workers.algos import ppo, rarl
 from workers.algos.normalizer import RunningMeanStd
 from workers.config import ADDED_KEYS, TrainConfig, with_added_defaults, without_added_defaults
@@ -138,7 +138,7 @@ def test_a_snapshot_from_before_the_key_resumes(tmp_path: Path) -> None:
 
 
 def test_added_runs_and_trials_resolve_as_the_grid_does() -> None:
-    from orchestrator.additions import resolve_run
+    from orchestrator.grid.additions import resolve_run
 
     plain = resolve_run({"clip": 0.1}, "hopper")
     assert "update_normalizer" not in plain.config
@@ -146,7 +146,7 @@ def test_added_runs_and_trials_resolve_as_the_grid_does() -> None:
     collected = resolve_run({"clip": 0.1, "update_normalizer": "collected"}, "hopper")
     assert collected.key != plain.key and collected.config["update_normalizer"] == "collected"
 
-    from orchestrator.tune_spec import parse_tune
+    from orchestrator.tune.spec import parse_tune
 
     spec = parse_tune(TUNE, "t.yaml")
     assert {p.name for p in spec.search} == {"clip", "update_normalizer"}

@@ -12,9 +12,9 @@ from typer.testing import CliRunner
 from db.session import Database
 from orchestrator.cli import app
 from orchestrator.errors import BadInputError, SpecError
-from orchestrator.spec import parse_grid
-from orchestrator.tune_spec import parse_tune
-from orchestrator.tuning import Tuner, record_tune
+from orchestrator.grid.spec import parse_grid
+from orchestrator.tune.spec import parse_tune
+from orchestrator.tune.tuner import Tuner, record_tune
 from workers.envs import EnvParamError, parse_target
 
 GRID = """
@@ -62,7 +62,7 @@ def test_typos_elsewhere_get_the_nearest_name_too(tmp_path: Path) -> None:
     path.write_text("name: heavy\ntarget: [hopper]\n")
     with pytest.raises(TargetSetError, match="did you mean targets"):
         read_target_set(path)
-    from orchestrator.additions import resolve_run
+    from orchestrator.grid.additions import resolve_run
 
     with pytest.raises(BadInputError, match="unknown training key 'lrr'; did you mean lr"):
         resolve_run({"lrr": 0.1}, "hopper")
@@ -103,7 +103,7 @@ def test_the_report_counts_in_words_and_marks_importances_from_few_trials(
 
 
 def test_each_trial_has_its_colour_and_its_state_its_line(study_db: Database) -> None:
-    from orchestrator.tuning_report import study_data, trials_figure
+    from orchestrator.tune.report import study_data, trials_figure
 
     data = study_data(study_db, "study")
     assert data is not None
@@ -113,7 +113,7 @@ def test_each_trial_has_its_colour_and_its_state_its_line(study_db: Database) ->
 
 
 def test_the_correlation_is_a_subtitle_clear_of_plotlys_toolbar(study_db: Database) -> None:
-    from orchestrator.tuning_report import study_data, validation_vs_target_figure
+    from orchestrator.tune.report import study_data, validation_vs_target_figure
 
     data = study_data(study_db, "study")
     assert data is not None

@@ -2,7 +2,7 @@
 
 Each field of `TrainConfig` is a grid key (except `source`, the grid's top-level env). Its metadata
 holds a one-line doc and a `Range`, whose `why` says what physical or practical reason sets its bounds.
-Grid validation (`orchestrator.spec`), `TrainConfig` itself and the README's key table all read
+Grid validation (`orchestrator.grid.spec`), `TrainConfig` itself and the README's key table all read
 these declarations; nothing here imports torch, so `orch submit` validates without it.
 """
 

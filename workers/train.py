@@ -20,12 +20,7 @@ import torch
 
 from db.store import SnapshotStore
 from workers.algos import Algorithm, PhaseMetrics
-from workers.config import (  # noqa: F401 (re-exported: the config used to live here)
-    ALGORITHMS,
-    CURRICULA,
-    IMPLEMENTED_ALGORITHMS,
-    RARL_ALGORITHMS,
-    SCHEDULES,
+from workers.config import (
     TrainConfig,
     with_added_defaults,
 )

@@ -55,7 +55,7 @@ def compare(results: list[Any]) -> tuple[list[str], list[ConfigurationRow], list
     when they differ, over the targets they all evaluate ("shared targets"), so that no experiment's
     mean over its own targets stands beside another's over others.
     """
-    from orchestrator.spec import configuration_key, configuration_labels
+    from orchestrator.grid.labels import configuration_key, configuration_labels
 
     rows: list[ConfigurationRow] = []
     for res in results:

@@ -25,7 +25,7 @@ from orchestrator.settings import Settings
 if TYPE_CHECKING:
     from db.session import Database
     from orchestrator.actions import Cluster, Started, SubmitPlan
-    from orchestrator.spec import GridSpec
+    from orchestrator.grid.spec import GridSpec
 
 TrainCpusOption = typer.Option(
     1,
@@ -122,7 +122,7 @@ def _dry_run(
 ) -> None:
     """Print what `plan_submit` found: the grid's estimate (with `train_cpus` CPUs a training job),
     its notes, and for an existing name which runs would be new."""
-    from orchestrator.estimate import describe_grid
+    from orchestrator.commands.dry_run import describe_grid
 
     if json_output:
         describe_grid(spec, settings, json_output=True, extra=plan.to_dict(), train_cpus=train_cpus)
@@ -142,7 +142,7 @@ def _dry_run(
         f"new, {len(existing.existing):,} exist; {plural(len(existing.new_targets), 'new target')}",
         markup=False,
     )
-    from orchestrator.spec import configuration_labels
+    from orchestrator.grid.labels import configuration_labels
 
     new = set(existing.new)
     labels = configuration_labels([r.config for r in spec.runs])

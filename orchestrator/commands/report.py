@@ -89,8 +89,8 @@ def report_command(
             with naming_experiment(database, settings, name), database.session() as s:
                 loaded.append(experiment_results(s, name))
         results = combine(loaded)
-        from orchestrator.selection_report import with_selection
-        from orchestrator.tuning_report import with_tuning
+        from orchestrator.select.section import with_selection
+        from orchestrator.tune.report import with_tuning
 
         sections, extras = with_tuning(database, experiments, sections, extras)
         sections, extras = with_selection(database, experiments, sections, extras)

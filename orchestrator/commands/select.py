@@ -18,12 +18,12 @@ from orchestrator.commands.common import (
     shows_errors,
 )
 from orchestrator.commands.tables import print_table, print_text
-from orchestrator.selecting import RULE_TITLES, SelectionReport, selection_rows
+from orchestrator.select.numbers import RULE_TITLES, SelectionReport, selection_rows
 
 
 def parse_targets(values: list[str], option: str) -> tuple[str, ...]:
     """Canonical target names from repeated and/or comma-separated option values."""
-    from orchestrator.selecting_jobs import parse_targets as parse
+    from orchestrator.select.jobs import parse_targets as parse
 
     return parse(values, option)
 
@@ -47,7 +47,7 @@ def select_command(
 ) -> None:
     """Evaluate every snapshot on the validation targets with a few episodes, pick, and compare on the
     held-out targets: the pick's return, the last and the source-best snapshot's, the oracle's, regrets."""
-    from orchestrator.selecting_jobs import check_selection, run_selection
+    from orchestrator.select.jobs import check_selection, run_selection
 
     validation_names, target_names = check_selection(validation, targets, by)
     settings = settings_from(db, store)

@@ -106,7 +106,7 @@ def _print_summaries(
 
 
 def _print_runs(console: Console, x: Any, annotation: dict[str, Any]) -> None:
-    from orchestrator.spec import configuration_labels
+    from orchestrator.grid.labels import configuration_labels
 
     labels = configuration_labels([r.config for r in x.run_details])
     rows = [

@@ -41,8 +41,8 @@ def tune_command(
     from db.session import Database
     from orchestrator import actions
     from orchestrator.commands.experiments import start_scheduler
-    from orchestrator.tuning import record_tune
-    from orchestrator.tuning_status import study_result, study_summary
+    from orchestrator.tune.status import study_result, study_summary
+    from orchestrator.tune.tuner import record_tune
 
     spec = actions.tune_spec(tune_file)
     settings = settings_from(db, store)
@@ -72,7 +72,7 @@ def tune_command(
         if not json_output:
             console.print(f"the study is finished; `orch status {spec.name}` shows its result")
         return
-    from orchestrator.selecting_jobs import scheduler_alive
+    from orchestrator.select.jobs import scheduler_alive
 
     if not outcome.created and scheduler_alive(database, spec.name):
         if not json_output:
@@ -96,7 +96,7 @@ def _show_result(console: Console, result: Any) -> None:
 
 def print_plan(console: Console, plan: dict[str, Any]) -> None:
     """`orch tune --dry-run`: the study's settings and its most cost, as aligned rows."""
-    from orchestrator.estimate import core_time
+    from orchestrator.commands.dry_run import core_time
 
     o, e, trial = plan["objective"], plan["evaluate"], plan["trial_at_most"]
     rows = [
@@ -156,7 +156,7 @@ def _options(options: dict[str, Any]) -> str:
 def print_result(console: Console, result: Any) -> None:
     """Where a study stands after `orch tune --wait`: its trials, the best trial and its parameters,
     and the chosen snapshot's held-out returns beside the chosen run's last and source-best."""
-    from orchestrator.tune_spec import param_label
+    from orchestrator.tune.spec import param_label
 
     s = result.summary
     console.print(

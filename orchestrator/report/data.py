@@ -15,6 +15,7 @@ from plotly.colors import qualitative
 from db.results import EvaluationRow, ExperimentResults, TrainRow
 from orchestrator import analysis as an
 from orchestrator.errors import BadInputError, OrchError
+from orchestrator.grid.labels import configuration_key, configuration_labels
 
 ALL_TARGETS = "all targets"
 X_AXES = ("iteration", "steps", "time")
@@ -162,7 +163,7 @@ def prepare(
     seed_of = {r.id: r.seed for r in results.runs}
     several = len({r.experiment for r in results.runs}) > 1
     for r in results.runs:
-        key = an.configuration_key(r.config)
+        key = configuration_key(r.config)
         if several:  # the same configuration in two experiments is two configurations
             key = f"{r.experiment}\t{key}"
         by_key.setdefault(key, []).append(r.id)
@@ -171,13 +172,13 @@ def prepare(
         config_of[r.id] = key
     keys = list(by_key)
     if several:  # the experiment as one more axis, then in front: "EXP: ppo clip=0.01"
-        labels = an.configuration_labels([{**first_config[k], "experiment": experiment_of[k]} for k in keys])
+        labels = configuration_labels([{**first_config[k], "experiment": experiment_of[k]} for k in keys])
         labels = [
             f"{experiment_of[k]}: {label.replace(f' experiment={experiment_of[k]}', '')}"
             for k, label in zip(keys, labels, strict=True)
         ]
     else:
-        labels = an.configuration_labels([first_config[k] for k in keys])
+        labels = configuration_labels([first_config[k] for k in keys])
     palette = qualitative.Plotly if len(keys) <= 10 else qualitative.Dark24 + qualitative.Light24
     configs = [
         Configuration(

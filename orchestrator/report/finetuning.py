@@ -8,7 +8,7 @@ import html
 import json
 from typing import Any
 
-from orchestrator.labels import init_label
+from orchestrator.grid.labels import init_label
 from orchestrator.report.data import Configuration, ReportData
 from orchestrator.report.numbers import fmt
 from orchestrator.transfer import ASYMPTOTE_POINTS, TransferMetrics, transfer_metrics

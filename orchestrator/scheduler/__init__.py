@@ -1,4 +1,5 @@
-"""The scheduler: keeps training and evaluation jobs in flight and is the only database writer.
+"""The scheduler: keeps training and evaluation jobs in flight and writes what they return, under
+the experiment's lease.
 
 Its parts, one job each:
 
@@ -6,7 +7,8 @@ Its parts, one job each:
 - `backend`: where jobs run, the `Backend` protocol and `RayBackend` (local Ray or a cluster), and
   `LivenessWatch`, which stops the scheduler (`BackendDeadError`) once the backend stops answering;
   `inprocess.InProcessBackend` runs them in this process, for tests;
-- `recorder`: `Recorder`, the only code that writes the database;
+- `recorder`: `Recorder`, which writes every result and every hook's rows, each transaction fenced
+  by the lease (`db.writes.fenced`; the other writes, the CLI's, are listed in `db.writes`);
 - `slots`: how many jobs to start, as a pure function;
 - `evalqueue`: snapshots waiting for evaluation, per target and budget;
 - `hooks`: code the scheduler calls in its process (`SchedulerHook`), and what it may ask of it

@@ -23,9 +23,10 @@ from typing import TYPE_CHECKING, Any, Generic, Protocol, TypeVar, cast
 from orchestrator.errors import OrchError
 
 if TYPE_CHECKING:  # annotations only: the workers' modules import torch
+    from workers.config import TrainConfig
     from workers.evaluate import SnapshotEvaluation, SnapshotToEvaluate
     from workers.finetune import InitFrom
-    from workers.train import IterationResult, TrainConfig
+    from workers.train import IterationResult
 
 T = TypeVar("T", covariant=True)
 

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
 
-from orchestrator.additions import Budget
+from sqlalchemy.orm import Session
+
+from orchestrator.grid.additions import Budget
 from orchestrator.scheduler.recorder import Recorder
 
 
@@ -31,6 +34,19 @@ class Control:
 
     def run_label(self, run_id: int) -> str:
         return self._label(run_id)
+
+    @contextmanager
+    def write(self) -> Iterator[Session]:
+        """A transaction of the scheduler's, fenced by its lease (`db.writes.fenced`): where a hook
+        writes rows of its own. LeaseLostError, and nothing written, once another scheduler has the
+        experiment (the scheduler then stops)."""
+        with self._recorder.write() as s:
+            yield s
+
+    def confirm_lease(self) -> None:
+        """LeaseLostError unless the scheduler still holds the lease: a hook calls it just before a
+        write that goes through a connection of its own (the tuner's Optuna storage)."""
+        self._recorder.confirm_lease()
 
     def add_runs(self, configs: Sequence[Mapping[str, object]]) -> list[int]:
         ids = self._recorder.add_runs(configs)

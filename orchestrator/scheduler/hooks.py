@@ -1,17 +1,22 @@
 """Hooks: code the scheduler calls in its own process as it goes (a tuner adding trials, a pruner).
 
-A hook changes the experiment only through the `SchedulerControl` it is handed, whose calls the
-scheduler's recorder carries out, so the scheduler stays the only writer of the database (which SQLite
-needs). The scheduler keeps running while any hook says it has more work (`finished()` is False), even
-with no job in flight. A hook may also only watch what is recorded: `orchestrator.scheduler.tensorboard`
-writes it as TensorBoard event files.
+A hook changes the experiment only through the `SchedulerControl` it is handed: its calls are the
+scheduler's recorder's transactions, each fenced by the scheduler's lease (`db.writes.fenced`), and
+`ctl.write()` is one for a hook's own rows. So once another scheduler has taken the experiment over, a
+hook of the old one writes nothing. The scheduler keeps running while any hook says it has more work
+(`finished()` is False), even with no job in flight. A hook may also only watch what is recorded:
+`orchestrator.scheduler.tensorboard` writes it as TensorBoard event files.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from contextlib import AbstractContextManager
 from dataclasses import dataclass
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
+
+if TYPE_CHECKING:
+    from sqlalchemy.orm import Session
 
 
 @dataclass(frozen=True)
@@ -58,6 +63,16 @@ class SchedulerControl(Protocol):
 
     def run_label(self, run_id: int) -> str:
         """The run as the scheduler shows it: its configuration's label and seed ("ppo clip=0.1 seed=0")."""
+        ...
+
+    def write(self) -> AbstractContextManager[Session]:
+        """A transaction for the hook's own rows, fenced by the scheduler's lease: LeaseLostError, and
+        nothing written, once another scheduler has the experiment."""
+        ...
+
+    def confirm_lease(self) -> None:
+        """LeaseLostError unless the scheduler still holds the lease (before a write through another
+        connection)."""
         ...
 
     def add_runs(self, configs: Sequence[Mapping[str, object]]) -> list[int]:

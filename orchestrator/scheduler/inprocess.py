@@ -19,9 +19,10 @@ from typing import TYPE_CHECKING, Protocol, TypeVar
 from orchestrator.scheduler.backend import Future, TrainerHandle
 
 if TYPE_CHECKING:  # annotations only: the workers' modules import torch
+    from workers.config import TrainConfig
     from workers.evaluate import SnapshotEvaluation, SnapshotToEvaluate
     from workers.finetune import InitFrom
-    from workers.train import IterationResult, TrainConfig
+    from workers.train import IterationResult
 
 T = TypeVar("T")
 

@@ -22,7 +22,8 @@ from db.lease import HEARTBEAT_EVERY_S, LeaseLostError
 from db.models import PROTOCOL, ExperimentStatus, RunStatus
 from db.queries import RequestedEvaluation
 from db.session import Database, reconnecting
-from orchestrator.additions import Budget
+from orchestrator.grid.additions import Budget
+from orchestrator.grid.spec import EvaluateSpec
 from orchestrator.scheduler.backend import (
     IDLE_TRAINER_S,
     Backend,
@@ -35,16 +36,15 @@ from orchestrator.scheduler.backend import (
     release_trainer,
     retire_idle,
 )
+from orchestrator.scheduler.bulk_rows import FinishedBatch, iteration_records
 from orchestrator.scheduler.control import Control
 from orchestrator.scheduler.display import Display, LogDisplay
 from orchestrator.scheduler.evalqueue import EvalBatch, Queue
 from orchestrator.scheduler.hooks import SchedulerHook
 from orchestrator.scheduler.recorder import Recorder, RunStart
 from orchestrator.scheduler.registry import standard_hooks
-from orchestrator.scheduler.rows import FinishedBatch, iteration_records
 from orchestrator.scheduler.slots import SlotLimits, plan_slots, slot_limits
 from orchestrator.settings import Settings
-from orchestrator.spec import EvaluateSpec
 
 log = logging.getLogger("orch.scheduler")
 
@@ -305,8 +305,8 @@ class Scheduler:
                 f"run {run_id}: resuming from iteration {start.resumed_at}; these later snapshots do not "
                 f"verify and are trained again: {'; '.join(start.skipped)}"
             )
+        from workers.config import TrainConfig
         from workers.finetune import InitFrom
-        from workers.train import TrainConfig
 
         backend = self.backend
         config = TrainConfig.from_dict(start.config)

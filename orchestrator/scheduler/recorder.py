@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, Any
 from sqlalchemy import delete, func, insert, select
 from sqlalchemy.orm import Session
 
-from db import lease
+from db import lease, writes
 from db.errors import DatabaseError
 from db.lease import HEARTBEAT_EVERY_S, LeaseHeldError, LeaseLostError
 from db.models import (
@@ -46,22 +46,29 @@ from db.queries import (
     pending_requests,
 )
 from db.session import Database
-from orchestrator.additions import Budget, insert_evaluation_requests, insert_runs, mark_stop, resolve_run
-from orchestrator.scheduler.records import (
-    EvalCounts,
-    LoadedExperiment,
-    RecordedEvaluations,
-    RunStart,
-    StopRequest,
+from orchestrator.grid.additions import (
+    Budget,
+    insert_evaluation_requests,
+    insert_runs,
+    mark_stop,
+    resolve_run,
 )
-from orchestrator.scheduler.rows import (
+from orchestrator.grid.labels import configuration_labels
+from orchestrator.grid.spec import EvaluateSpec
+from orchestrator.scheduler.bulk_rows import (
     EvaluationKey,
     FinishedBatch,
     finite,
     newest_verified_snapshot,
     write_evaluations,
 )
-from orchestrator.spec import EvaluateSpec, configuration_labels
+from orchestrator.scheduler.outcomes import (
+    EvalCounts,
+    LoadedExperiment,
+    RecordedEvaluations,
+    RunStart,
+    StopRequest,
+)
 
 if TYPE_CHECKING:  # annotations only: the workers' modules import torch
     from workers.train import IterationResult, SnapshotRecord
@@ -96,18 +103,25 @@ class Recorder:
         """the protagonist snapshots this scheduler has reported to the event loop (to evaluate)"""
 
     @contextmanager
-    def _write(self) -> Iterator[Session]:
-        """One write transaction, refused unless this scheduler still holds the lease."""
+    def write(self) -> Iterator[Session]:
+        """One write transaction, refused (LeaseLostError, nothing written) unless this scheduler
+        still holds the lease (`db.writes.fenced`): every write of the scheduler and its hooks."""
         if self.lost is not None:
             raise self.lost
-        with self.db.session() as s:
-            if self.token is not None:
-                try:
-                    lease.confirm(s, self.experiment_id, self.token)
-                except LeaseLostError as exc:
-                    self.lost = exc
-                    raise
-            yield s
+        if self.token is None:
+            raise LeaseLostError(f"the scheduler of {self.name} holds no lease (not loaded, or stopped)")
+        try:
+            with writes.fenced(self.db, self.experiment_id, self.token) as s:
+                yield s
+        except LeaseLostError as exc:
+            self.lost = exc
+            raise
+
+    def confirm_lease(self) -> None:
+        """Confirm and renew the lease in a transaction of its own (before a write that goes through
+        another connection: Optuna's storage); LeaseLostError once it is lost."""
+        with self.write():
+            pass
 
     # --- the experiment -------------------------------------------------------------------------
     def load(self) -> LoadedExperiment:
@@ -125,7 +139,7 @@ class Recorder:
         raise AssertionError("unreachable")
 
     def _load(self) -> LoadedExperiment:
-        with self._write() as s:
+        with writes.unfenced(self.db, writes.Unfenced.TAKING_THE_LEASE) as s:
             exp = s.scalar(select(Experiment).where(Experiment.name == self.name))
             if exp is None:
                 raise RuntimeError(f"no experiment named {self.name!r}")
@@ -196,7 +210,7 @@ class Recorder:
 
     def heartbeat(self) -> None:
         """Renew the lease and the heartbeat `orch status` shows."""
-        with self._write() as s:
+        with self.write() as s:
             proc = s.get(SchedulerProcess, self._sched_id)
             if proc is not None:
                 proc.heartbeat_at = utcnow()
@@ -228,16 +242,18 @@ class Recorder:
             return set(s.scalars(select(Run.status).where(Run.experiment_id == self.experiment_id)))
 
     def finish(self, status: ExperimentStatus) -> None:
-        with self._write() as s:
+        with self.write() as s:
             exp = s.get(Experiment, self.experiment_id)
             assert exp is not None
             exp.status = status
         self.mark_stopped()
 
     def mark_stopped(self) -> None:
-        """Record that this scheduler stopped, and give the lease back."""
+        """Record that this scheduler stopped, and give the lease back (nothing once given back)."""
         self.stop_heartbeat()
-        with self._write() as s:
+        if self.token is None or self.lost is not None:
+            return
+        with self.write() as s:
             proc = s.get(SchedulerProcess, self._sched_id)
             if proc is not None:
                 proc.stopped_at = utcnow()
@@ -256,7 +272,7 @@ class Recorder:
         With `verify` (a store's: None when the object at a URI is sound, else why not), the last
         snapshot that verifies: newer ones are dropped (said in the run's error) and trained again.
         """
-        with self._write() as s:
+        with self.write() as s:
             run = s.get(Run, run_id)
             assert run is not None
             if run.status == RunStatus.CANCELLED:
@@ -312,7 +328,7 @@ class Recorder:
         Safe to repeat: an iteration's metrics replace the ones written before, and a snapshot already
         recorded (by a commit whose acknowledgement was lost) is not written again but is still
         returned, once per scheduler, so that it is evaluated."""
-        with self._write() as s:
+        with self.write() as s:
             run = s.get(Run, run_id)
             assert run is not None
             if node is not None:
@@ -389,14 +405,14 @@ class Recorder:
 
     def record_failure(self, run_id: int, message: str) -> int:
         """Keep the run's error; the attempts it has had."""
-        with self._write() as s:
+        with self.write() as s:
             run = s.get(Run, run_id)
             assert run is not None
             run.error = message[:2000]
             return run.attempts
 
     def end_run(self, run_id: int, status: RunStatus, *, error: str | None = None) -> None:
-        with self._write() as s:
+        with self.write() as s:
             run = s.get(Run, run_id)
             assert run is not None
             if status == RunStatus.FINISHED:
@@ -439,7 +455,7 @@ class Recorder:
         return [StopRequest(int(i), RunStatus(st), reason) for i, st, reason in rows]
 
     def add_runs(self, configs: Sequence[Mapping[str, object]]) -> list[int]:
-        with self._write() as s:
+        with self.write() as s:
             exp = s.get(Experiment, self.experiment_id)
             assert exp is not None
             return insert_runs(s, exp, [resolve_run(c, exp.source) for c in configs])
@@ -447,7 +463,7 @@ class Recorder:
     def request_evaluations(
         self, snapshot_ids: Sequence[int], target_names: Sequence[str], budget: Budget
     ) -> list[RequestedEvaluation]:
-        with self._write() as s:
+        with self.write() as s:
             exp = s.get(Experiment, self.experiment_id)
             assert exp is not None
             ids = insert_evaluation_requests(s, exp, snapshot_ids, target_names, budget)
@@ -455,7 +471,7 @@ class Recorder:
         return [r for r in self.new_requests(min(ids) - 1) if r.request_id in wanted] if ids else []
 
     def request_stop(self, run_id: int, status: str, reason: str | None) -> bool:
-        with self._write() as s:
+        with self.write() as s:
             run = s.get(Run, run_id)
             if run is None or run.experiment_id != self.experiment_id:
                 from orchestrator.errors import BadInputError
@@ -466,7 +482,7 @@ class Recorder:
     def stop_runs(self, run_ids: Sequence[int], status: RunStatus) -> None:
         """Mark unfinished runs among `run_ids` with `status` (their jobs were stopped)."""
         for run_id in run_ids:
-            with self._write() as s:
+            with self.write() as s:
                 run = s.get(Run, run_id)
                 if run is not None and run.status != RunStatus.FINISHED:
                     run.status = status
@@ -478,7 +494,7 @@ class Recorder:
         could not be loaded gets a `failed` evaluation with its error. Results for snapshots that are
         gone meanwhile are dropped. Safe to repeat (`rows.write_evaluations`): rows are written once,
         and reported once per scheduler."""
-        with self._write() as s:
+        with self.write() as s:
             recorded, keys = write_evaluations(s, self.name, batches, self._reported)
         self._reported |= keys  # only once committed: a call rolled back reports them when repeated
         return recorded

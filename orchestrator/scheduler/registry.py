@@ -14,8 +14,8 @@ from orchestrator.settings import Settings
 
 
 def hooks_for(db: Database, experiment_name: str) -> list[SchedulerHook]:
-    """The hooks for this experiment's scheduler: a study's tuner (orchestrator.tuning)."""
-    from orchestrator.tuning import tuner_for
+    """The hooks for this experiment's scheduler: a study's tuner (orchestrator.tune.tuner)."""
+    from orchestrator.tune.tuner import tuner_for
 
     return [hook for hook in (tuner_for(db, experiment_name),) if hook is not None]
 

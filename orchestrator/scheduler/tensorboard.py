@@ -1,6 +1,6 @@
 """TensorBoard event files of an experiment's runs, written by its scheduler as it records them.
 
-A by-product, never read back: the database is the record and the scheduler its only writer. Every
+A by-product, never read back: the database is the record, written under the scheduler's lease. Every
 scheduler runs a `TensorBoardHook` (`registry.standard_hooks`) over `<log dir>/tb/<experiment>/`, one
 folder per run named by its configuration label, seed and id (`ppo_clip=0.1_seed=0__run3`), so that
 `tensorboard --logdir orch-logs/tb` shows one curve per run:

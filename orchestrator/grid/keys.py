@@ -2,7 +2,7 @@
 
 `train:` keys are declared once, in `workers.config.TrainConfig`; `key_tables()` renders them, the
 evaluate keys and the env parameters as the Markdown tables the README shows (a test checks the two
-agree; `python -m orchestrator.grid_keys` prints them).
+agree; `python -m orchestrator.grid.keys` prints them).
 """
 
 from __future__ import annotations

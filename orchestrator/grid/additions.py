@@ -29,9 +29,10 @@ from db.models import (
 )
 from db.queries import get_experiment
 from db.session import Database
+from db.writes import Unfenced, unfenced
 from orchestrator.errors import BadInputError
-from orchestrator.init_from import ResolvedInit
-from orchestrator.spec import TRAIN_KEYS, RunSpec, cross_key_problems, recorded_config, run_key
+from orchestrator.grid.init_from import ResolvedInit
+from orchestrator.grid.spec import TRAIN_KEYS, RunSpec, cross_key_problems, recorded_config, run_key
 from workers import strict_yaml
 
 PURPOSE_RE = re.compile(r"[a-z][a-z0-9_-]{0,31}")
@@ -73,7 +74,7 @@ def _add_pending_runs(
 ) -> list[Run]:
     """Insert runs known not to be in `exp` yet, pending: the one way runs enter an experiment.
 
-    `inits`: the starting snapshot of each fine-tuned run, by run key (`orchestrator.init_from`).
+    `inits`: the starting snapshot of each fine-tuned run, by run key (`orchestrator.grid.init_from`).
     """
     inits = inits or {}
     rows = [
@@ -117,7 +118,7 @@ def add_runs(db: Database, experiment_name: str, configs: Sequence[Mapping[str, 
     config, so a config already there gives the existing run. A running scheduler picks new runs up
     within a heartbeat; otherwise `orch resume` trains them.
     """
-    with db.session() as s:
+    with unfenced(db, Unfenced.REQUEST) as s:
         exp = get_experiment(s, experiment_name)
         return insert_runs(s, exp, [resolve_run(c, exp.source) for c in configs])
 
@@ -238,7 +239,7 @@ def request_evaluations(
     (snapshot, target) requests are new.
     """
     budget = Budget(int(episodes), int(steps_per_seed), bool(deterministic), purpose)
-    with db.session() as s:
+    with unfenced(db, Unfenced.REQUEST) as s:
         exp = get_experiment(s, experiment_name)
         return len(insert_evaluation_requests(s, exp, snapshot_ids, target_names, budget))
 
@@ -269,5 +270,5 @@ def mark_stop(s: Session, run_id: int, status: str, reason: str | None) -> bool:
 def request_stop(db: Database, run_id: int, status: str = "pruned", reason: str | None = None) -> bool:
     """Stop a run: its scheduler kills its job at its next tick and marks it `status` (pruned by
     default) with `reason` as its error. False if the run had ended already."""
-    with db.session() as s:
+    with unfenced(db, Unfenced.REQUEST) as s:
         return mark_stop(s, run_id, status, reason)

@@ -21,10 +21,10 @@ from sqlalchemy import select
 from db.models import HELDOUT, PROTOCOL, VALIDATION, Evaluation, Run, Snapshot, TargetEnv
 from db.queries import get_experiment
 from db.session import Database
-from orchestrator.additions import Budget
-from orchestrator.selecting import RULE_TITLES, SelectionReport, build_selection, selection_rows
-from orchestrator.selecting_jobs import Budgets, buffers
-from orchestrator.spec import EvaluateSpec
+from orchestrator.grid.additions import Budget
+from orchestrator.grid.spec import EvaluateSpec
+from orchestrator.select.jobs import Budgets, buffers
+from orchestrator.select.numbers import RULE_TITLES, SelectionReport, build_selection, selection_rows
 
 BUDGET_KEY = re.compile(r"e(?P<episodes>\d+)-s(?P<steps>\d+)-(?P<mode>det|sto)")
 """evaluations.budget of a requested evaluation (`Budget.key`)"""

@@ -3,8 +3,10 @@
 The study lives in the experiment's database through Optuna's RDB storage (`optuna-dashboard
 ORCH_DB_URL` shows it). A tuning experiment evaluates every snapshot on the *validation* targets with
 the validation budget (that is its evaluation protocol); the held-out targets see only the snapshots
-chosen at the end. The `Tuner` is a scheduler hook: the scheduler calls it in its own process, so with
-SQLite the scheduler stays the only writer.
+chosen at the end. The `Tuner` is a scheduler hook: the scheduler calls it in its own process, and it
+writes only under the scheduler's lease: its rows through `ctl.write()` and `ctl.add_runs`, the
+study's through a storage that confirms the lease before each write (`fenced_storage_for`). So a
+tuner whose scheduler lost the experiment to another one writes nothing.
 
 Ask-and-tell: the tuner asks the study for a trial, adds its configuration as a run (`add_runs`),
 reports each snapshot's validation return as the trial's intermediate value at step = iteration,
@@ -29,13 +31,14 @@ from sqlalchemy import select
 from db.models import HELDOUT, PROTOCOL, Experiment, Run, RunStatus, TuningStudy, TuningTrial, utcnow
 from db.selection import SnapshotReturns, run_snapshot_returns
 from db.session import Database
+from db.writes import Unfenced, unfenced
 from orchestrator.errors import SpecError
-from orchestrator.grid_keys import GridLimits
+from orchestrator.grid.keys import GridLimits
+from orchestrator.grid.spec import EvaluateSpec, GridSpec, run_key
 from orchestrator.scheduler.hooks import BaseHook
-from orchestrator.selection import choose, validation_score
-from orchestrator.spec import EvaluateSpec, GridSpec, run_key
-from orchestrator.study_storage import import_optuna, storage_for
-from orchestrator.tune_spec import MAX_SEED, CategoricalParam, FloatParam, IntParam, TuneSpec, parse_tune
+from orchestrator.select.rules import choose, validation_score
+from orchestrator.tune.spec import MAX_SEED, CategoricalParam, FloatParam, IntParam, TuneSpec, parse_tune
+from orchestrator.tune.storage import fenced_storage_for, import_optuna, storage_for
 
 log = logging.getLogger("orch.tuning")
 
@@ -207,7 +210,7 @@ def record_tune(db: Database, spec: TuneSpec) -> TuneOutcome:
         description=spec.description,
     )
     outcome = record_grid(db, grid, study=True)
-    with db.session() as s:
+    with unfenced(db, Unfenced.FIRST_ROWS) as s:
         exp_id = s.scalar(select(Experiment.id).where(Experiment.name == spec.name))
         assert exp_id is not None
         if s.get(TuningStudy, exp_id) is None:
@@ -255,7 +258,8 @@ class Tuner(BaseHook):
         self.db = db
         self.name = experiment
         self.spec = spec
-        self.storage = storage_for(db.url)
+        self.storage = fenced_storage_for(db.url)
+        """Optuna's storage; once the scheduler starts, every write to it confirms the lease first"""
         self.study = open_study(spec, self.storage)
         self.study_id = self.storage.get_study_id_from_name(spec.name)
         with db.session() as s:
@@ -278,6 +282,7 @@ class Tuner(BaseHook):
     # storage is several round trips) run once per pass however many results came in, and never hold
     # up a job's start.
     def on_start(self, ctl: Any) -> None:
+        self.storage.guard = ctl.confirm_lease
         self._requested_heldout = False
         self._run_of = self._read_mapping()
         self.sync(ctl)
@@ -410,7 +415,7 @@ class Tuner(BaseHook):
             run_id = s.scalar(select(Run.id).where(Run.experiment_id == self.experiment_id, Run.key == key))
         if run_id is None:
             run_id = ctl.add_runs([config])[0]
-        with self.db.session() as s:
+        with ctl.write() as s:
             if s.get(TuningTrial, (self.experiment_id, number)) is None:
                 s.add(TuningTrial(experiment_id=self.experiment_id, trial_number=number, run_id=int(run_id)))
         self._mapping()[number] = int(run_id)
@@ -427,7 +432,7 @@ class Tuner(BaseHook):
         complete = [t for t in trials if t.state == optuna.trial.TrialState.COMPLETE]
         if not complete:
             log.warning("study %s: no trial completed (all pruned or failed); nothing to choose", self.name)
-            self._mark_finished(None, None)
+            self._mark_finished(ctl, None, None)
             return
         best = max(complete, key=lambda t: (t.value, -t.number))
         best_run = mapping[best.number]
@@ -462,10 +467,10 @@ class Tuner(BaseHook):
                 self._requested_heldout = True
                 log.info("study %s: %d chosen snapshots go to the held-out targets", self.name, len(missing))
             return
-        self._mark_finished(best_run, int(best.user_attrs.get("best_iteration", -1)))
+        self._mark_finished(ctl, best_run, int(best.user_attrs.get("best_iteration", -1)))
 
-    def _mark_finished(self, run_id: int | None, iteration: int | None) -> None:
-        with self.db.session() as s:
+    def _mark_finished(self, ctl: Any, run_id: int | None, iteration: int | None) -> None:
+        with ctl.write() as s:
             row = s.get(TuningStudy, self.experiment_id)
             assert row is not None
             row.chosen_run_id = run_id

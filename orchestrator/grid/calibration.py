@@ -300,7 +300,8 @@ def measure_training(config: Mapping[str, Any], train_cpus: int) -> tuple[list[f
     training job of `config`'s layout: one iteration untimed, then timed ones for `CALIBRATION_S` or
     one at least; then the job built once more, timed (its envs, their processes, the networks), as
     a worker of the pool builds each next run."""
-    from workers.train import TrainConfig, Trainer
+    from workers.config import TrainConfig
+    from workers.train import Trainer
 
     train_config = TrainConfig.from_dict(calibration_config(config, 1 + MAX_TIMED_ITERATIONS))
     steps = train_config.iteration_timesteps

@@ -12,9 +12,9 @@ from sqlalchemy import insert, select
 from sqlalchemy.orm import Session
 
 from db.models import PROTOCOL, Episode, Evaluation, EvaluationStatus, Role, Snapshot
-from orchestrator.additions import Budget
+from orchestrator.grid.additions import Budget
 from orchestrator.scheduler.hooks import EvaluationRecord, IterationRecord
-from orchestrator.scheduler.records import RecordedEvaluations
+from orchestrator.scheduler.outcomes import RecordedEvaluations
 
 if TYPE_CHECKING:  # annotations only: the workers' modules import torch
     from workers.evaluate import SnapshotEvaluation

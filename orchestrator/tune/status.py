@@ -10,9 +10,9 @@ from sqlalchemy import select
 
 from db.models import Experiment, ExperimentStatus, Run, RunStatus, TuningStudy, TuningTrial
 from db.session import Database
-from orchestrator.grid_keys import GridLimits
-from orchestrator.study_storage import import_optuna, storage_for
-from orchestrator.tune_spec import param_label, parse_tune
+from orchestrator.grid.keys import GridLimits
+from orchestrator.tune.spec import param_label, parse_tune
+from orchestrator.tune.storage import import_optuna, storage_for
 
 if TYPE_CHECKING:
     from db.selection import SnapshotReturns

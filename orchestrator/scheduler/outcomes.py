@@ -6,8 +6,8 @@ from dataclasses import dataclass
 
 from db.models import RunStatus
 from db.queries import RequestedEvaluation
+from orchestrator.grid.spec import EvaluateSpec
 from orchestrator.scheduler.hooks import EvaluationRecord
-from orchestrator.spec import EvaluateSpec
 
 
 @dataclass(frozen=True)

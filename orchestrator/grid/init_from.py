@@ -26,7 +26,7 @@ from sqlalchemy.orm import Session
 
 from db.models import PROTOCOL, Evaluation, Experiment, Role, Run, Snapshot, TargetEnv
 from orchestrator.errors import SpecError
-from orchestrator.labels import configuration_labels
+from orchestrator.grid.labels import configuration_labels
 from workers import strict_yaml
 from workers.config import grid_keys, with_added_defaults
 

@@ -20,11 +20,12 @@ from db.models import HELDOUT, PROTOCOL, VALIDATION, Evaluation, EvaluationStatu
 from db.queries import get_experiment
 from db.selection import SelectionBuffer, selection_buffer
 from db.session import Database
+from db.writes import Unfenced, unfenced
 from orchestrator.errors import BadInputError, OrchError
 from orchestrator.experiments import Budget, request_evaluations
-from orchestrator.selecting import SelectionReport
+from orchestrator.grid.spec import EvaluateSpec
+from orchestrator.select.numbers import SelectionReport
 from orchestrator.settings import Settings
-from orchestrator.spec import EvaluateSpec
 
 POLL_S = 1.0
 
@@ -112,7 +113,7 @@ def retry_recovered(
     from db.store import SnapshotStore
 
     store = SnapshotStore(store_url)
-    with database.session() as s:
+    with database.session() as s:  # a read
         exp = get_experiment(s, experiment)
         rows = s.execute(
             select(Evaluation.id, Snapshot.uri)
@@ -127,7 +128,7 @@ def retry_recovered(
         ).all()
     sound = [int(eid) for eid, uri in rows if store.verify(uri) is None]
     if sound:
-        with database.session() as s:
+        with unfenced(database, Unfenced.REQUEST) as s:
             s.execute(delete(Evaluation).where(Evaluation.id.in_(sound)))
     return len(sound)
 
@@ -297,7 +298,7 @@ def check_selection(
 ) -> tuple[tuple[str, ...], tuple[str, ...]]:
     """The canonical validation and held-out target names; BadInputError for a bad rule, a target
     that does not parse, or a validation target that is also held out."""
-    from orchestrator.selection import BY
+    from orchestrator.select.rules import BY
 
     if by not in BY:
         raise BadInputError(f"--by must be one of {', '.join(BY)} (got {by!r})")
@@ -330,7 +331,7 @@ def run_selection(
     protocol (by its scheduler, here if none runs), then the picks. `warn` is told, before the
     evaluations, when the experiment is still training."""
     from db.queries import experiment_summaries
-    from orchestrator.selecting import build_selection
+    from orchestrator.select.numbers import build_selection
 
     with database.session() as s:
         names = [x.name for x in experiment_summaries(s)]

@@ -31,9 +31,8 @@ from pathlib import Path
 from typing import Any
 
 from orchestrator.errors import SpecError
-from orchestrator.grid_keys import EVALUATE_KEYS, GridLimits
-from orchestrator.spec import (
-    ALGORITHMS,
+from orchestrator.grid.keys import EVALUATE_KEYS, GridLimits
+from orchestrator.grid.spec import (
     NAME_RE,
     TRAIN_KEYS,
     EvaluateSpec,
@@ -46,7 +45,13 @@ from orchestrator.spec import (
     recorded_config,
 )
 from workers import strict_yaml
-from workers.config import MAX_ITERATIONS, cross_key_problems, iteration_timesteps_of, iterations_of
+from workers.config import (
+    ALGORITHMS,
+    MAX_ITERATIONS,
+    cross_key_problems,
+    iteration_timesteps_of,
+    iterations_of,
+)
 
 
 def _integer(lo: int | None = None, hi: int | None = None, why: str = "") -> Any:

@@ -18,9 +18,9 @@ from db.models import HELDOUT, Experiment, TuningStudy, TuningTrial
 from db.selection import run_snapshot_returns
 from db.session import Database
 from orchestrator.analysis import Correlation, rank_correlation
-from orchestrator.grid_keys import GridLimits
-from orchestrator.tune_spec import param_label, parse_tune
-from orchestrator.tuning_status import chosen_snapshots
+from orchestrator.grid.keys import GridLimits
+from orchestrator.tune.spec import param_label, parse_tune
+from orchestrator.tune.status import chosen_snapshots
 
 TEMPLATE = "plotly_white"
 STATE_COLORS = {"COMPLETE": "#2c6fbb", "PRUNED": "#e08a00", "FAIL": "#b22", "RUNNING": "#999"}
@@ -86,7 +86,7 @@ def study_data(db: Database, experiment: str) -> StudyData | None:
             ).all()
         )
     spec = parse_tune(study_row.spec_yaml, f"<study {experiment}>", limits=GridLimits.none())
-    from orchestrator.study_storage import import_optuna, storage_for
+    from orchestrator.tune.storage import import_optuna, storage_for
 
     optuna = import_optuna()
     study = optuna.load_study(study_name=spec.name, storage=storage_for(db.url))

@@ -14,12 +14,10 @@ from pathlib import Path
 from typing import Any
 
 from orchestrator.errors import SpecError
-from orchestrator.grid_keys import EVALUATE_KEYS, GridLimits
-from orchestrator.init_from import InitRef, parse_init_from
-from orchestrator.labels import configuration_key, configuration_labels  # noqa: F401 (re-exported)
+from orchestrator.grid.init_from import InitRef, parse_init_from
+from orchestrator.grid.keys import EVALUATE_KEYS, GridLimits
 from workers import strict_yaml
-from workers.config import (  # noqa: F401 (ALGORITHMS re-exported)
-    ALGORITHMS,
+from workers.config import (
     KeySpec,
     TrainConfig,
     adversary_timesteps_of,
@@ -33,7 +31,7 @@ from workers.config import (  # noqa: F401 (ALGORITHMS re-exported)
 
 NAME_RE = re.compile(r"[A-Za-z0-9_-]{1,128}")
 """experiment and group names (matched whole: `fullmatch`)"""
-BUILTIN_TARGET_SETS = Path(__file__).resolve().parent.parent / "configs" / "targets"
+BUILTIN_TARGET_SETS = Path(__file__).resolve().parents[2] / "configs" / "targets"
 
 TRAIN_KEYS: dict[str, KeySpec] = grid_keys()
 """the grid's `train:` keys, as `workers.config.TrainConfig` declares them"""
@@ -48,7 +46,7 @@ class RunSpec:  # not slotted: caches its iteration count
     key: str
     config: dict[str, Any]
     init_from: InitRef | None = None
-    """where the run starts (`orchestrator.init_from`); None: from scratch. The config holds it too
+    """where the run starts (`orchestrator.grid.init_from`); None: from scratch. The config holds it too
     (`config["init_from"]`), so a fine-tuned run and its from-scratch twin are two runs"""
 
     @property

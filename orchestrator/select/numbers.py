@@ -15,8 +15,8 @@ import numpy as np
 
 from db.selection import SelectionBuffer, SnapshotReturns
 from orchestrator.analysis import Correlation, rank_correlation
-from orchestrator.selection import RULES, SnapshotPicks, choose, pick_snapshots, validation_score
-from orchestrator.spec import configuration_key, configuration_labels
+from orchestrator.grid.labels import configuration_key, configuration_labels
+from orchestrator.select.rules import RULES, SnapshotPicks, choose, pick_snapshots, validation_score
 
 MEAN = "mean"
 """the row of the mean over the held-out targets"""

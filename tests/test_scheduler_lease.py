@@ -207,3 +207,32 @@ def test_a_scheduler_is_dead_when_its_process_is_here_and_when_its_lease_expired
     here = socket.gethostname()
     assert info(3600, host=here, pid=os.getpid()).alive  # its process runs: a stopped clock is no death
     assert not info(0.0, host=here, pid=gone.pid).alive
+
+
+def test_a_detached_scheduler_starts_ray_without_walking_its_exiting_parents(
+    db: Database, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`orch submit` returns once its detached scheduler holds the lease, before that scheduler calls
+    `ray.init`, whose `uv run` detection walks the parent processes: with the parent gone it raised
+    psutil.NoSuchProcess. The detached scheduler starts with that detection off."""
+    from orchestrator.scheduler import daemon
+    from orchestrator.settings import Settings
+
+    seen: dict[str, str] = {}
+
+    class Finished:
+        pid = 0
+
+        def __init__(self, *args: object, env: dict[str, str], **kwargs: object) -> None:
+            seen.update(env)
+
+        def poll(self) -> int:
+            return 0  # nothing to do: spawn_detached returns at once
+
+    monkeypatch.delenv(daemon.UV_HOOK_ENV, raising=False)
+    monkeypatch.setattr(daemon.subprocess, "Popen", Finished)
+    daemon.spawn_detached(Settings.resolve(), "leased")
+    assert seen[daemon.UV_HOOK_ENV] == "0"
+    monkeypatch.setenv(daemon.UV_HOOK_ENV, "1")  # a user's own choice is kept
+    daemon.spawn_detached(Settings.resolve(), "leased")
+    assert seen[daemon.UV_HOOK_ENV] == "1"

@@ -34,6 +34,10 @@ def log_file_for(settings: Settings, experiment: str) -> Path:
     return settings.log_dir / f"{experiment}-{stamp}.log"
 
 
+UV_HOOK_ENV = "RAY_ENABLE_UV_RUN_RUNTIME_ENV"
+"""Ray's switch for propagating a `uv run` environment to workers (off for a detached scheduler)"""
+
+
 def spawn_detached(settings: Settings, experiment: str, *, train_cpus: int = 1) -> Path:
     """Start a scheduler that outlives this terminal; its output goes to a log file.
 
@@ -42,6 +46,9 @@ def spawn_detached(settings: Settings, experiment: str, *, train_cpus: int = 1) 
     """
     log_path = log_file_for(settings, experiment)
     env = dict(os.environ, ORCH_DB_URL=settings.db_url, ORCH_STORE_URL=settings.store_url)
+    # The scheduler outlives the command that starts it. Ray's `uv run` detection in `ray.init` walks
+    # the driver's parent processes and fails (psutil.NoSuchProcess) when a parent exits meanwhile.
+    env.setdefault(UV_HOOK_ENV, "0")
     if settings.ray_address:
         env["RAY_ADDRESS"] = settings.ray_address
     with open(log_path, "ab") as out:

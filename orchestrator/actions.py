@@ -271,30 +271,16 @@ def refuse_if_running(database: Database, name: str) -> None:
 
 def live_scheduler(database: Database, name: str) -> Any:
     """The experiment's scheduler if it is alive (its `SchedulerInfo`), else None."""
+    from db.lease import process_alive
     from db.queries import experiment_summaries
 
     with database.session() as s:
         sched = experiment_summaries(s, name)[0].scheduler
     if sched is None or not sched.alive:
         return None
-    if sched.host == socket.gethostname() and not pid_alive(sched.pid):
+    if sched.host == socket.gethostname() and not process_alive(sched.pid):
         return None
     return sched
-
-
-def pid_alive(pid: int) -> bool:
-    """Whether process `pid` runs on this host (a zombie nobody has reaped does not)."""
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    try:
-        with open(f"/proc/{pid}/stat") as f:
-            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
-    except (FileNotFoundError, IndexError):
-        return True
 
 
 def start_scheduler(

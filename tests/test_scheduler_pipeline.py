@@ -91,6 +91,16 @@ class FakeBackend:
     def kill(self, actor: FakeActor) -> None:
         actor.killed = True
 
+    # no pool: a finished run's actor is stopped, as a failed one is
+    def release(self, actor: FakeActor) -> None:
+        self.kill(actor)
+
+    def idle_trainers(self) -> int:
+        return 0
+
+    def retire_idle(self, count: int | None = None, *, idle_for_s: float = 0.0) -> int:
+        return 0
+
 
 class Quiet:
     def __getattr__(self, name: str) -> Any:

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from factories import Quiet
 from sqlalchemy import text
 
 from db.session import Database
@@ -42,11 +43,6 @@ evaluate:
   steps_per_seed: 10
   targets: {targets}
 """
-
-
-class Quiet:
-    def __getattr__(self, name: str) -> Any:
-        return lambda *args, **kwargs: None
 
 
 def grid(workdir: Path, seeds: list[int], targets: str = "[hopper]") -> tuple[Database, Settings]:

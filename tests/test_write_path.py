@@ -10,6 +10,7 @@ from typing import Any
 
 import optuna
 import pytest
+from factories import Quiet
 from sqlalchemy import text
 
 from db import writes
@@ -134,9 +135,6 @@ def test_the_same_tuner_with_its_lease_writes(workdir: Path) -> None:
 class Writer(BaseHook):
     """A hook that writes a note of its own at every tick."""
 
-    def __init__(self) -> None:
-        self.error: Exception | None = None
-
     def on_tick(self, ctl: Any) -> None:
         from db.models import Experiment, Note
         from db.queries import get_experiment
@@ -180,7 +178,7 @@ def test_a_scheduler_that_lost_its_lease_stops_and_its_hooks_write_nothing(workd
     db = Database(settings.db_url)
     record_grid(db, load_grid(workdir / "grid.yaml"))
     backend = InProcessBackend(trainer_factory=TakeOverAtFirstIteration(db))
-    scheduler = Scheduler(db, settings, "plain", display=_Quiet(), backend=backend, hooks=[Writer()])
+    scheduler = Scheduler(db, settings, "plain", display=Quiet(), backend=backend, hooks=[Writer()])
     with pytest.raises(LeaseLostError):
         scheduler.run()
     # the hook's notes before the take-over landed; none after it, nor the iteration's metrics
@@ -189,11 +187,6 @@ def test_a_scheduler_that_lost_its_lease_stops_and_its_hooks_write_nothing(workd
     with pytest.raises(LeaseLostError):
         scheduler.control.confirm_lease()
     assert rows(db, "SELECT count(*) FROM notes")[0][0] == notes
-
-
-class _Quiet:
-    def __getattr__(self, name: str) -> Any:
-        return lambda *args, **kwargs: None
 
 
 # --- a command's own lease --------------------------------------------------------------------------

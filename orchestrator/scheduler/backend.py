@@ -392,24 +392,3 @@ def _ray_remote_classes(train_cpus: int, eval_cpus: int) -> tuple[Any, Any]:
 
     eval_fn = ray.remote(num_cpus=eval_cpus, max_retries=2)(evaluate)
     return actor_cls, eval_fn
-
-
-def release_trainer(backend: Backend, trainer: TrainerHandle) -> None:
-    """`backend.release(trainer)`; a backend without a pool (a test's partial fake) kills it."""
-    release = getattr(backend, "release", None)
-    if release is None:
-        backend.kill(trainer)
-    else:
-        release(trainer)
-
-
-def idle_trainers(backend: Backend) -> int:
-    """`backend.idle_trainers()`; none for a backend without a pool."""
-    count = getattr(backend, "idle_trainers", None)
-    return 0 if count is None else int(count())
-
-
-def retire_idle(backend: Backend, count: int | None = None, *, idle_for_s: float = 0.0) -> int:
-    """`backend.retire_idle(...)`; nothing for a backend without a pool."""
-    retire = getattr(backend, "retire_idle", None)
-    return 0 if retire is None else int(retire(count, idle_for_s=idle_for_s))

@@ -32,9 +32,6 @@ from orchestrator.scheduler.backend import (
     LivenessWatch,
     RayBackend,
     TrainerHandle,
-    idle_trainers,
-    release_trainer,
-    retire_idle,
 )
 from orchestrator.scheduler.bulk_rows import FinishedBatch, iteration_records
 from orchestrator.scheduler.control import Control
@@ -268,7 +265,7 @@ class Scheduler:
             evaluating=len(self.evaluating),
             pending_runs=len(self.pending_runs),
             eval_batches=eval_batches,
-            idle_trainers=idle_trainers(self.backend),
+            idle_trainers=self.backend.idle_trainers(),
         )
         started = 0
         while started < plan.train and self.pending_runs:
@@ -280,14 +277,14 @@ class Scheduler:
             evaluating=len(self.evaluating),
             pending_runs=0,
             eval_batches=eval_batches,
-            idle_trainers=idle_trainers(self.backend),
+            idle_trainers=self.backend.idle_trainers(),
         )
         if plan.retire:
-            retire_idle(self.backend, plan.retire)
+            self.backend.retire_idle(plan.retire)
         for _ in range(plan.evaluate):
             self._submit_eval()
         if not self.pending_runs:
-            retire_idle(self.backend, idle_for_s=IDLE_TRAINER_S)
+            self.backend.retire_idle(idle_for_s=IDLE_TRAINER_S)
 
     # --- training -------------------------------------------------------------------------------
     def _start_run(self, run_id: int) -> bool:
@@ -384,7 +381,7 @@ class Scheduler:
         """Record the run's end; its actor goes back to the pool when the run finished with nothing
         queued on it, else it is killed (`kill=False`: the caller has)."""
         if kill and status == RunStatus.FINISHED and job.ahead is None:
-            release_trainer(self.backend, job.actor)
+            self.backend.release(job.actor)
         elif kill:
             self.backend.kill(job.actor)
         self.recorder.end_run(job.run_id, status)

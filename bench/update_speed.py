@@ -41,10 +41,12 @@ from bench.common import machine, table
 from workers.algos import ppo
 from workers.algos.common import ADAM_BETAS, ADAM_EPS
 from workers.algos.networks import Critic, GaussianPolicy
+from workers.algos.update import UpdateSettings
 from workers.fastenv import THREADS_ENV_VAR
 
 N, OBS, ACT, EPOCHS, MINIBATCH = 32768, 11, 3, 10, 1024
 CLIP, ENTROPY_COEF, VF_COEF = 0.2, 0.0, 1.0
+SETTINGS = UpdateSettings(CLIP, EPOCHS, MINIBATCH, ENTROPY_COEF, VF_COEF)
 
 
 def setup(seed: int):
@@ -68,7 +70,7 @@ def setup(seed: int):
 def run(variant: str, start, seed: int) -> tuple[float, list[torch.Tensor]]:
     policy, critic, optimizer, batch = copy.deepcopy(start)
     generator = torch.Generator().manual_seed(seed)
-    args = (policy, critic, optimizer, batch, CLIP, EPOCHS, MINIBATCH, ENTROPY_COEF, VF_COEF)
+    args = (policy, critic, optimizer, batch, SETTINGS)
     backend = "autograd" if variant == "autograd" else "manual"
     threads = "2" if variant == "fused_2thr" else "1"
     with mock.patch.dict(os.environ, {THREADS_ENV_VAR: threads}):

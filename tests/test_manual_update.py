@@ -15,10 +15,11 @@ import torch
 from torch import nn
 
 from workers.algos import manual_update, ppo, update_parallel
+from workers.algos.batch import UpdatePlan
 from workers.algos.common import ADAM_BETAS, ADAM_EPS
 from workers.algos.losses import policy_loss
 from workers.algos.networks import Critic, GaussianPolicy
-from workers.algos.update import resolve_backend
+from workers.algos.update import UpdateSettings, resolve_backend
 from workers.snapshot import load_optimizer_state, optimizer_state
 
 OBS, ACT = 11, 3
@@ -68,9 +69,9 @@ def update(policy, critic, optimizer, batch, *, manual: bool, monkeypatch, seed:
         critic,
         optimizer,
         batch,
+        UpdateSettings(**args),
         generator=torch.Generator().manual_seed(seed),
         backend=backend,
-        **args,
     )
 
 
@@ -264,7 +265,7 @@ def test_two_threads_are_bit_identical_to_one() -> None:
         orders = [torch.randperm(700, generator=torch.Generator().manual_seed(k)) for k in range(3)]
         minibatches = [slice(s, s + 128) for s in range(0, 700 - 127, 128)]
         totals = epochs(
-            policy, value, optimizer, batch, batch.advantages, orders, minibatches, 0.2, 0.01, 0.5
+            policy, value, optimizer, UpdatePlan(batch, batch.advantages, orders, minibatches, 0.2, 0.01, 0.5)
         )
         outcomes.append(outcome(policy, value, optimizer, totals))
     assert_bit_identical(*outcomes)
@@ -324,7 +325,7 @@ def test_the_critic_in_an_env_process_is_bit_identical(
             calls = 2 if with_state else 1  # the second starts from moments the first left
             for k in range(calls):
                 metrics = ppo.ppo_update(
-                    policy, value, optimizer, batch, 0.2, 3, 128, 0.01, 0.5,
+                    policy, value, optimizer, batch, UpdateSettings(0.2, 3, 128, 0.01, 0.5),
                     generator=torch.Generator().manual_seed(k), executor=executor,
                 )  # fmt: skip
             if executor is not None:
@@ -345,7 +346,9 @@ def test_a_critic_failing_in_the_env_process_reaches_the_caller(monkeypatch: pyt
         policy, value, optimizer = learner(9)
         batch = batch_for(policy, 128, 2)
         with pytest.raises(EnvProcessError, match="critic step failed"):
-            ppo.ppo_update(policy, value, optimizer, batch, 0.2, 1, 64, 0.0, 1.0, executor=vec.executor)
+            ppo.ppo_update(
+                policy, value, optimizer, batch, UpdateSettings(0.2, 1, 64, 0.0, 1.0), executor=vec.executor
+            )
         vec.reset()  # the envs take commands again
 
 
@@ -359,8 +362,8 @@ def test_an_error_on_the_helper_thread_reaches_the_caller(monkeypatch: pytest.Mo
     batch = batch_for(policy, 256, 2)
     with pytest.raises(RuntimeError, match="critic step failed"):
         update_parallel.epochs_with_critic_on_thread(
-            policy, value, optimizer, batch, batch.advantages, [torch.randperm(256)], [slice(0, 128)],
-            0.2, 0.0, 1.0,
+            policy, value, optimizer,
+            UpdatePlan(batch, batch.advantages, [torch.randperm(256)], [slice(0, 128)], 0.2, 0.0, 1.0),
         )  # fmt: skip
     # nothing written back: parameters and optimizer as they were
     assert all(torch.equal(p, b) for p, b in zip(params_of(policy, value), before, strict=True))
@@ -540,7 +543,7 @@ def test_an_unknown_backend_is_refused() -> None:
     policy, value, optimizer = learner(1)
     batch = batch_for(policy, 64, 1)
     with pytest.raises(ValueError, match="backend must be one of auto, autograd, manual"):
-        ppo.ppo_update(policy, value, optimizer, batch, 0.2, 1, 64, 0.0, 1.0, backend="fused")
+        ppo.ppo_update(policy, value, optimizer, batch, UpdateSettings(0.2, 1, 64, 0.0, 1.0), backend="fused")
 
 
 def batch_for_dims(obs_dim: int, act_dim: int) -> ppo.PPOBatch:

@@ -13,6 +13,7 @@ from db.store import SnapshotStore
 from workers.algos.critics import ADVERSARY, PROTAGONIST, critics_of, trained_critic
 from workers.algos.ppo import PPOBatch, ppo_update
 from workers.algos.rarl import RARL, PhaseIteration, load_adversary, summarize_phase
+from workers.algos.update import UpdateSettings
 from workers.config import RARL_ALGORITHMS, TrainConfig
 from workers.snapshot import load_policy
 from workers.train import Trainer, train
@@ -272,11 +273,7 @@ def test_resume_restores_both_policies_critics_optimisers_and_curriculum(
                     algo.critics.get(ADVERSARY),
                     algo.optimizers[ADVERSARY],
                     batch,
-                    0.2,
-                    2,
-                    8,
-                    0.0,
-                    1.0,
+                    UpdateSettings(0.2, 2, 8, 0.0, 1.0),
                     generator=algo.generator,
                 )
             assert_same_state(uninterrupted, resumed)

@@ -18,6 +18,7 @@ from workers.algos.ppo import (
     make_ppo_batch,
     ppo_update,
 )
+from workers.algos.update import UpdateSettings
 from workers.config import TrainConfig
 from workers.envs import make
 from workers.sampling import VecEnv
@@ -211,7 +212,11 @@ def fresh_learner(seed: int = 0):
 def test_ppo_update_minibatch_count(n: int, minibatch_size: int, epochs: int, steps: int) -> None:
     policy, critic, optimizer = fresh_learner()
     metrics = ppo_update(
-        policy, critic, optimizer, synthetic_batch(0, n), 0.2, epochs, minibatch_size, 0.0, 1.0
+        policy,
+        critic,
+        optimizer,
+        synthetic_batch(0, n),
+        UpdateSettings(0.2, epochs, minibatch_size, 0.0, 1.0),
     )
     assert {s["step"].item() for s in optimizer.state.values()} == {steps}
     assert {"policy_loss", "value_loss", "entropy", "approx_kl", "clip_fraction"} <= metrics.keys()
@@ -224,7 +229,12 @@ def test_ppo_update_standardises_advantages() -> None:
     for b in (batch, scaled):
         policy, critic, optimizer = fresh_learner()
         ppo_update(
-            policy, critic, optimizer, b, 0.2, 2, 32, 0.0, 1.0, generator=torch.Generator().manual_seed(0)
+            policy,
+            critic,
+            optimizer,
+            b,
+            UpdateSettings(0.2, 2, 32, 0.0, 1.0),
+            generator=torch.Generator().manual_seed(0),
         )
         results.append(torch.cat([p.detach().flatten() for p in policy.parameters()]))
     torch.testing.assert_close(results[0], results[1], rtol=1e-4, atol=1e-6)
@@ -345,11 +355,7 @@ def test_resume_restores_the_training_state_exactly(store_url: str) -> None:
                     algo.critic,
                     algo.optimizer,
                     batch,
-                    0.2,
-                    3,
-                    32,
-                    0.01,
-                    1.0,
+                    UpdateSettings(0.2, 3, 32, 0.01, 1.0),
                     generator=algo.generator,
                 )
             assert_same_state(uninterrupted, resumed)

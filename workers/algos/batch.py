@@ -1,7 +1,10 @@
-"""The samples a PPO update learns from: one iteration's rollout, flattened."""
+"""The samples a PPO update learns from (one iteration's rollout, flattened), and the plan of the
+update's steps over them."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import NamedTuple
 
 import torch
@@ -20,3 +23,25 @@ class PPOBatch(NamedTuple):
     """[B] GAE advantages, not yet standardised."""
     returns: torch.Tensor
     """[B] value targets."""
+
+
+@dataclass(frozen=True, slots=True)
+class UpdatePlan:
+    """One update's inputs as `workers.algos.update.plan_update` draws them up before the first step:
+    what each backend (`update.autograd_epochs`, `manual_update.ManualRun`, `update_parallel`) runs."""
+
+    batch: PPOBatch
+    advantages: torch.Tensor
+    """[B] the batch's advantages, standardised over the batch."""
+    orders: Sequence[torch.Tensor]
+    """One permutation of range(B) per epoch."""
+    minibatches: Sequence[slice]
+    """Slices of one common length m of each epoch's shuffled batch."""
+    clip: float
+    entropy_coef: float
+    vf_coef: float
+
+    @property
+    def steps(self) -> int:
+        """Gradient steps: epochs x minibatches."""
+        return len(self.orders) * len(self.minibatches)

@@ -35,7 +35,7 @@ from typing import cast
 import torch
 from torch import nn
 
-from workers.algos.batch import PPOBatch
+from workers.algos.batch import PPOBatch, UpdatePlan
 from workers.algos.flat_buffers import FlatAdam, ShuffledBatch, Workspace, first_linear, scalar
 from workers.algos.networks import Critic, GaussianPolicy
 from workers.algos.policy_spec import Supports, UnsupportedPolicyError
@@ -356,12 +356,12 @@ def critic_epochs(
 class ManualRun:
     """One update by the hand-written steps, for a case `supports` accepts.
 
-    Built from what `autograd_epochs` takes (`advantages` [B] already standardised; each order a
-    permutation of range(B), each minibatch a slice of it of one common length m). `policy_epochs()`
-    runs the policy's steps, and the critic's interleaved with them unless `critic_apart`: then
-    `critic_epochs()` runs the critic's, on its own workspace and shuffled copies, wherever the
-    caller likes (another thread) at the same time. `finish()` copies parameters and Adam state back
-    into the networks and the optimizer, and returns the sums over the steps of the per-step metrics.
+    Built from the `UpdatePlan` that `autograd_epochs` takes (its minibatches of one common length
+    m). `policy_epochs()` runs the policy's steps, and the critic's interleaved with them unless
+    `critic_apart`: then `critic_epochs()` runs the critic's, on its own workspace and shuffled
+    copies, wherever the caller likes (another thread) at the same time. `finish()` copies parameters
+    and Adam state back into the networks and the optimizer, and returns the sums over the steps of
+    the per-step metrics.
     """
 
     def __init__(
@@ -369,19 +369,13 @@ class ManualRun:
         policy: GaussianPolicy,
         critic: Critic | None,
         optimizer: torch.optim.Adam,
-        batch: PPOBatch,
-        advantages: torch.Tensor,
-        orders: Sequence[torch.Tensor],
-        minibatches: Sequence[slice],
-        clip: float,
-        entropy_coef: float,
-        vf_coef: float,
+        plan: UpdatePlan,
         *,
         critic_apart: bool = False,
     ) -> None:
-        self.optimizer, self.batch, self.clip = optimizer, batch, clip
-        self.orders, self.minibatches = orders, minibatches
-        self.steps = len(orders) * len(minibatches)
+        self.optimizer, self.plan = optimizer, plan
+        self.steps = plan.steps
+        minibatches = plan.minibatches
         rows = minibatches[0].stop - minibatches[0].start if minibatches else 0
         self.critic_apart = critic is not None and critic_apart
         self.policy_step: PolicyStep | None = None
@@ -397,7 +391,7 @@ class ManualRun:
             )
             workspace = Workspace()
             self.policy_step = PolicyStep(
-                policy, self.flats[0], workspace, rows, self.steps, clip, entropy_coef
+                policy, self.flats[0], workspace, rows, self.steps, plan.clip, plan.entropy_coef
             )
             if critic is not None:
                 flat = FlatAdam(
@@ -405,12 +399,12 @@ class ManualRun:
                 )
                 self.flats.append(flat)
                 critic_workspace = Workspace() if self.critic_apart else workspace
-                self.critic_step = CriticStep(critic, flat, critic_workspace, rows, self.steps, vf_coef)
+                self.critic_step = CriticStep(critic, flat, critic_workspace, rows, self.steps, plan.vf_coef)
             fields = ["obs", "actions", "logp_old", "advantages"]
             if critic is not None and not self.critic_apart:
                 fields.append("returns")
             self.shuffled = ShuffledBatch(
-                batch, advantages, fields, minibatches, policy.act_dim * LOG_SQRT_2PI
+                plan.batch, plan.advantages, fields, minibatches, policy.act_dim * LOG_SQRT_2PI
             )
 
     def policy_epochs(self) -> None:
@@ -419,7 +413,7 @@ class ManualRun:
         policy_step, critic_step = self.policy_step, self.critic_step
         with torch.inference_mode():
             i = 0
-            for order in self.orders:
+            for order in self.plan.orders:
                 self.shuffled.gather(order)
                 for obs, actions, logp_old, adv, *returns in self.shuffled.views:
                     policy_step.step(obs, actions, logp_old, adv, i)
@@ -434,13 +428,14 @@ class ManualRun:
         if self.critic_step is None or not self.critic_apart:
             return
         with torch.inference_mode():  # thread-local
-            critic_epochs(self.critic_step, self.flats[1], self.batch, self.orders, self.minibatches)
+            plan = self.plan
+            critic_epochs(self.critic_step, self.flats[1], plan.batch, plan.orders, plan.minibatches)
 
     def finish(self) -> dict[str, float]:
         if self.policy_step is None:
             return {}
         with torch.inference_mode():
-            totals = self.policy_step.totals(self.clip)
+            totals = self.policy_step.totals(self.plan.clip)
             if self.critic_step is not None:
                 totals |= self.critic_step.totals()
         for flat in self.flats:
@@ -452,18 +447,10 @@ def manual_epochs(
     policy: GaussianPolicy,
     critic: Critic | None,
     optimizer: torch.optim.Adam,
-    batch: PPOBatch,
-    advantages: torch.Tensor,
-    orders: Sequence[torch.Tensor],
-    minibatches: Sequence[slice],
-    clip: float,
-    entropy_coef: float,
-    vf_coef: float,
+    plan: UpdatePlan,
 ) -> dict[str, float]:
     """`autograd_epochs`' update by the hand-written steps, on this thread alone."""
-    run = ManualRun(
-        policy, critic, optimizer, batch, advantages, orders, minibatches, clip, entropy_coef, vf_coef
-    )
+    run = ManualRun(policy, critic, optimizer, plan)
     run.policy_epochs()
     return run.finish()
 

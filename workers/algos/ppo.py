@@ -39,7 +39,7 @@ from workers.algos.networks import Critic, GaussianPolicy
 from workers.algos.normalizer import RunningMeanStd
 from workers.algos.rewards import RewardScaling
 from workers.algos.rollout import actor_params, normalized_tensor, rollout_values
-from workers.algos.update import Backend, ppo_update
+from workers.algos.update import Backend, UpdateSettings, ppo_update
 from workers.finetune import load_start
 from workers.sampling import VecEnv
 from workers.snapshot import (
@@ -205,11 +205,7 @@ class PPO:
             self.critic,
             self.optimizer,
             batch,
-            clip=clip,
-            epochs=cfg.epochs,
-            minibatch_size=cfg.minibatch,
-            entropy_coef=cfg.entropy_coef,
-            vf_coef=cfg.vf_coef,
+            UpdateSettings.of(cfg, clip, cfg.entropy_coef),
             generator=self.generator,
             backend=self.backend,
             executor=self.vec_env.executor,

@@ -59,7 +59,7 @@ from workers.algos.networks import Critic, GaussianPolicy
 from workers.algos.normalizer import RunningMeanStd
 from workers.algos.rewards import RewardScaling
 from workers.algos.rollout import actor_params, normalized_tensor, rollout_values
-from workers.algos.update import Backend, ppo_update
+from workers.algos.update import Backend, UpdateSettings, ppo_update
 from workers.envs import make as make_env
 from workers.envs.adversary import AdversaryWrapper
 from workers.finetune import load_start
@@ -342,11 +342,9 @@ class RARL:
             self.critics[targets.trained_critic] if targets.trained_critic else None,
             self.optimizers[phase],
             batch,
-            clip=clip,
-            epochs=cfg.epochs,
-            minibatch_size=cfg.minibatch,
-            entropy_coef=cfg.entropy_coef if phase == PROTAGONIST else cfg.adversary_entropy_coef,
-            vf_coef=cfg.vf_coef,
+            UpdateSettings.of(
+                cfg, clip, cfg.entropy_coef if phase == PROTAGONIST else cfg.adversary_entropy_coef
+            ),
             generator=self.generator,
             backend=self.backend,
             executor=self.vec_env.executor,

@@ -15,21 +15,49 @@ is a second CPU (`workers.algos.update_parallel`); the results are the same to t
 
 from __future__ import annotations
 
-from typing import Literal, cast
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Literal, cast
 
 import torch
 
 from workers.algos import manual_update, update_parallel
-from workers.algos.batch import PPOBatch
+from workers.algos.batch import PPOBatch, UpdatePlan
 from workers.algos.losses import entropy_bonus, policy_loss, value_loss
 from workers.algos.networks import Critic, GaussianPolicy
 from workers.algos.update_parallel import CriticExecutor
 from workers.fastenv import default_threads
 
+if TYPE_CHECKING:
+    from workers.config import TrainConfig
+
 Backend = Literal["auto", "autograd", "manual"]
 BACKENDS: tuple[Backend, ...] = ("auto", "autograd", "manual")
 ADVANTAGE_EPS = 1e-8
 """Guards the advantage standardisation against a batch of identical advantages."""
+
+
+@dataclass(frozen=True, slots=True)
+class UpdateSettings:
+    """The hyperparameters of one `ppo_update`."""
+
+    clip: float
+    """PPO's clipping parameter (this iteration's, after its schedule)."""
+    epochs: int
+    """Passes over the batch, each a fresh shuffle."""
+    minibatch_size: int
+    """Samples per gradient step; larger than the batch means the whole batch."""
+    entropy_coef: float
+    """Weight of the entropy bonus in the loss."""
+    vf_coef: float
+    """Weight of the value loss in the loss."""
+    max_grad_norm: float | None = None
+    """Clip the gradient's global norm to this (None: no clipping; the manual backend needs None)."""
+
+    @classmethod
+    def of(cls, config: TrainConfig, clip: float, entropy_coef: float) -> UpdateSettings:
+        """A training run's settings for an iteration whose clip is `clip`, for a learner whose
+        entropy coefficient is `entropy_coef` (RARL's adversary has its own)."""
+        return cls(clip, config.epochs, config.minibatch, entropy_coef, config.vf_coef)
 
 
 def resolve_backend(
@@ -59,18 +87,14 @@ def ppo_update(
     critic: Critic | None,
     optimizer: torch.optim.Optimizer,
     batch: PPOBatch,
-    clip: float,
-    epochs: int,
-    minibatch_size: int,
-    entropy_coef: float,
-    vf_coef: float,
+    settings: UpdateSettings,
     *,
-    max_grad_norm: float | None = None,
     generator: torch.Generator | None = None,
     backend: Backend = "auto",
     executor: CriticExecutor | None = None,
 ) -> dict[str, float]:
-    """`epochs` passes over `batch`, each a fresh shuffle cut into minibatches of `minibatch_size`.
+    """`settings.epochs` passes over `batch`, each a fresh shuffle cut into minibatches of
+    `settings.minibatch_size`.
 
     A trailing partial minibatch is dropped (as ppo1's `Dataset`); a `minibatch_size` larger than the
     batch means the whole batch. Returns the means over all minibatch steps of `policy_loss`,
@@ -78,58 +102,60 @@ def ppo_update(
     (no value loss, no `value_loss` metric): SC-RARL's adversary phase. `backend`: see the module's
     docstring; `executor`: where the manual backend may run the critic's steps.
     """
-    chosen = resolve_backend(backend, policy, critic, optimizer, batch, max_grad_norm)
-    n = batch.obs.shape[0]
-    minibatch_size = min(minibatch_size, n)
-    advantages = batch.advantages
-    advantages = (advantages - advantages.mean()) / (advantages.std(correction=0) + ADVANTAGE_EPS)
-    # Nothing else draws from `generator` during the update, so the shuffles can be drawn up front.
-    orders = [torch.randperm(n, generator=generator) for _ in range(epochs)]
-    minibatches = [slice(s, s + minibatch_size) for s in range(0, n - minibatch_size + 1, minibatch_size)]
-    args = (batch, advantages, orders, minibatches, clip, entropy_coef, vf_coef)
+    chosen = resolve_backend(backend, policy, critic, optimizer, batch, settings.max_grad_norm)
+    plan = plan_update(batch, settings, generator)
     totals: dict[str, float] | dict[str, torch.Tensor]
     if chosen == "autograd":
-        totals = autograd_epochs(policy, critic, optimizer, *args, max_grad_norm=max_grad_norm)
+        totals = autograd_epochs(policy, critic, optimizer, plan, max_grad_norm=settings.max_grad_norm)
     else:
         adam = cast(torch.optim.Adam, optimizer)  # as `manual_update.supports` checked
-        if critic is None or not orders or not minibatches:
-            totals = manual_update.manual_epochs(policy, critic, adam, *args)
+        if critic is None or plan.steps == 0:
+            totals = manual_update.manual_epochs(policy, critic, adam, plan)
         elif executor is not None and update_parallel.fits(executor, batch):
-            totals = update_parallel.epochs_with_critic_in(executor, policy, critic, adam, *args)
+            totals = update_parallel.epochs_with_critic_in(executor, policy, critic, adam, plan)
         elif default_threads(2) >= 2:  # a second CPU (ORCH_ENV_THREADS=1: not)
-            totals = update_parallel.epochs_with_critic_on_thread(policy, critic, adam, *args)
+            totals = update_parallel.epochs_with_critic_on_thread(policy, critic, adam, plan)
         else:
-            totals = manual_update.manual_epochs(policy, critic, adam, *args)
-    steps = len(orders) * len(minibatches)
-    return {key: float(value) / steps for key, value in totals.items()}
+            totals = manual_update.manual_epochs(policy, critic, adam, plan)
+    return {key: float(value) / plan.steps for key, value in totals.items()}
+
+
+def plan_update(batch: PPOBatch, settings: UpdateSettings, generator: torch.Generator | None) -> UpdatePlan:
+    """The batch's advantages standardised, and the epochs' shuffles and minibatches drawn up front:
+    nothing else draws from `generator` during the update."""
+    n = batch.obs.shape[0]
+    minibatch_size = min(settings.minibatch_size, n)
+    advantages = batch.advantages
+    advantages = (advantages - advantages.mean()) / (advantages.std(correction=0) + ADVANTAGE_EPS)
+    orders = [torch.randperm(n, generator=generator) for _ in range(settings.epochs)]
+    minibatches = [slice(s, s + minibatch_size) for s in range(0, n - minibatch_size + 1, minibatch_size)]
+    return UpdatePlan(
+        batch, advantages, orders, minibatches, settings.clip, settings.entropy_coef, settings.vf_coef
+    )
 
 
 def autograd_epochs(
     policy: GaussianPolicy,
     critic: Critic | None,
     optimizer: torch.optim.Optimizer,
-    batch: PPOBatch,
-    advantages: torch.Tensor,
-    orders: list[torch.Tensor],
-    minibatches: list[slice],
-    clip: float,
-    entropy_coef: float,
-    vf_coef: float,
+    plan: UpdatePlan,
     *,
     max_grad_norm: float | None = None,
 ) -> dict[str, torch.Tensor]:
     """The update as one loss over policy and critic, one optimizer step per minibatch, by autograd.
 
-    `advantages` [B] already standardised; each order a permutation of range(B), each minibatch a
-    slice of it. Returns the metrics' sums over the minibatch steps."""
+    Returns the metrics' sums over the minibatch steps."""
     params = [p for group in optimizer.param_groups for p in group["params"]]
+    batch, advantages, clip, entropy_coef, vf_coef = (
+        plan.batch, plan.advantages, plan.clip, plan.entropy_coef, plan.vf_coef
+    )  # fmt: skip
     totals: dict[str, torch.Tensor] = {}
-    for order in orders:
+    for order in plan.orders:
         # One gather per epoch; each minibatch is then a contiguous view of the shuffled copies.
         obs_e, actions_e, logp_old_e, adv_e, returns_e = (
             t[order] for t in (batch.obs, batch.actions, batch.logp_old, advantages, batch.returns)
         )
-        for mb in minibatches:
+        for mb in plan.minibatches:
             obs = obs_e[mb]
             logp, entropy = policy.evaluate_actions(obs, actions_e[mb])
             pg_loss, pg_metrics = policy_loss(logp, logp_old_e[mb], adv_e[mb], clip)

@@ -12,13 +12,13 @@ pickled (a few KiB, and the orders), the same ops as on a thread.
 from __future__ import annotations
 
 import threading
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from typing import Any, NamedTuple, Protocol, cast
 
 import numpy as np
 import torch
 
-from workers.algos.batch import PPOBatch
+from workers.algos.batch import PPOBatch, UpdatePlan
 from workers.algos.flat_buffers import FlatAdam, Workspace, first_linear, store_adam
 from workers.algos.manual_update import CriticStep, ManualRun, critic_epochs, in_metric_order
 from workers.algos.networks import Critic, GaussianPolicy
@@ -47,20 +47,11 @@ def epochs_with_critic_on_thread(
     policy: GaussianPolicy,
     critic: Critic,
     optimizer: torch.optim.Adam,
-    batch: PPOBatch,
-    advantages: torch.Tensor,
-    orders: Sequence[torch.Tensor],
-    minibatches: Sequence[slice],
-    clip: float,
-    entropy_coef: float,
-    vf_coef: float,
+    plan: UpdatePlan,
 ) -> dict[str, float]:
     """`manual_epochs` with the critic's steps on a helper thread (torch releases the GIL inside its
     ops). Nothing is written back if either side fails."""
-    run = ManualRun(
-        policy, critic, optimizer, batch, advantages, orders, minibatches, clip, entropy_coef, vf_coef,
-        critic_apart=True,
-    )  # fmt: skip
+    run = ManualRun(policy, critic, optimizer, plan, critic_apart=True)
     failure: list[BaseException] = []
 
     def critic_side(num_threads: int) -> None:
@@ -118,24 +109,17 @@ def epochs_with_critic_in(
     policy: GaussianPolicy,
     critic: Critic,
     optimizer: torch.optim.Adam,
-    batch: PPOBatch,
-    advantages: torch.Tensor,
-    orders: Sequence[torch.Tensor],
-    minibatches: Sequence[slice],
-    clip: float,
-    entropy_coef: float,
-    vf_coef: float,
+    plan: UpdatePlan,
 ) -> dict[str, float]:
     """`manual_epochs` with the critic's steps in `executor`'s process (the batch `fits` it)."""
+    batch = plan.batch
     n = batch.obs.shape[0]
     obs_buffer, returns_buffer = executor.buffers
     np.copyto(obs_buffer[:n], batch.obs.numpy())
     np.copyto(returns_buffer[:n], batch.returns.numpy())
-    pending = executor.start(run_critic_job, critic_job(critic, optimizer, orders, minibatches, vf_coef))
+    pending = executor.start(run_critic_job, critic_job(critic, optimizer, plan))
     try:
-        run = ManualRun(
-            policy, None, optimizer, batch, advantages, orders, minibatches, clip, entropy_coef, 0.0
-        )
+        run = ManualRun(policy, None, optimizer, plan)  # the policy's steps alone
         run.policy_epochs()
         totals = run.finish()
     finally:
@@ -154,13 +138,8 @@ def epochs_with_critic_in(
     return in_metric_order(totals | result.totals)
 
 
-def critic_job(
-    critic: Critic,
-    optimizer: torch.optim.Adam,
-    orders: Sequence[torch.Tensor],
-    minibatches: Sequence[slice],
-    vf_coef: float,
-) -> CriticJob:
+def critic_job(critic: Critic, optimizer: torch.optim.Adam, plan: UpdatePlan) -> CriticJob:
+    orders, minibatches = plan.orders, plan.minibatches
     params = list(critic.parameters())
     states = [optimizer.state.get(p) for p in params]
     group = optimizer.param_groups[0]
@@ -179,7 +158,7 @@ def critic_job(
         orders=[o.numpy() for o in orders],
         minibatch_size=minibatches[0].stop - minibatches[0].start,
         minibatches=len(minibatches),
-        vf_coef=vf_coef,
+        vf_coef=plan.vf_coef,
     )
 
 

@@ -10,18 +10,11 @@ from typing import Any
 
 import mujoco
 import numpy as np
-from gymnasium import utils
 from gymnasium.envs.mujoco.humanoid_v5 import HumanoidEnv
 
 from workers.envs.errors import EnvParamError
-from workers.envs.model import (
-    asset_path,
-    compile_for_env,
-    load_spec,
-    scale_gravity,
-    set_floor_friction,
-)
-from workers.envs.names import TargetSpec, parse_target
+from workers.envs.model import TargetEnv, edit_shared, load_spec
+from workers.envs.names import TargetSpec
 
 BASE = "humanoid"
 GYM_ID = "Humanoid-v5"
@@ -51,10 +44,7 @@ def build_spec(target: TargetSpec) -> tuple[mujoco.MjSpec, dict[str, Any]]:
         )
     if "delivery_mass" in params:
         _add_delivery_box(spec, float(params["delivery_mass"]))
-    if "gravity_scale" in params:
-        scale_gravity(spec, float(params["gravity_scale"]))
-    if "friction" in params:
-        set_floor_friction(spec, float(params["friction"]))
+    edit_shared(spec, params)
     return spec, kwargs
 
 
@@ -125,19 +115,8 @@ def _add_delivery_box(spec: mujoco.MjSpec, mass: float) -> None:
     box.material = ""
 
 
-class TargetHumanoidEnv(HumanoidEnv):
+class TargetHumanoidEnv(TargetEnv, HumanoidEnv):
     """HumanoidEnv running the model of a target name; everything else is Humanoid-v5's."""
 
-    def __init__(self, target: str = BASE, **kwargs: Any) -> None:
-        spec = parse_target(target)
-        if spec.base != BASE:
-            raise EnvParamError(f"{spec.name} is not a {BASE} target")
-        self.target = spec
-        self._mjspec, extra = build_spec(spec)
-        super().__init__(xml_file=str(asset_path(BASE)), **{**extra, **kwargs})
-        utils.EzPickle.__init__(self, target, **kwargs)
-
-    def _initialize_simulation(self) -> tuple[mujoco.MjModel, mujoco.MjData]:
-        model_data = compile_for_env(self._mjspec, self.width, self.height)
-        del self._mjspec
-        return model_data
+    base = BASE
+    build_spec = staticmethod(build_spec)

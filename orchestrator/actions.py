@@ -522,7 +522,7 @@ def plan_searched(spec: TuneSpec) -> set[str]:
 def tune_plan(spec: TuneSpec, settings: Settings) -> dict[str, Any]:
     """What `orch tune` would do with `spec`, checked exactly as it checks (against the database if
     there is one) and costed at most; writes nothing. The document `orch tune --dry-run --json` prints."""
-    from orchestrator.grid.estimate import source_rates
+    from orchestrator.grid.estimate import ConfigRates, base_env, config_rates
     from orchestrator.project import existing_database
     from orchestrator.tune.spec import trial_cost
 
@@ -547,9 +547,22 @@ def tune_plan(spec: TuneSpec, settings: Settings) -> dict[str, Any]:
     # every complete trial's chosen snapshot, and the best trial's last and source-best
     heldout_steps = (spec.n_trials + 2) * len(spec.targets) * evaluate.episodes * evaluate.steps_per_seed
     train_steps = spec.n_trials * cost.train_steps
-    rates = source_rates(spec.source, settings)
-    train_h = train_steps / rates.train_steps_per_s / 3600
-    eval_h = (validation_steps + heldout_steps) / rates.eval_steps_per_s / 3600
+    rates = config_rates(
+        spec.fixed,
+        (base_env(spec.validation[0]), objective.episodes),
+        (base_env(spec.targets[0]), evaluate.episodes),
+        settings,
+        batch=evaluate.batch,
+    )
+    validations = spec.n_trials * cost.snapshots * len(spec.validation)
+    heldouts = (spec.n_trials + 2) * len(spec.targets)
+    train_h = rates.train_s(train_steps) / 3600
+    validation_s = ConfigRates.eval_s(
+        rates.validation, validations, objective.episodes * objective.steps_per_seed
+    )
+    heldout_s = ConfigRates.eval_s(rates.heldout, heldouts, evaluate.episodes * evaluate.steps_per_seed)
+    eval_h = (validation_s + heldout_s) / 3600
+    eval_steps_per_s = (validation_steps + heldout_steps) / (validation_s + heldout_s) if heldout_s else 0.0
     return {
         "experiment": spec.name,
         "source": spec.source,
@@ -586,10 +599,10 @@ def tune_plan(spec: TuneSpec, settings: Settings) -> dict[str, Any]:
         "train_core_hours": round(train_h, 6),
         "eval_core_hours": round(eval_h, 6),
         "core_hours": round(train_h + eval_h, 6),
-        "train_rate_basis": rates.train_basis,
-        "eval_rate_basis": rates.eval_basis,
-        "train_steps_per_s": round(rates.train_steps_per_s),
-        "eval_steps_per_s": round(rates.eval_steps_per_s),
+        "train_rate_basis": f"{rates.train.detail} (the layout of the fixed keys)",
+        "eval_rate_basis": rates.heldout.detail,
+        "train_steps_per_s": round(rates.train.steps_per_s),
+        "eval_steps_per_s": round(eval_steps_per_s),
         "database": settings.db_url,
         "exists": exists,
         "study": None if summary is None else summary.to_dict(),

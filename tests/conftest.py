@@ -69,7 +69,8 @@ def s3() -> Iterator[S3Server]:
 # --- the dry run's calibration -----------------------------------------------------------------------
 
 REAL_MEASUREMENTS = {
-    name: getattr(calibration, name) for name in ("measure_training", "measure_evaluation", "measure_startup")
+    name: getattr(calibration, name)
+    for name in ("measure_training", "measure_evaluation", "measure_startup", "measure_parallel")
 }
 """the calibration's real timing functions (a test puts them back with `real_measurements`)"""
 STAND_IN_TRAIN_STEPS_PER_S = 20_000.0
@@ -81,7 +82,7 @@ STAND_IN_STARTUP_S = 2.0
 def _calibration_stand_ins(tmp_path_factory: pytest.TempPathFactory, monkeypatch: pytest.MonkeyPatch) -> None:
     """No test times this machine for a dry run (seconds of CPU a layout) or reads or writes the
     user's calibration cache: each test has a cache file of its own, and the timing functions are
-    stand-ins with fixed rates."""
+    stand-ins with fixed rates (and an ideal machine's parallel speed-up)."""
     monkeypatch.setenv(calibration.CACHE_ENV, str(tmp_path_factory.mktemp("calibration") / "cache.json"))
     monkeypatch.setattr(
         calibration, "measure_training", lambda config, train_cpus: ([STAND_IN_TRAIN_STEPS_PER_S], 0.1)
@@ -91,7 +92,8 @@ def _calibration_stand_ins(tmp_path_factory: pytest.TempPathFactory, monkeypatch
         "measure_evaluation",
         lambda env, episodes, snapshots: ([STAND_IN_EVAL_STEPS_PER_S], 0.01),
     )
-    monkeypatch.setattr(calibration, "measure_startup", lambda: STAND_IN_STARTUP_S)
+    monkeypatch.setattr(calibration, "measure_startup", lambda ray_address=None: STAND_IN_STARTUP_S)
+    monkeypatch.setattr(calibration, "measure_parallel", lambda env, processes, seconds=0.0: float(processes))
 
 
 @pytest.fixture

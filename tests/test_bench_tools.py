@@ -380,3 +380,29 @@ def test_readings_table_reads_each_seed_at_the_points_asked(
     out = capsys.readouterr().out
     assert "900 (it 2)" in out  # the best at or before iteration 2, not the later 950
     assert "200" in out and "0.50" in out  # source reached 3,000 at 200 steps; the early EV
+
+
+def test_recipe_costs_prices_each_recipe_and_sizes_the_full_ones_on_a_cluster(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import json
+
+    from bench import recipe_costs
+
+    configs = Path(__file__).resolve().parents[1] / "configs"
+    recipes = [configs / "thesis-hopper-source.yaml", configs / "thesis-hopper-source-mini.yaml"]
+    out = tmp_path / "costs.json"
+    argv = ["recipe_costs.py", "--configs", *map(str, recipes), "--nodes", "1", "100", "--cores", "1"]
+    monkeypatch.setattr("sys.argv", [*argv, "--json", str(out)])
+    recipe_costs.main()  # the calibration's stand-ins (tests/conftest.py) price it
+    doc = json.loads(out.read_text())
+    full, mini = doc["recipes"]
+    assert (full["name"], mini["name"]) == ("thesis-hopper-source", "thesis-hopper-source-mini")
+    assert full["train_core_h"] > mini["train_core_h"] > 0 and full["results"] > mini["results"]
+    small, large = doc["clusters"]  # the full recipe alone: the mini is not in the cluster's grid
+    assert (small["cores"], large["cores"]) == (1, 100)
+    assert small["bound"] == "work" and small["work_s"] == pytest.approx(100 * large["work_s"])
+    assert small["wall_s"] > large["wall_s"] > 0
+    assert large["bound"] == "longest recipe" and large["longest_recipe"] == "thesis-hopper-source"
+    assert large["longest_recipe_s"] >= full["longest_run_s"]  # no number of cores shortens a run
+    assert "one scheduler's cores" in capsys.readouterr().out

@@ -6,6 +6,7 @@ for one test of the real ones on a tiny layout."""
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -72,6 +73,7 @@ class Counting:
         self.train: list[Any] = []
         self.evaluate: list[str] = []
         self.startup = 0
+        self.parallel: list[tuple[str, int]] = []
 
         def train(config: Any, train_cpus: int) -> tuple[list[float], float]:
             self.train.append((config["num_envs"], config["algorithm"], train_cpus))
@@ -81,13 +83,19 @@ class Counting:
             self.evaluate.append(env)
             return [STAND_IN_EVAL_STEPS_PER_S], 0.02
 
-        def startup() -> float:
+        def startup(ray_address: str | None = None) -> float:
             self.startup += 1
             return STAND_IN_STARTUP_S
 
         monkeypatch.setattr(calibration, "measure_training", train)
         monkeypatch.setattr(calibration, "measure_evaluation", evaluate)
+
+        def parallel(env: str, processes: int, seconds: float = 0.0) -> float:
+            self.parallel.append((env, processes))
+            return 0.75 * processes
+
         monkeypatch.setattr(calibration, "measure_startup", startup)
+        monkeypatch.setattr(calibration, "measure_parallel", parallel)
 
 
 # --- the estimate's arithmetic -------------------------------------------------------------------------
@@ -120,6 +128,44 @@ def test_training_jobs_of_several_cpus_share_the_slots_they_fit() -> None:
     assert wall.training_s == pytest.approx(300.0) and wall.work_s == pytest.approx(300.0)
     assert wall.seconds == pytest.approx(300.0)
     assert (wall.spread, wall.low_s, wall.high_s) == (0.4, pytest.approx(180.0), pytest.approx(420.0))
+
+
+def test_jobs_side_by_side_are_slowed_by_what_the_busy_cpus_give() -> None:
+    # 2 CPUs that do 1.5 CPUs' work all busy: two 100 s runs side by side take 133 s each
+    runs = (RunCost(100.0, 6.0),) * 2
+    plan = WallPlan(cpus=2, train_cpus=1, runs=runs, eval_core_s=50.0, speedup=1.5)
+    assert plan.slowdowns() == (pytest.approx(2 / 1.5), pytest.approx(2 / 1.5))
+    wall = wall_estimate(plan)
+    assert wall.work_s == pytest.approx((200 + 50) / 1.5)
+    assert wall.training_s == pytest.approx(100 * 2 / 1.5)
+    assert wall.chain_s == pytest.approx(106 * 2 / 1.5)
+    assert (wall.bound, wall.slowdown) == ("work", pytest.approx(2 / 1.5))
+    # the same plan on an ideal machine
+    ideal = wall_estimate(dataclasses.replace(plan, speedup=None))
+    assert (ideal.work_s, ideal.slowdown) == (pytest.approx(125.0), 1.0)
+
+
+def test_a_job_alone_is_not_slowed() -> None:
+    alone = WallPlan(cpus=2, train_cpus=1, runs=(RunCost(100.0, 0.0),), eval_core_s=0.0, speedup=1.5)
+    assert not alone.side_by_side and alone.slowdowns() == (1.0, 1.0)
+    assert wall_estimate(alone).seconds == pytest.approx(100.0)
+
+
+def test_a_training_job_on_every_cpu_was_calibrated_as_busy_as_it_runs() -> None:
+    # its calibration already stepped on both CPUs: only the one-CPU evaluations beside it slow down
+    plan = WallPlan(
+        cpus=2,
+        train_cpus=2,
+        runs=(RunCost(100.0, 4.0),) * 2,
+        eval_core_s=30.0,
+        speedup=1.5,
+        train_speedup=1.5,
+    )
+    one_cpu, training = plan.slowdowns()
+    assert (one_cpu, training) == (pytest.approx(2 / 1.5), 1.0)
+    wall = wall_estimate(plan)
+    assert wall.training_s == pytest.approx(200.0)  # one training slot: one after the other
+    assert wall.work_s == pytest.approx((200 * 1.5 + 30) / 1.5)
 
 
 def test_runs_take_the_first_free_slot_in_order() -> None:
@@ -175,6 +221,11 @@ def test_each_layout_is_calibrated_once_per_machine_and_the_cache_reused(
     grid = load_grid(write_grid(workdir))
     first = grid_estimate(grid, settings)
     assert counting.train == [(2, "ppo", 1)] and counting.evaluate == ["hopper"] and counting.startup == 1
+    cpus = calibration.usable_cpus()
+    assert counting.parallel == ([("hopper", cpus)] if cpus > 1 else [])
+    if cpus > 1:
+        assert first["estimate_basis"]["parallel_speedup"] == pytest.approx(0.75 * cpus)
+        assert first["wall_time"]["slowdown"] == pytest.approx(1 / 0.75, abs=1e-3)
     cache = json.loads(Path(os.environ[calibration.CACHE_ENV]).read_text())
     (machine,) = cache["machines"]
     assert socket.gethostname() in machine and calibration.cpu_model() in machine
@@ -183,6 +234,7 @@ def test_each_layout_is_calibrated_once_per_machine_and_the_cache_reused(
 
     again = grid_estimate(grid, settings)  # warm: nothing is measured
     assert len(counting.train) == 1 and len(counting.evaluate) == 1 and counting.startup == 1
+    assert len(counting.parallel) == (1 if cpus > 1 else 0)
     assert again["wall_time"] == first["wall_time"]
 
     grid_estimate(load_grid(write_grid(workdir, "wider", num_envs=4)), settings)  # a new layout
@@ -342,7 +394,7 @@ def test_a_warm_dry_run_measures_nothing_and_imports_no_torch(workdir: Path) -> 
         "from orchestrator.grid.spec import load_grid\n"
         "import orchestrator.grid.calibration as c\n"
         "def refuse(*a, **k): raise AssertionError('measured with a warm cache')\n"
-        "c.measure_training = c.measure_evaluation = c.measure_startup = refuse\n"
+        "c.measure_training = c.measure_evaluation = c.measure_startup = c.measure_parallel = refuse\n"
         f"grid_estimate(load_grid({str(grid)!r}), Settings.resolve())\n"
         "print(json.dumps({'s': time.perf_counter() - t, 'torch': 'torch' in sys.modules}))\n"
     )
@@ -375,7 +427,28 @@ def test_the_real_calibration_times_the_training_and_evaluation_jobs() -> None:
     assert start_s >= 0
     eval_rates, setup_s = calibration.measure_evaluation("hopper", episodes=2, snapshots=2)
     assert eval_rates[0] > 0 and setup_s >= 0
-    assert calibration.measure_startup() > 0
+    assert calibration.measure_startup() > 0  # local Ray started and stopped in a process of its own
+    speedup = calibration.measure_parallel("hopper", 2, seconds=0.2)
+    assert 0 < speedup <= 2
+
+
+def test_the_start_up_is_cached_apart_for_local_ray_and_a_cluster(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    asked: list[str | None] = []
+
+    def startup(ray_address: str | None = None) -> float:
+        asked.append(ray_address)
+        return 9.0 if ray_address is None else 1.5
+
+    monkeypatch.setattr(calibration, "measure_startup", startup)
+    cache = Cache(tmp_path / "c.json", {"host": "h", "cpu": "c", "cores": 2})
+    assert calibration.startup_seconds(cache) == 9.0
+    assert calibration.startup_seconds(cache, "ray://head:10001") == 1.5
+    assert calibration.startup_seconds(cache) == 9.0 and asked == [None, "ray://head:10001"]
+    cache.save()
+    again = Cache(tmp_path / "c.json", {"host": "h", "cpu": "c", "cores": 2})
+    assert (again.startup_s("local ray"), again.startup_s("cluster")) == (9.0, 1.5)
 
 
 def test_a_rate_round_trips_through_the_cache(tmp_path: Path) -> None:

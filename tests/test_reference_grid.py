@@ -7,10 +7,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import pytest
 from typer.testing import CliRunner
 
-import orchestrator.grid.estimate
 from orchestrator.cli import app
 from orchestrator.grid.spec import load_grid
 from workers.config import IMPLEMENTED_ALGORITHMS
@@ -39,9 +37,8 @@ def test_the_reference_grid_is_the_thesis_setting_at_full_scale() -> None:
 
 
 def test_the_reference_grid_validates_through_the_dry_run(
-    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    tmp_path: Path,
 ) -> None:
-    monkeypatch.setattr(orchestrator.grid.estimate, "measure_env_rate", lambda env, seconds=0.0: 1000.0)
     db = tmp_path / "orch.db"
     result = CliRunner().invoke(app, ["submit", str(GRID), "--dry-run", "--json", "--db", f"sqlite:///{db}"])
     assert result.exit_code == 0, result.output + result.stderr

@@ -10,7 +10,6 @@ from pathlib import Path
 import pytest
 from typer.testing import CliRunner
 
-import orchestrator.grid.estimate
 from orchestrator.cli import app
 from orchestrator.grid.spec import GridSpec, load_grid
 from workers.config import IMPLEMENTED_ALGORITHMS
@@ -71,10 +70,7 @@ def test_every_thesis_experiment_has_a_full_and_a_mini_recipe() -> None:
 
 
 @pytest.mark.parametrize("name", RECIPES)
-def test_recipe_validates_through_the_dry_run(
-    name: str, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    monkeypatch.setattr(orchestrator.grid.estimate, "measure_env_rate", lambda env, seconds=0.0: 1000.0)
+def test_recipe_validates_through_the_dry_run(name: str, tmp_path: Path) -> None:
     db = tmp_path / "orch.db"
     result = CliRunner().invoke(
         app, ["submit", str(CONFIGS / f"{name}.yaml"), "--dry-run", "--json", "--db", f"sqlite:///{db}"]

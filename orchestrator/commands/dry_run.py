@@ -97,6 +97,15 @@ def print_estimate(grid: GridSpec, data: dict[str, object]) -> None:
             style="dim",
             markup=False,
         )
+    wall = cast(dict[str, object], data["wall_time"])
+    console.print(
+        f"start-up {float(cast(float, basis['startup_s'])):.1f} s (Ray's start and stop, a worker's imports); "
+        f"{wall['cpus']} busy CPUs do {float(cast(float, basis['parallel_speedup'])):.2f} CPUs' work, "
+        f"so a job beside others takes {float(cast(float, wall['slowdown'])):.2f}x its time alone",
+        style="dim",
+        markup=False,
+        soft_wrap=False,
+    )
     console.print(
         f"rates of {basis['machine']}, cached in {basis['cache']} ({CACHE_ENV} moves it)",
         style="dim",

@@ -139,8 +139,8 @@ def print_plan(console: Console, plan: dict[str, Any]) -> None:
     print_table(
         console, ["", ""], rows, title=f"{plan['experiment']} (dry run: nothing was written)", header=False
     )
-    console.print(f"training rate: {plan['train_rate_basis']}", style="dim", markup=False)
-    console.print(f"evaluation rate: {plan['eval_rate_basis']}", style="dim", markup=False)
+    for name, basis in (("training", plan["train_rate_basis"]), ("evaluation", plan["eval_rate_basis"])):
+        console.print(f"{name} rate: {basis}", style="dim", markup=False, soft_wrap=False)  # at words
     if plan["exists"]:
         console.print(f"{plan['study_status']}; `orch tune` with this file continues it", markup=False)
     else:

@@ -14,8 +14,12 @@ this order, from:
    untimed, then iterations timed for about `CALIBRATION_S` (at least one).
 
 The evaluation rate of an env is calibrated the same way: the real evaluation job on a random
-policy's snapshot, cached per machine and env. With the cache warm a dry run measures nothing and
-imports no torch. The database is only read.
+policy's snapshot, cached per machine and env. Two more figures are measured once per machine and
+cached: the start-up a command pays before its first job and after its last (`measure_startup`:
+local Ray's start and stop and a worker's imports, or a worker's imports where the jobs run on a
+cluster) and how much faster the CPUs work all busy than one alone (`measure_parallel`: few machines
+give N times one CPU's speed on N CPUs; 2 vCPUs often give ~1.3). With the cache warm a dry run
+measures nothing and imports no torch. The database is only read.
 """
 
 from __future__ import annotations
@@ -40,7 +44,8 @@ from orchestrator.settings import Settings
 
 CACHE_ENV = "ORCH_CALIBRATION_CACHE"
 """environment variable: the calibration cache's file"""
-CACHE_VERSION = 1
+CACHE_VERSION = 2
+"""2: the start-up includes Ray's start and stop; the CPUs' parallel speed-up"""
 CALIBRATION_S = 1.0
 """how long a layout's timed iterations take at least (one iteration if it takes longer)"""
 MAX_TIMED_ITERATIONS = 3
@@ -48,6 +53,8 @@ EVAL_CALIBRATION_S = 0.5
 """how long the timed evaluation call takes, about"""
 RECORDED_RUNS = 2000
 """finished runs looked at, the most recent first"""
+PARALLEL_S = 1.0
+"""how long each process steps in the parallel calibration, alone and then all together"""
 
 
 @dataclass(frozen=True)
@@ -227,13 +234,23 @@ class Cache:
     def eval_rate(self, env: str) -> Rate | None:
         return _rate(self.evaluate.get(env))
 
-    def startup_s(self) -> float | None:
-        entry = self._mine.get("startup")
+    def startup_s(self, where: str) -> float | None:
+        """The start-up measured for `where` ('local ray' or 'cluster')."""
+        entry = self._mine.get("startup", {}).get(where)
         seconds = entry.get("seconds") if isinstance(entry, dict) else None
         return float(seconds) if isinstance(seconds, int | float) and seconds >= 0 else None
 
-    def put_startup(self, seconds: float) -> None:
-        self._mine["startup"] = {"seconds": seconds, "measured_at": now()}
+    def put_startup(self, where: str, seconds: float) -> None:
+        self._mine.setdefault("startup", {})[where] = {"seconds": seconds, "measured_at": now()}
+        self.changed = True
+
+    def speedup(self, env: str, processes: int) -> float | None:
+        """How many times one process's throughput `processes` processes stepping `env` give."""
+        value = self._mine.get("parallel", {}).get(env, {}).get(str(processes))
+        return float(value) if isinstance(value, int | float) and 0 < value <= processes else None
+
+    def put_speedup(self, env: str, processes: int, speedup: float) -> None:
+        self._mine.setdefault("parallel", {}).setdefault(env, {})[str(processes)] = speedup
         self.changed = True
 
     def put_train(self, layout: Layout, rate: Rate) -> None:
@@ -371,29 +388,133 @@ def eval_streams(episodes: int, snapshots: int) -> tuple[int, int]:
     return seeds, max(1, min(snapshots, 256 // seeds))
 
 
-def measure_startup() -> float:
-    """Seconds a new Python process takes to start and import the training and evaluation jobs
-    (torch, MuJoCo): what each worker of the scheduler's pool pays once."""
+STARTUP_PROBE = """
+import time
+t = time.perf_counter()
+import ray
+from orchestrator.scheduler.backend import RayBackend
+backend = RayBackend({address!r})
+backend.start()
+
+@ray.remote(num_cpus=1)
+def imports() -> None:
+    import workers.evaluate, workers.train
+
+ray.get(imports.remote())
+backend.shutdown()
+"""
+"""a scheduler's start without its database: Ray's start (or connection), one worker's imports of the
+training and evaluation jobs, Ray's stop"""
+
+
+def measure_startup(ray_address: str | None = None) -> float:
+    """Seconds a command pays besides its jobs: a new Python process that starts local Ray (connects
+    to the cluster at `ray_address`), has one worker import the training and evaluation jobs (torch,
+    MuJoCo), and stops Ray again. The workers of the pool start side by side, so one worker's."""
     import subprocess
     import sys
 
     started = time.perf_counter()
     subprocess.run(
-        [sys.executable, "-c", "import workers.train, workers.evaluate"],
+        [sys.executable, "-c", STARTUP_PROBE.format(address=ray_address)],
         check=True,
         capture_output=True,
         timeout=300,
+        env={**os.environ, "RAY_ENABLE_UV_RUN_RUNTIME_ENV": "0"},
     )
     return time.perf_counter() - started
 
 
-def startup_seconds(cache: Cache) -> float:
-    """A job process's start-up in seconds (`measure_startup`), cached."""
-    seconds = cache.startup_s()
+def startup_seconds(cache: Cache, ray_address: str | None = None) -> float:
+    """A command's start-up in seconds (`measure_startup`), cached per machine for local Ray and for a
+    cluster."""
+    where = "local ray" if ray_address is None else "cluster"
+    seconds = cache.startup_s(where)
     if seconds is None:
-        seconds = measure_startup()
-        cache.put_startup(seconds)
+        seconds = measure_startup(ray_address)
+        cache.put_startup(where, seconds)
     return seconds
+
+
+def step_rate(env: str, seconds: float) -> float:
+    """Env steps/s of one `env` on this process with a 2x64 tanh policy's forward each step (numpy's:
+    the arithmetic of the training job's NumPy actor, and no torch import), for `seconds`."""
+    import itertools
+
+    import numpy as np
+
+    from workers.envs import make
+
+    e = make(env)
+    obs_dim = int(e.observation_space.shape[0])  # type: ignore[index]
+    act_dim = int(e.action_space.shape[0])  # type: ignore[index]
+    rng = np.random.default_rng(0)
+    layers = [
+        (rng.normal(0, 1 / np.sqrt(n_in), (n_in, n_out)).astype(np.float32), np.zeros(n_out, np.float32))
+        for n_in, n_out in itertools.pairwise((obs_dim, 64, 64, act_dim))
+    ]
+    obs, _ = e.reset(seed=0)
+    steps = 0
+    start = time.perf_counter()
+    while time.perf_counter() - start < seconds:
+        h = np.asarray(obs, dtype=np.float32)
+        for i, (w, b) in enumerate(layers):
+            h = h @ w + b
+            if i < len(layers) - 1:
+                h = np.tanh(h)
+        obs, _, term, trunc, _ = e.step(h.astype(np.float64))
+        steps += 1
+        if term or trunc:
+            obs, _ = e.reset()
+    e.close()
+    return steps / (time.perf_counter() - start)
+
+
+def _step_for(env: str, seconds: float, ready: Any, go: Any, out: Any) -> None:
+    """A parallel calibration's process: step `env` with a 2x64 policy's forward for `seconds`, from
+    `go` on, and put its steps/s on `out`."""
+    step_rate(env, 0.05)  # the model's compilation and first touches
+    ready.put(True)
+    go.wait()
+    out.put(step_rate(env, seconds))
+
+
+def measure_parallel(env: str, processes: int, seconds: float = PARALLEL_S) -> float:
+    """How many times one process's stepping rate `processes` processes stepping `env` at once give
+    (`processes` on an ideal machine): each steps for `seconds`, first one alone, then all together."""
+    import multiprocessing
+
+    ctx = multiprocessing.get_context("spawn")  # the dry run's process may hold torch's threads
+
+    def together(count: int) -> float:
+        ready, out, go = ctx.Queue(), ctx.Queue(), ctx.Event()
+        procs = [ctx.Process(target=_step_for, args=(env, seconds, ready, go, out)) for _ in range(count)]
+        for p in procs:
+            p.start()
+        try:
+            for _ in procs:
+                ready.get(timeout=120)
+            go.set()
+            return sum(out.get(timeout=120 + 4 * seconds) for _ in procs)
+        finally:
+            for p in procs:
+                p.join(timeout=30)
+                if p.is_alive():
+                    p.kill()
+
+    one = together(1)
+    return min(float(processes), together(processes) / one) if one > 0 else float(processes)
+
+
+def parallel_speedup(cache: Cache, env: str, processes: int) -> float:
+    """`measure_parallel`'s speed-up of `processes` busy CPUs on `env`, cached per machine (1 for one)."""
+    if processes <= 1:
+        return 1.0
+    speedup = cache.speedup(env, processes)
+    if speedup is None:
+        speedup = measure_parallel(env, processes)
+        cache.put_speedup(env, processes, speedup)
+    return speedup
 
 
 # --- recorded runs ------------------------------------------------------------------------------------

@@ -7,18 +7,16 @@ cache, a short calibration), and the whole grid's wall time from the slot plan t
 from __future__ import annotations
 
 import dataclasses
-import itertools
-import time
 from collections import Counter
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import cast
 
 from orchestrator.grid.calibration import (
     Cache,
     Layout,
     Rate,
     evaluation_rates,
+    parallel_speedup,
     startup_seconds,
     training_rates,
     usable_cpus,
@@ -27,96 +25,6 @@ from orchestrator.grid.spec import GridSpec
 from orchestrator.scheduler.slots import slot_limits
 from orchestrator.settings import Settings
 from workers.config import RARL_ONLY_KEYS, adam_steps_of, minibatch_of, with_added_defaults
-
-MEASURE_S = 0.5
-
-
-@dataclass(frozen=True)
-class StepRates:
-    train_steps_per_s: float
-    train_basis: str
-    eval_steps_per_s: float
-    eval_basis: str
-
-
-def measure_env_rate(name: str, seconds: float = MEASURE_S) -> float:
-    """Env steps/s of one env on one core with a 2x64 tanh policy forward per step.
-
-    The forward is numpy's (the same arithmetic as the training job's NumPy actor), so a dry run
-    never imports torch.
-    """
-    import numpy as np
-
-    from workers.envs import make
-
-    env = make(name)
-    obs_dim = cast(tuple[int, ...], env.observation_space.shape)[0]  # Boxes, both
-    act_dim = cast(tuple[int, ...], env.action_space.shape)[0]
-    rng = np.random.default_rng(0)
-    sizes = (obs_dim, 64, 64, act_dim)
-    layers = [
-        (rng.normal(0, 1 / np.sqrt(n_in), (n_in, n_out)).astype(np.float32), np.zeros(n_out, np.float32))
-        for n_in, n_out in itertools.pairwise(sizes)
-    ]
-    obs, _ = env.reset(seed=0)
-    steps = 0
-    start = time.perf_counter()
-    while time.perf_counter() - start < seconds:
-        h = np.asarray(obs, dtype=np.float32)
-        for i, (w, b) in enumerate(layers):
-            h = h @ w + b
-            if i < len(layers) - 1:
-                h = np.tanh(h)
-        obs, _, term, trunc, _ = env.step(h.astype(np.float64))
-        steps += 1
-        if term or trunc:
-            obs, _ = env.reset()
-    env.close()
-    return steps / (time.perf_counter() - start)
-
-
-def recorded_train_rate(settings: Settings, source: str) -> float | None:
-    """Median training steps/s of earlier runs on the same source env, per training job."""
-    from pathlib import Path
-
-    from sqlalchemy import select
-
-    from db.models import Experiment, Run, TrainMetric
-    from db.session import Database
-
-    if settings.db_url.startswith("sqlite:///") and not Path(settings.db_url[len("sqlite:///") :]).exists():
-        return None
-    db = Database(settings.db_url, create=False)
-    try:
-        with db.session() as s:
-            rates = sorted(
-                r
-                for r in s.scalars(
-                    select(TrainMetric.steps_per_s)
-                    .join(Run, Run.id == TrainMetric.run_id)
-                    .join(Experiment, Experiment.id == Run.experiment_id)
-                    .where(Experiment.source == source, TrainMetric.steps_per_s.is_not(None))
-                    .limit(10_000)
-                )
-                if r
-            )
-    except Exception:
-        return None
-    finally:
-        db.dispose()
-    return rates[len(rates) // 2] if rates else None
-
-
-def source_rates(source: str, settings: Settings) -> StepRates:
-    """Training and evaluation env steps/s on `source`: recorded ones where earlier runs trained on it,
-    else measured here for half a second."""
-    env_rate = measure_env_rate(source)
-    recorded = recorded_train_rate(settings, source)
-    if recorded is not None:
-        train, basis = recorded, "median steps/s of earlier training iterations on this source env"
-    else:
-        train, basis = env_rate, "measured env + policy step rate (PPO updates not included: a lower bound)"
-    return StepRates(train, basis, env_rate, f"measured {source} step rate with policy inference")
 
 
 def _axes(grid: GridSpec) -> list[str]:
@@ -188,9 +96,25 @@ class WallPlan:
     eval_core_s: float
     """every evaluation's CPU-seconds (an evaluation job holds one CPU)"""
     startup_s: float = 0.0
-    """a job process's start and imports, paid once per worker of the pool (they start together)"""
+    """what the command pays besides its jobs: Ray's start and stop, a worker's imports (the pool's
+    workers start together)"""
     spread: float = 0.0
     """the measurements' relative spread (the largest of the rates used)"""
+    speedup: float | None = None
+    """how many times one busy CPU's work all `cpus` busy do (None: `cpus`, an ideal machine)"""
+    train_speedup: float | None = None
+    """the same for a training job's own `train_cpus` processes, which its calibration saw (None:
+    `train_cpus`)"""
+
+    def slowdowns(self) -> tuple[float, float]:
+        """(a one-CPU job's, a training job's) time with every CPU busy over its time alone, as
+        calibrated (1 where jobs never run side by side)."""
+        return slowdowns(self.cpus, self.train_cpus, self.speedup, self.train_speedup, self.side_by_side)
+
+    @property
+    def side_by_side(self) -> bool:
+        """Whether jobs run at the same time: more than one run, or evaluations beside training."""
+        return len(self.runs) > 1 or self.eval_core_s > 0
 
 
 @dataclass(frozen=True)
@@ -209,11 +133,14 @@ class WallEstimate:
     bound: str
     """which of the three sets the estimate: 'work', 'training slots' or 'longest run'"""
     training_slots: int
+    slowdown: float = 1.0
+    """a one-CPU job's time with every CPU busy over its time alone (`WallPlan.slowdowns`)"""
 
     def to_dict(self) -> dict[str, object]:
-        """Seconds to a tenth, the spread to three places."""
+        """Seconds to a tenth, the spread and the slowdown to three places."""
         d = dataclasses.asdict(self)
-        return {k: round(v, 3 if k == "spread" else 1) if isinstance(v, float) else v for k, v in d.items()}
+        ratios = ("spread", "slowdown")
+        return {k: round(v, 3 if k in ratios else 1) if isinstance(v, float) else v for k, v in d.items()}
 
 
 def list_makespan(durations: Sequence[float], slots: int) -> float:
@@ -226,17 +153,34 @@ def list_makespan(durations: Sequence[float], slots: int) -> float:
     return max(ends)
 
 
+def slowdowns(
+    cpus: int, train_cpus: int, speedup: float | None, train_speedup: float | None, side_by_side: bool
+) -> tuple[float, float]:
+    """(a one-CPU job's, a `train_cpus` training job's) time on `cpus` busy CPUs over its time as
+    calibrated (alone, the training job on its own processes): `speedup` busy CPUs do that many
+    times one CPU's work, `train_speedup` the training job's own. 1 and 1 on an ideal machine or
+    where jobs never run side by side."""
+    if not side_by_side:
+        return 1.0, 1.0
+    busy = cpus / (speedup or cpus)
+    own = train_cpus / (train_speedup or train_cpus)
+    return max(1.0, busy), max(1.0, busy / own)
+
+
 def wall_estimate(plan: WallPlan) -> WallEstimate:
     """The grid's wall time on `plan.cpus` CPUs with the work-conserving slots: training and
     evaluation in parallel, no CPU idle while work waits (`orchestrator.scheduler.slots`), so the
-    largest of three floors — the CPU-seconds over the CPUs, the runs on the training slots, the
-    longest run's chain — plus the workers' start-up; a range of ±`spread`."""
+    largest of three floors — the work over what the CPUs do all busy, the runs on the training
+    slots, the longest run's chain, each job slowed by its neighbours (`WallPlan.slowdowns`) — plus
+    the start-up; a range of ±`spread`."""
     limits = slot_limits(plan.cpus, plan.train_cpus)
-    train_core_s = sum(r.train_s for r in plan.runs) * plan.train_cpus
+    one_cpu, training = plan.slowdowns()
+    # in one-busy-CPU seconds: a training job calibrated on its own processes did train_speedup's work
+    train_work_s = sum(r.train_s for r in plan.runs) * (plan.train_speedup or plan.train_cpus)
     bounds = {
-        "work": (train_core_s + plan.eval_core_s) / limits.slots,
-        "training slots": list_makespan([r.train_s for r in plan.runs], limits.max_training),
-        "longest run": max((r.train_s + r.last_eval_s for r in plan.runs), default=0.0),
+        "work": (train_work_s + plan.eval_core_s) / (plan.speedup or limits.slots),
+        "training slots": list_makespan([r.train_s * training for r in plan.runs], limits.max_training),
+        "longest run": max((r.train_s * training + r.last_eval_s * one_cpu for r in plan.runs), default=0.0),
     }
     bound = max(bounds, key=lambda k: bounds[k])
     seconds = plan.startup_s + bounds[bound]
@@ -251,6 +195,7 @@ def wall_estimate(plan: WallPlan) -> WallEstimate:
         chain_s=bounds["longest run"],
         bound=bound,
         training_slots=limits.max_training,
+        slowdown=one_cpu,
     )
 
 
@@ -261,18 +206,23 @@ def base_env(target: str) -> str:
 
 @dataclass(frozen=True)
 class GridRates:
-    """The rates a grid is priced at: per training layout, per evaluated env, and the start-up."""
+    """The rates a grid is priced at: per training layout, per evaluated env, the start-up and the
+    CPUs' parallel speed-ups."""
 
     train: dict[Layout, Rate]
     evaluate: dict[str, Rate]
     startup_s: float
     cache: str
     machine: str
+    speedup: float
+    """`cpus` busy CPUs' work as a multiple of one's (`calibration.measure_parallel`)"""
+    train_speedup: float
+    """the same for a training job's `train_cpus`"""
 
 
-def grid_rates(grid: GridSpec, settings: Settings, train_cpus: int) -> GridRates:
-    """Measured rates for every layout and env of `grid`: recorded, cached or calibrated
-    (`orchestrator.grid.calibration`); the cache file keeps what was found."""
+def grid_rates(grid: GridSpec, settings: Settings, train_cpus: int, cpus: int) -> GridRates:
+    """Measured rates for every layout and env of `grid` on `cpus` CPUs: recorded, cached or
+    calibrated (`orchestrator.grid.calibration`); the cache file keeps what was found."""
     cache = Cache.here()
     configs: dict[Layout, dict[str, object]] = {}
     for run in grid.runs:
@@ -282,26 +232,33 @@ def grid_rates(grid: GridSpec, settings: Settings, train_cpus: int) -> GridRates
     rates = GridRates(
         train=training_rates(configs, settings, cache),
         evaluate=evaluation_rates(envs, e.episodes, e.batch, cache),
-        startup_s=startup_seconds(cache),
+        startup_s=startup_seconds(cache, settings.ray_address),
         cache=str(cache.path),
         machine=cache.key,
+        speedup=parallel_speedup(cache, grid.source, cpus),
+        train_speedup=parallel_speedup(cache, grid.source, train_cpus),
     )
     cache.save()
     return rates
 
 
 def wall_plan(grid: GridSpec, rates: GridRates, cpus: int, train_cpus: int) -> WallPlan:
-    """`grid`'s runs and evaluations in seconds at `rates` (`wall_estimate` lays them out)."""
+    """`grid`'s runs and evaluations in seconds at `rates` (`wall_estimate` lays them out).
+
+    A calibrated rate is a job's alone; a recorded one is taken as a busy machine's (the runs of a
+    grid train side by side), so it is sped up by the training slowdown to give the rate alone."""
     e = grid.evaluate
     steps = e.episodes * e.steps_per_seed
     per_snapshot = {t: _evaluation_s(rates.evaluate[base_env(t)], steps) for t in e.targets}
     last_eval = max(per_snapshot.values(), default=0.0)
+    eval_core_s = sum(run.snapshots for run in grid.runs) * sum(per_snapshot.values())
+    side_by_side = len(grid.runs) > 1 or eval_core_s > 0  # as WallPlan.side_by_side
+    _, busy = slowdowns(cpus, train_cpus, rates.speedup, rates.train_speedup, side_by_side)
     runs = []
-    eval_core_s = 0.0
     for run in grid.runs:
         rate = rates.train[Layout.of_config(run.config, train_cpus)]
-        runs.append(RunCost(rate.start_s + run.total_timesteps / rate.steps_per_s, last_eval))
-        eval_core_s += run.snapshots * sum(per_snapshot.values())
+        alone = rate.steps_per_s * (busy if rate.basis == "recorded" else 1.0)
+        runs.append(RunCost(rate.start_s + run.total_timesteps / alone, last_eval))
     used = [*rates.train.values(), *rates.evaluate.values()]
     return WallPlan(
         cpus=cpus,
@@ -310,7 +267,46 @@ def wall_plan(grid: GridSpec, rates: GridRates, cpus: int, train_cpus: int) -> W
         eval_core_s=eval_core_s,
         startup_s=rates.startup_s,
         spread=max((r.spread for r in used), default=0.0),
+        speedup=rates.speedup,
+        train_speedup=rates.train_speedup,
     )
+
+
+@dataclass(frozen=True)
+class ConfigRates:
+    """The measured rates one training config and its evaluations are priced at (a tune file's)."""
+
+    train: Rate
+    validation: Rate
+    heldout: Rate
+
+    def train_s(self, steps: int) -> float:
+        return steps / self.train.steps_per_s
+
+    @staticmethod
+    def eval_s(rate: Rate, evaluations: int, steps_each: int) -> float:
+        """`evaluations` snapshot x target evaluations of `steps_each` env steps: CPU-seconds."""
+        return evaluations * _evaluation_s(rate, steps_each)
+
+
+def config_rates(
+    config: Mapping[str, object],
+    validation: tuple[str, int],
+    heldout: tuple[str, int],
+    settings: Settings,
+    *,
+    batch: int = 8,
+    train_cpus: int = 1,
+) -> ConfigRates:
+    """The rates of `config`'s training layout and of evaluating on (env, seeds per snapshot) at
+    `validation`'s and `heldout`'s budgets: recorded, cached or calibrated, as a grid's are."""
+    cache = Cache.here()
+    layout = Layout.of_config(config, train_cpus)
+    train = training_rates({layout: config}, settings, cache)[layout]
+    (val,) = evaluation_rates([validation[0]], validation[1], batch, cache).values()
+    (held,) = evaluation_rates([heldout[0]], heldout[1], batch, cache).values()
+    cache.save()
+    return ConfigRates(train, val, held)
 
 
 def _evaluation_s(rate: Rate, steps: int) -> float:
@@ -331,8 +327,8 @@ def _rate_doc(rate: Rate) -> dict[str, object]:
 
 def grid_estimate(grid: GridSpec, settings: Settings, *, train_cpus: int = 1) -> dict[str, object]:
     """What `grid` expands to and costs, as `orch submit --dry-run --json` prints it."""
-    rates = grid_rates(grid, settings, train_cpus)
     cpus = usable_cpus()
+    rates = grid_rates(grid, settings, train_cpus, cpus)
     plan = wall_plan(grid, rates, cpus, train_cpus)
     wall = wall_estimate(plan)
     train_s = sum(r.train_s for r in plan.runs)
@@ -378,6 +374,8 @@ def grid_estimate(grid: GridSpec, settings: Settings, *, train_cpus: int = 1) ->
             "machine": rates.machine,
             "cache": rates.cache,
             "startup_s": round(rates.startup_s, 2),
+            "parallel_speedup": round(rates.speedup, 3),
+            "train_parallel_speedup": round(rates.train_speedup, 3),
             "train": [
                 {"layout": dataclasses.asdict(layout), "runs": runs_of[layout], **_rate_doc(rate)}
                 for layout, rate in rates.train.items()

@@ -1,0 +1,212 @@
+"""What every thesis recipe costs, priced as `orch submit --dry-run` prices it, and what the full
+thesis takes on a cluster of N nodes of C cores.
+
+    python bench/recipe_costs.py                          # every configs/thesis-*.yaml, this machine
+    python bench/recipe_costs.py --nodes 1 4 16 64 --cores 16 --json costs.json
+
+Each recipe is priced from this machine's measured rates (`orchestrator.grid.calibration`: the
+calibration cache, else a short calibration of each layout; a recipe that starts from another's
+snapshots, `init_from`, is priced without checking that its source exists). Figures per recipe:
+runs, env steps, core-hours, the wall time here and the evaluation results it records.
+
+Then the full recipes (not the minis) on N nodes x C cores, all submitted at once, one scheduler per
+experiment (`orch submit` starts one for each). A cluster's core is taken to do what one of this
+machine's cores does with every core busy (the calibrated parallel speed-up over the cores here):
+a cluster of faster or slower cores scales every figure by their speed. Per cluster size:
+
+- **wall**: the largest of the work over the cores, the longest recipe's own wall time on its share
+  of the cores (`wall_estimate`: its runs on its training slots, its longest run's chain), plus the
+  start-up measured here;
+- **results/s**: what each experiment's scheduler must record at that speed (evaluation results and
+  training iterations), against `--dispatch-rate`, one scheduler's measured rate
+  (`bench/dispatch_rate.py`); where an experiment needs more, its scheduler, not the cores, sets the
+  wall time, and the table says so.
+
+No cluster is run: the figures are arithmetic on this machine's measurements, and leave out what only
+a cluster shows (the network, the store's and the database's latency).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench.common import machine, table, write_json
+
+DISPATCH_RATE = 290.0
+"""results/s one scheduler records (bench/dispatch_rate.py: 313 on SQLite, 292 on PostgreSQL)"""
+
+
+@dataclasses.dataclass(frozen=True)
+class RecipeCost:
+    name: str
+    runs: int
+    train_steps: int
+    snapshots: int
+    eval_steps: int
+    train_core_h: float
+    eval_core_h: float
+    wall_here_s: float
+    wall_low_s: float
+    wall_high_s: float
+    bound: str
+    results: int
+    """evaluation results (a snapshot on a target) and training iterations: the scheduler's writes"""
+    longest_run_s: float
+    """its longest run's training job alone, on one job's CPUs here"""
+    scheduler_cores: float
+    """the cores at which its results come faster than one scheduler records them (were no run
+    longer than its share of the work): the dispatch rate x the core-seconds per result"""
+
+
+def price(path: Path, train_cpus: int, dispatch: float) -> tuple[RecipeCost, Any, Any]:
+    """A recipe's cost here, with its grid and rates (for pricing it on a cluster)."""
+    from orchestrator.grid.calibration import usable_cpus
+    from orchestrator.grid.estimate import grid_estimate, grid_rates, wall_plan
+    from orchestrator.grid.spec import load_grid
+    from orchestrator.settings import Settings
+
+    grid = load_grid(path)
+    settings = Settings.resolve()
+    data = grid_estimate(grid, settings, train_cpus=train_cpus)
+    rates = grid_rates(grid, settings, train_cpus, usable_cpus())  # cached by the estimate: no timing
+    plan = wall_plan(grid, rates, usable_cpus(), train_cpus)
+    wall = data["wall_time"]
+    iterations = sum(r.total_iterations for r in grid.runs)
+    cost = RecipeCost(
+        name=grid.name,
+        runs=len(grid.runs),
+        train_steps=grid.train_timesteps,
+        snapshots=grid.snapshots,
+        eval_steps=grid.eval_timesteps,
+        train_core_h=float(data["train_core_hours"]),
+        eval_core_h=float(data["eval_core_hours"]),
+        wall_here_s=float(wall["seconds"]),
+        wall_low_s=float(wall["low_s"]),
+        wall_high_s=float(wall["high_s"]),
+        bound=str(wall["bound"]),
+        results=grid.snapshots * len(grid.evaluate.targets) + iterations,
+        longest_run_s=max(r.train_s for r in plan.runs),
+        scheduler_cores=dispatch
+        * (plan.eval_core_s + sum(r.train_s for r in plan.runs) * train_cpus)
+        / max(1, grid.snapshots * len(grid.evaluate.targets) + iterations),
+    )
+    return cost, grid, rates
+
+
+def on_cluster(
+    recipes: list[tuple[RecipeCost, Any, Any]], nodes: int, cores: int, train_cpus: int, dispatch: float
+) -> dict[str, Any]:
+    """The full recipes, submitted at once, on `nodes` x `cores` cores like this machine's."""
+    from orchestrator.grid.calibration import usable_cpus
+    from orchestrator.grid.estimate import wall_estimate, wall_plan
+
+    here = usable_cpus()
+    total = nodes * cores
+    # what a core does, all busy, as a multiple of one alone (measured per source env)
+    per_core = {c.name: rates.speedup / here for c, _, rates in recipes}
+    work_s = sum((c.train_core_h + c.eval_core_h) * 3600 / per_core[c.name] for c, _, _ in recipes) / total
+    share = sum(c.train_core_h + c.eval_core_h for c, _, _ in recipes)
+    walls = {}
+    for cost, grid, rates in recipes:
+        # a recipe on its share of the cores, by its core-hours
+        cpus = max(train_cpus, round(total * (cost.train_core_h + cost.eval_core_h) / share))
+        plan = wall_plan(grid, rates, cpus, train_cpus)
+        plan = dataclasses.replace(plan, speedup=cpus * per_core[cost.name], startup_s=0.0)
+        walls[cost.name] = wall_estimate(plan).seconds
+    startup = recipes[0][2].startup_s
+    longest = max(walls.values())
+    wall_s = startup + max(work_s, longest)
+    needed = {c.name: c.results / max(walls[c.name], 1e-9) for c, _, _ in recipes}
+    over = {name: rate for name, rate in needed.items() if rate > dispatch}
+    return {
+        "nodes": nodes,
+        "cores_per_node": cores,
+        "cores": total,
+        "wall_s": wall_s,
+        "work_s": work_s,
+        "longest_recipe": max(walls, key=lambda k: walls[k]),
+        "longest_recipe_s": longest,
+        "bound": "work" if work_s >= longest else "longest recipe",
+        "max_results_per_s": max(needed.values()),
+        "scheduler_bound": sorted(over),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--configs", nargs="*", default=None, help="recipe files (default configs/thesis-*.yaml)"
+    )
+    parser.add_argument("--train-cpus", type=int, default=1)
+    parser.add_argument("--nodes", type=int, nargs="*", default=[1, 4, 16, 64])
+    parser.add_argument("--cores", type=int, default=16, help="cores per node")
+    parser.add_argument("--dispatch-rate", type=float, default=DISPATCH_RATE)
+    parser.add_argument("--json", type=Path)
+    args = parser.parse_args()
+    root = Path(__file__).resolve().parents[1]
+    paths = (
+        [Path(p) for p in args.configs] if args.configs else sorted((root / "configs").glob("thesis-*.yaml"))
+    )
+    priced = [price(p, args.train_cpus, args.dispatch_rate) for p in paths]
+    rows = [
+        [
+            c.name,
+            c.runs,
+            f"{c.train_steps:,}",
+            f"{c.snapshots:,}",
+            f"{c.eval_steps:,}",
+            f"{c.train_core_h:.2f} + {c.eval_core_h:.2f}",
+            f"{c.wall_here_s / 3600:.2f} h ({c.wall_low_s / 3600:.2f}-{c.wall_high_s / 3600:.2f})",
+            c.bound,
+            f"{c.scheduler_cores:,.0f}",
+        ]
+        for c, _, _ in priced
+    ]
+    headers = ["recipe", "runs", "train steps", "snapshots", "eval steps", "core-h", "wall here", "bound"]
+    print(table([*headers, "one scheduler's cores"], rows))
+    full = [p for p in priced if not p[0].name.endswith("-mini")]
+    clusters = [on_cluster(full, n, args.cores, args.train_cpus, args.dispatch_rate) for n in args.nodes]
+    if full:
+        core_h = sum(c.train_core_h + c.eval_core_h for c, _, _ in full)
+        print(f"\nthe full recipes: {len(full)} experiments, {core_h:,.1f} core-hours here")
+        print(
+            table(
+                ["nodes x cores", "wall", "bound", "longest recipe", "results/s (most)", "scheduler-bound"],
+                [
+                    [
+                        f"{c['nodes']} x {c['cores_per_node']}",
+                        f"{c['wall_s'] / 3600:.2f} h",
+                        c["bound"],
+                        f"{c['longest_recipe']} {c['longest_recipe_s'] / 3600:.2f} h",
+                        f"{c['max_results_per_s']:.2f}",
+                        ", ".join(c["scheduler_bound"]) or "none",
+                    ]
+                    for c in clusters
+                ],
+            )
+        )
+    doc = {
+        "machine": machine(),
+        "train_cpus": args.train_cpus,
+        "dispatch_rate": args.dispatch_rate,
+        "parallel_speedup_here": priced[0][2].speedup if priced else None,
+        "startup_s": priced[0][2].startup_s if priced else None,
+        "recipes": [dataclasses.asdict(c) for c, _, _ in priced],
+        "clusters": clusters,
+    }
+    if args.json:
+        write_json(args.json, doc)
+    print(json.dumps(doc))
+
+
+if __name__ == "__main__":
+    main()

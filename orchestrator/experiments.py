@@ -42,9 +42,9 @@ from db.store import SnapshotStore, sha256_of_uri
 from db.writes import Unfenced, exclusive, unfenced
 from orchestrator import provenance
 from orchestrator.errors import BadInputError, SpecError
-from orchestrator.grid.additions import Budget as Budget
 from orchestrator.grid.additions import _add_pending_runs
 from orchestrator.grid.additions import add_runs as add_runs
+from orchestrator.grid.additions import request_budget as request_budget
 from orchestrator.grid.additions import request_evaluations as request_evaluations
 from orchestrator.grid.additions import request_stop as request_stop
 from orchestrator.grid.init_from import ResolvedInit, resolve_inits

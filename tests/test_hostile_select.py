@@ -27,7 +27,7 @@ from orchestrator.settings import Settings
 from tests.factories import no_room_past
 from tests.test_select_jobs import GRID, HEAVIER, HEAVY, VALIDATION, Quiet
 
-BUDGETS = Budgets.of(EvaluateSpec(episodes=2, steps_per_seed=10), episodes=1)
+BUDGETS = Budgets.of(EvaluateSpec(episodes=2, steps_per_seed=10).protocol, episodes=1)
 
 
 def _trained(workdir: Path) -> tuple[Database, Settings]:

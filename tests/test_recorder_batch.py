@@ -18,8 +18,7 @@ from db.errors import DatabaseUnavailable
 from db.models import PROTOCOL
 from db.session import Database, reconnecting
 from orchestrator.experiments import record_grid
-from orchestrator.grid.additions import Budget
-from orchestrator.grid.spec import load_grid
+from orchestrator.grid.spec import Budget, load_grid
 from orchestrator.scheduler import Scheduler
 from orchestrator.scheduler.bulk_rows import FinishedBatch
 from orchestrator.scheduler.inprocess import InProcessBackend

@@ -42,7 +42,7 @@ BASE = {
     0.2: ((200, 300, 400, 500, 600), (100, 200, 300, 400, 500), (150, 250, 350, 450, 550)),
 }
 SEEDS = {0.01: (0, 1), 0.2: (0,)}
-BUDGETS = Budgets.of(EvaluateSpec(episodes=8), episodes=2)
+BUDGETS = Budgets.of(EvaluateSpec(episodes=8).protocol, episodes=2)
 
 
 def returns(clip: float, seed: int) -> dict[str, tuple[float, ...]]:

@@ -45,7 +45,7 @@ def test_validation_and_held_out_evaluations_are_asked_for_once_and_done(workdir
     protocol_rows = rows(db, "SELECT count(*) FROM buffer_results")[0][0]
     assert protocol_rows == 3 * 2
 
-    budgets = Budgets.of(EvaluateSpec(episodes=2, steps_per_seed=10), episodes=1)
+    budgets = Budgets.of(EvaluateSpec(episodes=2, steps_per_seed=10).protocol, episodes=1)
     asked = ensure_evaluations(
         db, settings, "buf", (VALIDATION,), (HEAVY, HEAVIER), budgets, quiet=True, backend=InProcessBackend()
     )

@@ -5,8 +5,9 @@ from pathlib import Path
 
 import pytest
 
+from db.models import PROTOCOL
 from orchestrator.errors import SpecError
-from orchestrator.grid.spec import TRAIN_KEYS, load_grid, parse_grid, run_key
+from orchestrator.grid.spec import TRAIN_KEYS, Budget, EvaluateSpec, load_grid, parse_grid, run_key
 
 GRID = """
 name: g
@@ -302,3 +303,14 @@ def test_a_source_that_is_not_one_env_is_refused_with_a_hint(source: str, messag
     with pytest.raises(SpecError, match=message) as raised:
         parse_grid(GRID.replace("source: hopper", f"source: {source}"), "g.yaml")
     assert raised.value.key == "source" and hint in (raised.value.hint or "")
+
+
+def test_a_budget_is_the_protocol_or_a_request_whose_key_reads_back() -> None:
+    protocol = EvaluateSpec(episodes=3, steps_per_seed=7, deterministic=False).protocol
+    assert protocol == Budget(3, 7, False, PROTOCOL) and protocol.key == ""
+    request = Budget(8, 1000, False, "validation")
+    assert request.key == "e8-s1000-sto"
+    assert Budget.from_key(request.key, "validation") == request
+    assert Budget.from_key(Budget(2, 5, True, "heldout").key, "heldout") == Budget(2, 5, True, "heldout")
+    for not_a_request in ("", None, "e8-s1000", "e8-sx-det", "e8-s1000-det-extra"):
+        assert Budget.from_key(not_a_request, "validation") is None

@@ -97,11 +97,12 @@ def print_estimate(grid: GridSpec, data: dict[str, object]) -> None:
             style="dim",
             markup=False,
         )
-    wall = cast(dict[str, object], data["wall_time"])
+    wall = cast(dict[str, float], data["wall_time"])
+    startup, speedup = (float(cast(float, basis[k])) for k in ("startup_s", "parallel_speedup"))
     console.print(
-        f"start-up {float(cast(float, basis['startup_s'])):.1f} s (Ray's start and stop, a worker's imports); "
-        f"{wall['cpus']} busy CPUs do {float(cast(float, basis['parallel_speedup'])):.2f} CPUs' work, "
-        f"so a job beside others takes {float(cast(float, wall['slowdown'])):.2f}x its time alone",
+        f"start-up {startup:.1f} s (Ray's start and stop, a worker's imports); "
+        f"{wall['cpus']:.0f} busy CPUs do {speedup:.2f} CPUs' work, "
+        f"so a job beside others takes {wall['slowdown']:.2f}x its time alone",
         style="dim",
         markup=False,
         soft_wrap=False,

@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import re
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 from typing import Any
 
 from sqlalchemy import select
@@ -32,7 +31,14 @@ from db.session import Database
 from db.writes import Unfenced, unfenced
 from orchestrator.errors import BadInputError
 from orchestrator.grid.init_from import ResolvedInit
-from orchestrator.grid.spec import TRAIN_KEYS, RunSpec, cross_key_problems, recorded_config, run_key
+from orchestrator.grid.spec import (
+    TRAIN_KEYS,
+    Budget,
+    RunSpec,
+    cross_key_problems,
+    recorded_config,
+    run_key,
+)
 from workers import strict_yaml
 
 PURPOSE_RE = re.compile(r"[a-z][a-z0-9_-]{0,31}")
@@ -121,23 +127,6 @@ def add_runs(db: Database, experiment_name: str, configs: Sequence[Mapping[str, 
     with unfenced(db, Unfenced.REQUEST) as s:
         exp = get_experiment(s, experiment_name)
         return insert_runs(s, exp, [resolve_run(c, exp.source) for c in configs])
-
-
-@dataclass(frozen=True)
-class Budget:
-    """How an evaluation is run: the experiment's own protocol, or a request's."""
-
-    episodes: int
-    steps_per_seed: int
-    deterministic: bool
-    purpose: str = PROTOCOL
-
-    @property
-    def key(self) -> str:
-        """evaluations.budget: '' for the experiment's protocol"""
-        if self.purpose == PROTOCOL:
-            return ""
-        return f"e{self.episodes}-s{self.steps_per_seed}-{'det' if self.deterministic else 'sto'}"
 
 
 def insert_evaluation_requests(
@@ -239,6 +228,17 @@ def request_evaluations(
     (snapshot, target) requests are new.
     """
     budget = Budget(int(episodes), int(steps_per_seed), bool(deterministic), purpose)
+    return request_budget(db, experiment_name, snapshot_ids, target_names, budget)
+
+
+def request_budget(
+    db: Database,
+    experiment_name: str,
+    snapshot_ids: Sequence[int],
+    target_names: Sequence[str],
+    budget: Budget,
+) -> int:
+    """`request_evaluations` with its budget as one value: how many (snapshot, target) requests are new."""
     with unfenced(db, Unfenced.REQUEST) as s:
         exp = get_experiment(s, experiment_name)
         return len(insert_evaluation_requests(s, exp, snapshot_ids, target_names, budget))

@@ -13,9 +13,20 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from db.models import PROTOCOL
 from orchestrator.errors import SpecError
 from orchestrator.grid.init_from import InitRef, parse_init_from
 from orchestrator.grid.keys import EVALUATE_KEYS, GridLimits
+from orchestrator.grid.reading import (
+    NAME_RE,
+    boolean,
+    check_value,
+    header,
+    read_file,
+    read_mapping,
+    refuse_unavailable,
+    refuse_unknown,
+)
 from workers import strict_yaml
 from workers.config import (
     KeySpec,
@@ -29,8 +40,6 @@ from workers.config import (
     recorded_config,
 )
 
-NAME_RE = re.compile(r"[A-Za-z0-9_-]{1,128}")
-"""experiment and group names (matched whole: `fullmatch`)"""
 BUILTIN_TARGET_SETS = Path(__file__).resolve().parents[2] / "configs" / "targets"
 
 TRAIN_KEYS: dict[str, KeySpec] = grid_keys()
@@ -91,8 +100,44 @@ class RunSpec:  # not slotted: caches its iteration count
         return n // every + (0 if n % every == 0 else 1)
 
 
+BUDGET_KEY = re.compile(r"e(?P<episodes>\d+)-s(?P<steps>\d+)-(?P<mode>det|sto)")
+"""evaluations.budget of a requested evaluation (`Budget.key`)"""
+
+
+@dataclass(frozen=True)
+class Budget:
+    """How an evaluation is run: the experiment's own protocol (its `evaluate:` section), a request's
+    (`orch select`'s validation, a study's held-out targets), each with its purpose."""
+
+    episodes: int
+    """episodes per snapshot and target (one env seed each)"""
+    steps_per_seed: int
+    """the most env steps an episode runs"""
+    deterministic: bool
+    """the policy's mean action (True) or a sampled one"""
+    purpose: str = PROTOCOL
+    """evaluations.purpose: PROTOCOL, or what a request is for ('validation', 'heldout')"""
+
+    @property
+    def key(self) -> str:
+        """evaluations.budget: '' for the experiment's protocol"""
+        if self.purpose == PROTOCOL:
+            return ""
+        return f"e{self.episodes}-s{self.steps_per_seed}-{'det' if self.deterministic else 'sto'}"
+
+    @classmethod
+    def from_key(cls, key: str | None, purpose: str) -> Budget | None:
+        """The requested budget a recorded `key` stands for; None for one that is not a request's."""
+        m = BUDGET_KEY.fullmatch(key or "")
+        if m is None:
+            return None
+        return cls(int(m["episodes"]), int(m["steps"]), m["mode"] == "det", purpose)
+
+
 @dataclass(frozen=True)
 class EvaluateSpec:
+    """A grid's `evaluate:` section: its protocol's numbers (`protocol`), the targets and groups."""
+
     episodes: int = 32
     steps_per_seed: int = 2048
     deterministic: bool = True
@@ -128,13 +173,14 @@ class EvaluateSpec:
             batch=d.get("batch", 8),
         )
 
+    @property
+    def protocol(self) -> Budget:
+        """The budget of the experiment's own evaluations."""
+        return Budget(self.episodes, self.steps_per_seed, self.deterministic, PROTOCOL)
+
     def same_protocol(self, other: EvaluateSpec) -> bool:
         """Whether results of the two are comparable (targets and groups may differ)."""
-        return (self.episodes, self.steps_per_seed, self.deterministic) == (
-            other.episodes,
-            other.steps_per_seed,
-            other.deterministic,
-        )
+        return self.protocol == other.protocol
 
 
 @dataclass(frozen=True)
@@ -188,18 +234,9 @@ def load_grid(
 
     `limits` defaults to `GridLimits.from_env()`.
     """
-    p = Path(path)
-    shown = str(path)
-    try:
-        text = p.read_text()
-    except FileNotFoundError:
-        raise SpecError(shown, None, "no such file", hint="check the path") from None
-    except IsADirectoryError:
-        raise SpecError(shown, None, "is a directory, not a grid file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise SpecError(shown, None, f"cannot read: {strict_yaml.shorten(str(exc), 200)}") from None
+    text = read_file(path, "grid")
     return parse_grid(
-        text, shown, base_dir=p.parent, available_algorithms=available_algorithms, limits=limits
+        text, str(path), base_dir=Path(path).parent, available_algorithms=available_algorithms, limits=limits
     )
 
 
@@ -212,25 +249,10 @@ def parse_grid(
     limits: GridLimits | None = None,
 ) -> GridSpec:
     limits = GridLimits.from_env() if limits is None else limits
-    try:
-        raw = strict_yaml.load(text)
-    except strict_yaml.StrictYAMLError as exc:
-        raise SpecError(path, None, f"malformed YAML: {exc}") from None
-    if not isinstance(raw, dict):
-        raise SpecError(path, None, "a grid file must be a mapping with name, source, train and evaluate")
-    _unknown(raw, TOP_KEYS, path, "")
-
-    name = raw.get("name")
-    if name is None:
-        raise SpecError(path, "name", "missing (letters, digits, - and _ only)")
-    if not isinstance(name, str) or not NAME_RE.fullmatch(name):
-        raise SpecError(
-            path, "name", f"must be 1-128 letters, digits, - or _ (got {strict_yaml.quoted(name)})"
-        )
-    description = raw.get("description") or ""
-    if not isinstance(description, str):
-        raise SpecError(path, "description", "must be a string")
-
+    raw = read_mapping(
+        text, path, TOP_KEYS, "a grid file must be a mapping with name, source, train and evaluate"
+    )
+    name, description = header(raw, path)
     source = _source_name(raw.get("source", "hopper"), path)
     runs = _expand_train(raw, source, path, available_algorithms, limits)
     evaluate = _parse_evaluate(raw.get("evaluate"), source, path, base_dir)
@@ -248,28 +270,11 @@ def parse_grid(
     return grid
 
 
-def _unknown(d: Mapping[str, Any], allowed: set[str] | Mapping[str, Any], path: str, prefix: str) -> None:
-    for k in d:
-        if k not in allowed:
-            options = ", ".join(sorted(allowed))
-            shown = strict_yaml.shorten(str(k), 60)
-            nearest = strict_yaml.nearest(k, allowed)
-            raise SpecError(
-                path,
-                f"{prefix}{shown}",
-                f"unknown key; did you mean {nearest}?" if nearest else "unknown key",
-                hint=f"known keys: {options}",
-            )
-
-
 def _expand_train(
     raw: Mapping[str, Any], source: str, path: str, available: tuple[str, ...] | None, limits: GridLimits
 ) -> tuple[RunSpec, ...]:
     """The runs of the grid: the product of `train`'s axes, or the union of one product per variant."""
-    train = raw.get("train") or {}
-    if not isinstance(train, dict):
-        raise SpecError(path, "train", "must be a mapping of training keys")
-    shared = _train_values(train, path, "train")
+    shared = train_section(raw, path)
     init = parse_init_from(raw.get(INIT_FROM), path, INIT_FROM)
     variants = raw.get("variants")
     if variants is None:
@@ -301,21 +306,29 @@ def _combinations(values: Mapping[str, Any]) -> int:
     return math.prod(len(v) for v in values.values() if isinstance(v, list))
 
 
+def train_section(raw: Mapping[str, Any], path: str) -> dict[str, list[Any] | Any]:
+    """The file's `train:` keys, checked: a list for an axis, a plain value otherwise."""
+    train = raw.get("train") or {}
+    if not isinstance(train, dict):
+        raise SpecError(path, "train", "must be a mapping of training keys")
+    return _train_values(train, path, "train")
+
+
 def _train_values(train: Mapping[str, Any], path: str, where: str) -> dict[str, list[Any] | Any]:
     """Checked values: a list for an axis, a plain value otherwise."""
-    _unknown(train, TRAIN_KEYS, path, f"{where}.")
+    refuse_unknown(train, TRAIN_KEYS, path, f"{where}.")
     values: dict[str, list[Any] | Any] = {}
     for key, value in train.items():
         check = TRAIN_KEYS[key].range.check
         if isinstance(value, list):
             if not value:
                 raise SpecError(path, f"{where}.{key}", "empty axis: the grid would have no runs")
-            checked = [_check(check, v, path, f"{where}.{key}[{i}]") for i, v in enumerate(value)]
+            checked = [check_value(check, v, path, f"{where}.{key}[{i}]") for i, v in enumerate(value)]
             values[key] = list(dict.fromkeys(checked))
         elif isinstance(value, dict):
             raise SpecError(path, f"{where}.{key}", "must be a value or a list of values, not a mapping")
         else:
-            values[key] = _check(check, value, path, f"{where}.{key}")
+            values[key] = check_value(check, value, path, f"{where}.{key}")
     return values
 
 
@@ -335,14 +348,8 @@ def _product(
     key_of = {k: (where if k in variant else "train") for k in merged}
 
     if available is not None:
-        for a in axes.get("algorithm", [fixed["algorithm"]]):
-            if a not in available:
-                raise SpecError(
-                    path,
-                    f"{key_of.get('algorithm', 'train')}.algorithm",
-                    f"{a!r} is not available in this version",
-                    hint=f"available: {', '.join(available)}",
-                )
+        algorithms = axes.get("algorithm", [fixed["algorithm"]])
+        refuse_unavailable(algorithms, available, path, f"{key_of.get('algorithm', 'train')}.algorithm")
 
     runs: dict[str, RunSpec] = {}
     names = list(axes)
@@ -364,13 +371,6 @@ def _product(
         key = run_key(config)
         runs.setdefault(key, RunSpec(key=key, config=config, init_from=init))
     return runs
-
-
-def _check(check: Any, value: Any, path: str, key: str) -> Any:
-    try:
-        return check(value)
-    except ValueError as exc:
-        raise SpecError(path, key, str(exc)) from None
 
 
 def _target_name(value: Any, path: str, key: str) -> str:
@@ -410,30 +410,17 @@ def _parse_evaluate(raw: Any, source: str, path: str, base_dir: Path | None) -> 
         raw = {}
     if not isinstance(raw, dict):
         raise SpecError(path, "evaluate", "must be a mapping")
-    _unknown(raw, EVALUATE_KEYS, path, "evaluate.")
+    refuse_unknown(raw, EVALUATE_KEYS, path, "evaluate.")
 
     def number(key: str) -> Any:
         spec = EVALUATE_KEYS[key]
-        return _check(spec.range.check, raw.get(key, spec.default), path, f"evaluate.{key}")
+        return check_value(spec.range.check, raw.get(key, spec.default), path, f"evaluate.{key}")
 
     episodes, steps, batch, threshold = (
         number(k) for k in ("episodes", "steps_per_seed", "batch", "threshold")
     )
-    deterministic = raw.get("deterministic", True)
-    if not isinstance(deterministic, bool):
-        raise SpecError(
-            path, "evaluate.deterministic", f"must be true or false (got {strict_yaml.quoted(deterministic)})"
-        )
-
-    entries = raw.get("targets", [source])
-    if not isinstance(entries, list):
-        raise SpecError(path, "evaluate.targets", "must be a list of targets")
-    if not entries:
-        raise SpecError(path, "evaluate.targets", "empty: give at least one target env")
-    targets: list[str] = []
-    for i, entry in enumerate(entries):
-        targets.extend(_expand_target(entry, path, f"evaluate.targets[{i}]", base_dir))
-    targets = list(dict.fromkeys(targets))
+    deterministic = boolean(raw.get("deterministic", True), path, "evaluate.deterministic")
+    targets = target_list(raw.get("targets", [source]), path, "evaluate.targets", base_dir)
 
     groups_raw = raw.get("groups") or {}
     if not isinstance(groups_raw, dict):
@@ -454,11 +441,25 @@ def _parse_evaluate(raw: Any, source: str, path: str, base_dir: Path | None) -> 
         episodes=episodes,
         steps_per_seed=steps,
         deterministic=deterministic,
-        targets=tuple(targets),
+        targets=targets,
         groups=groups,
         threshold=threshold,
         batch=batch,
     )
+
+
+def target_list(raw: Any, path: str, key: str, base_dir: Path | None) -> tuple[str, ...]:
+    """The canonical names of a list of targets (names, mappings with 'env', target sets), once each."""
+    if raw is None:
+        raise SpecError(path, key, "missing: a list of target envs")
+    if not isinstance(raw, list):
+        raise SpecError(path, key, "must be a list of target envs")
+    if not raw:
+        raise SpecError(path, key, "empty: give at least one target env")
+    names: list[str] = []
+    for i, entry in enumerate(raw):
+        names.extend(_expand_target(entry, path, f"{key}[{i}]", base_dir))
+    return tuple(dict.fromkeys(names))
 
 
 def _expand_target(entry: Any, path: str, key: str, base_dir: Path | None) -> list[str]:

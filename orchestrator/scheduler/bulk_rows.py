@@ -12,7 +12,7 @@ from sqlalchemy import insert, select
 from sqlalchemy.orm import Session
 
 from db.models import PROTOCOL, Episode, Evaluation, EvaluationStatus, Role, Snapshot
-from orchestrator.grid.additions import Budget
+from orchestrator.grid.spec import Budget
 from orchestrator.scheduler.hooks import EvaluationRecord, IterationRecord
 from orchestrator.scheduler.outcomes import RecordedEvaluations
 

@@ -7,7 +7,7 @@ from contextlib import contextmanager
 
 from sqlalchemy.orm import Session
 
-from orchestrator.grid.additions import Budget
+from orchestrator.grid.spec import Budget
 from orchestrator.scheduler.recorder import Recorder
 
 

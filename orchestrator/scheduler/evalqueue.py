@@ -5,7 +5,7 @@ from __future__ import annotations
 from collections import defaultdict, deque
 from dataclasses import dataclass, field
 
-from orchestrator.grid.additions import Budget
+from orchestrator.grid.spec import Budget
 
 
 @dataclass(frozen=True)

@@ -22,8 +22,8 @@ from db.selection import SelectionBuffer, selection_buffer
 from db.session import Database
 from db.writes import Unfenced, unfenced
 from orchestrator.errors import BadInputError, OrchError
-from orchestrator.experiments import Budget, request_evaluations
-from orchestrator.grid.spec import EvaluateSpec
+from orchestrator.experiments import request_budget
+from orchestrator.grid.spec import Budget, EvaluateSpec
 from orchestrator.select.numbers import SelectionReport
 from orchestrator.settings import Settings
 
@@ -32,14 +32,19 @@ POLL_S = 1.0
 
 @dataclass(frozen=True)
 class Budgets:
+    """The two budgets of `orch select`'s evaluations, both the experiment's protocol but for purpose
+    (and the validation episodes)."""
+
     validation: Budget
+    """on the validation targets: `episodes` episodes per snapshot"""
     heldout: Budget
+    """on the held-out targets the experiment does not evaluate itself: the full protocol"""
 
     @classmethod
-    def of(cls, protocol: EvaluateSpec, episodes: int) -> Budgets:
+    def of(cls, protocol: Budget, episodes: int) -> Budgets:
         return cls(
-            validation=Budget(episodes, protocol.steps_per_seed, protocol.deterministic, VALIDATION),
-            heldout=Budget(protocol.episodes, protocol.steps_per_seed, protocol.deterministic, HELDOUT),
+            validation=dataclasses.replace(protocol, episodes=episodes, purpose=VALIDATION),
+            heldout=dataclasses.replace(protocol, purpose=HELDOUT),
         )
 
 
@@ -166,16 +171,7 @@ def ensure_evaluations(
     ):
         for target, ids in lacking.items():
             if ids:
-                asked += request_evaluations(
-                    database,
-                    experiment,
-                    ids,
-                    [target],
-                    episodes=budget.episodes,
-                    steps_per_seed=budget.steps_per_seed,
-                    deterministic=budget.deterministic,
-                    purpose=budget.purpose,
-                )
+                asked += request_budget(database, experiment, ids, [target], budget)
     if not _complete(database, experiment, validation, targets, budgets):
         if scheduler_alive(database, experiment):
             while not _complete(database, experiment, validation, targets, budgets):
@@ -342,7 +338,7 @@ def run_selection(
         )
     with database.session() as s:
         buffer = selection_buffer(s, experiment, ())
-    protocol = EvaluateSpec.from_json(buffer.evaluate_json)
+    evaluate = EvaluateSpec.from_json(buffer.evaluate_json)
     if not buffer.snapshots:
         raise BadInputError(
             f"experiment {experiment!r} has no snapshots to choose from yet",
@@ -357,13 +353,13 @@ def run_selection(
     )
     if partial and warn is not None:
         warn(partial)
-    threshold = protocol.threshold
+    threshold = evaluate.threshold
     if by == "threshold_area" and threshold is None:
         raise BadInputError(
             f"--by threshold_area: experiment {experiment!r} has no threshold",
             hint="add evaluate.threshold to its grid and submit it again, or use --by best",
         )
-    budgets = Budgets.of(protocol, episodes)
+    budgets = Budgets.of(evaluate.protocol, episodes)
     ensure_evaluations(
         database, settings, experiment, validation, targets, budgets, console=display_console, backend=backend
     )

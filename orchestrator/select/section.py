@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import html
 import math
-import re
 from dataclasses import dataclass
 from typing import Any
 
@@ -21,13 +20,10 @@ from sqlalchemy import select
 from db.models import HELDOUT, PROTOCOL, VALIDATION, Evaluation, Run, Snapshot, TargetEnv
 from db.queries import get_experiment
 from db.session import Database
-from orchestrator.grid.additions import Budget
-from orchestrator.grid.spec import EvaluateSpec
+from orchestrator.grid.spec import Budget, EvaluateSpec
 from orchestrator.select.jobs import Budgets, buffers
 from orchestrator.select.numbers import RULE_TITLES, SelectionReport, build_selection, selection_rows
 
-BUDGET_KEY = re.compile(r"e(?P<episodes>\d+)-s(?P<steps>\d+)-(?P<mode>det|sto)")
-"""evaluations.budget of a requested evaluation (`Budget.key`)"""
 SELECTION_EXTRA = "selection"
 """Page.extras key of the section's `SelectionData`"""
 
@@ -62,9 +58,8 @@ def _validation_budgets(db: Database, experiment: str) -> list[tuple[str, Budget
         ).all()
     out = []
     for target, key in rows:
-        m = BUDGET_KEY.fullmatch(key or "")
-        if m is not None:
-            budget = Budget(int(m["episodes"]), int(m["steps"]), m["mode"] == "det", VALIDATION)
+        budget = Budget.from_key(key, VALIDATION)
+        if budget is not None:
             out.append((str(target), budget))
     return out
 
@@ -93,18 +88,18 @@ def selection_data(db: Database, experiment: str) -> SelectionData | None:
         return None
     with db.session() as s:
         exp = get_experiment(s, experiment)
-        protocol, source = EvaluateSpec.from_json(exp.evaluate_json), exp.source
+        evaluate, source = EvaluateSpec.from_json(exp.evaluate_json), exp.source
     choices = []
     for validation, budget in asked:
-        if budget.steps_per_seed != protocol.steps_per_seed or budget.deterministic != protocol.deterministic:
+        budgets = Budgets.of(evaluate.protocol, budget.episodes)
+        if budget != budgets.validation:
             continue  # not `orch select`'s: it validates with the protocol's steps and actions
-        budgets = Budgets.of(protocol, budget.episodes)
         evaluated = _fully_evaluated(db, experiment, budgets.heldout)
         targets = [t for t in evaluated if t not in (validation, source)]
         if not targets:
             continue
         full, val = buffers(db, experiment, (validation,), targets, budgets)
-        report = build_selection(full, val, (validation,), targets, threshold=protocol.threshold)
+        report = build_selection(full, val, (validation,), targets, threshold=evaluate.threshold)
         choices.append(ChosenOn(validation, budget.episodes, report))
     return SelectionData(experiment, tuple(choices)) if choices else None
 

@@ -32,17 +32,23 @@ from typing import Any
 
 from orchestrator.errors import SpecError
 from orchestrator.grid.keys import EVALUATE_KEYS, GridLimits
+from orchestrator.grid.reading import (
+    boolean,
+    check_value,
+    header,
+    read_file,
+    read_mapping,
+    refuse_unavailable,
+    refuse_unknown,
+)
 from orchestrator.grid.spec import (
-    NAME_RE,
     TRAIN_KEYS,
     EvaluateSpec,
-    _check,
-    _expand_target,
     _parse_evaluate,
     _source_name,
-    _train_values,
-    _unknown,
     recorded_config,
+    target_list,
+    train_section,
 )
 from workers import strict_yaml
 from workers.config import (
@@ -250,19 +256,17 @@ class TuneSpec:
         return recorded_config({**self.fixed, **params})
 
 
-def load_tune(path: str | Path, *, available_algorithms: tuple[str, ...] | None = None) -> TuneSpec:
+def load_tune(
+    path: str | Path,
+    *,
+    available_algorithms: tuple[str, ...] | None = None,
+    limits: GridLimits | None = None,
+) -> TuneSpec:
     """Read and validate a tune file. Raises SpecError naming the file and the key."""
-    p = Path(path)
-    shown = str(path)
-    try:
-        text = p.read_text()
-    except FileNotFoundError:
-        raise SpecError(shown, None, "no such file", hint="check the path") from None
-    except IsADirectoryError:
-        raise SpecError(shown, None, "is a directory, not a tune file") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise SpecError(shown, None, f"cannot read: {exc}") from None
-    return parse_tune(text, shown, base_dir=p.parent, available_algorithms=available_algorithms)
+    text = read_file(path, "tune")
+    return parse_tune(
+        text, str(path), base_dir=Path(path).parent, available_algorithms=available_algorithms, limits=limits
+    )
 
 
 def parse_tune(
@@ -278,25 +282,13 @@ def parse_tune(
     search space, and the study's whole cost against `limits` (default `GridLimits.from_env()`; pass
     `GridLimits.none()` to re-read a study already recorded)."""
     limits = GridLimits.from_env() if limits is None else limits
-    try:
-        raw = strict_yaml.load(text)
-    except strict_yaml.StrictYAMLError as exc:
-        raise SpecError(path, None, f"malformed YAML: {exc}") from None
-    if not isinstance(raw, dict):
-        raise SpecError(path, None, "a tune file must be a mapping with name, search, validation, targets")
-    _unknown(raw, TOP_KEYS, path, "")
-    name = raw.get("name")
-    if not isinstance(name, str) or not NAME_RE.fullmatch(name):
-        raise SpecError(path, "name", f"must be 1-128 letters, digits, - or _ (got {name!r})")
-    description = raw.get("description") or ""
-    if not isinstance(description, str):
-        raise SpecError(path, "description", "must be a string")
+    raw = read_mapping(
+        text, path, TOP_KEYS, "a tune file must be a mapping with name, search, validation, targets"
+    )
+    name, description = header(raw, path)
     source = _source_name(raw.get("source", "hopper"), path)
 
-    train = raw.get("train") or {}
-    if not isinstance(train, dict):
-        raise SpecError(path, "train", "must be a mapping of training keys")
-    given = _train_values(train, path, "train")
+    given = train_section(raw, path)
     for key, value in given.items():
         if isinstance(value, list):
             raise SpecError(path, f"train.{key}", "a tune file has no grid axes", hint="put it in `search`")
@@ -308,8 +300,8 @@ def parse_tune(
     _check_algorithms(fixed, search, path, available_algorithms)
     largest = _check_corners(fixed, search, path)
 
-    validation = _targets(raw.get("validation"), path, "validation", base_dir)
-    targets = _targets(raw.get("targets"), path, "targets", base_dir)
+    validation = target_list(raw.get("validation"), path, "validation", base_dir)
+    targets = target_list(raw.get("targets"), path, "targets", base_dir)
     for i, t in enumerate(validation):
         if t in targets:
             raise SpecError(
@@ -326,7 +318,7 @@ def parse_tune(
     evaluate = _parse_evaluate({**evaluate_raw, "targets": list(targets)}, source, path, base_dir)
     objective = _parse_objective(raw.get("objective"), path)
 
-    n_trials = _check(_integer(1), raw.get("n_trials"), path, "n_trials") if "n_trials" in raw else None
+    n_trials = check_value(_integer(1), raw.get("n_trials"), path, "n_trials") if "n_trials" in raw else None
     if n_trials is None:
         raise SpecError(path, "n_trials", "missing: how many trials the study runs in all")
     limits.refuse(path, "n_trials", "the study's trials (each a run)", n_trials, "runs")
@@ -348,7 +340,7 @@ def parse_tune(
         eval_steps,
         "eval_steps",
     )
-    parallel = _check(
+    parallel = check_value(
         _integer(1, MAX_PARALLEL, "each parallel trial is a training job"),
         raw.get("parallel", 1),
         path,
@@ -380,7 +372,7 @@ def _parse_search(raw: Any, path: str, fixed_keys: set[str]) -> tuple[Param, ...
         raise SpecError(
             path, "search", "must map training keys to ranges", hint="e.g. clip: {low: 0.01, high: 0.3}"
         )
-    _unknown(raw, TRAIN_KEYS, path, "search.")
+    refuse_unknown(raw, TRAIN_KEYS, path, "search.")
     params: list[Param] = []
     for key, entry in raw.items():
         where = f"search.{key}"
@@ -402,18 +394,18 @@ def _parse_search(raw: Any, path: str, fixed_keys: set[str]) -> tuple[Param, ...
 def _parse_param(key: str, kind: str, entry: dict[str, Any], path: str, where: str) -> Param:
     check = TRAIN_KEYS[key].check
     if kind == "categorical":
-        _unknown(entry, {"type", "choices"}, path, f"{where}.")
+        refuse_unknown(entry, {"type", "choices"}, path, f"{where}.")
         choices = entry.get("choices")
         if not isinstance(choices, list) or not choices:
             raise SpecError(path, f"{where}.choices", "must be a non-empty list of values")
-        checked = [_check(check, v, path, f"{where}.choices[{i}]") for i, v in enumerate(choices)]
+        checked = [check_value(check, v, path, f"{where}.choices[{i}]") for i, v in enumerate(choices)]
         return CategoricalParam(key, tuple(dict.fromkeys(checked)))
     if key in STRING_KEYS:
         raise SpecError(path, f"{where}.type", f"{key} takes names: use choices: [...]")
     if kind == "float" and key in INT_KEYS:
         raise SpecError(path, f"{where}.type", f"{key} is an integer key: use type int")
     allowed = {"type", "low", "high", "log"} | ({"step"} if kind == "int" else set())
-    _unknown(entry, allowed, path, f"{where}.")
+    refuse_unknown(entry, allowed, path, f"{where}.")
     for bound in ("low", "high"):
         if bound not in entry:
             raise SpecError(path, f"{where}.{bound}", "missing")
@@ -421,22 +413,22 @@ def _parse_param(key: str, kind: str, entry: dict[str, Any], path: str, where: s
     if not isinstance(log, bool):
         raise SpecError(path, f"{where}.log", f"must be true or false (got {log!r})")
     if kind == "int":
-        low = _check(_integer(), entry["low"], path, f"{where}.low")
-        high = _check(_integer(), entry["high"], path, f"{where}.high")
+        low = check_value(_integer(), entry["low"], path, f"{where}.low")
+        high = check_value(_integer(), entry["high"], path, f"{where}.high")
     else:
-        low = _check(_number(), entry["low"], path, f"{where}.low")
-        high = _check(_number(), entry["high"], path, f"{where}.high")
+        low = check_value(_number(), entry["low"], path, f"{where}.low")
+        high = check_value(_number(), entry["high"], path, f"{where}.high")
     if low > high:
         raise SpecError(path, where, f"low > high ({low:g} > {high:g})")
     if low == high:
         raise SpecError(path, where, f"empty range (low = high = {low:g})", hint="fix the key in `train`")
     if log and low <= 0:
         raise SpecError(path, f"{where}.low", f"a log range needs low > 0 (got {low:g})")
-    _check(check, low, path, f"{where}.low")
-    _check(check, high, path, f"{where}.high")
+    check_value(check, low, path, f"{where}.low")
+    check_value(check, high, path, f"{where}.high")
     if kind == "float":
         return FloatParam(key, float(low), float(high), log)
-    step = _check(_integer(1), entry.get("step", 1), path, f"{where}.step")
+    step = check_value(_integer(1), entry.get("step", 1), path, f"{where}.step")
     if log and step != 1:
         raise SpecError(path, f"{where}.step", "a log range of integers takes no step")
     if step > high - low:
@@ -453,17 +445,13 @@ def _values(param: Param) -> list[Any]:
 def _check_algorithms(
     fixed: Mapping[str, Any], search: tuple[Param, ...], path: str, available: tuple[str, ...] | None
 ) -> None:
-    allowed = available if available is not None else ALGORITHMS
     algo = next((p for p in search if p.name == "algorithm"), None)
-    candidates = _values(algo) if algo is not None else [fixed["algorithm"]]
-    for a in candidates:
-        if a not in allowed:
-            raise SpecError(
-                path,
-                "search.algorithm" if algo is not None else "train.algorithm",
-                f"{a!r} is not available in this version",
-                hint=f"available: {', '.join(allowed)}",
-            )
+    refuse_unavailable(
+        _values(algo) if algo is not None else [fixed["algorithm"]],
+        available if available is not None else ALGORITHMS,
+        path,
+        "search.algorithm" if algo is not None else "train.algorithm",
+    )
 
 
 @dataclass(frozen=True)
@@ -515,17 +503,6 @@ def trial_cost(spec: TuneSpec) -> TrialCost:
     return _check_corners(spec.fixed, spec.search, spec.path)
 
 
-def _targets(raw: Any, path: str, key: str, base_dir: Path | None) -> tuple[str, ...]:
-    if raw is None:
-        raise SpecError(path, key, "missing: a list of target envs")
-    if not isinstance(raw, list) or not raw:
-        raise SpecError(path, key, "must be a non-empty list of target envs")
-    names: list[str] = []
-    for i, entry in enumerate(raw):
-        names.extend(_expand_target(entry, path, f"{key}[{i}]", base_dir))
-    return tuple(dict.fromkeys(names))
-
-
 def _parse_objective(raw: Any, path: str) -> Objective:
     if raw is None:
         return Objective()
@@ -533,23 +510,25 @@ def _parse_objective(raw: Any, path: str) -> Objective:
         raw = {"metric": raw}
     if not isinstance(raw, dict):
         raise SpecError(path, "objective", f"must be {' or '.join(METRICS)}, or a mapping with `metric`")
-    _unknown(raw, {"metric", "threshold", "episodes", "steps_per_seed", "deterministic"}, path, "objective.")
+    refuse_unknown(
+        raw, {"metric", "threshold", "episodes", "steps_per_seed", "deterministic"}, path, "objective."
+    )
     metric = raw.get("metric", "best_snapshot")
     if metric not in METRICS:
         raise SpecError(path, "objective.metric", f"must be one of {', '.join(METRICS)} (got {metric!r})")
     threshold = raw.get("threshold")
     if threshold is not None:
-        threshold = _check(_number(), threshold, path, "objective.threshold")
+        threshold = check_value(_number(), threshold, path, "objective.threshold")
     if metric == "threshold_area" and threshold is None:
         raise SpecError(path, "objective.threshold", "threshold_area needs a threshold (a return)")
-    deterministic = raw.get("deterministic", True)
-    if not isinstance(deterministic, bool):
-        raise SpecError(path, "objective.deterministic", f"must be true or false (got {deterministic!r})")
+    deterministic = boolean(raw.get("deterministic", True), path, "objective.deterministic")
     return Objective(
         metric=metric,
         threshold=threshold,
-        episodes=_check(EVALUATE_KEYS["episodes"].check, raw.get("episodes", 4), path, "objective.episodes"),
-        steps_per_seed=_check(
+        episodes=check_value(
+            EVALUATE_KEYS["episodes"].check, raw.get("episodes", 4), path, "objective.episodes"
+        ),
+        steps_per_seed=check_value(
             EVALUATE_KEYS["steps_per_seed"].check,
             raw.get("steps_per_seed", 1000),
             path,
@@ -583,13 +562,13 @@ def _parse_sampler(raw: Any, path: str, search: tuple[Param, ...]) -> dict[str, 
     """The TuneSpec fields of the `sampler` entry."""
     entry = _options(raw, path, "sampler", SAMPLERS, "tpe")
     kind = entry["type"]
-    _unknown(entry, SAMPLER_KEYS[kind], path, "sampler.")
-    seed = _check(
+    refuse_unknown(entry, SAMPLER_KEYS[kind], path, "sampler.")
+    seed = check_value(
         _integer(0, MAX_SEED, "numpy takes 32-bit seeds"), entry.get("seed", 0), path, "sampler.seed"
     )
     startup = None
     if "n_startup_trials" in entry:
-        startup = _check(
+        startup = check_value(
             _integer(0, GridLimits().runs, "no study has more trials"),
             entry["n_startup_trials"],
             path,
@@ -612,16 +591,16 @@ def _parse_pruner(raw: Any, path: str, iterations: int) -> dict[str, Any]:
     largest resource unless the file gives one)."""
     entry = _options(raw, path, "pruner", PRUNERS, "median")
     kind = entry["type"]
-    _unknown(entry, PRUNER_KEYS[kind], path, "pruner.")
+    refuse_unknown(entry, PRUNER_KEYS[kind], path, "pruner.")
     fields: dict[str, Any] = {"pruner": kind}
     if kind == "median":
-        fields["pruner_startup_trials"] = _check(
+        fields["pruner_startup_trials"] = check_value(
             _integer(0, GridLimits().runs, "no study has more trials"),
             entry.get("n_startup_trials", 2),
             path,
             "pruner.n_startup_trials",
         )
-        fields["pruner_warmup_steps"] = _check(
+        fields["pruner_warmup_steps"] = check_value(
             _integer(0, MAX_ITERATIONS, "no run has more iterations"),
             entry.get("n_warmup_steps", 0),
             path,
@@ -630,7 +609,7 @@ def _parse_pruner(raw: Any, path: str, iterations: int) -> dict[str, Any]:
         return fields
     if kind == "none":
         return fields
-    fields["pruner_reduction_factor"] = _check(
+    fields["pruner_reduction_factor"] = check_value(
         _integer(2, 1000, "each rung keeps 1/reduction_factor of the trials"),
         entry.get("reduction_factor", REDUCTION_FACTORS[kind]),
         path,
@@ -640,18 +619,18 @@ def _parse_pruner(raw: Any, path: str, iterations: int) -> dict[str, Any]:
     if kind == "successive_halving":
         low = entry.get("min_resource", AUTO)
         fields["pruner_min_resource"] = (
-            None if low == AUTO else _check(resource, low, path, "pruner.min_resource")
+            None if low == AUTO else check_value(resource, low, path, "pruner.min_resource")
         )
-        fields["pruner_min_early_stopping_rate"] = _check(
+        fields["pruner_min_early_stopping_rate"] = check_value(
             _integer(0, 64, "rungs past the 64th are never reached"),
             entry.get("min_early_stopping_rate", 0),
             path,
             "pruner.min_early_stopping_rate",
         )
         return fields
-    low = _check(resource, entry.get("min_resource", 1), path, "pruner.min_resource")
+    low = check_value(resource, entry.get("min_resource", 1), path, "pruner.min_resource")
     high = entry.get("max_resource", AUTO)
-    high = iterations if high == AUTO else _check(resource, high, path, "pruner.max_resource")
+    high = iterations if high == AUTO else check_value(resource, high, path, "pruner.max_resource")
     if low > high:
         raise SpecError(
             path,

@@ -173,7 +173,7 @@ class KillFirstTrainer:
             return
         import ray
 
-        job = next(j for j in self.scheduler.training.values() if j.run_id == run_id)  # type: ignore[union-attr]
+        job = next(j for j in self.scheduler.jobs.training.values() if j.run_id == run_id)  # type: ignore[union-attr]
         os.kill(ray.get(job.actor.pid.remote()), signal.SIGKILL)
         self.killed = True
 

@@ -132,10 +132,10 @@ def drive(sched: Scheduler, actor_cls: FakeBackend) -> list[tuple[int, int, int]
 
     sched.recorder.record_iterations = spy  # type: ignore[method-assign]
     sched.backend = actor_cls  # type: ignore[assignment]
-    assert sched._start_run(sched.pending_runs.popleft())
-    while sched.training:
-        future, job = next(iter(sched.training.items()))
-        del sched.training[future]
+    assert sched._start_run(sched.jobs.pending_runs.popleft())
+    while sched.jobs.training:
+        future, job = next(iter(sched.jobs.training.items()))
+        del sched.jobs.training[future]
         sched._on_training_result(job)
     return recorded
 

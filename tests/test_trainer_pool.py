@@ -258,7 +258,7 @@ class Pids(Quiet):
         import ray
 
         assert self.scheduler is not None
-        for job in self.scheduler.training.values():
+        for job in self.scheduler.jobs.training.values():
             if job.run_id == run_id:
                 self.pids.setdefault(run_id, set()).add(ray.get(job.actor.pid.remote()))  # type: ignore[attr-defined]
 

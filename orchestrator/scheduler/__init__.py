@@ -3,7 +3,10 @@ the experiment's lease.
 
 Its parts, one job each:
 
-- `loop`: the event loop (`Scheduler`), which starts jobs, waits for results and hands them on;
+- `loop`: the event loop (`Scheduler`), which starts jobs, waits for results and hands them on; its
+  state is in parts: `inflight` (the jobs running and the work waiting), `experiment_state` (the
+  experiment as loaded), `polling` (when it looks at the database again) and `tally` (the
+  evaluations counted); `failures` says what a failed job's error means;
 - `backend`: where jobs run, the `Backend` protocol and `RayBackend` (local Ray or a cluster), and
   `LivenessWatch`, which stops the scheduler (`BackendDeadError`) once the backend stops answering;
   `inprocess.InProcessBackend` runs them in this process, for tests;
@@ -11,9 +14,9 @@ Its parts, one job each:
   by the lease (`db.writes.fenced`; the other writes, the CLI's, are listed in `db.writes`);
 - `slots`: how many jobs to start, as a pure function;
 - `evalqueue`: snapshots waiting for evaluation, per target and budget;
-- `hooks`: code the scheduler calls in its process (`SchedulerHook`), and what it may ask of it
-  (`SchedulerControl`, carried out by `control`); `registry.hooks_for` says which hooks an
-  experiment runs with;
+- `hooks`: code the scheduler calls in its process (`SchedulerHook`, called through `HookCalls`), and
+  what it may ask of it (`SchedulerControl`, carried out by `control`); `registry.hooks_for` says
+  which hooks an experiment runs with;
 - `daemon`: the detached scheduler process and its log file;
 - `cluster`: the scheduler as a Ray job on a cluster (`orch submit/resume --address`).
 
@@ -42,11 +45,11 @@ _EXPORTS = {
     "EvaluationRecord": "hooks",
     "SchedulerControl": "hooks",
     "SchedulerHook": "hooks",
-    "HEARTBEAT_EVERY_S": "loop",
+    "EvalJob": "inflight",
+    "TrainingJob": "inflight",
     "MAX_ATTEMPTS": "loop",
-    "EvalJob": "loop",
     "Scheduler": "loop",
-    "TrainingJob": "loop",
+    "HEARTBEAT_EVERY_S": "polling",
     "Recorder": "recorder",
     "hooks_for": "registry",
     "SlotLimits": "slots",

@@ -1,9 +1,13 @@
-"""What the scheduler reports as it goes: progress bars when attached, log lines when detached."""
+"""What the scheduler reports as it goes: progress bars when attached, log lines when detached (and
+every training iteration as a log line, `iteration_line`)."""
 
 from __future__ import annotations
 
 import logging
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
+
+if TYPE_CHECKING:  # annotations only: the workers' modules import torch
+    from workers.train import IterationResult
 
 log = logging.getLogger("orch.scheduler")
 
@@ -35,3 +39,23 @@ class LogDisplay:
 
     def message(self, text: str) -> None:
         log.info("%s", text)
+
+
+def iteration_line(run_id: int, total: int, result: IterationResult) -> str:
+    """One training iteration as a log line: its return, losses and speed (as SB3 prints them)."""
+    m = result.metrics
+    parts = [f"run {run_id} iteration {result.iteration}/{total}"]
+    if result.phase != "protagonist":
+        parts.append(f"({result.phase})")
+    for key, name, fmt in (
+        ("train_return", "return", ".1f"),
+        ("policy_loss", "policy_loss", ".4g"),
+        ("value_loss", "value_loss", ".4g"),
+        ("entropy", "entropy", ".3g"),
+        ("approx_kl", "approx_kl", ".3g"),
+        ("steps_per_s", "steps/s", ".0f"),
+    ):
+        value = m.get(key)
+        if isinstance(value, (int, float)):
+            parts.append(f"{name} {value:{fmt}}")
+    return " ".join(parts)

@@ -155,3 +155,46 @@ class BaseHook:
 
     def on_stop(self, ctl: SchedulerControl) -> None:
         pass
+
+
+class HookCalls:
+    """One scheduler's hooks, each call made on every hook in order with the scheduler's control.
+    `on_iterations` and `on_stop` came after the first hooks: a hook without them is not called."""
+
+    def __init__(self, hooks: Sequence[SchedulerHook], ctl: SchedulerControl) -> None:
+        self.hooks = list(hooks)
+        self.ctl = ctl
+        self._iteration_hooks = [h for h in self.hooks if hasattr(h, "on_iterations")]
+        self._stop_hooks = [h for h in self.hooks if hasattr(h, "on_stop")]
+
+    @property
+    def want_iterations(self) -> bool:
+        """Whether a hook is called with training results (else the loop need not build the records)."""
+        return bool(self._iteration_hooks)
+
+    def start(self) -> None:
+        for hook in self.hooks:
+            hook.on_start(self.ctl)
+
+    def evaluation(self, record: EvaluationRecord) -> None:
+        for hook in self.hooks:
+            hook.on_evaluation(self.ctl, record)
+
+    def iterations(self, records: Sequence[IterationRecord]) -> None:
+        for hook in self._iteration_hooks:
+            hook.on_iterations(self.ctl, records)
+
+    def run_ended(self, run_id: int, status: str) -> None:
+        for hook in self.hooks:
+            hook.on_run_ended(self.ctl, run_id, status)
+
+    def tick(self) -> None:
+        for hook in self.hooks:
+            hook.on_tick(self.ctl)
+
+    def finished(self) -> bool:
+        return all(hook.finished() for hook in self.hooks)
+
+    def stop(self) -> None:
+        for hook in self._stop_hooks:
+            hook.on_stop(self.ctl)

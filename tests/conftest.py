@@ -93,7 +93,9 @@ def _calibration_stand_ins(tmp_path_factory: pytest.TempPathFactory, monkeypatch
         lambda env, episodes, snapshots: ([STAND_IN_EVAL_STEPS_PER_S], 0.01),
     )
     monkeypatch.setattr(calibration, "measure_startup", lambda ray_address=None: STAND_IN_STARTUP_S)
-    monkeypatch.setattr(calibration, "measure_parallel", lambda env, processes, seconds=0.0: float(processes))
+    monkeypatch.setattr(
+        calibration, "measure_parallel", lambda env, processes, seconds=0.0, rounds=1: float(processes)
+    )
 
 
 @pytest.fixture

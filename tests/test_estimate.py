@@ -90,7 +90,7 @@ class Counting:
         monkeypatch.setattr(calibration, "measure_training", train)
         monkeypatch.setattr(calibration, "measure_evaluation", evaluate)
 
-        def parallel(env: str, processes: int, seconds: float = 0.0) -> float:
+        def parallel(env: str, processes: int, seconds: float = 0.0, rounds: int = 1) -> float:
             self.parallel.append((env, processes))
             return 0.75 * processes
 
@@ -427,8 +427,8 @@ def test_the_real_calibration_times_the_training_and_evaluation_jobs() -> None:
     assert start_s >= 0
     eval_rates, setup_s = calibration.measure_evaluation("hopper", episodes=2, snapshots=2)
     assert eval_rates[0] > 0 and setup_s >= 0
-    assert calibration.measure_startup() > 0  # local Ray started and stopped in a process of its own
-    speedup = calibration.measure_parallel("hopper", 2, seconds=0.2)
+    assert calibration.measure_startup() > 0  # a near-empty experiment submitted and waited for
+    speedup = calibration.measure_parallel("hopper", 2, seconds=0.2, rounds=1)
     assert 0 < speedup <= 2
 
 

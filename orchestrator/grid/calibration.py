@@ -17,8 +17,9 @@ The evaluation rate of an env is calibrated the same way: the real evaluation jo
 policy's snapshot, cached per machine and env. Two more figures are measured once per machine and
 cached: the start-up a command pays before its first job and after its last (`measure_startup`:
 local Ray's start and stop and a worker's imports, or a worker's imports where the jobs run on a
-cluster) and how much faster the CPUs work all busy than one alone (`measure_parallel`: few machines
-give N times one CPU's speed on N CPUs; 2 vCPUs often give ~1.3). With the cache warm a dry run
+cluster) and how much more work the CPUs do all busy than one alone (`measure_parallel`: one-CPU
+training jobs side by side; few machines give N times one CPU's work on N CPUs, and two vCPUs that
+share a core give ~1.3). With the cache warm a dry run
 measures nothing and imports no torch. The database is only read.
 """
 
@@ -44,8 +45,8 @@ from orchestrator.settings import Settings
 
 CACHE_ENV = "ORCH_CALIBRATION_CACHE"
 """environment variable: the calibration cache's file"""
-CACHE_VERSION = 2
-"""2: the start-up includes Ray's start and stop; the CPUs' parallel speed-up"""
+CACHE_VERSION = 3
+"""2: the start-up includes Ray's start and stop; 3: the parallel speed-up of training jobs"""
 CALIBRATION_S = 1.0
 """how long a layout's timed iterations take at least (one iteration if it takes longer)"""
 MAX_TIMED_ITERATIONS = 3
@@ -53,8 +54,9 @@ EVAL_CALIBRATION_S = 0.5
 """how long the timed evaluation call takes, about"""
 RECORDED_RUNS = 2000
 """finished runs looked at, the most recent first"""
-PARALLEL_S = 1.0
-"""how long each process steps in the parallel calibration, alone and then all together"""
+PARALLEL_S = 1.5
+"""how long each job trains in the parallel calibration, alone and then all together"""
+PARALLEL_ROUNDS = 3
 
 
 @dataclass(frozen=True)
@@ -245,7 +247,7 @@ class Cache:
         self.changed = True
 
     def speedup(self, env: str, processes: int) -> float | None:
-        """How many times one process's throughput `processes` processes stepping `env` give."""
+        """How many times one job's work `processes` one-CPU training jobs of `env` side by side do."""
         value = self._mine.get("parallel", {}).get(env, {}).get(str(processes))
         return float(value) if isinstance(value, int | float) and 0 < value <= processes else None
 
@@ -388,9 +390,16 @@ def eval_streams(episodes: int, snapshots: int) -> tuple[int, int]:
     return seeds, max(1, min(snapshots, 256 // seeds))
 
 
-STARTUP_PROBE = """
-import time
-t = time.perf_counter()
+STARTUP_GRID = """
+name: startup
+source: {env}
+train: {{algorithm: ppo, seed: [0, 1], num_envs: 1, horizon: 16, batch_size: 16, epochs: 1,
+        total_timesteps: 16, snapshot_every: 1}}
+evaluate: {{episodes: 1, steps_per_seed: 16, targets: [{env}]}}
+"""
+"""a near-empty experiment: what `orch submit --wait` takes for it is what any grid pays besides its jobs"""
+
+CONNECT_PROBE = """
 import ray
 from orchestrator.scheduler.backend import RayBackend
 backend = RayBackend({address!r})
@@ -403,26 +412,34 @@ def imports() -> None:
 ray.get(imports.remote())
 backend.shutdown()
 """
-"""a scheduler's start without its database: Ray's start (or connection), one worker's imports of the
-training and evaluation jobs, Ray's stop"""
+"""a scheduler's start on a cluster without its database: the connection, one worker's imports"""
 
 
-def measure_startup(ray_address: str | None = None) -> float:
-    """Seconds a command pays besides its jobs: a new Python process that starts local Ray (connects
-    to the cluster at `ray_address`), has one worker import the training and evaluation jobs (torch,
-    MuJoCo), and stops Ray again. The workers of the pool start side by side, so one worker's."""
+def measure_startup(ray_address: str | None = None, env: str = "hopper") -> float:
+    """Seconds a command pays besides its jobs. On local Ray: `orch submit --wait` of a near-empty
+    experiment (`STARTUP_GRID`: two runs of one 16-step iteration, two 16-step evaluations) in a new
+    process, a throw-away directory, database and store: the command's start, Ray's start and stop,
+    the workers' starts and imports of the jobs (the pool's start side by side), the scheduler's
+    bookkeeping. With `ray_address`: a new process that connects to the cluster and has one worker
+    import the jobs."""
     import subprocess
     import sys
 
-    started = time.perf_counter()
-    subprocess.run(
-        [sys.executable, "-c", STARTUP_PROBE.format(address=ray_address)],
-        check=True,
-        capture_output=True,
-        timeout=300,
-        env={**os.environ, "RAY_ENABLE_UV_RUN_RUNTIME_ENV": "0"},
-    )
-    return time.perf_counter() - started
+    env_vars = {**os.environ, "RAY_ENABLE_UV_RUN_RUNTIME_ENV": "0"}
+    with tempfile.TemporaryDirectory(prefix="orch-calibration-") as tmp:
+        if ray_address is None:
+            grid = Path(tmp) / "startup.yaml"
+            grid.write_text(STARTUP_GRID.format(env=env))
+            env_vars |= {"ORCH_DB_URL": f"sqlite:///{tmp}/orch.db", "ORCH_STORE_URL": f"file://{tmp}/store"}
+            env_vars.pop("RAY_ADDRESS", None)
+            command = ["-m", "orchestrator.cli", "submit", str(grid), "--wait"]
+        else:
+            command = ["-c", CONNECT_PROBE.format(address=ray_address)]
+        started = time.perf_counter()
+        subprocess.run(
+            [sys.executable, *command], check=True, capture_output=True, timeout=300, cwd=tmp, env=env_vars
+        )
+        return time.perf_counter() - started
 
 
 def startup_seconds(cache: Cache, ray_address: str | None = None) -> float:
@@ -436,74 +453,66 @@ def startup_seconds(cache: Cache, ray_address: str | None = None) -> float:
     return seconds
 
 
-def step_rate(env: str, seconds: float) -> float:
-    """Env steps/s of one `env` on this process with a 2x64 tanh policy's forward each step (numpy's:
-    the arithmetic of the training job's NumPy actor, and no torch import), for `seconds`."""
-    import itertools
-
-    import numpy as np
-
-    from workers.envs import make
-
-    e = make(env)
-    obs_dim = int(e.observation_space.shape[0])  # type: ignore[index]
-    act_dim = int(e.action_space.shape[0])  # type: ignore[index]
-    rng = np.random.default_rng(0)
-    layers = [
-        (rng.normal(0, 1 / np.sqrt(n_in), (n_in, n_out)).astype(np.float32), np.zeros(n_out, np.float32))
-        for n_in, n_out in itertools.pairwise((obs_dim, 64, 64, act_dim))
-    ]
-    obs, _ = e.reset(seed=0)
-    steps = 0
-    start = time.perf_counter()
-    while time.perf_counter() - start < seconds:
-        h = np.asarray(obs, dtype=np.float32)
-        for i, (w, b) in enumerate(layers):
-            h = h @ w + b
-            if i < len(layers) - 1:
-                h = np.tanh(h)
-        obs, _, term, trunc, _ = e.step(h.astype(np.float64))
-        steps += 1
-        if term or trunc:
-            obs, _ = e.reset()
-    e.close()
-    return steps / (time.perf_counter() - start)
+PARALLEL_LAYOUT = {"algorithm": "ppo", "num_envs": 4, "horizon": 512, "batch_size": 64, "epochs": 10}
+"""the small training job the parallel calibration runs side by side (the quickstart's layout): env
+stepping, the policy's forward and the update's matrix products in a training job's proportions"""
 
 
-def _step_for(env: str, seconds: float, ready: Any, go: Any, out: Any) -> None:
-    """A parallel calibration's process: step `env` with a 2x64 policy's forward for `seconds`, from
-    `go` on, and put its steps/s on `out`."""
-    step_rate(env, 0.05)  # the model's compilation and first touches
-    ready.put(True)
-    go.wait()
-    out.put(step_rate(env, seconds))
+def _train_for(env: str, seconds: float, ready: Any, go: Any, out: Any) -> None:
+    """A parallel calibration's process: a one-CPU training job of `env` (`PARALLEL_LAYOUT`), one
+    iteration untimed, then from `go` on iterations for `seconds` (one at least); its steps/s on `out`."""
+    os.environ["ORCH_ENV_THREADS"] = "1"
+    from workers.config import TrainConfig
+    from workers.train import Trainer
+
+    config = TrainConfig.from_dict(calibration_config({**PARALLEL_LAYOUT, "source": env, "seed": 0}, 1000))
+    tmp = tempfile.TemporaryDirectory(prefix="orch-calibration-")
+    with tmp, Trainer(config, f"file://{tmp.name}") as job:
+        job.run_iterations(1)
+        ready.put(True)
+        go.wait()
+        started = time.perf_counter()
+        iterations = 0
+        while iterations == 0 or time.perf_counter() - started < seconds:
+            job.run_iterations(1)
+            iterations += 1
+        out.put(iterations * config.iteration_timesteps / (time.perf_counter() - started))
 
 
-def measure_parallel(env: str, processes: int, seconds: float = PARALLEL_S) -> float:
-    """How many times one process's stepping rate `processes` processes stepping `env` at once give
-    (`processes` on an ideal machine): each steps for `seconds`, first one alone, then all together."""
+def measure_parallel(
+    env: str, processes: int, seconds: float = PARALLEL_S, rounds: int = PARALLEL_ROUNDS
+) -> float:
+    """How many times one job's work `processes` one-CPU training jobs of `env` side by side do
+    (`processes` on an ideal machine; less where the CPUs share a core's units or its caches): the
+    same small job (`PARALLEL_LAYOUT`) alone, then `processes` at once, each timed for `seconds`,
+    `rounds` times."""
     import multiprocessing
 
     ctx = multiprocessing.get_context("spawn")  # the dry run's process may hold torch's threads
 
     def together(count: int) -> float:
         ready, out, go = ctx.Queue(), ctx.Queue(), ctx.Event()
-        procs = [ctx.Process(target=_step_for, args=(env, seconds, ready, go, out)) for _ in range(count)]
+        procs = [ctx.Process(target=_train_for, args=(env, seconds, ready, go, out)) for _ in range(count)]
         for p in procs:
             p.start()
         try:
             for _ in procs:
-                ready.get(timeout=120)
+                ready.get(timeout=300)
             go.set()
-            return sum(out.get(timeout=120 + 4 * seconds) for _ in procs)
+            return sum(out.get(timeout=300 + 4 * seconds) for _ in procs)
         finally:
             for p in procs:
                 p.join(timeout=30)
                 if p.is_alive():
                     p.kill()
 
-    one = together(1)
-    return min(float(processes), together(processes) / one) if one > 0 else float(processes)
+    # the VM's speed swings within seconds: alone and side by side alternate, and the medians count
+    ones, alls = [], []
+    for _ in range(rounds):
+        ones.append(together(1))
+        alls.append(together(processes))
+    one = statistics.median(ones)
+    return min(float(processes), statistics.median(alls) / one) if one > 0 else float(processes)
 
 
 def parallel_speedup(cache: Cache, env: str, processes: int) -> float:

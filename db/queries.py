@@ -7,6 +7,7 @@ import json
 import socket
 from dataclasses import dataclass, field
 from datetime import datetime
+from typing import NamedTuple
 
 from sqlalchemy import String, case, func, select, type_coerce
 from sqlalchemy.orm import Session
@@ -300,8 +301,18 @@ def experiment_targets(session: Session, experiment_id: int) -> list[tuple[int, 
     return [(int(i), str(n)) for i, n in rows]
 
 
-def pending_evaluations(session: Session, experiment_id: int) -> list[tuple[int, str, int, str]]:
-    """(snapshot_id, uri, target_env_id, target_name) of protagonist snapshots not yet evaluated."""
+class PendingEvaluation(NamedTuple):
+    """A protagonist snapshot not yet evaluated on one of its experiment's targets."""
+
+    snapshot_id: int
+    uri: str
+    target_env_id: int
+    target: str
+    """the target's name"""
+
+
+def pending_evaluations(session: Session, experiment_id: int) -> list[PendingEvaluation]:
+    """The protocol's evaluations not recorded yet, in snapshot then target order."""
     targets = experiment_targets(session, experiment_id)
     snaps = session.execute(
         select(Snapshot.id, Snapshot.uri)
@@ -318,7 +329,7 @@ def pending_evaluations(session: Session, experiment_id: int) -> list[tuple[int,
         ).all()
     )
     return [
-        (int(sid), str(uri), tid, tname)
+        PendingEvaluation(int(sid), str(uri), tid, tname)
         for sid, uri in snaps
         for tid, tname in targets
         if (sid, tid) not in done

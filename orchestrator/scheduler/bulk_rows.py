@@ -6,7 +6,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence, Set
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 from sqlalchemy import insert, select
 from sqlalchemy.orm import Session
@@ -175,11 +175,11 @@ def write_evaluations(
         new_ids = s.scalars(
             insert(Evaluation).returning(Evaluation.id, sort_by_parameter_order=True), new_rows
         ).all()
-        episodes: list[tuple[int, int, int, float | None, int, bool]] = []
+        episodes: list[EpisodeRow] = []
         for eid, values, (b, res) in zip(new_ids, new_rows, new_of, strict=True):
             recorded.append((b, res.snapshot_id, int(eid), values["mean_return"], values["request_id"]))
             episodes.extend(
-                (int(eid), e.seed, e.episode, finite(e.return_), int(e.length), bool(e.complete))
+                EpisodeRow(int(eid), e.seed, e.episode, finite(e.return_), int(e.length), bool(e.complete))
                 for e in res.episodes
             )
         if episodes:
@@ -219,14 +219,26 @@ def iteration_records(run_id: int, results: Sequence[IterationResult]) -> tuple[
     )
 
 
+class EpisodeRow(NamedTuple):
+    """One row of `episodes`, in `EPISODE_COLUMNS`' order (the driver takes it as it is)."""
+
+    evaluation_id: int
+    seed: int
+    episode: int
+    return_: float | None
+    """None where the return was not finite"""
+    length: int
+    complete: bool
+
+
 EPISODE_COLUMNS = ("evaluation_id", "seed", "episode", "return", "length", "complete")
 
 
-def insert_episodes(s: Session, rows: Sequence[tuple[int, int, int, float | None, int, bool]]) -> None:
-    """Insert (evaluation_id, seed, episode, return, length, complete) rows through the driver: 32 rows
-    an evaluation, where SQLAlchemy's per-row parameter processing costs more than the insert itself.
-    SQLite takes them as one executemany; PostgreSQL as one INSERT from six arrays (`unnest`), a
-    statement of fixed text whatever the number of rows (one round trip, parsed once)."""
+def insert_episodes(s: Session, rows: Sequence[EpisodeRow]) -> None:
+    """Insert episode rows through the driver: 32 rows an evaluation, where SQLAlchemy's per-row
+    parameter processing costs more than the insert itself. SQLite takes them as one executemany;
+    PostgreSQL as one INSERT from six arrays (`unnest`), a statement of fixed text whatever the number
+    of rows (one round trip, parsed once)."""
     conn = s.connection()
     quote = conn.dialect.identifier_preparer.quote
     columns = ", ".join(quote(Episode.__table__.c[name].name) for name in EPISODE_COLUMNS)

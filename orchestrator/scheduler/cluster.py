@@ -16,7 +16,6 @@ import os
 import re
 import shlex
 import socket
-import time
 import uuid
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -202,35 +201,26 @@ def wait_until_running(
 ) -> bool:
     """Until the job's scheduler holds the experiment (True), or `timeout_s` passed with the job still
     pending or starting (False). Raises if the job ends first without having finished the work."""
-    from db.lease import LeaseHeldError, holder
-    from db.queries import get_experiment, latest_scheduler
-    from db.session import Database
+    from db.lease import LeaseHeldError
+    from orchestrator.scheduler.starting import Seen, wait_for_scheduler
 
-    db = Database(settings.db_url, create=False)
-    try:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            with db.session() as s:
-                exp_id = get_experiment(s, experiment).id
-                sched = latest_scheduler(s, exp_id)
-                current = holder(s, exp_id)
-            if sched is not None and sched.log_path == job.ref:
-                return True
-            status = str(_status(client, job.job_id))
-            if status.endswith("SUCCEEDED"):
-                return True
-            if status.endswith(("FAILED", "STOPPED")):
-                last = _log_tail(client, job.job_id)
-                if current is not None and "is being run by" in last:
-                    raise LeaseHeldError(experiment, current.pid, current.host)
-                raise SchedulerJobError(
-                    f"the scheduler's Ray job {job.job_id} ended at once: {last}",
-                    hint=f"`{job.logs_command}` shows its whole output",
-                )
-            time.sleep(0.5)
+    def started(seen: Seen) -> bool:
+        if seen.latest is not None and seen.latest.log_path == job.ref:
+            return True
+        status = str(_status(client, job.job_id))
+        if status.endswith("SUCCEEDED"):
+            return True
+        if status.endswith(("FAILED", "STOPPED")):
+            last = _log_tail(client, job.job_id)
+            if seen.holder is not None and "is being run by" in last:
+                raise LeaseHeldError(experiment, seen.holder.pid, seen.holder.host)
+            raise SchedulerJobError(
+                f"the scheduler's Ray job {job.job_id} ended at once: {last}",
+                hint=f"`{job.logs_command}` shows its whole output",
+            )
         return False
-    finally:
-        db.dispose()
+
+    return wait_for_scheduler(settings, experiment, started, timeout_s=timeout_s, interval_s=0.5)
 
 
 def _status(client: Any, job_id: str) -> object:

@@ -7,18 +7,17 @@ import logging
 import os
 import subprocess
 import sys
-import time
 from datetime import datetime
 from pathlib import Path
 
-from db.lease import LeaseHeldError, LeaseLostError, holder
+from db.lease import LeaseHeldError, LeaseLostError
 from db.models import ExperimentStatus
-from db.queries import get_experiment
 from db.session import Database
 from orchestrator.errors import OrchError
 from orchestrator.scheduler.backend import Backend, BackendDeadError
 from orchestrator.scheduler.loop import Scheduler
 from orchestrator.scheduler.registry import hooks_for
+from orchestrator.scheduler.starting import Seen, wait_for_scheduler
 from orchestrator.settings import Settings
 
 EXIT_LEASE_HELD = 2
@@ -79,29 +78,21 @@ def _wait_until_running(
 ) -> None:
     """Until the new scheduler holds the experiment's lease; its last log line as an error if it exits
     first (exit 2: another scheduler runs the experiment)."""
-    db = Database(settings.db_url, create=False)
-    try:
-        deadline = time.monotonic() + START_TIMEOUT_S
-        while time.monotonic() < deadline:
-            code = child.poll()
-            if code == 0:  # it had nothing to do
-                return
-            if code is not None:
-                lines = log_path.read_text(errors="replace").strip().splitlines()
-                last = lines[-1] if lines else f"exit code {code}"
-                if code == EXIT_LEASE_HELD:
-                    with db.session() as s:
-                        current = holder(s, get_experiment(s, experiment).id)
-                    if current is not None:
-                        raise LeaseHeldError(experiment, current.pid, current.host)
-                raise SchedulerStartError(f"the scheduler stopped at once: {last} (log: {log_path})")
-            with db.session() as s:
-                current = holder(s, get_experiment(s, experiment).id)
-            if current is not None and current.pid == child.pid and not current.released:
-                return
-            time.sleep(0.1)
-    finally:
-        db.dispose()
+
+    def started(seen: Seen) -> bool:
+        code = child.poll()
+        if code == 0:  # it had nothing to do
+            return True
+        if code is not None:
+            lines = log_path.read_text(errors="replace").strip().splitlines()
+            last = lines[-1] if lines else f"exit code {code}"
+            if code == EXIT_LEASE_HELD and seen.holder is not None:
+                raise LeaseHeldError(experiment, seen.holder.pid, seen.holder.host)
+            raise SchedulerStartError(f"the scheduler stopped at once: {last} (log: {log_path})")
+        current = seen.holder
+        return current is not None and current.pid == child.pid and not current.released
+
+    wait_for_scheduler(settings, experiment, started, timeout_s=START_TIMEOUT_S, interval_s=0.1)
 
 
 class SchedulerStartError(OrchError):

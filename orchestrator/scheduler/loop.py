@@ -103,8 +103,8 @@ class Scheduler:
             return
         self.jobs.pending_runs.extend(loaded.pending_runs)
         protocol = self.state.protocol()
-        for sid, uri, tid, tname in loaded.pending_evaluations:
-            self.jobs.queue.add(sid, uri, tid, tname, protocol)
+        for e in loaded.pending_evaluations:
+            self.jobs.queue.add(e.snapshot_id, e.uri, e.target_env_id, e.target, protocol)
         self.polls.last_run_id = loaded.last_run_id
         self.polls.last_request_id = loaded.last_request_id
         self._queue_requests(loaded.pending_requests)

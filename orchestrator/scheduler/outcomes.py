@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from db.models import RunStatus
-from db.queries import RequestedEvaluation
+from db.queries import PendingEvaluation, RequestedEvaluation
 from orchestrator.grid.spec import EvaluateSpec
 from orchestrator.scheduler.hooks import EvaluationRecord
 
@@ -21,7 +21,7 @@ class LoadedExperiment:
     labels: dict[int, str]
     targets: tuple[tuple[int, str], ...]
     """(target_env_id, name) of the experiment's own targets"""
-    pending_evaluations: tuple[tuple[int, str, int, str], ...]
+    pending_evaluations: tuple[PendingEvaluation, ...]
     """(snapshot_id, uri, target_env_id, target_name) not yet evaluated"""
     pending_requests: tuple[RequestedEvaluation, ...] = ()
     last_run_id: int = 0

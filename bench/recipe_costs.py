@@ -14,13 +14,15 @@ experiment (`orch submit` starts one for each). A cluster's core is taken to do 
 machine's cores does with every core busy (the calibrated parallel speed-up over the cores here):
 a cluster of faster or slower cores scales every figure by their speed. Per cluster size:
 
-- **wall**: the largest of the work over the cores, the longest recipe's own wall time on its share
-  of the cores (`wall_estimate`: its runs on its training slots, its longest run's chain), plus the
+- **wall**: the larger of the work over the cores and the longest run's chain (its training job,
+  then its last snapshot's evaluation, after the chain of the experiment it starts from, if any:
+  more cores do not shorten it; `--train-cpus` does as far as its env stepping scales), plus the
   start-up measured here;
-- **results/s**: what each experiment's scheduler must record at that speed (evaluation results and
-  training iterations), against `--dispatch-rate`, one scheduler's measured rate
-  (`bench/dispatch_rate.py`); where an experiment needs more, its scheduler, not the cores, sets the
-  wall time, and the table says so.
+- **results/s**: what each experiment's scheduler must record, on average, to finish within that
+  wall time (evaluation results and training iterations), against `--dispatch-rate`, one scheduler's
+  measured rate (`bench/dispatch_rate.py`); an experiment that needs more is bound by its scheduler,
+  not by the cores, and the table says so. Per recipe, "one scheduler's cores" is where that happens:
+  the dispatch rate times the core-seconds of one result.
 
 No cluster is run: the figures are arithmetic on this machine's measurements, and leave out what only
 a cluster shows (the network, the store's and the database's latency).
@@ -60,6 +62,8 @@ class RecipeCost:
     """evaluation results (a snapshot on a target) and training iterations: the scheduler's writes"""
     longest_run_s: float
     """its longest run's training job alone, on one job's CPUs here"""
+    last_eval_s: float
+    """one evaluation of a snapshot on one target, after which the longest run is done"""
     scheduler_cores: float
     """the cores at which its results come faster than one scheduler records them (were no run
     longer than its share of the work): the dispatch rate x the core-seconds per result"""
@@ -93,6 +97,7 @@ def price(path: Path, train_cpus: int, dispatch: float) -> tuple[RecipeCost, Any
         bound=str(wall["bound"]),
         results=grid.snapshots * len(grid.evaluate.targets) + iterations,
         longest_run_s=max(r.train_s for r in plan.runs),
+        last_eval_s=max(r.last_eval_s for r in plan.runs),
         scheduler_cores=dispatch
         * (plan.eval_core_s + sum(r.train_s for r in plan.runs) * train_cpus)
         / max(1, grid.snapshots * len(grid.evaluate.targets) + iterations),
@@ -101,42 +106,52 @@ def price(path: Path, train_cpus: int, dispatch: float) -> tuple[RecipeCost, Any
 
 
 def on_cluster(
-    recipes: list[tuple[RecipeCost, Any, Any]], nodes: int, cores: int, train_cpus: int, dispatch: float
+    recipes: list[tuple[RecipeCost, Any, Any]], nodes: int, cores: int, dispatch: float
 ) -> dict[str, Any]:
-    """The full recipes, submitted at once, on `nodes` x `cores` cores like this machine's."""
+    """The full recipes, submitted at once, on `nodes` x `cores` cores like this machine's: the larger
+    of their work over the cores and the longest run's chain (its training job, then its last
+    snapshot's evaluation: no number of cores shortens it), plus the start-up."""
     from orchestrator.grid.calibration import usable_cpus
-    from orchestrator.grid.estimate import wall_estimate, wall_plan
 
     here = usable_cpus()
     total = nodes * cores
     # what a core does, all busy, as a multiple of one alone (measured per source env)
     per_core = {c.name: rates.speedup / here for c, _, rates in recipes}
     work_s = sum((c.train_core_h + c.eval_core_h) * 3600 / per_core[c.name] for c, _, _ in recipes) / total
-    share = sum(c.train_core_h + c.eval_core_h for c, _, _ in recipes)
-    walls = {}
-    for cost, grid, rates in recipes:
-        # a recipe on its share of the cores, by its core-hours
-        cpus = max(train_cpus, round(total * (cost.train_core_h + cost.eval_core_h) / share))
-        plan = wall_plan(grid, rates, cpus, train_cpus)
-        plan = dataclasses.replace(plan, speedup=cpus * per_core[cost.name], startup_s=0.0)
-        walls[cost.name] = wall_estimate(plan).seconds
-    startup = recipes[0][2].startup_s
-    longest = max(walls.values())
-    wall_s = startup + max(work_s, longest)
-    needed = {c.name: c.results / max(walls[c.name], 1e-9) for c, _, _ in recipes}
-    over = {name: rate for name, rate in needed.items() if rate > dispatch}
+    chains = {c.name: c.longest_run_s + c.last_eval_s for c, _, _ in recipes}
+    # a recipe that starts from another's snapshots (init_from) runs after it
+    after = {c.name: starts_from(grid) & chains.keys() for c, grid, _ in recipes}
+    for _ in recipes:
+        chains = {
+            name: own_chain(name, recipes) + max((chains[a] for a in after[name]), default=0.0)
+            for name in chains
+        }
+    longest = max(chains, key=lambda k: chains[k])
+    wall_s = recipes[0][2].startup_s + max(work_s, chains[longest])
+    # every experiment's scheduler records its results within the wall time: their mean rate
+    needed = {c.name: c.results / max(wall_s, 1e-9) for c, _, _ in recipes}
     return {
         "nodes": nodes,
         "cores_per_node": cores,
         "cores": total,
         "wall_s": wall_s,
         "work_s": work_s,
-        "longest_recipe": max(walls, key=lambda k: walls[k]),
-        "longest_recipe_s": longest,
-        "bound": "work" if work_s >= longest else "longest recipe",
+        "longest_run_recipe": longest,
+        "longest_run_s": chains[longest],
+        "bound": "work" if work_s >= chains[longest] else "longest run",
         "max_results_per_s": max(needed.values()),
-        "scheduler_bound": sorted(over),
+        "scheduler_bound": sorted(name for name, rate in needed.items() if rate > dispatch),
     }
+
+
+def starts_from(grid: Any) -> set[str]:
+    """The experiments whose snapshots `grid`'s runs start from."""
+    return {r.init_from.experiment for r in grid.runs if r.init_from is not None}
+
+
+def own_chain(name: str, recipes: list[tuple[RecipeCost, Any, Any]]) -> float:
+    cost = next(c for c, _, _ in recipes if c.name == name)
+    return cost.longest_run_s + cost.last_eval_s
 
 
 def main() -> None:
@@ -174,19 +189,19 @@ def main() -> None:
     headers = ["recipe", "runs", "train steps", "snapshots", "eval steps", "core-h", "wall here", "bound"]
     print(table([*headers, "one scheduler's cores"], rows))
     full = [p for p in priced if not p[0].name.endswith("-mini")]
-    clusters = [on_cluster(full, n, args.cores, args.train_cpus, args.dispatch_rate) for n in args.nodes]
+    clusters = [on_cluster(full, n, args.cores, args.dispatch_rate) for n in args.nodes]
     if full:
         core_h = sum(c.train_core_h + c.eval_core_h for c, _, _ in full)
         print(f"\nthe full recipes: {len(full)} experiments, {core_h:,.1f} core-hours here")
         print(
             table(
-                ["nodes x cores", "wall", "bound", "longest recipe", "results/s (most)", "scheduler-bound"],
+                ["nodes x cores", "wall", "bound", "longest run", "results/s (most)", "scheduler-bound"],
                 [
                     [
                         f"{c['nodes']} x {c['cores_per_node']}",
                         f"{c['wall_s'] / 3600:.2f} h",
                         c["bound"],
-                        f"{c['longest_recipe']} {c['longest_recipe_s'] / 3600:.2f} h",
+                        f"{c['longest_run_recipe']} {c['longest_run_s'] / 3600:.2f} h",
                         f"{c['max_results_per_s']:.2f}",
                         ", ".join(c["scheduler_bound"]) or "none",
                     ]

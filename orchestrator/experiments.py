@@ -42,11 +42,7 @@ from db.store import SnapshotStore, sha256_of_uri
 from db.writes import Unfenced, exclusive, unfenced
 from orchestrator import provenance
 from orchestrator.errors import BadInputError, SpecError
-from orchestrator.grid.additions import _add_pending_runs
-from orchestrator.grid.additions import add_runs as add_runs
-from orchestrator.grid.additions import request_budget as request_budget
-from orchestrator.grid.additions import request_evaluations as request_evaluations
-from orchestrator.grid.additions import request_stop as request_stop
+from orchestrator.grid.additions import add_pending_runs
 from orchestrator.grid.init_from import ResolvedInit, resolve_inits
 from orchestrator.grid.spec import EvaluateSpec, GridSpec
 
@@ -273,7 +269,7 @@ def _record(db: Database, grid: GridSpec, inits: dict[str, ResolvedInit], study:
 
         existing = set(s.scalars(select(Run.key).where(Run.experiment_id == exp.id)))
         new_runs = [r for r in grid.runs if r.key not in existing]
-        _add_pending_runs(s, exp, new_runs, inits)
+        add_pending_runs(s, exp, new_runs, inits)
         if (new_runs or new_targets) and exp.status in (ExperimentStatus.FINISHED, ExperimentStatus.FAILED):
             exp.status = ExperimentStatus.PENDING
         return SubmitOutcome(

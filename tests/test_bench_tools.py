@@ -403,6 +403,7 @@ def test_recipe_costs_prices_each_recipe_and_sizes_the_full_ones_on_a_cluster(
     assert (small["cores"], large["cores"]) == (1, 100)
     assert small["bound"] == "work" and small["work_s"] == pytest.approx(100 * large["work_s"])
     assert small["wall_s"] > large["wall_s"] > 0
-    assert large["bound"] == "longest recipe" and large["longest_recipe"] == "thesis-hopper-source"
-    assert large["longest_recipe_s"] >= full["longest_run_s"]  # no number of cores shortens a run
+    assert large["bound"] == "longest run" and large["longest_run_recipe"] == "thesis-hopper-source"
+    assert large["longest_run_s"] == pytest.approx(full["longest_run_s"] + full["last_eval_s"])
+    assert large["wall_s"] == pytest.approx(doc["startup_s"] + large["longest_run_s"])
     assert "one scheduler's cores" in capsys.readouterr().out

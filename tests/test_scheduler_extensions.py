@@ -11,7 +11,8 @@ from sqlalchemy import text
 
 from db.session import Database
 from orchestrator.errors import BadInputError
-from orchestrator.experiments import add_runs, record_grid, request_evaluations, request_stop
+from orchestrator.experiments import record_grid
+from orchestrator.grid.additions import add_runs, request_evaluations, request_stop
 from orchestrator.grid.spec import load_grid, parse_grid
 from orchestrator.scheduler import BaseHook, EvaluationRecord, Scheduler, SchedulerControl
 from orchestrator.scheduler.inprocess import InProcessBackend

@@ -236,7 +236,7 @@ WRITE_METHODS = {"add", "add_all", "delete", "merge"}
 """Session methods that write"""
 WRITE_STATEMENTS = {"update", "insert", "delete"}
 """SQLAlchemy statement builders that write"""
-WRITE_HELPERS = {"insert_runs", "insert_evaluation_requests", "_add_pending_runs", "mark_stop"}
+WRITE_HELPERS = {"insert_runs", "insert_evaluation_requests", "add_pending_runs", "mark_stop"}
 """orch's helpers that write in the session they are given"""
 
 

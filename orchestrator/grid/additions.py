@@ -75,7 +75,7 @@ def resolve_run(config: Mapping[str, Any], source: str) -> RunSpec:
     return RunSpec(key=run_key(resolved), config=resolved)
 
 
-def _add_pending_runs(
+def add_pending_runs(
     s: Session, exp: Experiment, runs: Sequence[RunSpec], inits: Mapping[str, ResolvedInit] | None = None
 ) -> list[Run]:
     """Insert runs known not to be in `exp` yet, pending: the one way runs enter an experiment.
@@ -109,7 +109,7 @@ def insert_runs(s: Session, exp: Experiment, runs: Sequence[RunSpec]) -> list[in
     """The ids of `runs` in `exp`, in order, adding those not there yet."""
     ids = dict(s.execute(select(Run.key, Run.id).where(Run.experiment_id == exp.id)).all())
     new = [r for r in {r.key: r for r in runs}.values() if r.key not in ids]
-    rows = _add_pending_runs(s, exp, new)
+    rows = add_pending_runs(s, exp, new)
     s.flush()
     ids.update({row.key: row.id for row in rows})
     if new and exp.status in (ExperimentStatus.FINISHED, ExperimentStatus.FAILED):

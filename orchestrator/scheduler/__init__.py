@@ -21,7 +21,7 @@ Its parts, one job each:
 - `cluster`: the scheduler as a Ray job on a cluster (`orch submit/resume --address`).
 
 Runs and evaluations are added to an experiment, and runs stopped, from anywhere with
-`orchestrator.experiments.add_runs`, `request_evaluations` and `request_stop`; a running scheduler picks
+`orchestrator.grid.additions.add_runs`, `request_evaluations` and `request_stop`; a running scheduler picks
 them up within a heartbeat.
 """
 

@@ -22,7 +22,7 @@ from db.selection import SelectionBuffer, selection_buffer
 from db.session import Database
 from db.writes import Unfenced, unfenced
 from orchestrator.errors import BadInputError, OrchError
-from orchestrator.experiments import request_budget
+from orchestrator.grid.additions import request_budget
 from orchestrator.grid.spec import Budget, EvaluateSpec
 from orchestrator.select.numbers import SelectionReport
 from orchestrator.settings import Settings

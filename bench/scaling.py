@@ -21,6 +21,8 @@ Figures per setup:
   the idle fraction at that makespan. An actor of the warm pool trains several runs: its calls are cut
   into runs at its constructor and at each `begin` (the next run's start).
 - **actors**: the training actor processes started; **runs per actor**: how many runs they trained.
+- **idle**: where the makespan went: before the first job (workers starting, importing), after the
+  last (the scheduler's end), and between them how long 0, 1, 2, ... jobs ran at once.
 
 `--baseline` runs every setup a second time the way the scheduler ran before its warm pool and
 work-conserving slots (`RayBackend(reuse_trainers=False)`: a fresh actor per run; and at most
@@ -122,6 +124,31 @@ def run_chains(spans: list[dict[str, Any]]) -> list[float]:
     return chains
 
 
+def where_time_went(spans: list[dict[str, Any]], start_s: float, end_s: float) -> dict[str, Any]:
+    """Where a setup's makespan (wall clock `start_s` to `end_s`) went: seconds before the first job
+    ran (Ray's workers starting, importing) and after the last (the scheduler's end), and between
+    them the seconds during which 0, 1, 2, ... jobs ran at once (`running_s`, indexed by that count)."""
+    if not spans:
+        return {"before_first_job_s": round(end_s - start_s, 2), "after_last_job_s": 0.0, "running_s": []}
+    edges = []
+    for ev in spans:
+        begin = float(ev["ts"]) / 1e6
+        edges += [(begin, 1), (begin + float(ev["dur"]) / 1e6, -1)]
+    edges.sort()
+    running_s: list[float] = []
+    running, since = 0, edges[0][0]
+    for at, change in edges:
+        while len(running_s) <= running:
+            running_s.append(0.0)
+        running_s[running] += at - since
+        running, since = running + change, at
+    return {
+        "before_first_job_s": round(max(0.0, edges[0][0] - start_s), 2),
+        "after_last_job_s": round(max(0.0, end_s - edges[-1][0]), 2),
+        "running_s": [round(x, 2) for x in running_s],
+    }
+
+
 def runs_per_actor(spans: list[dict[str, Any]]) -> list[int]:
     """How many runs each training actor process started (its constructor's and its `begin`s)."""
     counts: dict[str, int] = defaultdict(int)
@@ -173,11 +200,12 @@ def run_setup(
             backend = RayBackend(cluster.address, reuse_trainers=not baseline)
             # the baseline keeps a CPU for evaluation, as the default slots did before
             limit = max(1, cpus - 1) if baseline else None
-            t0 = time.perf_counter()
+            t0, wall_t0 = time.perf_counter(), time.time()
             status = Scheduler(
                 db, settings, "scaling", display=Quiet(), backend=backend, max_training_jobs=limit
             ).run()
             makespan = time.perf_counter() - t0
+            wall_end = time.time()
             with db.session() as s:
                 nodes_used = s.execute(text("SELECT count(DISTINCT node) FROM evaluations")).scalar_one()
                 run_nodes = s.execute(text("SELECT count(DISTINCT node) FROM runs")).scalar_one()
@@ -215,6 +243,7 @@ def run_setup(
         "evaluation_nodes": int(nodes_used),
         "run_nodes": int(run_nodes),
         "job_spans": len(spans),
+        "idle": where_time_went(spans, wall_t0, wall_end),
         "span_kinds": sorted({str(ev.get("cat")) for ev in spans}),
         "loadavg_before": load_before,
         "loadavg_after": [round(x, 2) for x in os.getloadavg()],

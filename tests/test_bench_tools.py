@@ -407,3 +407,19 @@ def test_recipe_costs_prices_each_recipe_and_sizes_the_full_ones_on_a_cluster(
     assert large["longest_run_s"] == pytest.approx(full["longest_run_s"] + full["last_eval_s"])
     assert large["wall_s"] == pytest.approx(doc["startup_s"] + large["longest_run_s"])
     assert "one scheduler's cores" in capsys.readouterr().out
+
+
+def test_the_scaling_bench_says_where_the_idle_time_went() -> None:
+    from bench.scaling import where_time_went
+
+    def span(pid: int, start: float, dur: float) -> dict[str, object]:
+        return {"pid": pid, "ts": start * 1e6, "dur": dur * 1e6, "cat": "task::evaluate"}
+
+    # jobs at 12-13, 13.5-15, 14-14.5 and 16-17: none 0.5 + 1 s, one 1 + 1 + 1 s, two 0.5 s
+    spans = [span(1, 12, 1), span(1, 13.5, 1.5), span(2, 14, 0.5), span(2, 16, 1)]
+    assert where_time_went(spans, start_s=10.0, end_s=18.0) == {
+        "before_first_job_s": 2.0,
+        "after_last_job_s": 1.0,
+        "running_s": [1.5, 3.0, 0.5],
+    }
+    assert where_time_went([], 10.0, 18.0)["before_first_job_s"] == 8.0

@@ -72,15 +72,14 @@ class RecipeCost:
 def price(path: Path, train_cpus: int, dispatch: float) -> tuple[RecipeCost, Any, Any]:
     """A recipe's cost here, with its grid and rates (for pricing it on a cluster)."""
     from orchestrator.grid.calibration import usable_cpus
-    from orchestrator.grid.estimate import grid_estimate, grid_rates, wall_plan
+    from orchestrator.grid.estimate import estimate_at, grid_rates, wall_plan
     from orchestrator.grid.spec import load_grid
     from orchestrator.settings import Settings
 
     grid = load_grid(path)
-    settings = Settings.resolve()
-    data = grid_estimate(grid, settings, train_cpus=train_cpus)
-    rates = grid_rates(grid, settings, train_cpus, usable_cpus())  # cached by the estimate: no timing
+    rates = grid_rates(grid, Settings.resolve(), train_cpus, usable_cpus())
     plan = wall_plan(grid, rates, usable_cpus(), train_cpus)
+    data = estimate_at(grid, rates, plan)  # what `orch submit --dry-run --json` prints
     wall = data["wall_time"]
     iterations = sum(r.total_iterations for r in grid.runs)
     cost = RecipeCost(

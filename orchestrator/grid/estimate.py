@@ -329,7 +329,12 @@ def grid_estimate(grid: GridSpec, settings: Settings, *, train_cpus: int = 1) ->
     """What `grid` expands to and costs, as `orch submit --dry-run --json` prints it."""
     cpus = usable_cpus()
     rates = grid_rates(grid, settings, train_cpus, cpus)
-    plan = wall_plan(grid, rates, cpus, train_cpus)
+    return estimate_at(grid, rates, wall_plan(grid, rates, cpus, train_cpus))
+
+
+def estimate_at(grid: GridSpec, rates: GridRates, plan: WallPlan) -> dict[str, object]:
+    """`grid_estimate`'s document for rates already measured and the plan laid out from them."""
+    cpus, train_cpus = plan.cpus, plan.train_cpus
     wall = wall_estimate(plan)
     train_s = sum(r.train_s for r in plan.runs)
     runs_of = Counter(Layout.of_config(r.config, train_cpus) for r in grid.runs)

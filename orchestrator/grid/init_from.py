@@ -27,6 +27,7 @@ from sqlalchemy.orm import Session
 from db.models import PROTOCOL, Evaluation, Experiment, Role, Run, Snapshot, TargetEnv
 from orchestrator.errors import SpecError
 from orchestrator.grid.labels import configuration_labels
+from orchestrator.grid.reading import refuse_unknown
 from workers import strict_yaml
 from workers.config import grid_keys, with_added_defaults
 
@@ -77,15 +78,7 @@ def parse_init_from(raw: Any, path: str, where: str) -> InitRef | None:
         raise SpecError(
             path, where, "must be a mapping with experiment, run, iteration (and role, fresh_optimizer)"
         )
-    for k in raw:
-        if k not in INIT_KEYS:
-            nearest = strict_yaml.nearest(k, INIT_KEYS)
-            raise SpecError(
-                path,
-                f"{where}.{strict_yaml.shorten(str(k), 60)}",
-                f"unknown key; did you mean {nearest}?" if nearest else "unknown key",
-                hint=f"known keys: {', '.join(INIT_KEYS)}",
-            )
+    refuse_unknown(raw, INIT_KEYS, path, f"{where}.")
     experiment = raw.get("experiment")
     if not isinstance(experiment, str) or not experiment:
         raise SpecError(

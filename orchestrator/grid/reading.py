@@ -44,12 +44,13 @@ def read_mapping(text: str, path: str, keys: Iterable[str], shape: str) -> dict[
 
 
 def refuse_unknown(
-    d: Mapping[str, Any], allowed: set[str] | Mapping[str, Any], path: str, prefix: str
+    d: Mapping[str, Any], allowed: set[str] | Mapping[str, Any] | tuple[str, ...], path: str, prefix: str
 ) -> None:
-    """SpecError for the first key of `d` not in `allowed`, with the nearest known one."""
+    """SpecError for the first key of `d` not in `allowed`, with the nearest known one; the hint lists
+    the known keys sorted, or in the order a tuple gives them."""
     for k in d:
         if k not in allowed:
-            options = ", ".join(sorted(allowed))
+            options = ", ".join(allowed if isinstance(allowed, tuple) else sorted(allowed))
             shown = strict_yaml.shorten(str(k), 60)
             nearest = strict_yaml.nearest(k, allowed)
             raise SpecError(

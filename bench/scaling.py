@@ -100,8 +100,9 @@ def job_spans(evaluations: int, timeout_s: float = 60.0) -> list[dict[str, Any]]
 
 
 def is_evaluation(ev: dict[str, Any]) -> bool:
-    """An evaluation task's event ("task::evaluate"; an actor call's is "task::TrainerHost.NAME")."""
-    return str(ev.get("cat")) == "task::evaluate"
+    """An evaluation's event: a task's ("task::evaluate") or one lent to a training actor
+    ("task::TrainerHost.evaluate"; the actor's other calls are "task::TrainerHost.NAME")."""
+    return str(ev.get("cat")) in ("task::evaluate", "task::TrainerHost.evaluate")
 
 
 RUN_STARTS = ("__init__", "begin")

@@ -138,9 +138,11 @@ def timeline_backend(cpus: float) -> Any:
             super().kill(trainer)
             self._ended(trainer)
 
-        def submit_evaluation(self, store_url: str, snapshots: Sequence[Any], target: str, *a: Any) -> Any:
+        def submit_evaluation(
+            self, store_url: str, snapshots: Sequence[Any], target: str, *a: Any, **kw: Any
+        ) -> Any:
             self._count += 1
-            fut = super().submit_evaluation(store_url, snapshots, target, *a)
+            fut = super().submit_evaluation(store_url, snapshots, target, *a, **kw)
             self._names[id(fut)] = f"eval{self._count}:{len(snapshots)}@{target.split('=')[-1]}"
             self._note("start", self._names[id(fut)])
             return fut

@@ -65,8 +65,12 @@ def test_the_loop_trains_and_evaluates_every_snapshot_in_process(setup: tuple[Da
     assert count(db, "SELECT count(*) FROM evaluations") == 8  # x 2 targets
     assert count(db, "SELECT count(*) FROM runs WHERE status = 'finished' AND attempts = 1") == 2
     assert count(db, "SELECT count(DISTINCT node) FROM runs") == 1
-    # each actor had its second iteration queued behind its first, and nothing past its last
-    assert [a.calls for a in backend.trainers] == [["run_iterations", "node", "run_iterations"]] * 2
+    # each actor had its second iteration queued behind its first, and nothing past its last but the
+    # evaluations it was lent once its run had ended
+    for actor in backend.trainers:
+        assert actor.calls[:3] == ["run_iterations", "node", "run_iterations"]
+        assert set(actor.calls[3:]) <= {"evaluate"}
+    assert sum(a.calls.count("evaluate") for a in backend.trainers) >= 1
     assert all(a.killed for a in backend.trainers)
 
 

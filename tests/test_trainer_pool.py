@@ -24,6 +24,7 @@ from orchestrator.scheduler import Scheduler
 from orchestrator.scheduler.inprocess import InProcessBackend
 from orchestrator.settings import Settings
 from workers.config import TrainConfig
+from workers.evaluate import SnapshotToEvaluate, evaluate
 from workers.train import Trainer, TrainerHost
 
 GRID = """
@@ -88,9 +89,9 @@ class Spy(InProcessBackend):
             self.events.append("kill")
         super().kill(trainer)
 
-    def submit_evaluation(self, *args: Any, **kwargs: Any) -> Any:
-        self.events.append("evaluate")
-        return super().submit_evaluation(*args, **kwargs)
+    def submit_evaluation(self, *args: Any, on_idle_trainer: bool = False, **kwargs: Any) -> Any:
+        self.events.append("lend" if on_idle_trainer and self.idle else "evaluate")
+        return super().submit_evaluation(*args, on_idle_trainer=on_idle_trainer, **kwargs)
 
 
 def test_an_actor_that_finished_a_run_trains_the_next(workdir: Path) -> None:
@@ -154,16 +155,30 @@ def test_an_idle_machine_trains_on_every_cpu(workdir: Path) -> None:
     assert rows(db, "SELECT count(*) FROM evaluations") == [(8,)]
 
 
-def test_an_idle_actor_gives_its_cpu_to_a_waiting_evaluation(workdir: Path) -> None:
+def test_an_idle_actor_evaluates_what_waits_instead_of_idling(workdir: Path) -> None:
     """Two runs on two CPUs: when the first ends, nothing is left to train and its snapshots wait to be
-    evaluated, so the actor is retired at once rather than kept warm while evaluation waits."""
+    evaluated, so its actor evaluates them (no new process, none retired while work waits); the
+    results are those of evaluation jobs of their own."""
     db, settings = grid(workdir, [0, 1], targets="[hopper, {env: hopper, torso_mass: 6}]")
     backend = Spy(cpus=2)
     assert Scheduler(db, settings, "pool", display=Quiet(), backend=backend).run() == "finished"
     released = backend.events.index("release")
     after = backend.events[released + 1 :]
-    assert "retire" in after
-    assert after.index("retire") < after.index("evaluate"), backend.events
+    assert after[0] == "lend", backend.events
+    assert "retire" not in backend.events[: len(backend.events) - 2], "only the end empties the pool"
+    assert len(backend.trainers) == 2
+    lent = sum(actor.calls.count("evaluate") for actor in backend.trainers)
+    assert lent == backend.events.count("lend") >= 2
+    recorded = rows(
+        db,
+        "SELECT s.uri, t.name, e.mean_return FROM evaluations e JOIN snapshots s ON s.id = e.snapshot_id "
+        "JOIN target_envs t ON t.id = e.target_env_id ORDER BY s.id, t.id",
+    )
+    assert len(recorded) == 8
+    settings_eval = load_grid(workdir / "grid.yaml").evaluate
+    for uri, target, mean_return in recorded:  # each alone, in a job of its own
+        (alone,) = evaluate(settings.store_url, [SnapshotToEvaluate(0, uri)], target, settings_eval.episodes, 10)
+        assert alone.mean_return == mean_return, (uri, target)
 
 
 # --- bit-identical in a reused actor ---------------------------------------------------------------
@@ -263,16 +278,19 @@ class Pids(Quiet):
                 self.pids.setdefault(run_id, set()).add(ray.get(job.actor.pid.remote()))  # type: ignore[attr-defined]
 
 
-def test_through_ray_runs_share_one_actor_and_train_as_a_fresh_trainer_does(workdir: Path) -> None:
+def test_through_ray_runs_share_one_actor_and_train_and_evaluate_as_jobs_alone_do(workdir: Path) -> None:
+    """One CPU: both runs train in one actor, which then evaluates their snapshots (no evaluation job
+    of its own starts); the snapshots and the evaluations are those of a trainer and an evaluation
+    run directly in this process."""
     import ray
 
-    from bench.scaling import job_spans, run_chains, runs_per_actor
+    from bench.scaling import is_evaluation, job_spans, run_chains, runs_per_actor
 
     db, settings = grid(workdir, [0, 1])
     display = Pids()
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False, configure_logging=False)
     try:
-        scheduler = Scheduler(db, settings, "pool", display=display, max_training_jobs=1)
+        scheduler = Scheduler(db, settings, "pool", display=display)
         display.scheduler = scheduler
         assert scheduler.run() == "finished"
         spans = job_spans(evaluations=4, timeout_s=30)
@@ -283,6 +301,17 @@ def test_through_ray_runs_share_one_actor_and_train_as_a_fresh_trainer_does(work
     # the scaling bench cuts an actor's calls into runs at its constructor and each `begin`
     assert runs_per_actor(spans) == [2]
     assert len(run_chains(spans)) == 2
+    evaluations = {str(ev["cat"]) for ev in spans if is_evaluation(ev)}
+    assert evaluations == {"task::TrainerHost.evaluate"}, "evaluated by the idle actor, not a task"
+    evaluated = rows(
+        db,
+        "SELECT s.uri, t.name, e.mean_return, e.std_return FROM evaluations e "
+        "JOIN snapshots s ON s.id = e.snapshot_id JOIN target_envs t ON t.id = e.target_env_id",
+    )
+    assert len(evaluated) == 4
+    for uri, target, mean_return, std_return in evaluated:
+        (here,) = evaluate(settings.store_url, [SnapshotToEvaluate(0, uri)], target, 1, 10)
+        assert (here.mean_return, here.std_return) == (mean_return, std_return), (uri, target)
     recorded = dict(
         rows(
             db,

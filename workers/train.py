@@ -14,7 +14,7 @@ import os
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 import torch
 
@@ -28,6 +28,9 @@ from workers.errors import NonFiniteError
 from workers.finetune import InitFrom
 from workers.node import node_identity
 from workers.snapshot import write_snapshot
+
+if TYPE_CHECKING:  # evaluation's modules are imported when an actor first evaluates
+    from workers.evaluate import SnapshotEvaluation, SnapshotToEvaluate
 
 PROTAGONIST = "protagonist"
 FINITE_METRICS = ("policy_loss", "value_loss", "entropy", "approx_kl")
@@ -203,7 +206,8 @@ TrainerFactory = Callable[[TrainConfig, str, "str | None", "InitFrom | None"], R
 
 
 class TrainerHost:
-    """A training actor that trains one run after another in its process (the scheduler's warm pool).
+    """A training actor that trains one run after another in its process (the scheduler's warm pool),
+    and between runs may evaluate snapshots (`evaluate`) rather than wait idle.
 
     Built with its first run (as `Trainer` is: an error there fails the actor's construction);
     `begin` starts the next run in the same process after `end` closed the last one (its env
@@ -254,6 +258,21 @@ class TrainerHost:
                 close()
             except Exception:
                 pass
+
+    def evaluate(
+        self,
+        store_url: str,
+        snapshots: Sequence[SnapshotToEvaluate],
+        target: str,
+        episodes: int,
+        steps_per_seed: int,
+        deterministic: bool = True,
+    ) -> list[SnapshotEvaluation]:
+        """An evaluation batch in this process, between runs (`workers.evaluate.evaluate`: the same
+        results as in a process of its own; it leaves the process's torch threads as it found them)."""
+        from workers.evaluate import evaluate
+
+        return evaluate(store_url, snapshots, target, episodes, steps_per_seed, deterministic)
 
     def node(self) -> str:
         return node_identity()

@@ -6,9 +6,10 @@ ready first, all through `Backend`. `orchestrator.scheduler.inprocess` runs the 
 for tests.
 
 Training actors are reused across runs (a warm pool): an actor whose run finished is `release`d, keeps
-its process (its imports done, its CPUs held) and trains the next run `start_trainer` is asked for; one
-that failed or was stopped is killed, and a new one takes its place. The scheduler retires idle actors
-when evaluation needs their CPUs (`orchestrator.scheduler.slots`).
+its process (its imports done, its CPUs held) and trains the next run `start_trainer` is asked for, or
+evaluates a batch the scheduler lends it (`submit_evaluation(..., on_idle_trainer=True)`; it is idle
+again once the scheduler has taken that result); one that failed or was stopped is killed, and a new
+one takes its place. The scheduler retires idle actors it cannot use (`orchestrator.scheduler.slots`).
 """
 
 from __future__ import annotations
@@ -82,7 +83,8 @@ class Backend(Protocol):
         ...
 
     def idle_trainers(self) -> int:
-        """How many released actors wait for a run (each holding its CPUs)."""
+        """How many released actors wait for a run or an evaluation (each holding its CPUs); a lent
+        actor is idle again once its evaluation's `result` was taken."""
         ...
 
     def retire_idle(self, count: int | None = None, *, idle_for_s: float = 0.0) -> int:
@@ -106,8 +108,10 @@ class Backend(Protocol):
         episodes: int,
         steps_per_seed: int,
         deterministic: bool,
+        on_idle_trainer: bool = False,
     ) -> Future[list[SnapshotEvaluation]]:
-        """Evaluate a batch of snapshots on one target env."""
+        """Evaluate a batch of snapshots on one target env: in a job of its own, or with
+        `on_idle_trainer` on an idle actor of the pool (in a job of its own if none is idle)."""
         ...
 
     def wait(self, futures: Sequence[Future[object]], timeout: float) -> list[Future[object]]:
@@ -124,7 +128,7 @@ class Backend(Protocol):
         ...
 
     def cancel(self, future: Future[object]) -> None:
-        """Stop a submitted evaluation; never raises."""
+        """Stop a submitted evaluation (a lent actor is killed with it); never raises."""
         ...
 
     def node(self) -> str:
@@ -183,6 +187,8 @@ class RayBackend:
         self._trainer_factory: Any = None
         """what a TrainerHost builds for each run (None: `workers.train.Trainer`)"""
         self._idle: list[_IdleActor] = []
+        self._lent: dict[Any, Any] = {}
+        """the evaluations running on actors of the pool (ObjectRef: actor handle)"""
 
     def start(self) -> float:
         import ray
@@ -203,6 +209,8 @@ class RayBackend:
 
     def shutdown(self) -> None:
         self.retire_idle()  # on a cluster that outlives this scheduler, their CPUs go back now
+        for actor in list(self._lent.values()):
+            self.kill(actor)
         if self._owns_ray:
             import ray
 
@@ -212,13 +220,10 @@ class RayBackend:
     def start_trainer(
         self, config: TrainConfig, store_url: str, resume_uri: str | None, init: InitFrom | None = None
     ) -> TrainerHandle:
-        while self._idle:
-            idle = self._idle.pop()  # the most recently released: the warmest
-            if _still_alive(idle):
-                idle.actor.begin.remote(config, store_url, resume_uri, init)
-                reused: TrainerHandle = idle.actor
-                return reused
-            self.kill(idle.actor)
+        if (actor := self._take_idle()) is not None:
+            actor.begin.remote(config, store_url, resume_uri, init)
+            reused: TrainerHandle = actor
+            return reused
         handle: TrainerHandle = self._actor_cls.remote(
             self._trainer_factory, config, store_url, resume_uri, init
         )
@@ -231,6 +236,16 @@ class RayBackend:
         # the run's trainer closes (its env processes exit) while the actor waits for the next run
         ended = cast(Any, trainer).end.remote()
         self._idle.append(_IdleActor(trainer, ended, time.monotonic()))
+
+    def _take_idle(self) -> Any:
+        """The most recently released idle actor still alive (the warmest), out of the idle list;
+        None if there is none."""
+        while self._idle:
+            idle = self._idle.pop()
+            if _still_alive(idle):
+                return idle.actor
+            self.kill(idle.actor)
+        return None
 
     def idle_trainers(self) -> int:
         return len(self._idle)
@@ -258,10 +273,14 @@ class RayBackend:
         episodes: int,
         steps_per_seed: int,
         deterministic: bool,
+        on_idle_trainer: bool = False,
     ) -> Future[list[SnapshotEvaluation]]:
-        ref = self._eval_fn.remote(
-            store_url, list(snapshots), target, episodes, steps_per_seed, deterministic
-        )
+        args = (store_url, list(snapshots), target, episodes, steps_per_seed, deterministic)
+        actor = self._take_idle() if on_idle_trainer else None
+        if actor is None:
+            return Future(self._eval_fn.remote(*args))
+        ref = actor.evaluate.remote(*args)
+        self._lent[ref] = actor
         return Future(ref)
 
     def wait(self, futures: Sequence[Future[object]], timeout: float) -> list[Future[object]]:
@@ -277,13 +296,23 @@ class RayBackend:
     def result(self, future: Future[T], timeout: float | None = None) -> T:
         import ray
 
-        value: T = ray.get(cast(Any, future.ref), timeout=timeout)  # an ObjectRef of a T
+        try:
+            value: T = ray.get(cast(Any, future.ref), timeout=timeout)  # an ObjectRef of a T
+        except ray.exceptions.GetTimeoutError:
+            raise
+        except BaseException:
+            if (actor := self._lent.pop(future.ref, None)) is not None:
+                self.kill(actor)  # its process may be gone, or in a state nobody checked: not reused
+            raise
+        if (actor := self._lent.pop(future.ref, None)) is not None:
+            self._idle.append(_IdleActor(actor, future.ref, time.monotonic()))
         return value
 
     def kill(self, trainer: TrainerHandle) -> None:
         import ray
 
         self._idle = [i for i in self._idle if i.actor is not trainer]
+        self._lent = {ref: actor for ref, actor in self._lent.items() if actor is not trainer}
         try:
             ray.kill(cast(Any, trainer), no_restart=True)  # a TrainerHandle is an actor handle
         except Exception:
@@ -292,6 +321,9 @@ class RayBackend:
     def cancel(self, future: Future[object]) -> None:
         import ray
 
+        if (actor := self._lent.pop(future.ref, None)) is not None:
+            self.kill(actor)  # Ray cannot force-cancel an actor's call
+            return
         try:
             ray.cancel(future.ref, force=True)
         except Exception:
@@ -325,7 +357,8 @@ class RayBackend:
 
 
 class _IdleActor:
-    """A released actor of the pool: its handle, the call that ended its last run, since when idle."""
+    """A released actor of the pool: its handle, its last call (that ended its run, or its lent
+    evaluation), since when idle."""
 
     __slots__ = ("actor", "ended", "since")
 

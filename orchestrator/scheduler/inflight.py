@@ -37,6 +37,8 @@ class TrainingJob:
 class EvalJob:
     future: Future[list[SnapshotEvaluation]]
     batch: EvalBatch
+    on_trainer: bool = False
+    """lent to an idle actor of the pool (its CPUs are the actor's), not a job of its own"""
 
     @property
     def target_env_id(self) -> int:
@@ -81,6 +83,7 @@ class InFlight:
             pending_runs=pending_runs,
             eval_batches=eval_batches,
             idle_trainers=idle_trainers,
+            lent=sum(job.on_trainer for job in self.evaluating.values()),
         )
 
     def add_runs(self, run_ids: Iterable[int]) -> None:

@@ -4,7 +4,8 @@ Calls run lazily, when the scheduler waits for them, oldest first, an actor's in
 queued (as Ray runs an actor's calls from one caller), so a test sees exactly which calls were queued
 when. By default the real `Trainer` and `evaluate` run; `trainer_factory` and `evaluate_fn` swap in
 scripted fakes. Actors are pooled as the Ray backend pools them (`reuse_trainers=False`: a fresh one
-per run): a released actor takes the next run, which it builds at its next call ("begin").
+per run): a released actor takes the next run, which it builds at its next call ("begin"), or runs a
+lent evaluation as one of its calls ("evaluate").
 """
 
 from __future__ import annotations
@@ -101,6 +102,8 @@ class InProcessBackend:
         self.idle: list[InProcessTrainer] = []
         """released actors, oldest first"""
         self.cancelled: list[Future[object]] = []
+        self.lent: dict[_Call, InProcessTrainer] = {}
+        """the evaluations running on actors of the pool, and their actors"""
 
     def start(self) -> float:
         return self.cpus
@@ -180,6 +183,7 @@ class InProcessBackend:
         episodes: int,
         steps_per_seed: int,
         deterministic: bool,
+        on_idle_trainer: bool = False,
     ) -> Future[list[SnapshotEvaluation]]:
         fn = self.evaluate_fn
         if fn is None:
@@ -188,9 +192,17 @@ class InProcessBackend:
             fn = evaluate
         chosen = fn
         items = list(snapshots)
-        return Future(
-            _Call(lambda: chosen(store_url, items, target, episodes, steps_per_seed, deterministic), None)
-        )
+
+        def run() -> list[SnapshotEvaluation]:
+            return chosen(store_url, items, target, episodes, steps_per_seed, deterministic)
+
+        if not (on_idle_trainer and self.idle):
+            return Future(_Call(run, None))
+        actor = self.idle.pop()  # the most recently released, as the Ray backend takes
+        actor.idle_since = None
+        call = self._queue(actor, "evaluate", run)
+        self.lent[call] = actor
+        return Future(call)
 
     def wait(self, futures: Sequence[Future[object]], timeout: float) -> list[Future[object]]:
         """The oldest of `futures`, run (an actor's calls queued before it run first): calls finish in the
@@ -210,6 +222,12 @@ class InProcessBackend:
     def result(self, future: Future[T], timeout: float | None = None) -> T:
         call = _call(future)
         self._run(call)
+        if (actor := self.lent.pop(call, None)) is not None:
+            if call.error is not None:
+                self.kill(actor)
+            else:
+                actor.idle_since = time.monotonic()
+                self.idle.append(actor)
         if call.error is not None:
             raise call.error
         return call.value  # type: ignore[return-value]
@@ -219,10 +237,13 @@ class InProcessBackend:
         actor.killed = True
         if actor in self.idle:
             self.idle.remove(actor)
+        self.lent = {call: a for call, a in self.lent.items() if a is not actor}
         _close(actor)
 
     def cancel(self, future: Future[object]) -> None:
         self.cancelled.append(future)
+        if (actor := self.lent.pop(_call(future), None)) is not None:
+            self.kill(actor)
 
     def node(self) -> str:
         return NODE

@@ -196,8 +196,8 @@ class Scheduler:
 
     def _fill(self, limits: SlotLimits) -> None:
         """Start what the free slots allow (`plan_slots`): training on the CPUs evaluation does not
-        ask for, on idle actors first; then evaluation batches, retiring idle actors whose CPUs they
-        need."""
+        ask for, on idle actors first; then evaluation batches, on the idle actors left (lent) and on
+        free CPUs, retiring idle actors whose CPUs they need."""
         jobs = self.jobs
         eval_batches = jobs.queue.batches(self.state.evaluate.batch)
         plan = jobs.plan(
@@ -216,6 +216,8 @@ class Scheduler:
         )
         if plan.retire:
             self.backend.retire_idle(plan.retire)
+        for _ in range(plan.lend):
+            self._submit_eval(on_trainer=True)
         for _ in range(plan.evaluate):
             self._submit_eval()
         if not jobs.pending_runs:
@@ -322,7 +324,8 @@ class Scheduler:
         self.hooks.run_ended(job.run_id, status.value)
 
     # --- evaluation -----------------------------------------------------------------------------
-    def _submit_eval(self) -> None:
+    def _submit_eval(self, *, on_trainer: bool = False) -> None:
+        """Submit the next batch of the queue: as a job of its own, or on an idle actor."""
         batch = self.jobs.queue.take(self.state.evaluate.batch)
         if batch is None:
             return
@@ -336,8 +339,9 @@ class Scheduler:
             budget.episodes,
             budget.steps_per_seed,
             budget.deterministic,
+            on_idle_trainer=on_trainer,
         )
-        self.jobs.evaluating[future] = EvalJob(future, batch)
+        self.jobs.evaluating[future] = EvalJob(future, batch, on_trainer=on_trainer)
 
     def _on_eval_results(self, jobs: Sequence[EvalJob]) -> None:
         """Record the finished evaluation jobs' results together: one transaction for all of them."""

@@ -7,11 +7,13 @@ training jobs free when their runs end go to evaluation instead of the next run.
 never stopped for evaluation (its actor holds its CPUs for the whole run), and one always runs while
 runs are pending, so training never starves.
 
-Trainer actors that finished a run may wait, still holding their CPUs, for the next run (the
-backend's warm pool): a pending run takes one of them before a new actor is started, and one is
-retired (its CPUs given back) as soon as an evaluation would otherwise wait for its CPUs.
-Evaluation may have one job queued past the free CPUs, so that no CPU waits on a round trip, but
-never behind an idle actor.
+Trainer actors that finished a run wait, still holding their CPUs, for the next job (the backend's
+warm pool): a pending run takes one of them before a new actor is started, and a waiting evaluation
+batch is lent one (it runs in the actor's process, whose imports are done) before it gets a CPU of its
+own. An actor of more CPUs than an evaluation uses is not lent: it is retired (its CPUs given back) as
+soon as an evaluation would otherwise wait for them. No job is queued past the free CPUs where an
+actor holds the CPU it would wait for; with `max_eval_jobs` above the CPUs and no actor, evaluation
+may have one job queued past them, so that no CPU waits on a round trip.
 """
 
 from __future__ import annotations
@@ -27,6 +29,8 @@ class SlotLimits:
     """CPUs one training job holds"""
     max_training: int
     max_evaluating: int
+    lend_idle: bool = True
+    """whether an idle actor may run an evaluation batch (its CPUs: as many as one evaluation uses)"""
 
 
 @dataclass(frozen=True)
@@ -34,9 +38,11 @@ class SlotPlan:
     train: int
     """training jobs to start now (on idle actors first)"""
     evaluate: int
-    """evaluation batches to submit now (after the training jobs above have started)"""
+    """evaluation batches to submit now on CPUs of their own (after the training jobs above started)"""
     retire: int = 0
     """idle actors to stop now, so that the evaluations above get their CPUs"""
+    lend: int = 0
+    """evaluation batches to run now on idle actors (besides `evaluate`)"""
 
 
 def slot_limits(
@@ -54,6 +60,7 @@ def slot_limits(
         train_cpus=train_cpus,
         max_training=max_training_jobs or max(1, slots // train_cpus),
         max_evaluating=max_eval_jobs or slots,
+        lend_idle=train_cpus == 1,
     )
 
 
@@ -65,9 +72,11 @@ def plan_slots(
     pending_runs: int,
     eval_batches: int,
     idle_trainers: int = 0,
+    lent: int = 0,
 ) -> SlotPlan:
-    """What to start with `training` runs training, `evaluating` batches submitted, `eval_batches`
-    batches waiting and `idle_trainers` actors idle (each holding `train_cpus` CPUs).
+    """What to start with `training` runs training, `evaluating` batches submitted (`lent` of them on
+    actors), `eval_batches` batches waiting and `idle_trainers` actors idle (each holding
+    `train_cpus` CPUs).
 
     A training job may always start when none is running (even past the CPUs: the run must progress).
     """
@@ -90,6 +99,10 @@ def plan_slots(
             break
         train += 1
     wanted = max(0, min(eval_batches, limits.max_evaluating - evaluating))
+    # a lent actor's CPU is counted once, as the evaluation's, as an idle actor's was
+    lend = min(wanted, idle) if limits.lend_idle else 0
+    idle -= lend
+    wanted -= lend
     retire = 0
     # an idle actor's CPUs go back as soon as a job waits for them: an evaluation planned here, or
     # one submitted earlier (more jobs than CPUs)
@@ -97,8 +110,11 @@ def plan_slots(
         idle -= 1
         retire += 1
         busy -= tc
+    actors = training + train + idle + lent + lend
+    # a job queued past the CPUs waits for the first to free; an actor's never frees for it
+    room = limits.slots + (1 if actors == 0 else 0)
     evaluate = 0
-    while evaluate < wanted and busy < limits.slots + 1:
+    while evaluate < wanted and busy < room:
         evaluate += 1
         busy += 1
-    return SlotPlan(train=train, evaluate=evaluate, retire=retire)
+    return SlotPlan(train=train, evaluate=evaluate, retire=retire, lend=lend)

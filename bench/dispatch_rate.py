@@ -88,7 +88,7 @@ class TrivialTrainer:
         self.seed = config.seed
 
     def run_iterations(self, n: int) -> list[Any]:
-        from workers.train import IterationResult, SnapshotRecord
+        from workers.jobs import IterationResult, SnapshotRecord
 
         out = []
         for _ in range(n):
@@ -123,7 +123,7 @@ def trivial_evaluate(
     store_url: str, snapshots: Sequence[Any], target: str, episodes: int, steps_per_seed: int, det: bool
 ) -> list[Any]:
     """What `workers.evaluate.evaluate` returns, at once: `episodes` episode rows per snapshot."""
-    from workers.evaluate import EpisodeResult, SnapshotEvaluation
+    from workers.jobs import EpisodeResult, SnapshotEvaluation
 
     out = []
     for snap in snapshots:
@@ -166,7 +166,7 @@ def trivial_backend() -> Any:
         def start(self) -> float:
             import ray
 
-            from workers.train import TrainerHost
+            from workers.host import TrainerHost
 
             # the real actor (a warm pool's TrainerHost) around the trivial trainer
             self._actor_cls = ray.remote(num_cpus=1, max_restarts=0)(TrainerHost)

@@ -195,7 +195,8 @@ def evaluate_share(
     store_url: str, share: list[tuple[int, str]], target: str, seeds: int, steps: int
 ) -> tuple[int, float, float]:
     """(env steps, wall s, cpu s) of one `evaluate` call."""
-    from workers.evaluate import SnapshotToEvaluate, evaluate
+    from workers.evaluate import evaluate
+    from workers.jobs import SnapshotToEvaluate
 
     start, cpu = time.perf_counter(), time.process_time()
     evaluate(store_url, [SnapshotToEvaluate(i, u) for i, u in share], target, seeds, steps)

@@ -252,7 +252,8 @@ def run_orch(spec: RunSpec) -> dict[str, Any]:
     """Train with orch's Trainer; evaluate each snapshot as it is written."""
     import torch
 
-    from workers.evaluate import SnapshotToEvaluate, evaluate
+    from workers.evaluate import evaluate
+    from workers.jobs import SnapshotToEvaluate
     from workers.train import Trainer
 
     torch.set_num_threads(1)
@@ -397,7 +398,8 @@ def run_sb3(spec: RunSpec) -> dict[str, Any]:
     from workers.algos.networks import GaussianPolicy
     from workers.algos.normalizer import RunningMeanStd
     from workers.envs import make
-    from workers.evaluate import SnapshotToEvaluate, evaluate
+    from workers.evaluate import evaluate
+    from workers.jobs import SnapshotToEvaluate
     from workers.snapshot import policy_state, write_snapshot
 
     torch.set_num_threads(1)

@@ -151,11 +151,12 @@ def where_time_went(spans: list[dict[str, Any]], start_s: float, end_s: float) -
 
 
 def runs_per_actor(spans: list[dict[str, Any]]) -> list[int]:
-    """How many runs each training actor process started (its constructor's and its `begin`s)."""
+    """How many runs each training actor started (its constructor's and its `begin`s); an actor is
+    its worker (the event's `tid`) on its node (`pid`: Ray names the node there, not the process)."""
     counts: dict[str, int] = defaultdict(int)
     for ev in spans:
         if not is_evaluation(ev) and str(ev.get("cat")).rpartition(".")[2] in RUN_STARTS:
-            counts[f"{ev.get('pid')}"] += 1
+            counts[f"{ev.get('pid')}/{ev.get('tid')}"] += 1
     return sorted(counts.values(), reverse=True)
 
 

@@ -423,3 +423,27 @@ def test_the_scaling_bench_says_where_the_idle_time_went() -> None:
         "running_s": [1.5, 3.0, 0.5],
     }
     assert where_time_went([], 10.0, 18.0)["before_first_job_s"] == 8.0
+
+
+def test_the_scaling_bench_tells_actors_on_one_node_apart_and_cuts_their_calls_into_runs() -> None:
+    from bench.scaling import is_evaluation, run_chains, runs_per_actor
+
+    def call(worker: str, name: str, start: float, dur: float) -> dict[str, object]:
+        cat = "task::evaluate" if name == "" else f"task::TrainerHost.{name}"
+        return {"pid": "192.0.2.2", "tid": worker, "ts": start * 1e6, "dur": dur * 1e6, "cat": cat}
+
+    # two actors on one node (Ray's `pid` is the node): a trains two runs and then evaluates (lent);
+    # b trains one; one evaluation task
+    spans = [
+        call("a", "__init__", 0, 1),
+        call("a", "run_iterations", 1, 2),
+        call("a", "begin", 3, 0.5),
+        call("a", "run_iterations", 3.5, 1),
+        call("a", "evaluate", 4.5, 2),
+        call("b", "__init__", 0, 1),
+        call("b", "run_iterations", 1, 1),
+        call("c", "", 2, 1),
+    ]
+    assert [is_evaluation(ev) for ev in spans].count(True) == 2
+    assert runs_per_actor(spans) == [2, 1]
+    assert sorted(run_chains(spans)) == [1.5, 2.0, 3.0]  # the lent evaluation is no run's

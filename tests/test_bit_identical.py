@@ -31,7 +31,8 @@ import torch
 
 from workers.algos.update import Backend
 from workers.config import TrainConfig
-from workers.evaluate import SnapshotToEvaluate, evaluate
+from workers.evaluate import evaluate
+from workers.jobs import SnapshotToEvaluate
 from workers.train import Trainer
 
 SHORT = {"num_envs": 16, "horizon": 64, "batch_size": 16, "epochs": 2, "snapshot_every": 3}

@@ -325,7 +325,7 @@ def test_a_fine_tuned_run_starts_from_its_snapshot_end_to_end(workdir: Path) -> 
 
 def test_an_rarl_run_starts_its_protagonist_from_a_ppo_snapshot(tmp_path: Path) -> None:
     from workers.config import TrainConfig
-    from workers.finetune import InitFrom
+    from workers.jobs import InitFrom
     from workers.train import Trainer
 
     store_url = f"file://{tmp_path / 'store'}"

@@ -24,8 +24,7 @@ from orchestrator.scheduler.bulk_rows import FinishedBatch
 from orchestrator.scheduler.inprocess import InProcessBackend
 from orchestrator.scheduler.recorder import Recorder
 from orchestrator.settings import Settings
-from workers.evaluate import EpisodeResult, SnapshotEvaluation
-from workers.train import IterationResult, SnapshotRecord
+from workers.jobs import EpisodeResult, IterationResult, SnapshotEvaluation, SnapshotRecord
 
 GRID = """
 name: batched

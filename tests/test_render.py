@@ -20,7 +20,8 @@ from orchestrator.policies import load_policy
 from workers.algos.networks import GaussianPolicy
 from workers.algos.normalizer import RunningMeanStd
 from workers.envs import make
-from workers.evaluate import SnapshotToEvaluate, evaluate
+from workers.evaluate import evaluate
+from workers.jobs import SnapshotToEvaluate
 from workers.policy import load_snapshot_policy
 from workers.snapshot import policy_state, write_snapshot
 from workers.video import render_video

@@ -26,7 +26,7 @@ from orchestrator.cli import app
 from orchestrator.experiments import record_grid
 from orchestrator.grid.spec import load_grid
 from orchestrator.scheduler.recorder import Recorder
-from workers.train import IterationResult
+from workers.jobs import IterationResult
 
 GRID = """
 name: leased
@@ -51,7 +51,7 @@ SCHEDULER = textwrap.dedent(
     import sys, time
     from orchestrator.scheduler.daemon import main
     from orchestrator.scheduler.inprocess import InProcessBackend
-    from workers.train import IterationResult
+    from workers.jobs import IterationResult
 
     class Slow:
         def __init__(self, config, store_url, resume_uri):

@@ -17,7 +17,7 @@ from orchestrator.experiments import record_grid
 from orchestrator.grid.spec import load_grid
 from orchestrator.scheduler import Future, Scheduler
 from orchestrator.settings import Settings
-from workers.train import IterationResult
+from workers.jobs import IterationResult
 
 GRID = """
 name: pipeline

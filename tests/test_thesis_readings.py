@@ -22,7 +22,8 @@ from workers.algos.normalizer import RunningMeanStd
 from workers.algos.rewards import REWARD_CLIP, RewardScaling, normalize_rewards
 from workers.config import TrainConfig, adam_steps_of, minibatch_of
 from workers.envs import EnvParamError, make
-from workers.evaluate import SnapshotToEvaluate, evaluate
+from workers.evaluate import evaluate
+from workers.jobs import SnapshotToEvaluate
 from workers.sampling import VecEnv
 from workers.snapshot import SnapshotFormatError
 from workers.train import Trainer

@@ -21,9 +21,10 @@ from workers.algos.ppo import (
 from workers.algos.update import UpdateSettings
 from workers.config import TrainConfig
 from workers.envs import make
+from workers.jobs import IterationResult
 from workers.sampling import VecEnv
 from workers.snapshot import load_policy
-from workers.train import IterationResult, Trainer, train
+from workers.train import Trainer, train
 
 TINY = TrainConfig(num_envs=2, horizon=64, total_timesteps=2 * 128, snapshot_every=1)
 """2 iterations of 2 envs x 64 steps; a minibatch (64 per env) is the whole batch."""

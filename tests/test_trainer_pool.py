@@ -24,8 +24,10 @@ from orchestrator.scheduler import Scheduler
 from orchestrator.scheduler.inprocess import InProcessBackend
 from orchestrator.settings import Settings
 from workers.config import TrainConfig
-from workers.evaluate import SnapshotToEvaluate, evaluate
-from workers.train import Trainer, TrainerHost
+from workers.evaluate import evaluate
+from workers.host import TrainerHost
+from workers.jobs import SnapshotToEvaluate
+from workers.train import Trainer
 
 GRID = """
 name: pool
@@ -177,7 +179,9 @@ def test_an_idle_actor_evaluates_what_waits_instead_of_idling(workdir: Path) -> 
     assert len(recorded) == 8
     settings_eval = load_grid(workdir / "grid.yaml").evaluate
     for uri, target, mean_return in recorded:  # each alone, in a job of its own
-        (alone,) = evaluate(settings.store_url, [SnapshotToEvaluate(0, uri)], target, settings_eval.episodes, 10)
+        (alone,) = evaluate(
+            settings.store_url, [SnapshotToEvaluate(0, uri)], target, settings_eval.episodes, 10
+        )
         assert alone.mean_return == mean_return, (uri, target)
 
 

@@ -128,7 +128,7 @@ def test_a_study_with_a_pruned_trial_shows_every_evaluation_done_when_finished(
     """The pruned trial's run never trains its later iterations: they are not expected."""
     from test_tune_scheduler import rows
 
-    from workers.evaluate import EpisodeResult, SnapshotEvaluation
+    from workers.jobs import EpisodeResult, SnapshotEvaluation
 
     text = TINY.replace("total_timesteps: 128", "total_timesteps: 384").replace("parallel: 2", "parallel: 1")
     text = text.replace("pruner: none", "pruner: {type: median, n_startup_trials: 2}")

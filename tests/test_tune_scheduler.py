@@ -78,7 +78,7 @@ def test_a_tiny_study_completes_its_trials_through_the_scheduler(workdir: Path) 
 
 
 def test_a_trial_made_poor_on_validation_is_pruned_and_its_run_stopped(workdir: Path) -> None:
-    from workers.evaluate import EpisodeResult, SnapshotEvaluation
+    from workers.jobs import EpisodeResult, SnapshotEvaluation
 
     settings = Settings.resolve()
     db = Database(settings.db_url)

@@ -33,7 +33,7 @@ from orchestrator.scheduler.recorder import Recorder
 from orchestrator.settings import Settings
 from orchestrator.tune.spec import parse_tune
 from orchestrator.tune.tuner import Tuner, record_tune
-from workers.train import IterationResult
+from workers.jobs import IterationResult
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -35,6 +35,7 @@ from workers.algos.normalizer import RunningMeanStd, standardize
 from workers.algos.policy_spec import Supports, UnsupportedPolicyError
 from workers.envs import make as make_env
 from workers.fastenv import FastSpec, SliceBuffers, fast_spec, make_batch
+from workers.jobs import EpisodeResult, SnapshotEvaluation, SnapshotToEvaluate
 from workers.node import node_identity
 from workers.snapshot import load_policy
 
@@ -42,38 +43,6 @@ STOCHASTIC_SEED = 0
 """Seed of the action noise when `deterministic=False` (the same for every snapshot)."""
 MAX_STREAMS = 2048
 """Most (snapshot, seed) streams stepped at once; a bigger job runs in several passes."""
-
-
-@dataclass(frozen=True)
-class SnapshotToEvaluate:
-    snapshot_id: int
-    uri: str
-
-
-@dataclass(frozen=True)
-class EpisodeResult:
-    seed: int
-    episode: int
-    """index of the episode within its seed's stream"""
-    return_: float
-    length: int
-    complete: bool
-    """False only for a stream that ended no episode within its budget; its cut episode is kept"""
-
-
-@dataclass(frozen=True)
-class SnapshotEvaluation:
-    snapshot_id: int
-    target: str
-    episodes: tuple[EpisodeResult, ...]
-    mean_return: float
-    std_return: float
-    mean_length: float
-    error: str | None = None
-    """why the snapshot could not be evaluated (then `episodes` is empty and the means are NaN); a
-    NaN or infinite return of an evaluated snapshot is data, not an error"""
-    node: str | None = None
-    """where the job ran (``host/ray-node-id-prefix`` on Ray)"""
 
 
 def evaluate(

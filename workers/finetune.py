@@ -11,7 +11,6 @@ for the RARL family.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
 
 import torch
 
@@ -28,14 +27,6 @@ from workers.snapshot import (
 
 PARTS = ("policy", "critic", "obs_rms")
 """the snapshot entries every start takes (by prefix)"""
-
-
-@dataclass(frozen=True)
-class InitFrom:
-    """Where a training job starts: the snapshot object, and whether Adam starts afresh."""
-
-    uri: str
-    fresh_optimizer: bool = True
 
 
 def expected_shapes(obs_dim: int, act_dim: int) -> dict[str, tuple[int, ...]]:

@@ -1,8 +1,8 @@
 """The training job: runs one configuration, writes its snapshots to the store, reports results.
 
 Usable without Ray: `train(TrainConfig(...), "file:///tmp/store")`. The job never opens the database;
-whoever runs it records the returned `IterationResult`s. `TrainerHost` is the scheduler's training
-actor: one process that trains run after run (its imports paid once).
+whoever runs it records the returned `IterationResult`s (`workers.jobs`). The scheduler's training
+actor, one process that trains run after run (its imports paid once), is `workers.host.TrainerHost`.
 """
 
 from __future__ import annotations
@@ -10,11 +10,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
 import time
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
-from typing import TYPE_CHECKING, Protocol
 
 import torch
 
@@ -25,37 +22,11 @@ from workers.config import (
     with_added_defaults,
 )
 from workers.errors import NonFiniteError
-from workers.finetune import InitFrom
-from workers.node import node_identity
+from workers.jobs import InitFrom, IterationResult, SnapshotRecord
 from workers.snapshot import write_snapshot
 
-if TYPE_CHECKING:  # evaluation's modules are imported when an actor first evaluates
-    from workers.evaluate import SnapshotEvaluation, SnapshotToEvaluate
-
-PROTAGONIST = "protagonist"
 FINITE_METRICS = ("policy_loss", "value_loss", "entropy", "approx_kl")
 """metrics that a sound update keeps finite; a NaN or inf one ends the run with NonFiniteError"""
-
-
-@dataclass(frozen=True)
-class SnapshotRecord:
-    role: str
-    iteration: int
-    timesteps: int
-    train_return: float | None
-    uri: str
-    sha256: str
-    bytes: int
-
-
-@dataclass(frozen=True)
-class IterationResult:
-    iteration: int
-    timesteps: int
-    metrics: dict[str, float]
-    snapshots: tuple[SnapshotRecord, ...]
-    phase: str = PROTAGONIST
-    """whose update these metrics describe: one train_metrics row per (iteration, phase)"""
 
 
 def make_algorithm(config: TrainConfig, store: SnapshotStore | None = None) -> Algorithm:
@@ -194,91 +165,6 @@ class Trainer:
 
     def __exit__(self, *exc_info: object) -> None:
         self.close()
-
-
-class RunTrainer(Protocol):
-    """What a `TrainerHost` needs of the trainer it builds for each run (`Trainer`, or a stand-in)."""
-
-    def run_iterations(self, n: int) -> list[IterationResult]: ...
-
-
-TrainerFactory = Callable[[TrainConfig, str, "str | None", "InitFrom | None"], RunTrainer]
-
-
-class TrainerHost:
-    """A training actor that trains one run after another in its process (the scheduler's warm pool),
-    and between runs may evaluate snapshots (`evaluate`) rather than wait idle.
-
-    Built with its first run (as `Trainer` is: an error there fails the actor's construction);
-    `begin` starts the next run in the same process after `end` closed the last one (its env
-    processes exit). A run trained here after others is bit-identical to one trained in a fresh
-    process: all of a run's randomness comes from its own seeded generators. An error in `begin` is
-    raised by the run's first `run_iterations`, so the scheduler sees it where it looks for it.
-    `factory` builds each run's trainer (None: `Trainer`).
-    """
-
-    def __init__(
-        self,
-        factory: TrainerFactory | None,
-        config: TrainConfig,
-        store_url: str,
-        resume_uri: str | None = None,
-        init: InitFrom | None = None,
-    ) -> None:
-        self.factory: TrainerFactory = factory or Trainer
-        self.error: Exception | None = None
-        self.runs = 1
-        """runs this process has begun, this one included"""
-        self.trainer: RunTrainer | None = self.factory(config, store_url, resume_uri, init)
-
-    def begin(
-        self, config: TrainConfig, store_url: str, resume_uri: str | None = None, init: InitFrom | None = None
-    ) -> None:
-        """Start the next run (never raises: see the class)."""
-        self.end()
-        self.runs += 1
-        try:
-            self.trainer = self.factory(config, store_url, resume_uri, init)
-        except Exception as exc:
-            self.error = exc
-
-    def run_iterations(self, n: int) -> list[IterationResult]:
-        if self.error is not None:
-            raise self.error
-        if self.trainer is None:
-            raise RuntimeError("no run on this training actor: its last run ended")
-        return self.trainer.run_iterations(n)
-
-    def end(self) -> None:
-        """Close the current run's trainer, if any (never raises: the actor stays usable)."""
-        trainer, self.trainer, self.error = self.trainer, None, None
-        close = getattr(trainer, "close", None)
-        if close is not None:
-            try:
-                close()
-            except Exception:
-                pass
-
-    def evaluate(
-        self,
-        store_url: str,
-        snapshots: Sequence[SnapshotToEvaluate],
-        target: str,
-        episodes: int,
-        steps_per_seed: int,
-        deterministic: bool = True,
-    ) -> list[SnapshotEvaluation]:
-        """An evaluation batch in this process, between runs (`workers.evaluate.evaluate`: the same
-        results as in a process of its own; it leaves the process's torch threads as it found them)."""
-        from workers.evaluate import evaluate
-
-        return evaluate(store_url, snapshots, target, episodes, steps_per_seed, deterministic)
-
-    def node(self) -> str:
-        return node_identity()
-
-    def pid(self) -> int:
-        return os.getpid()
 
 
 def check_finite_metrics(iteration: int, phase: PhaseMetrics) -> None:

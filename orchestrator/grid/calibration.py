@@ -352,7 +352,8 @@ def measure_evaluation(env: str, episodes: int, snapshots: int) -> tuple[list[fl
     from workers.algos.networks import GaussianPolicy
     from workers.algos.normalizer import RunningMeanStd
     from workers.envs import make
-    from workers.evaluate import SnapshotToEvaluate, evaluate
+    from workers.evaluate import evaluate
+    from workers.jobs import SnapshotToEvaluate
     from workers.snapshot import policy_state, write_snapshot
 
     probe = make(env)

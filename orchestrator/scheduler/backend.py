@@ -23,11 +23,9 @@ from typing import TYPE_CHECKING, Any, Generic, Protocol, TypeVar, cast
 
 from orchestrator.errors import OrchError
 
-if TYPE_CHECKING:  # annotations only: the workers' modules import torch
+if TYPE_CHECKING:  # annotations only
     from workers.config import TrainConfig
-    from workers.evaluate import SnapshotEvaluation, SnapshotToEvaluate
-    from workers.finetune import InitFrom
-    from workers.train import IterationResult
+    from workers.jobs import InitFrom, IterationResult, SnapshotEvaluation, SnapshotToEvaluate
 
 T = TypeVar("T", covariant=True)
 
@@ -167,7 +165,7 @@ class LivenessWatch:
 class RayBackend:
     """Jobs as Ray actors (training) and tasks (evaluation), on local Ray or the cluster at `address`.
 
-    Training actors are `workers.train.TrainerHost`s, reused across runs unless `reuse_trainers` is
+    Training actors are `workers.host.TrainerHost`s, reused across runs unless `reuse_trainers` is
     False (then every run has a fresh actor, as before the pool: for comparisons).
     """
 
@@ -413,8 +411,7 @@ def _ray_remote_classes(train_cpus: int, eval_cpus: int) -> tuple[Any, Any]:
     """Ray's remote wrappers (untyped: Ray builds them at run time) of the training actor and evaluation."""
     import ray
 
-    from workers.evaluate import evaluate
-    from workers.train import TrainerHost
+    from workers.host import TrainerHost, evaluate  # light: the workers import torch, not this process
 
     # a training job steps its envs in as many processes as it has CPUs (workers.envgroups)
     actor_cls = ray.remote(

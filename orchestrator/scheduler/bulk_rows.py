@@ -16,9 +16,8 @@ from orchestrator.grid.spec import Budget
 from orchestrator.scheduler.hooks import EvaluationRecord, IterationRecord
 from orchestrator.scheduler.outcomes import RecordedEvaluations
 
-if TYPE_CHECKING:  # annotations only: the workers' modules import torch
-    from workers.evaluate import SnapshotEvaluation
-    from workers.train import IterationResult
+if TYPE_CHECKING:  # annotations only
+    from workers.jobs import IterationResult, SnapshotEvaluation
 
 EvaluationKey = tuple[int, int, str, str]
 """an evaluation's natural key: (snapshot_id, target_env_id, purpose, budget key)"""

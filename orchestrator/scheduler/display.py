@@ -6,8 +6,8 @@ from __future__ import annotations
 import logging
 from typing import TYPE_CHECKING, Protocol
 
-if TYPE_CHECKING:  # annotations only: the workers' modules import torch
-    from workers.train import IterationResult
+if TYPE_CHECKING:  # annotations only
+    from workers.jobs import IterationResult
 
 log = logging.getLogger("orch.scheduler")
 

@@ -16,9 +16,8 @@ from orchestrator.scheduler.backend import Future, TrainerHandle
 from orchestrator.scheduler.evalqueue import EvalBatch, Queue
 from orchestrator.scheduler.slots import SlotLimits, SlotPlan, plan_slots
 
-if TYPE_CHECKING:  # annotations only: the workers' modules import torch
-    from workers.evaluate import SnapshotEvaluation
-    from workers.train import IterationResult
+if TYPE_CHECKING:  # annotations only
+    from workers.jobs import IterationResult, SnapshotEvaluation
 
 
 @dataclass

@@ -19,11 +19,9 @@ from typing import TYPE_CHECKING, Protocol, TypeVar
 
 from orchestrator.scheduler.backend import Future, TrainerHandle
 
-if TYPE_CHECKING:  # annotations only: the workers' modules import torch
+if TYPE_CHECKING:  # annotations only
     from workers.config import TrainConfig
-    from workers.evaluate import SnapshotEvaluation, SnapshotToEvaluate
-    from workers.finetune import InitFrom
-    from workers.train import IterationResult
+    from workers.jobs import InitFrom, IterationResult, SnapshotEvaluation, SnapshotToEvaluate
 
 T = TypeVar("T")
 

@@ -226,7 +226,7 @@ class Scheduler:
     # --- training -------------------------------------------------------------------------------
     def _start_run(self, run_id: int) -> bool:
         """Start (or restart from its last snapshot) one run's training actor; False if nothing to do."""
-        from db.store import SnapshotStore  # imports torch: only once there is a run to start
+        from db.store import SnapshotStore
 
         start = self.recorder.start_run(run_id, verify=SnapshotStore(self.settings.store_url).verify)
         if not isinstance(start, RunStart):
@@ -240,7 +240,7 @@ class Scheduler:
                 f"verify and are trained again: {'; '.join(start.skipped)}"
             )
         from workers.config import TrainConfig
-        from workers.finetune import InitFrom
+        from workers.jobs import InitFrom
 
         backend = self.backend
         config = TrainConfig.from_dict(start.config)
@@ -329,7 +329,7 @@ class Scheduler:
         batch = self.jobs.queue.take(self.state.evaluate.batch)
         if batch is None:
             return
-        from workers.evaluate import SnapshotToEvaluate
+        from workers.jobs import SnapshotToEvaluate
 
         budget = batch.budget
         future = self.backend.submit_evaluation(

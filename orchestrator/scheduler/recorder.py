@@ -70,8 +70,8 @@ from orchestrator.scheduler.outcomes import (
     StopRequest,
 )
 
-if TYPE_CHECKING:  # annotations only: the workers' modules import torch
-    from workers.train import IterationResult, SnapshotRecord
+if TYPE_CHECKING:  # annotations only
+    from workers.jobs import IterationResult, SnapshotRecord
 
 log = logging.getLogger("orch.scheduler")
 

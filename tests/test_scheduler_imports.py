@@ -21,7 +21,7 @@ train:
   horizon: 32
   batch_size: 32
   epochs: 1
-  total_timesteps: 64
+  total_timesteps: 128
   snapshot_every: 1
 evaluate:
   episodes: 1

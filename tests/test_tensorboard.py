@@ -289,3 +289,52 @@ def test_a_failing_write_is_logged_once_and_then_nothing_is_written(
 )
 def test_run_folder_names_are_safe(label: str, name: str) -> None:
     assert tb.run_folder_name(label, 3) == name
+
+
+# --- the event file's bytes -------------------------------------------------------------------------
+
+
+def test_crc32c_is_castagnoli_s() -> None:
+    from orchestrator.scheduler.event_file import crc32c
+
+    assert crc32c(b"123456789") == 0xE3069283  # the check value of CRC-32C
+    assert crc32c(b"") == 0
+
+
+def test_the_events_are_the_bytes_tensorboardx_writes(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from tensorboardX.event_file_writer import EventsWriter
+    from tensorboardX.proto.event_pb2 import Event, SessionLog
+    from tensorboardX.proto.summary_pb2 import Summary
+
+    from orchestrator.scheduler import event_file as ef
+
+    monkeypatch.setattr(ef.time, "time", lambda: 1_700_000_000.25)
+    ours = ef.EventFile(tmp_path / "ours")
+    ours.scalars(3, {"train/train_return": 12.5, "eval/hopper": -1e30})
+    ours.restart_at(2)
+    ours.scalars(2**40, {"x": 0.0})
+    ours.scalars(0, {"y": 1.0})
+    ours.close()
+
+    (tmp_path / "theirs").mkdir()
+    theirs = EventsWriter(str(tmp_path / "theirs" / "events"))
+    summary = Summary(
+        value=[
+            Summary.Value(tag="train/train_return", simple_value=12.5),
+            Summary.Value(tag="eval/hopper", simple_value=-1e30),
+        ]
+    )
+    theirs.write_event(Event(wall_time=1_700_000_000.25, step=3, summary=summary))
+    theirs.write_event(
+        Event(wall_time=1_700_000_000.25, step=2, session_log=SessionLog(status=SessionLog.START))
+    )
+    only_x = Summary(value=[Summary.Value(tag="x", simple_value=0.0)])
+    theirs.write_event(Event(wall_time=1_700_000_000.25, step=2**40, summary=only_x))
+    only_y = Summary(value=[Summary.Value(tag="y", simple_value=1.0)])
+    theirs.write_event(Event(wall_time=1_700_000_000.25, step=0, summary=only_y))
+    theirs.close()
+    (their_file,) = (tmp_path / "theirs").iterdir()
+    assert ours.path.read_bytes() == their_file.read_bytes()
+    assert ours.path.name.startswith("events.out.tfevents.1700000000.")

@@ -16,22 +16,21 @@ folder per run named by its configuration label, seed and id (`ppo_clip=0.1_seed
 The `env_steps/` series are in the run folder's `env_steps/` subfolder: a run trained again from a
 snapshot (after a failure, `orch resume`) first writes TensorBoard's restart marker, which hides the
 folder's earlier events from its step on, whatever their tag; so each folder keeps to one unit of step.
-Writing never stops training: the first error (an unwritable folder, a full disk, tensorboardX missing)
+Writing never stops training: the first error (an unwritable folder, a full disk)
 is logged once, and the hook writes nothing more in this scheduler.
 """
 
 from __future__ import annotations
 
 import logging
-import os
 import re
-import time
 from collections import OrderedDict
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 
 from db.models import PROTOCOL, Role
+from orchestrator.scheduler.event_file import EventFile
 from orchestrator.scheduler.hooks import BaseHook, EvaluationRecord, IterationRecord, SchedulerControl
 
 log = logging.getLogger("orch.scheduler")
@@ -61,46 +60,6 @@ def phase_group(phase: str) -> str:
 def evaluation_group(purpose: str) -> str:
     """The tag group of an evaluation: "eval" for the experiment's own, else the request's purpose."""
     return "eval" if purpose == PROTOCOL else purpose
-
-
-class EventFile:
-    """One event file in a run's folder, written in this thread.
-
-    tensorboardX's `SummaryWriter` writes from a thread of its own: an error there never reaches the
-    caller, and once that thread has died its full queue blocks the next write, the scheduler with it.
-    Its `EventsWriter` writes synchronously, so an error is the hook's to catch.
-    """
-
-    def __init__(self, folder: Path) -> None:
-        from tensorboardX.event_file_writer import EventsWriter
-
-        folder.mkdir(parents=True, exist_ok=True)
-        # tensorboardX names the file after the second it opens it in; the suffix keeps two files opened in
-        # one second apart, and in the order they were opened (TensorBoard reads a folder by file name)
-        self._writer = EventsWriter(str(folder / "events"), f".{time.time_ns()}.{os.getpid()}")
-
-    def scalars(self, step: int, values: Mapping[str, float]) -> None:
-        """One event at `step` with a scalar per tag."""
-        from tensorboardX.proto.event_pb2 import Event
-        from tensorboardX.proto.summary_pb2 import Summary
-
-        summary = Summary(value=[Summary.Value(tag=tag, simple_value=v) for tag, v in values.items()])
-        self._writer.write_event(Event(wall_time=time.time(), step=step, summary=summary))
-
-    def restart_at(self, step: int) -> None:
-        """TensorBoard's restart marker (what `SummaryWriter(purge_step=step)` writes): the folder's
-        events of steps from `step` on that were written before it are not shown."""
-        from tensorboardX.proto.event_pb2 import Event, SessionLog
-
-        self._writer.write_event(
-            Event(wall_time=time.time(), step=step, session_log=SessionLog(status=SessionLog.START))
-        )
-
-    def flush(self) -> None:
-        self._writer.flush()
-
-    def close(self) -> None:
-        self._writer.close()
 
 
 class RunFiles:

@@ -45,8 +45,9 @@ from orchestrator.settings import Settings
 
 CACHE_ENV = "ORCH_CALIBRATION_CACHE"
 """environment variable: the calibration cache's file"""
-CACHE_VERSION = 3
-"""2: the start-up includes Ray's start and stop; 3: the parallel speed-up of training jobs"""
+CACHE_VERSION = 4
+"""2: the start-up includes Ray's start and stop; 3: the parallel speed-up of training jobs; 4: the
+start-up of a scheduler whose process imports no torch (figures of 3 are seconds too long)"""
 CALIBRATION_S = 1.0
 """how long a layout's timed iterations take at least (one iteration if it takes longer)"""
 MAX_TIMED_ITERATIONS = 3

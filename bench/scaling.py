@@ -20,6 +20,11 @@ Figures per setup:
   and the longest run's own chain (its iterations one after another, then its last evaluation), and
   the idle fraction at that makespan. An actor of the warm pool trains several runs: its calls are cut
   into runs at its constructor and at each `begin` (the next run's start).
+- **ideal without imports**: the same with each actor's imports taken out of its work: a training
+  actor imports its modules (torch, MuJoCo, the training code) in its constructor, whose time the
+  timeline counts; `worker_import_s` is that import in a fresh interpreter here (median of 3,
+  measured before the setups), taken once per actor out of the busy time and out of the longest chain.
+  An evaluation task's imports are not in its span, so nothing is taken out of evaluation.
 - **actors**: the training actor processes started; **runs per actor**: how many runs they trained.
 - **idle**: where the makespan went: before the first job (workers starting, importing), after the
   last (the scheduler's end), and between them how long 0, 1, 2, ... jobs ran at once.
@@ -41,6 +46,8 @@ import json
 import logging
 import os
 import shutil
+import statistics
+import subprocess
 import sys
 import tempfile
 import time
@@ -160,8 +167,35 @@ def runs_per_actor(spans: list[dict[str, Any]]) -> list[int]:
     return sorted(counts.values(), reverse=True)
 
 
+WORKER_IMPORTS = (
+    "import time; t = time.perf_counter(); import workers.train, workers.evaluate; "
+    "print(time.perf_counter() - t)"
+)
+
+
+def worker_import_s(repeat: int = 3) -> float:
+    """Seconds a fresh interpreter takes to import what a training actor imports (median)."""
+    root = str(Path(__file__).resolve().parents[1])
+    env = {**os.environ, "PYTHONPATH": root, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    times = [
+        float(
+            subprocess.run(
+                [sys.executable, "-c", WORKER_IMPORTS], env=env, capture_output=True, text=True, check=True
+            ).stdout
+        )
+        for _ in range(repeat)
+    ]
+    return statistics.median(times)
+
+
 def run_setup(
-    nodes: int, cpus: int, args: argparse.Namespace, work: Path, *, baseline: bool = False
+    nodes: int,
+    cpus: int,
+    args: argparse.Namespace,
+    work: Path,
+    *,
+    baseline: bool = False,
+    import_s: float = 0.0,
 ) -> dict[str, Any]:
     import ray
     from services import ray_cluster
@@ -226,6 +260,8 @@ def run_setup(
     longest_chain = max(chains, default=0.0) + longest_eval
     ideal = max(busy / cpus, longest_chain)
     per_actor = runs_per_actor(spans)
+    imports = import_s * len(per_actor)
+    ideal_without_imports = max((busy - imports) / cpus, longest_chain - import_s)
     return {
         "nodes": nodes,
         "cpus": cpus,
@@ -241,6 +277,8 @@ def run_setup(
         "idle_fraction": round(1 - busy / (cpus * makespan), 3),
         "ideal_makespan_s": round(ideal, 1),
         "ideal_idle_fraction": round(1 - busy / (cpus * ideal), 3) if ideal > 0 else float("nan"),
+        "worker_import_s": round(import_s, 2),
+        "ideal_without_imports_s": round(ideal_without_imports, 1),
         "evaluations": int(evaluations),
         "evaluation_nodes": int(nodes_used),
         "run_nodes": int(run_nodes),
@@ -273,11 +311,14 @@ def main() -> None:
     result: dict[str, Any] = {"machine": machine(), "args": {k: str(v) for k, v in vars(args).items()}}
     work = Path(tempfile.mkdtemp(prefix="orch-scale-", dir="/tmp"))
     setups: list[dict[str, Any]] = []
+    result["worker_import_s"] = import_s = worker_import_s()
     try:
         for _ in range(args.repeat):
             for nodes in (1, 2):
                 for baseline in (False, True) if args.baseline else (False,):
-                    setups.append(run_setup(nodes, args.cpus, args, work, baseline=baseline))
+                    setups.append(
+                        run_setup(nodes, args.cpus, args, work, baseline=baseline, import_s=import_s)
+                    )
                     print(json.dumps(setups[-1]), flush=True)
     finally:
         shutil.rmtree(work, ignore_errors=True)
@@ -297,9 +338,16 @@ def main() -> None:
         "idle_fraction",
         "ideal_makespan_s",
         "ideal_idle_fraction",
+        "ideal_without_imports_s",
         "actors",
     ]
     print(table([*keys, "eval nodes"], [[s[k] for k in keys] + [s["evaluation_nodes"]] for s in setups]))
+    for s in new:
+        s["vs_ideal"] = round(s["makespan_s"] / s["ideal_makespan_s"], 2)
+        s["vs_ideal_without_imports"] = round(s["makespan_s"] / s["ideal_without_imports_s"], 2)
+    print(f"worker imports: {import_s:.2f} s")
+    print("makespan / ideal:", [s["vs_ideal"] for s in new])
+    print("makespan / ideal without imports:", [s["vs_ideal_without_imports"] for s in new])
     print(f"makespan ratio (two nodes / one): {result['makespan_ratio']}")
     if old:
         print(f"makespan ratio (warm pool, work-conserving / baseline): {result['baseline_makespan_ratio']}")

@@ -447,3 +447,10 @@ def test_the_scaling_bench_tells_actors_on_one_node_apart_and_cuts_their_calls_i
     assert [is_evaluation(ev) for ev in spans].count(True) == 2
     assert runs_per_actor(spans) == [2, 1]
     assert sorted(run_chains(spans)) == [1.5, 2.0, 3.0]  # the lent evaluation is no run's
+
+
+def test_the_scaling_bench_times_a_worker_s_imports_in_a_fresh_interpreter() -> None:
+    from bench.scaling import worker_import_s
+
+    seconds = worker_import_s(repeat=1)
+    assert 0.05 < seconds < 60  # torch and the training modules: never free, never minutes

@@ -328,3 +328,38 @@ def test_through_ray_runs_share_one_actor_and_train_and_evaluate_as_jobs_alone_d
             results = trainer.run_iterations(2)
         direct = next(s.sha256 for s in results[-1].snapshots)
         assert recorded[run.seed] == direct, f"seed {run.seed}"
+
+
+def test_a_lent_actor_is_idle_again_after_its_result_and_killed_if_its_evaluation_failed() -> None:
+    outcomes = iter([RuntimeError("the evaluation crashed"), None, None])
+
+    def scripted(store_url: str, snapshots: Any, target: str, *args: Any) -> list[Any]:
+        outcome = next(outcomes)
+        if outcome is not None:
+            raise outcome
+        return []
+
+    class Idle:
+        def run_iterations(self, n: int) -> list[Any]:
+            return []
+
+    backend = InProcessBackend(cpus=2, trainer_factory=lambda *a: Idle(), evaluate_fn=scripted)
+    config = TrainConfig(num_envs=1, horizon=32, batch_size=32, epochs=1, total_timesteps=32)
+    first, second = (backend.start_trainer(config, "file:///unused", None) for _ in range(2))
+    backend.release(first)
+    backend.release(second)
+    failing = backend.submit_evaluation("file:///unused", [], "hopper", 1, 10, True, on_idle_trainer=True)
+    assert backend.idle_trainers() == 1, "the lent actor is busy"
+    with pytest.raises(RuntimeError, match="crashed"):
+        backend.result(failing)
+    assert second.killed and second.calls[-1] == "evaluate"  # the most recently released was lent
+    assert backend.idle_trainers() == 1, "a failed lent actor never goes back to the pool"
+    ok = backend.submit_evaluation("file:///unused", [], "hopper", 1, 10, True, on_idle_trainer=True)
+    assert backend.idle_trainers() == 0
+    assert backend.result(ok) == []
+    assert backend.idle_trainers() == 1 and not first.killed
+    # with no idle actor, a lent batch runs as a job of its own
+    backend.start_trainer(config, "file:///unused", None)
+    alone = backend.submit_evaluation("file:///unused", [], "hopper", 1, 10, True, on_idle_trainer=True)
+    assert backend.lent == {}
+    assert backend.result(alone) == []

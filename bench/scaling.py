@@ -279,6 +279,10 @@ def run_setup(
         "ideal_idle_fraction": round(1 - busy / (cpus * ideal), 3) if ideal > 0 else float("nan"),
         "worker_import_s": round(import_s, 2),
         "ideal_without_imports_s": round(ideal_without_imports, 1),
+        "vs_ideal": round(makespan / ideal, 2) if ideal > 0 else float("nan"),
+        "vs_ideal_without_imports": round(makespan / ideal_without_imports, 2)
+        if ideal_without_imports > 0
+        else float("nan"),
         "evaluations": int(evaluations),
         "evaluation_nodes": int(nodes_used),
         "run_nodes": int(run_nodes),
@@ -342,9 +346,6 @@ def main() -> None:
         "actors",
     ]
     print(table([*keys, "eval nodes"], [[s[k] for k in keys] + [s["evaluation_nodes"]] for s in setups]))
-    for s in new:
-        s["vs_ideal"] = round(s["makespan_s"] / s["ideal_makespan_s"], 2)
-        s["vs_ideal_without_imports"] = round(s["makespan_s"] / s["ideal_without_imports_s"], 2)
     print(f"worker imports: {import_s:.2f} s")
     print("makespan / ideal:", [s["vs_ideal"] for s in new])
     print("makespan / ideal without imports:", [s["vs_ideal_without_imports"] for s in new])

@@ -32,15 +32,12 @@ evaluate:
 SCRIPT = """
 import json, logging, sys
 import ray
+from factories import Quiet
 from db.session import Database
 from orchestrator.experiments import record_grid
 from orchestrator.grid.spec import load_grid
 from orchestrator.scheduler import Scheduler
 from orchestrator.settings import Settings
-
-class Quiet:
-    def __getattr__(self, name):
-        return lambda *args, **kwargs: None
 
 settings = Settings.resolve()
 db = Database(settings.db_url)
@@ -62,7 +59,7 @@ def test_the_scheduler_process_imports_no_torch(workdir: Path) -> None:
     done = subprocess.run(
         [sys.executable, "-c", SCRIPT],
         cwd=workdir,
-        env={**os.environ, "PYTHONPATH": str(root)},
+        env={**os.environ, "PYTHONPATH": os.pathsep.join([str(root), str(root / "tests")])},
         capture_output=True,
         text=True,
         timeout=240,

@@ -282,6 +282,38 @@ class Pids(Quiet):
                 self.pids.setdefault(run_id, set()).add(ray.get(job.actor.pid.remote()))  # type: ignore[attr-defined]
 
 
+def snapshot_uri(db: Database) -> str:
+    ((uri,),) = rows(db, "SELECT uri FROM snapshots ORDER BY id LIMIT 1")
+    return str(uri)
+
+
+def lent_failure_kills_the_actor(store_url: str, uri: str) -> None:
+    """Through Ray: an evaluation lent to an idle actor that raises (an unknown target) kills the
+    actor, which the pool never hands out again; the next run gets a new actor."""
+    import ray
+
+    from orchestrator.scheduler.backend import RayBackend
+
+    backend = RayBackend(None)
+    backend.start()
+    config = TrainConfig(num_envs=1, horizon=32, batch_size=32, epochs=1, total_timesteps=64)
+    actor = backend.start_trainer(config, store_url, None)
+    backend.result(backend.run_iteration(actor))
+    first_pid = ray.get(actor.pid.remote(), timeout=60)  # type: ignore[attr-defined]
+    backend.release(actor)
+    failing = backend.submit_evaluation(
+        store_url, [SnapshotToEvaluate(0, uri)], "no-such-env", 1, 10, True, on_idle_trainer=True
+    )
+    assert backend.idle_trainers() == 0, "lent: busy"
+    with pytest.raises(Exception, match="no-such-env"):
+        backend.result(failing)
+    assert backend.idle_trainers() == 0
+    replacement = backend.start_trainer(config, store_url, None)
+    backend.result(backend.run_iteration(replacement))
+    assert ray.get(replacement.pid.remote(), timeout=60) != first_pid  # type: ignore[attr-defined]
+    backend.shutdown()
+
+
 def test_through_ray_runs_share_one_actor_and_train_and_evaluate_as_jobs_alone_do(workdir: Path) -> None:
     """One CPU: both runs train in one actor, which then evaluates their snapshots (no evaluation job
     of its own starts); the snapshots and the evaluations are those of a trainer and an evaluation
@@ -298,6 +330,7 @@ def test_through_ray_runs_share_one_actor_and_train_and_evaluate_as_jobs_alone_d
         display.scheduler = scheduler
         assert scheduler.run() == "finished"
         spans = job_spans(evaluations=4, timeout_s=30)
+        lent_failure_kills_the_actor(settings.store_url, snapshot_uri(db))
     finally:
         ray.shutdown()
     (first,), (second,) = display.pids.values()

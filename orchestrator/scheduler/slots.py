@@ -29,8 +29,11 @@ class SlotLimits:
     """CPUs one training job holds"""
     max_training: int
     max_evaluating: int
-    lend_idle: bool = True
-    """whether an idle actor may run an evaluation batch (its CPUs: as many as one evaluation uses)"""
+
+    @property
+    def lend_idle(self) -> bool:
+        """Whether an idle actor may run an evaluation batch: its CPUs are as many as one uses."""
+        return self.train_cpus == 1
 
 
 @dataclass(frozen=True)
@@ -60,7 +63,6 @@ def slot_limits(
         train_cpus=train_cpus,
         max_training=max_training_jobs or max(1, slots // train_cpus),
         max_evaluating=max_eval_jobs or slots,
-        lend_idle=train_cpus == 1,
     )
 
 

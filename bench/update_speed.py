@@ -39,7 +39,7 @@ import torch
 
 from bench.common import machine, table
 from workers.algos import ppo
-from workers.algos.common import ADAM_BETAS, ADAM_EPS
+from workers.algos.common import make_adam
 from workers.algos.networks import Critic, GaussianPolicy
 from workers.algos.update import UpdateSettings
 from workers.fastenv import THREADS_ENV_VAR
@@ -52,13 +52,7 @@ SETTINGS = UpdateSettings(CLIP, EPOCHS, MINIBATCH, ENTROPY_COEF, VF_COEF)
 def setup(seed: int):
     g = torch.Generator().manual_seed(seed)
     policy, critic = GaussianPolicy(OBS, ACT, generator=g), Critic(OBS, generator=g)
-    optimizer = torch.optim.Adam(
-        [*policy.parameters(), *critic.parameters()],
-        lr=3e-4,
-        betas=ADAM_BETAS,
-        eps=ADAM_EPS,
-        foreach=True,
-    )
+    optimizer = make_adam([*policy.parameters(), *critic.parameters()], 3e-4)  # as training builds it
     obs = torch.randn(N, OBS, generator=g)
     with torch.no_grad():
         actions = policy.sample(obs, torch.randn(N, ACT, generator=g))

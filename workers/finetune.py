@@ -14,6 +14,7 @@ from collections.abc import Mapping
 
 import torch
 
+from workers.algos.adam import AnyAdam
 from workers.algos.networks import Critic, GaussianPolicy
 from workers.algos.normalizer import RunningMeanStd
 from workers.snapshot import (
@@ -93,7 +94,7 @@ def start_parts(
 def load_start(
     policy: GaussianPolicy,
     critic: Critic,
-    optimizer: torch.optim.Optimizer,
+    optimizer: AnyAdam,
     tensors: Tensors,
     metadata: Metadata,
     *,

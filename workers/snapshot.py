@@ -23,6 +23,7 @@ import torch
 from torch import nn
 
 from db.store import SnapshotStore, StoredObject
+from workers.algos.adam import AnyAdam
 from workers.algos.networks import GaussianPolicy
 from workers.algos.normalizer import RunningMeanStd
 from workers.algos.policy_spec import PolicySpec
@@ -104,7 +105,7 @@ def normalizer_from_tensors(tensors: Tensors, prefix: str = "") -> RunningMeanSt
         raise SnapshotFormatError(f"snapshot has no {exc.args[0]}") from exc
 
 
-def optimizer_state(optimizer: torch.optim.Optimizer, prefix: str = "optimizer") -> tuple[Tensors, Metadata]:
+def optimizer_state(optimizer: AnyAdam, prefix: str = "optimizer") -> tuple[Tensors, Metadata]:
     """Flatten `optimizer.state_dict()`: per-parameter tensors as `<prefix>.state.<i>.<key>`,
     non-tensor per-parameter values and the param groups as JSON metadata."""
     state_dict = optimizer.state_dict()
@@ -124,7 +125,7 @@ def optimizer_state(optimizer: torch.optim.Optimizer, prefix: str = "optimizer")
 
 
 def load_optimizer_state(
-    optimizer: torch.optim.Optimizer, tensors: Tensors, metadata: Metadata, prefix: str = "optimizer"
+    optimizer: AnyAdam, tensors: Tensors, metadata: Metadata, prefix: str = "optimizer"
 ) -> None:
     try:
         saved_groups = json.loads(metadata[f"{prefix}.param_groups"])

@@ -12,6 +12,7 @@ import numpy as np
 import torch
 
 from db.store import Role
+from workers.algos.adam import Adam, AnyAdam
 from workers.algos.normalizer import RunningMeanStd
 from workers.sampling import VecEnv
 from workers.snapshot import Metadata, SnapshotFormatError, Tensors
@@ -23,10 +24,9 @@ ADAM_BETAS = (0.9, 0.999)
 ADAM_EPS = 1e-5
 
 
-def make_adam(params: Iterable[torch.nn.Parameter], lr: float) -> torch.optim.Adam:
-    """ppo1's Adam over `params` (torch's foreach loop: bit-identical to the per-tensor one on CPU,
-    and faster)."""
-    return torch.optim.Adam(list(params), lr=lr, betas=ADAM_BETAS, eps=ADAM_EPS, foreach=True)
+def make_adam(params: Iterable[torch.nn.Parameter], lr: float) -> Adam:
+    """ppo1's Adam over `params`: torch's foreach arithmetic (`workers.algos.adam`)."""
+    return Adam(list(params), lr=lr, betas=ADAM_BETAS, eps=ADAM_EPS)
 
 
 def schedule_multiplier(schedule: str, iteration: int, total_iterations: int) -> float:
@@ -80,7 +80,7 @@ def update_before_batch(obs_rms: RunningMeanStd, obs: np.ndarray, update_normali
     return collected_with
 
 
-def set_lr(optimizers: Iterable[torch.optim.Optimizer], lr: float) -> None:
+def set_lr(optimizers: Iterable[AnyAdam], lr: float) -> None:
     for optimizer in optimizers:
         for group in optimizer.param_groups:
             group["lr"] = lr

@@ -15,6 +15,7 @@ from typing import cast
 import torch
 from torch import nn
 
+from workers.algos.adam import AnyAdam
 from workers.algos.batch import PPOBatch
 
 ALIGN = 16
@@ -49,7 +50,7 @@ class FlatAdam:
     def __init__(
         self,
         params: Sequence[nn.Parameter],
-        optimizer: torch.optim.Adam,
+        optimizer: AnyAdam,
         steps: int,
         packed: Sequence[nn.Linear] = (),
     ) -> None:
@@ -113,7 +114,7 @@ class FlatAdam:
         torch.addcdiv(self._eps, denom, bias_correction2_sqrt, out=denom)  # sqrt / bc2 + eps, to the bit
         self.value.addcdiv_(self.exp_avg, denom, value=step_size)
 
-    def write_back(self, optimizer: torch.optim.Adam) -> None:
+    def write_back(self, optimizer: AnyAdam) -> None:
         for p in self.params:
             store_adam(
                 optimizer, p, self.view(self.value, p), self.steps,
@@ -122,7 +123,7 @@ class FlatAdam:
 
 
 def store_adam(
-    optimizer: torch.optim.Adam,
+    optimizer: AnyAdam,
     p: nn.Parameter,
     value: torch.Tensor,
     steps: float,

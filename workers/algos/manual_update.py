@@ -2,7 +2,8 @@
 
 The same update as `workers.algos.update.autograd_epochs` (the readable reference, which this is
 tested against) for the standard networks (`GaussianPolicy`, `Critic`: Linear-Tanh-...-Linear) and
-one plain `torch.optim.Adam`. Line by line, the reference's loss and what each part here computes:
+one plain Adam (`workers.algos.adam.Adam` or `torch.optim.Adam`). Line by line, the reference's loss
+and what each part here computes:
 
     logp  = sum_j -(a_j - mu_j)^2 / (2 var_j) - log std_j - log sqrt(2 pi)   PolicyStep (Normal.log_prob)
     ratio = exp(logp - logp_old)                                             PolicyStep
@@ -35,6 +36,7 @@ from typing import cast
 import torch
 from torch import nn
 
+from workers.algos.adam import Adam, AnyAdam
 from workers.algos.batch import PPOBatch, UpdatePlan
 from workers.algos.flat_buffers import FlatAdam, ShuffledBatch, Workspace, first_linear, scalar
 from workers.algos.networks import Critic, GaussianPolicy
@@ -70,14 +72,14 @@ def tanh_linears(mlp: nn.Module) -> list[nn.Linear] | None:
 
 
 def supports(
-    policy: GaussianPolicy, critic: Critic | None, optimizer: torch.optim.Optimizer, batch: PPOBatch
+    policy: GaussianPolicy, critic: Critic | None, optimizer: Adam | torch.optim.Optimizer, batch: PPOBatch
 ) -> bool:
     """Whether `ManualRun` computes what the autograd update would: one plain Adam (no weight
     decay, amsgrad, maximize, capturable, differentiable, fused; float hyperparameters) over exactly
     the policy's and the critic's parameters (the policy's alone when `critic` is None), the standard
     tanh-MLP networks, float32 CPU tensors, and Adam state either absent or left by steps that all
     these parameters took together."""
-    if type(optimizer) is not torch.optim.Adam or len(optimizer.param_groups) != 1:
+    if type(optimizer) not in (Adam, torch.optim.Adam) or len(optimizer.param_groups) != 1:
         return False
     group = optimizer.param_groups[0]
     flags = ("amsgrad", "maximize", "capturable", "differentiable", "fused", "decoupled_weight_decay")
@@ -368,7 +370,7 @@ class ManualRun:
         self,
         policy: GaussianPolicy,
         critic: Critic | None,
-        optimizer: torch.optim.Adam,
+        optimizer: AnyAdam,
         plan: UpdatePlan,
         *,
         critic_apart: bool = False,
@@ -446,7 +448,7 @@ class ManualRun:
 def manual_epochs(
     policy: GaussianPolicy,
     critic: Critic | None,
-    optimizer: torch.optim.Adam,
+    optimizer: AnyAdam,
     plan: UpdatePlan,
 ) -> dict[str, float]:
     """`autograd_epochs`' update by the hand-written steps, on this thread alone."""
@@ -465,7 +467,7 @@ def mean_actions(policy: GaussianPolicy, obs: torch.Tensor) -> torch.Tensor:
     params = list(policy.parameters())
     m, obs_dim = obs.shape
     with torch.inference_mode():
-        flat = FlatAdam(params, torch.optim.Adam(params), 1, [first_linear(policy.mean_net)])
+        flat = FlatAdam(params, Adam(params, lr=0.0), 1, [first_linear(policy.mean_net)])
         mlp = TanhMLP(linears, flat, Workspace(), m, transposed_out=True)
         x = torch.ones(m, obs_dim + 1)
         x[:, :obs_dim] = obs

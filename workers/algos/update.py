@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING, Literal, cast
 import torch
 
 from workers.algos import manual_update, update_parallel
+from workers.algos.adam import Adam, AnyAdam
 from workers.algos.batch import PPOBatch, UpdatePlan
 from workers.algos.losses import entropy_bonus, policy_loss, value_loss
 from workers.algos.networks import Critic, GaussianPolicy
@@ -64,7 +65,7 @@ def resolve_backend(
     backend: Backend,
     policy: GaussianPolicy,
     critic: Critic | None,
-    optimizer: torch.optim.Optimizer,
+    optimizer: Adam | torch.optim.Optimizer,
     batch: PPOBatch,
     max_grad_norm: float | None = None,
 ) -> Literal["autograd", "manual"]:
@@ -85,7 +86,7 @@ def resolve_backend(
 def ppo_update(
     policy: GaussianPolicy,
     critic: Critic | None,
-    optimizer: torch.optim.Optimizer,
+    optimizer: Adam | torch.optim.Optimizer,
     batch: PPOBatch,
     settings: UpdateSettings,
     *,
@@ -108,7 +109,7 @@ def ppo_update(
     if chosen == "autograd":
         totals = autograd_epochs(policy, critic, optimizer, plan, max_grad_norm=settings.max_grad_norm)
     else:
-        adam = cast(torch.optim.Adam, optimizer)  # as `manual_update.supports` checked
+        adam = cast(AnyAdam, optimizer)  # as `manual_update.supports` checked
         if critic is None or plan.steps == 0:
             totals = manual_update.manual_epochs(policy, critic, adam, plan)
         elif executor is not None and update_parallel.fits(executor, batch):
@@ -137,7 +138,7 @@ def plan_update(batch: PPOBatch, settings: UpdateSettings, generator: torch.Gene
 def autograd_epochs(
     policy: GaussianPolicy,
     critic: Critic | None,
-    optimizer: torch.optim.Optimizer,
+    optimizer: Adam | torch.optim.Optimizer,
     plan: UpdatePlan,
     *,
     max_grad_norm: float | None = None,

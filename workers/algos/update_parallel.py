@@ -18,6 +18,7 @@ from typing import Any, NamedTuple, Protocol, cast
 import numpy as np
 import torch
 
+from workers.algos.adam import Adam, AnyAdam
 from workers.algos.batch import PPOBatch, UpdatePlan
 from workers.algos.flat_buffers import FlatAdam, Workspace, first_linear, store_adam
 from workers.algos.manual_update import CriticStep, ManualRun, critic_epochs, in_metric_order
@@ -46,7 +47,7 @@ class CriticExecutor(Protocol):
 def epochs_with_critic_on_thread(
     policy: GaussianPolicy,
     critic: Critic,
-    optimizer: torch.optim.Adam,
+    optimizer: AnyAdam,
     plan: UpdatePlan,
 ) -> dict[str, float]:
     """`manual_epochs` with the critic's steps on a helper thread (torch releases the GIL inside its
@@ -108,7 +109,7 @@ def epochs_with_critic_in(
     executor: CriticExecutor,
     policy: GaussianPolicy,
     critic: Critic,
-    optimizer: torch.optim.Adam,
+    optimizer: AnyAdam,
     plan: UpdatePlan,
 ) -> dict[str, float]:
     """`manual_epochs` with the critic's steps in `executor`'s process (the batch `fits` it)."""
@@ -138,7 +139,7 @@ def epochs_with_critic_in(
     return in_metric_order(totals | result.totals)
 
 
-def critic_job(critic: Critic, optimizer: torch.optim.Adam, plan: UpdatePlan) -> CriticJob:
+def critic_job(critic: Critic, optimizer: AnyAdam, plan: UpdatePlan) -> CriticJob:
     orders, minibatches = plan.orders, plan.minibatches
     params = list(critic.parameters())
     states = [optimizer.state.get(p) for p in params]
@@ -167,7 +168,7 @@ def run_critic_job(buffers: LearnerBuffers, job: CriticJob) -> CriticResult:
     torch.set_num_threads(1)
     critic = Critic(job.obs_dim, job.hidden)
     params = list(critic.parameters())
-    optimizer = torch.optim.Adam(params, **job.adam)
+    optimizer = Adam(params, **job.adam)
     for k, (p, value) in enumerate(zip(params, job.params, strict=True)):
         if job.state is None:
             with torch.no_grad():

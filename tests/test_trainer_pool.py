@@ -304,10 +304,12 @@ def lent_failure_kills_the_actor(store_url: str, uri: str) -> None:
     failing = backend.submit_evaluation(
         store_url, [SnapshotToEvaluate(0, uri)], "no-such-env", 1, 10, True, on_idle_trainer=True
     )
-    assert backend.idle_trainers() == 0, "lent: busy"
+    assert backend.idle_trainers() == 0 and failing.lent, "lent: busy"
     with pytest.raises(Exception, match="no-such-env"):
         backend.result(failing)
     assert backend.idle_trainers() == 0
+    alone = backend.submit_evaluation(store_url, [], "hopper", 1, 10, True, on_idle_trainer=True)
+    assert not alone.lent and backend.result(alone, timeout=120) == [], "no idle actor: a job of its own"
     replacement = backend.start_trainer(config, store_url, None)
     backend.result(backend.run_iteration(replacement))
     assert ray.get(replacement.pid.remote(), timeout=60) != first_pid  # type: ignore[attr-defined]
@@ -388,11 +390,12 @@ def test_a_lent_actor_is_idle_again_after_its_result_and_killed_if_its_evaluatio
     assert second.killed and second.calls[-1] == "evaluate"  # the most recently released was lent
     assert backend.idle_trainers() == 1, "a failed lent actor never goes back to the pool"
     ok = backend.submit_evaluation("file:///unused", [], "hopper", 1, 10, True, on_idle_trainer=True)
+    assert ok.lent and failing.lent
     assert backend.idle_trainers() == 0
     assert backend.result(ok) == []
     assert backend.idle_trainers() == 1 and not first.killed
     # with no idle actor, a lent batch runs as a job of its own
     backend.start_trainer(config, "file:///unused", None)
     alone = backend.submit_evaluation("file:///unused", [], "hopper", 1, 10, True, on_idle_trainer=True)
-    assert backend.lent == {}
+    assert backend.lent == {} and not alone.lent, "not counted as lent: it holds a CPU of its own"
     assert backend.result(alone) == []

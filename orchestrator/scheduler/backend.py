@@ -42,12 +42,15 @@ class Future(Generic[T]):
     """A call in flight on a backend, whose result is a `T`. Compared by identity.
 
     `ref` is the backend's own handle of the call (a Ray ObjectRef, ...): only the backend reads it.
+    `lent`: an evaluation that runs on an idle training actor (no CPU of its own), as
+    `submit_evaluation(..., on_idle_trainer=True)` asked and an idle actor allowed.
     """
 
-    __slots__ = ("ref",)
+    __slots__ = ("lent", "ref")
 
-    def __init__(self, ref: object) -> None:
+    def __init__(self, ref: object, *, lent: bool = False) -> None:
         self.ref = ref
+        self.lent = lent
 
     def __repr__(self) -> str:
         return f"Future({self.ref!r})"
@@ -109,7 +112,8 @@ class Backend(Protocol):
         on_idle_trainer: bool = False,
     ) -> Future[list[SnapshotEvaluation]]:
         """Evaluate a batch of snapshots on one target env: in a job of its own, or with
-        `on_idle_trainer` on an idle actor of the pool (in a job of its own if none is idle)."""
+        `on_idle_trainer` on an idle actor of the pool (in a job of its own if none is idle: the
+        future's `lent` says which)."""
         ...
 
     def wait(self, futures: Sequence[Future[object]], timeout: float) -> list[Future[object]]:
@@ -279,7 +283,7 @@ class RayBackend:
             return Future(self._eval_fn.remote(*args))
         ref = actor.evaluate.remote(*args)
         self._lent[ref] = actor
-        return Future(ref)
+        return Future(ref, lent=True)
 
     def wait(self, futures: Sequence[Future[object]], timeout: float) -> list[Future[object]]:
         import ray

@@ -36,8 +36,11 @@ class TrainingJob:
 class EvalJob:
     future: Future[list[SnapshotEvaluation]]
     batch: EvalBatch
-    on_trainer: bool = False
-    """lent to an idle actor of the pool (its CPUs are the actor's), not a job of its own"""
+
+    @property
+    def on_trainer(self) -> bool:
+        """lent to an idle actor of the pool (its CPUs are the actor's), not a job of its own"""
+        return self.future.lent
 
     @property
     def target_env_id(self) -> int:

@@ -200,7 +200,7 @@ class InProcessBackend:
         actor.idle_since = None
         call = self._queue(actor, "evaluate", run)
         self.lent[call] = actor
-        return Future(call)
+        return Future(call, lent=True)
 
     def wait(self, futures: Sequence[Future[object]], timeout: float) -> list[Future[object]]:
         """The oldest of `futures`, run (an actor's calls queued before it run first): calls finish in the

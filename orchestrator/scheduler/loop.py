@@ -341,7 +341,7 @@ class Scheduler:
             budget.deterministic,
             on_idle_trainer=on_trainer,
         )
-        self.jobs.evaluating[future] = EvalJob(future, batch, on_trainer=on_trainer)
+        self.jobs.evaluating[future] = EvalJob(future, batch)  # lent where an idle actor took it
 
     def _on_eval_results(self, jobs: Sequence[EvalJob]) -> None:
         """Record the finished evaluation jobs' results together: one transaction for all of them."""

@@ -45,9 +45,10 @@ from orchestrator.settings import Settings
 
 CACHE_ENV = "ORCH_CALIBRATION_CACHE"
 """environment variable: the calibration cache's file"""
-CACHE_VERSION = 4
+CACHE_VERSION = 5
 """2: the start-up includes Ray's start and stop; 3: the parallel speed-up of training jobs; 4: the
-start-up of a scheduler whose process imports no torch (figures of 3 are seconds too long)"""
+start-up of a scheduler whose process imports no torch (figures of 3 are seconds too long); 5:
+trainers that no longer import torch._dynamo (figures of 4 are ~3 s too long a worker)"""
 CALIBRATION_S = 1.0
 """how long a layout's timed iterations take at least (one iteration if it takes longer)"""
 MAX_TIMED_ITERATIONS = 3

@@ -454,3 +454,19 @@ def test_the_scaling_bench_times_a_worker_s_imports_in_a_fresh_interpreter() -> 
 
     seconds = worker_import_s(repeat=1)
     assert 0.05 < seconds < 60  # torch and the training modules: never free, never minutes
+
+
+def test_the_startup_bench_times_a_fresh_trainer_to_its_first_iteration(tmp_path: Path) -> None:
+    from bench import trainer_startup
+
+    run = trainer_startup.probe(trainer_startup.ROOT)
+    phases = [run[k] for k in trainer_startup.PHASES[:-1]]
+    assert all(0 < s < 120 for s in phases)
+    assert run["total_s"] == pytest.approx(sum(phases))
+    assert run["dynamo"] is False, "training imports torch._dynamo again"
+    faster = {**run, "total_s": run["total_s"] / 2}
+    s = trainer_startup.summary([run, faster, run])
+    assert s["median_total_s"] == run["total_s"]
+    assert s["range_total_s"] == [run["total_s"] / 2, run["total_s"]]
+    assert trainer_startup.main(["--repeat", "0"]) == 2
+    assert trainer_startup.main(["--against", "no-such-revision", "--repeat", "1"]) == 2

@@ -72,10 +72,6 @@ class Adam:
         ]
         self.state: defaultdict[torch.Tensor, dict[str, torch.Tensor]] = defaultdict(dict)
 
-    @property
-    def params(self) -> list[torch.Tensor]:
-        return list(self.param_groups[0]["params"])
-
     def zero_grad(self, set_to_none: bool = True) -> None:
         """Every parameter's `grad` set to None (torch's default; `set_to_none=False` is refused)."""
         if not set_to_none:

@@ -46,7 +46,7 @@ def nearest(word: object, known: Iterable[str]) -> str | None:
 class _Loader(yaml.SafeLoader):
     _depth = 0
 
-    def compose_node(self, parent: Node | None, index: Any) -> Node | None:
+    def compose_node(self, parent: Node | None, index: Any) -> Node:
         if self.check_event(yaml.AliasEvent):
             mark = self.peek_event().start_mark
             raise StrictYAMLError(
@@ -57,7 +57,9 @@ class _Loader(yaml.SafeLoader):
             if self._depth > MAX_DEPTH:
                 mark = self.peek_event().start_mark
                 raise StrictYAMLError(f"line {mark.line + 1}: nested more than {MAX_DEPTH} levels deep")
-            return super().compose_node(parent, index)
+            # a Node (or an error); types-PyYAML's stubs before 6.0.12.20261223 said Node | None
+            composed: Any = super().compose_node(parent, index)
+            return composed
         finally:
             self._depth -= 1
 

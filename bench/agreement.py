@@ -30,7 +30,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.common import ROOT, machine, table, write_json
+from bench.common import ROOT, commit_of, machine, table, worktree, write_json
 from bench.learning import CONFIGS, source_of, train_params
 
 TRAIN = """
@@ -97,25 +97,14 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
-    revision = subprocess.run(
-        ["git", "-C", str(ROOT), "rev-parse", "--verify", f"{args.against}^{{commit}}"],
-        capture_output=True,
-        text=True,
-    )
-    if revision.returncode != 0:
+    commit = commit_of(args.against)
+    if commit is None:
         print(f"error: {args.against!r} is not a commit of this repository", file=sys.stderr)
         return 2
-    commit = revision.stdout.strip()
     with tempfile.TemporaryDirectory(prefix="orch-agreement-") as tmp:
-        other = Path(tmp) / "other"
-        subprocess.run(
-            ["git", "-C", str(ROOT), "worktree", "add", "--detach", "-q", str(other), commit], check=True
-        )
-        try:
+        with worktree(commit, Path(tmp) / "other") as other:
             train(ROOT, Path(tmp) / "ours", args.iterations, args.config)
             train(other, Path(tmp) / "theirs", args.iterations, args.config)
-        finally:
-            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force", str(other)], check=False)
         ours, theirs = np.load(Path(tmp) / "ours.npz"), np.load(Path(tmp) / "theirs.npz")
         our_returns = json.loads((Path(tmp) / "ours.json").read_text())
         their_returns = json.loads((Path(tmp) / "theirs.json").read_text())

@@ -15,6 +15,7 @@ alternate run by run, so both see the same minutes of the machine.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import statistics
@@ -26,7 +27,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.common import machine, table, write_json
+from bench.common import commit_of, machine, table, worktree, write_json
 
 ROOT = Path(__file__).resolve().parents[1]
 PHASES = ("imports_s", "build_s", "first_iteration_s", "total_s")
@@ -80,35 +81,23 @@ def main(argv: list[str] | None = None) -> int:
         print("error: --repeat must be at least 1", file=sys.stderr)
         return 2
     trees: dict[str, Path] = {"this tree": ROOT}
-    with tempfile.TemporaryDirectory(prefix="orch-startup-") as tmp:
-        if args.against is not None:
-            revision = subprocess.run(
-                ["git", "-C", str(ROOT), "rev-parse", "--verify", f"{args.against}^{{commit}}"],
-                capture_output=True,
-                text=True,
-            )
-            if revision.returncode != 0:
-                print(f"error: {args.against!r} is not a commit of this repository", file=sys.stderr)
-                return 2
-            other = Path(tmp) / "other"
-            commit = revision.stdout.strip()
-            git = ["git", "-C", str(ROOT), "worktree"]
-            subprocess.run([*git, "add", "--detach", "-q", str(other), commit], check=True)
-            trees = {args.against: other, **trees}
-        runs: dict[str, list[dict[str, Any]]] = {name: [] for name in trees}
-        try:
-            for _ in range(args.repeat):
-                for name, tree in trees.items():
-                    runs[name].append(probe(tree))
-                    r = runs[name][-1]
-                    phases = "  ".join(f"{k} {r[k]:.2f}" for k in PHASES)
-                    print(f"{name}: {phases}  dynamo {r['dynamo']}", flush=True)
-        finally:
-            if args.against is not None:
-                subprocess.run(
-                    ["git", "-C", str(ROOT), "worktree", "remove", "--force", str(Path(tmp) / "other")],
-                    check=False,
-                )
+    commit = None
+    if args.against is not None:
+        commit = commit_of(args.against)
+        if commit is None:
+            print(f"error: {args.against!r} is not a commit of this repository", file=sys.stderr)
+            return 2
+    runs: dict[str, list[dict[str, Any]]] = {}
+    with tempfile.TemporaryDirectory(prefix="orch-startup-") as tmp, contextlib.ExitStack() as stack:
+        if commit is not None:
+            trees = {args.against: stack.enter_context(worktree(commit, Path(tmp) / "other")), **trees}
+        runs = {name: [] for name in trees}
+        for _ in range(args.repeat):
+            for name, tree in trees.items():
+                r = probe(tree)
+                runs[name].append(r)
+                phases = "  ".join(f"{k} {r[k]:.2f}" for k in PHASES)
+                print(f"{name}: {phases}  dynamo {r['dynamo']}", flush=True)
     summaries = {name: summary(r) for name, r in runs.items()}
     print(
         table(

@@ -470,3 +470,14 @@ def test_the_startup_bench_times_a_fresh_trainer_to_its_first_iteration(tmp_path
     assert s["range_total_s"] == [run["total_s"] / 2, run["total_s"]]
     assert trainer_startup.main(["--repeat", "0"]) == 2
     assert trainer_startup.main(["--against", "no-such-revision", "--repeat", "1"]) == 2
+
+
+def test_another_commit_is_checked_out_for_the_block_and_removed_after(tmp_path: Path) -> None:
+    from bench.common import commit_of, worktree
+
+    head = commit_of("HEAD")
+    assert head is not None and len(head) == 40
+    assert commit_of("no-such-revision") is None
+    with worktree(head, tmp_path / "other") as tree:
+        assert (tree / "workers" / "train.py").is_file()
+    assert not (tmp_path / "other").exists()

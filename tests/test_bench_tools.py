@@ -481,3 +481,46 @@ def test_another_commit_is_checked_out_for_the_block_and_removed_after(tmp_path:
     with worktree(head, tmp_path / "other") as tree:
         assert (tree / "workers" / "train.py").is_file()
     assert not (tmp_path / "other").exists()
+
+
+def test_thesis_reference_sets_orch_beside_table_5_3_and_checks_the_targets(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from bench import thesis_reference
+
+    def point(it: int, source: float, per_mass: dict[int, float]) -> dict[str, object]:
+        return {"iteration": it, "timesteps": it * 32768, "eval_return": source,
+                "train_return": source - 100.0,
+                "targets": {f"hopper?torso_mass={m}": x for m, x in per_mass.items()}}  # fmt: skip
+
+    def results(path: Path, setting: str, curves: list[list[dict[str, object]]]) -> str:
+        runs = [{"run": {"seed": s, "setting": setting}, "curve": c} for s, c in enumerate(curves)]
+        path.write_text(json.dumps({"runs": runs}))
+        return str(path)
+
+    everywhere = dict.fromkeys(range(1, 9), 2600.0)
+    heavy_short = {**everywhere, 6: 2000.0, 8: 1400.0}
+    met = [point(150, 3000.0, heavy_short), point(170, 3100.0, everywhere), point(310, 900.0, everywhere)]
+    missed = [point(150, 3000.0, heavy_short), point(400, 3300.0, {**everywhere, 6: 3500.0})]
+    acc = results(tmp_path / "acc.json", "acc", [met, missed])
+    ppo = results(tmp_path / "ppo.json", "ppo", [[point(10, 500.0, {}), point(20, 3050.0, {})]])
+    assert thesis_reference.main(["--acc-rarl", acc, "--ppo", ppo, "--every", "100"]) == 0
+    out = capsys.readouterr().out
+    assert "| 6 | 170: 3,172 ± 490 | 2,600 | 2,000 | 2,600 (170) | 3,500 (400) |" in out
+    assert "| ACC-RARL, seed 0 | yes | 170, 310 |" not in out  # 310 is past the target's iteration
+    assert "| ACC-RARL, seed 0 | yes | 170 | it 170: every mass met (least margin 100) |" in out
+    assert "| ACC-RARL, seed 1 | no | – | it 150: mass 6 short by 500 |" in out  # its 400 comes too late
+    assert "| PPO, seed 0 | yes | it 20 (0.7M steps) | best 3,050 (it 20) |" in out
+    curves = out[out.index("Fig. 5.3 (the deterministic") : out.index("Targets")]
+    evaluated, trained = curves.split("Fig. 5.3 (the training return")
+    assert "| ACC-RARL, 0 | 3,000 | 3,100 | 900 | – | 3,100 (170) |" in evaluated  # the nearest snapshots
+    assert "| ACC-RARL, 0 | 2,900 | 3,000 | 800 | – | 3,000 (170) |" in trained
+    assert "| PPO, 0 | – | – | – | – | 3,050 (20) |" in evaluated  # no column past its last snapshot
+    both = tmp_path / "both.json"
+    both.write_text(
+        json.dumps(
+            {"runs": json.loads(Path(acc).read_text())["runs"] + json.loads(Path(ppo).read_text())["runs"]}
+        )
+    )
+    with pytest.raises(SystemExit, match="several settings"):
+        thesis_reference.main(["--acc-rarl", str(both)])

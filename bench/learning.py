@@ -267,11 +267,13 @@ def run_orch(spec: RunSpec) -> dict[str, Any]:
         _trained_as(spec.variant, t.algorithm, spec.seed),
     ):
         _log(spec, f"{config.iterations} iterations, snapshot every {config.snapshot_every}")
+        kl_max = math.nan  # the largest approx. KL of the protagonist's updates since the last snapshot
         while not t.done:
             it_started = time.perf_counter()
             results = t.run_iterations(1)  # PPO: one phase; the RARL family: protagonist, adversary
             train_s += time.perf_counter() - it_started
             protagonist = results[0]
+            kl_max = max(kl_max, protagonist.metrics.get("approx_kl", math.nan), key=_finite_or_low)
             for snap in results[-1].snapshots:
                 if snap.role != "protagonist":
                     continue
@@ -297,11 +299,18 @@ def run_orch(spec: RunSpec) -> dict[str, Any]:
                 )
                 point["explained_variance"] = protagonist.metrics.get("explained_variance", math.nan)
                 point["value_loss"] = protagonist.metrics.get("value_loss", math.nan)
+                for key in ("entropy", "approx_kl", "clip_fraction"):
+                    point[key] = protagonist.metrics.get(key, math.nan)
+                point["approx_kl_max"], kl_max = kl_max, math.nan
                 if spec.targets:
                     point["targets"] = {k: e.mean_return for k, e in evaluations.items() if k != spec.source}
                 curve.append(point)
                 _log(spec, _point_text(point))
     return _summary(spec, curve, train_s, time.perf_counter() - started)
+
+
+def _finite_or_low(x: float) -> float:
+    return x if math.isfinite(x) else -math.inf
 
 
 def _point(
@@ -327,6 +336,8 @@ def _point(
 def _point_text(p: dict[str, Any]) -> str:
     targets = "".join(f"  {k.partition('?')[2] or k} {v:.0f}" for k, v in p.get("targets", {}).items())
     ev = f"  ev {p['explained_variance']:.2f}" if "explained_variance" in p else ""
+    if "entropy" in p:
+        ev += f"  ent {p['entropy']:.2f}  kl max {p['approx_kl_max']:.3f}"
     return (
         f"it {p['iteration']:4d}  steps {p['timesteps']:8d}  eval {p['eval_return']:7.1f} "
         f"± {p['eval_std']:6.1f}  len {p['eval_length']:6.1f}  train {p['train_return']:7.1f}{ev}  "

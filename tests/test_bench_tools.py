@@ -162,13 +162,17 @@ def test_a_learning_run_trains_and_evaluates_with_the_variant(monkeypatch: pytes
     monkeypatch.setattr(
         learning, "orthogonal_init", lambda p, c, seed: (started.append(seed), init(p, c, seed))
     )
-    spec = learning.RunSpec("orch", "thesis", 3, 2 * 2048, 2048, 1, 50, variant="orthogonal-init")
+    spec = learning.RunSpec("orch", "thesis", 3, 4 * 2048, 2 * 2048, 1, 50, variant="orthogonal-init")
     result = learning.run_orch(spec)
     assert started == [3]
     assert result["label"] == "orch+orthogonal-init/thesis/seed3"
     assert result["run"]["source"] == "hopper" and result["run"]["variant"] == "orthogonal-init"
-    assert [p["timesteps"] for p in result["curve"]] == [2048, 4096]
+    assert [p["timesteps"] for p in result["curve"]] == [4096, 8192]
     assert all(np.isfinite(p["eval_return"]) for p in result["curve"])
+    for p in result["curve"]:  # the snapshot's own update and the largest of the two since the last one
+        assert np.isfinite(p["entropy"]) and 0 <= p["clip_fraction"] <= 1
+        assert p["approx_kl_max"] >= p["approx_kl"] > 0
+    assert any(p["approx_kl_max"] > p["approx_kl"] for p in result["curve"])
 
 
 def test_agreement_trains_the_setting_it_is_given(tmp_path: Path) -> None:

@@ -237,6 +237,19 @@ class TrainConfig:
         "value loss coefficient (ppo1: 1)",
         _float(0, 100, "weights the value loss against the unit-scale policy loss; 0.5-1 is usual"),
     )
+    max_grad_norm: float | None = key(
+        None,
+        "clip the global gradient norm of each minibatch step (policy and critic together) to this "
+        "before Adam, as SB3's max_grad_norm; null: no clipping (ppo1)",
+        Range(
+            "float",
+            0,
+            1e6,
+            lo_open=True,
+            optional=True,
+            why="a norm is positive; SB3 uses 0.5, and past 10^6 no PPO gradient is ever clipped",
+        ),
+    )
     reward_scale: float = key(
         1.0,
         "rewards multiplied by this before GAE and the value targets (training returns stay unscaled)",
@@ -451,6 +464,7 @@ ADDED_KEYS = (
     "reward_normalizer",
     "timesteps_counted",
     "adversary_body",
+    "max_grad_norm",
 )
 """keys added after runs were first recorded: a resolved config leaves them out while they are at
 their default (`without_added_defaults`), so the runs recorded before them keep their configs and

@@ -58,7 +58,7 @@ class UpdateSettings:
     def of(cls, config: TrainConfig, clip: float, entropy_coef: float) -> UpdateSettings:
         """A training run's settings for an iteration whose clip is `clip`, for a learner whose
         entropy coefficient is `entropy_coef` (RARL's adversary has its own)."""
-        return cls(clip, config.epochs, config.minibatch, entropy_coef, config.vf_coef)
+        return cls(clip, config.epochs, config.minibatch, entropy_coef, config.vf_coef, config.max_grad_norm)
 
 
 def resolve_backend(

@@ -247,7 +247,7 @@ class TrainConfig:
             1e6,
             lo_open=True,
             optional=True,
-            why="a norm is positive; SB3 uses 0.5, and past 10^6 no PPO gradient is ever clipped",
+            why="a norm is positive; SB3 uses 0.5",
         ),
     )
     reward_scale: float = key(

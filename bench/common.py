@@ -63,6 +63,11 @@ def table(headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
     return "\n".join(lines)
 
 
+def runs_in(paths: str) -> list[dict[str, Any]]:
+    """Every run of comma-separated `bench/learning.py` results files, in file order."""
+    return [r for path in paths.split(",") for r in json.loads(Path(path).read_text())["runs"]]
+
+
 def _cell(value: Any) -> str:
     if isinstance(value, float):
         return f"{value:,.3f}" if abs(value) < 10 else f"{value:,.0f}"

@@ -15,7 +15,6 @@ of each target over the snapshots at or before `--by-iteration`, with its iterat
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import statistics
 import sys
@@ -24,7 +23,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench.common import table
+from bench.common import runs_in, table
 
 
 def load(spec: str) -> tuple[str, list[dict[str, Any]]]:
@@ -32,7 +31,7 @@ def load(spec: str) -> tuple[str, list[dict[str, Any]]]:
     name, sep, paths = spec.partition("=")
     if not sep or not name or not paths:
         raise SystemExit(f"error: expected NAME=FILE[,FILE...], got {spec!r}")
-    runs = [r for path in paths.split(",") for r in json.loads(Path(path).read_text())["runs"]]
+    runs = runs_in(paths)
     if not runs:
         raise SystemExit(f"error: {paths} holds no runs")
     return name, sorted(runs, key=lambda r: r["run"]["seed"])

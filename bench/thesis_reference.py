@@ -20,7 +20,6 @@ over files) whose snapshots were also evaluated on the torso-mass targets (`--ta
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 from collections.abc import Sequence
@@ -28,6 +27,8 @@ from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench.common import runs_in
 
 TABLE_5_3: dict[int, tuple[int, float, float]] = {
     1: (170, 2903.0, 11.74),
@@ -52,7 +53,7 @@ def mass_target(mass: int) -> str:
 
 def load(paths: str) -> list[dict[str, Any]]:
     """Comma-separated results files -> their runs ordered by seed (one setting only)."""
-    runs = [r for path in paths.split(",") for r in json.loads(Path(path).read_text())["runs"]]
+    runs = runs_in(paths)
     if not runs:
         raise SystemExit(f"error: {paths} holds no runs")
     settings = {r["run"].get("setting") for r in runs}
@@ -72,8 +73,8 @@ def nearest(curve: list[dict[str, Any]], iteration: int) -> dict[str, Any]:
     return min(curve, key=lambda p: abs(p["iteration"] - iteration))
 
 
-def best(curve: list[dict[str, Any]], mass: int | None, by: int | None = None) -> dict[str, Any] | None:
-    points = [p for p in curve if (by is None or p["iteration"] <= by) and math.isfinite(value(p, mass))]
+def best(curve: list[dict[str, Any]], mass: int | None) -> dict[str, Any] | None:
+    points = [p for p in curve if math.isfinite(value(p, mass))]
     return max(points, key=lambda p: value(p, mass)) if points else None
 
 

@@ -183,10 +183,12 @@ def test_policy_loss_gradient_matches_losses_module() -> None:
 # --- whole updates -----------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("critic", [True, False])
-def test_multi_epoch_update_stays_close_to_autograd(critic: bool, monkeypatch: pytest.MonkeyPatch) -> None:
+@pytest.mark.parametrize("critic, max_grad_norm", [(True, None), (False, None), (True, 0.3), (False, 0.3)])
+def test_multi_epoch_update_stays_close_to_autograd(
+    critic: bool, max_grad_norm: float | None, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """4 epochs of 8 minibatches, with a trailing partial minibatch (dropped) and a second update
-    starting from the moments the first left."""
+    starting from the moments the first left; clipped to a global norm that binds on most steps."""
     runs = []
     for manual in (False, True):
         policy, value, optimizer = learner(2, critic=critic)
@@ -194,7 +196,7 @@ def test_multi_epoch_update_stays_close_to_autograd(critic: bool, monkeypatch: p
         for k in range(2):
             metrics = update(
                 policy, value, optimizer, batch, manual=manual, monkeypatch=monkeypatch, seed=k,
-                epochs=4, minibatch_size=96, entropy_coef=0.01, vf_coef=0.5,
+                epochs=4, minibatch_size=96, entropy_coef=0.01, vf_coef=0.5, max_grad_norm=max_grad_norm,
             )  # fmt: skip
         runs.append((policy, value, optimizer, metrics))
     (ref_pol, ref_crit, ref_opt, ref_metrics), (pol, crit, opt, metrics) = runs
@@ -470,17 +472,16 @@ def test_fallbacks_to_autograd(monkeypatch: pytest.MonkeyPatch) -> None:
     batch = batch_for(policy, 128, 1)
     params = params_of(policy, value)
 
-    def runs_manual(optimizer, *, critic=value, pol=policy, max_grad_norm=None) -> bool:
+    def runs_manual(optimizer, *, critic=value, pol=policy) -> bool:
         """Whether `auto` takes the manual backend; where it does not, `manual` refuses."""
-        chosen = resolve_backend("auto", pol, critic, optimizer, batch, max_grad_norm)
+        chosen = resolve_backend("auto", pol, critic, optimizer, batch)
         if chosen == "autograd":
             with pytest.raises(ValueError, match="manual update does not support"):
-                resolve_backend("manual", pol, critic, optimizer, batch, max_grad_norm)
+                resolve_backend("manual", pol, critic, optimizer, batch)
         return chosen == "manual"
 
     adam = torch.optim.Adam(params, lr=1e-4, eps=1e-5)
     assert runs_manual(adam)
-    assert not runs_manual(adam, max_grad_norm=0.5)
     assert not runs_manual(torch.optim.SGD(params, lr=1e-3))
     assert not runs_manual(torch.optim.AdamW(params, lr=1e-4))
     assert not runs_manual(torch.optim.Adam(params, lr=1e-4, weight_decay=1e-3))

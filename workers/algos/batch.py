@@ -40,6 +40,8 @@ class UpdatePlan:
     clip: float
     entropy_coef: float
     vf_coef: float
+    max_grad_norm: float | None = None
+    """Each step's gradient, all networks together, clipped to this global norm (None: not clipped)."""
 
     @property
     def steps(self) -> int:

@@ -11,6 +11,7 @@ and what each part here computes:
     ent   = -mean(entropy)                                                   PolicyStep (d/dlog_std = -1)
     v     = mean((V - R)^2)                                                  CriticStep
     loss  = pg + vf_coef v + entropy_coef ent; backward; Adam step           TanhMLP.backward, FlatAdam
+    clip_grad_norm_(all parameters, max_grad_norm), where it is set          clip_global_norm
 
 Gradients are backpropagated with matmuls into preallocated buffers (`workers.algos.flat_buffers`
 lays them out); Adam follows torch's arithmetic (`torch/optim/adam.py`, whose single-tensor and
@@ -20,7 +21,9 @@ foreach paths agree on CPU). A step costs a few dozen torch ops instead of the h
 Without gradient clipping the policy's gradient is that of pg + c * ent and the critic's that of
 vf * v, and Adam is elementwise, so the two networks' steps are independent given the shuffles:
 `ManualRun` can run the critic's steps apart from the policy's (`workers.algos.update_parallel` puts
-them on a helper thread or in an env process), with the same results to the bit.
+them on a helper thread or in an env process), with the same results to the bit. Clipping the
+gradient's global norm couples them: each step then takes both gradients, clips them together and
+steps both, on one thread.
 
 Metrics are not reduced per step: each step leaves its ratios, log-ratios, minima, log-stds and value
 errors in a row of a [steps, ...] table, and the means are taken once at the end.
@@ -53,6 +56,19 @@ SUPPORTS = Supports("the manual update", activations=("tanh",), min_hidden_layer
 """the policies `PolicyStep` computes (with the structural checks of `supports`)"""
 
 _tanh_backward = torch.ops.aten.tanh_backward.grad_input  # grad * (1 - tanh^2), as autograd's
+CLIP_EPS = 1e-6
+"""What torch's clip_grad_norm_ adds to the norm before dividing by it."""
+
+
+def clip_global_norm(grads: Sequence[torch.Tensor], max_norm: float) -> torch.Tensor:
+    """Scale `grads` in place so that their global L2 norm is at most `max_norm`, as torch's
+    `clip_grad_norm_` does (the norm of the per-buffer norms, coefficient max_norm / (norm + 1e-6)
+    capped at 1); returns the norm before. The flat buffers' zero padding adds nothing to it."""
+    norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads]))
+    coef = torch.clamp(max_norm / (norm + CLIP_EPS), max=1.0)
+    for g in grads:
+        g.mul_(coef)
+    return norm
 
 
 def tanh_linears(mlp: nn.Module) -> list[nn.Linear] | None:
@@ -380,6 +396,10 @@ class ManualRun:
         minibatches = plan.minibatches
         rows = minibatches[0].stop - minibatches[0].start if minibatches else 0
         self.critic_apart = critic is not None and critic_apart
+        if self.critic_apart and plan.max_grad_norm is not None:
+            raise ValueError(
+                "a clipped update steps policy and critic together: it cannot run the critic apart"
+            )
         self.policy_step: PolicyStep | None = None
         self.critic_step: CriticStep | None = None
         self.flats: list[FlatAdam] = []
@@ -413,16 +433,20 @@ class ManualRun:
         if self.policy_step is None:
             return
         policy_step, critic_step = self.policy_step, self.critic_step
+        max_grad_norm = self.plan.max_grad_norm
         with torch.inference_mode():
             i = 0
             for order in self.plan.orders:
                 self.shuffled.gather(order)
                 for obs, actions, logp_old, adv, *returns in self.shuffled.views:
                     policy_step.step(obs, actions, logp_old, adv, i)
-                    self.flats[0].step()
                     if returns:
                         critic_step.step(obs, returns[0], i)  # type: ignore[union-attr]
-                        self.flats[1].step()
+                    stepped = self.flats if returns else self.flats[:1]
+                    if max_grad_norm is not None:
+                        clip_global_norm([flat.grad for flat in stepped], max_grad_norm)
+                    for flat in stepped:
+                        flat.step()
                     i += 1
 
     def critic_epochs(self) -> None:

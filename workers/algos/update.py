@@ -4,13 +4,14 @@ backends that compute the same thing.
     autograd   `autograd_epochs`: the loss as `workers.algos.losses` writes it, torch's autograd and
                optimizer; the readable reference, and the backend for any network or optimizer
     manual     `workers.algos.manual_update`: the same steps written out by hand (forward, gradients,
-               Adam), a few times faster, for what `manual_update.supports` (the standard networks,
-               one plain Adam, no gradient clipping); tested against the reference
+               gradient clipping, Adam), a few times faster, for what `manual_update.supports` (the
+               standard networks, one plain Adam); tested against the reference
     auto       manual where it is supported, else autograd (what training uses)
 
 The manual backend can run the critic's steps beside the policy's: in another process given a
 `CriticExecutor` (an idle env process of the rollout's VecEnv), else on a helper thread where there
-is a second CPU (`workers.algos.update_parallel`); the results are the same to the bit.
+is a second CPU (`workers.algos.update_parallel`); the results are the same to the bit. Not with
+gradient clipping: the global norm couples each step of the two networks, so they run interleaved.
 """
 
 from __future__ import annotations
@@ -52,7 +53,7 @@ class UpdateSettings:
     vf_coef: float
     """Weight of the value loss in the loss."""
     max_grad_norm: float | None = None
-    """Clip the gradient's global norm to this (None: no clipping; the manual backend needs None)."""
+    """Clip each step's gradient, policy and critic together, to this global norm (None: no clipping)."""
 
     @classmethod
     def of(cls, config: TrainConfig, clip: float, entropy_coef: float) -> UpdateSettings:
@@ -67,17 +68,16 @@ def resolve_backend(
     critic: Critic | None,
     optimizer: Adam | torch.optim.Optimizer,
     batch: PPOBatch,
-    max_grad_norm: float | None = None,
 ) -> Literal["autograd", "manual"]:
     """The backend `ppo_update` runs for `backend`; `manual` where it is not supported is a ValueError."""
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {', '.join(BACKENDS)}; got {backend!r}")
     if backend == "autograd":
         return "autograd"
-    supported = max_grad_norm is None and manual_update.supports(policy, critic, optimizer, batch)
+    supported = manual_update.supports(policy, critic, optimizer, batch)
     if backend == "manual" and not supported:
         raise ValueError(
-            "the manual update does not support these networks, optimizer or gradient clipping; "
+            "the manual update does not support these networks or this optimizer; "
             "use backend='autograd' or 'auto'"
         )
     return "manual" if supported else "autograd"
@@ -103,14 +103,14 @@ def ppo_update(
     (no value loss, no `value_loss` metric): SC-RARL's adversary phase. `backend`: see the module's
     docstring; `executor`: where the manual backend may run the critic's steps.
     """
-    chosen = resolve_backend(backend, policy, critic, optimizer, batch, settings.max_grad_norm)
+    chosen = resolve_backend(backend, policy, critic, optimizer, batch)
     plan = plan_update(batch, settings, generator)
     totals: dict[str, float] | dict[str, torch.Tensor]
     if chosen == "autograd":
-        totals = autograd_epochs(policy, critic, optimizer, plan, max_grad_norm=settings.max_grad_norm)
+        totals = autograd_epochs(policy, critic, optimizer, plan)
     else:
         adam = cast(AnyAdam, optimizer)  # as `manual_update.supports` checked
-        if critic is None or plan.steps == 0:
+        if critic is None or plan.steps == 0 or plan.max_grad_norm is not None:
             totals = manual_update.manual_epochs(policy, critic, adam, plan)
         elif executor is not None and update_parallel.fits(executor, batch):
             totals = update_parallel.epochs_with_critic_in(executor, policy, critic, adam, plan)
@@ -131,7 +131,14 @@ def plan_update(batch: PPOBatch, settings: UpdateSettings, generator: torch.Gene
     orders = [torch.randperm(n, generator=generator) for _ in range(settings.epochs)]
     minibatches = [slice(s, s + minibatch_size) for s in range(0, n - minibatch_size + 1, minibatch_size)]
     return UpdatePlan(
-        batch, advantages, orders, minibatches, settings.clip, settings.entropy_coef, settings.vf_coef
+        batch,
+        advantages,
+        orders,
+        minibatches,
+        settings.clip,
+        settings.entropy_coef,
+        settings.vf_coef,
+        settings.max_grad_norm,
     )
 
 
@@ -140,15 +147,14 @@ def autograd_epochs(
     critic: Critic | None,
     optimizer: Adam | torch.optim.Optimizer,
     plan: UpdatePlan,
-    *,
-    max_grad_norm: float | None = None,
 ) -> dict[str, torch.Tensor]:
-    """The update as one loss over policy and critic, one optimizer step per minibatch, by autograd.
+    """The update as one loss over policy and critic, one optimizer step per minibatch, by autograd
+    (the gradient clipped to `plan.max_grad_norm` before the step, where that is set).
 
     Returns the metrics' sums over the minibatch steps."""
     params = [p for group in optimizer.param_groups for p in group["params"]]
-    batch, advantages, clip, entropy_coef, vf_coef = (
-        plan.batch, plan.advantages, plan.clip, plan.entropy_coef, plan.vf_coef
+    batch, advantages, clip, entropy_coef, vf_coef, max_grad_norm = (
+        plan.batch, plan.advantages, plan.clip, plan.entropy_coef, plan.vf_coef, plan.max_grad_norm
     )  # fmt: skip
     totals: dict[str, torch.Tensor] = {}
     for order in plan.orders:

@@ -15,6 +15,10 @@ over files) whose snapshots were also evaluated on the torso-mass targets (`--ta
 3. The targets: per ACC-RARL seed, whether one snapshot at or before `--by-iteration` scores at least
    2,500 on each of masses 1-6 and 1,500 on mass 8, and the snapshot nearest to doing so (the largest
    worst margin); per PPO seed, the first snapshot whose source return reaches 3,000.
+4. Stability, per run up to `--by-iteration` (from files whose snapshots record `approx_kl_max`, the
+   largest approx. KL of any iteration since the snapshot before, and `entropy`): the largest KL and
+   where, how many snapshot windows hold a KL above 1, the entropy at the last snapshot, and the fall:
+   the lowest source return after the first snapshot at 3,000 or more.
 """
 
 from __future__ import annotations
@@ -45,6 +49,8 @@ TABLE_5_3: dict[int, tuple[int, float, float]] = {
 ACC_TARGETS: dict[int, float] = {**dict.fromkeys(range(1, 7), 2500.0), 8: 1500.0}
 """torso mass -> the return one ACC-RARL snapshot must reach on it"""
 PPO_SOURCE_TARGET = 3000.0
+LARGE_KL = 1.0
+"""an iteration whose approx. KL passes this moved the policy far beyond what the clip intends"""
 
 
 def mass_target(mass: int) -> str:
@@ -174,6 +180,48 @@ def targets(acc: list[dict[str, Any]], ppo: list[dict[str, Any]], by: int) -> st
     return markdown(headers, rows)
 
 
+def stability(named: list[tuple[str, list[dict[str, Any]]]], by: int) -> str:
+    rows = []
+    for name, runs in named:
+        for r in runs:
+            early = [p for p in r["curve"] if p["iteration"] <= by]
+            kls = [(float(p.get("approx_kl_max", math.nan)), p["iteration"]) for p in early]
+            kls = [(kl, it) for kl, it in kls if math.isfinite(kl)]
+            if kls:
+                top, where = max(kls)
+                largest = f"{top:.3g} (window ending {where})"
+                windows = f"{sum(kl > LARGE_KL for kl, _ in kls)} of {len(kls)}"
+            else:
+                largest = windows = "not recorded"
+            entropy = float(early[-1].get("entropy", math.nan)) if early else math.nan
+            first = next((i for i, p in enumerate(early) if value(p, None) >= PPO_SOURCE_TARGET), None)
+            if first is None:
+                fall = "never at 3,000"
+            else:
+                low = min(early[first:], key=lambda p: value(p, None))
+                fall = f"{fmt(value(low, None))} (it {low['iteration']})"
+            at_end = f"{fmt(value(early[-1], None))} (it {early[-1]['iteration']})" if early else "–"
+            rows.append(
+                [
+                    f"{name}, {r['run']['seed']}",
+                    largest,
+                    windows,
+                    "–" if not math.isfinite(entropy) else f"{entropy:.2f}",
+                    fall,
+                    at_end,
+                ]
+            )
+    headers = [
+        "run",
+        "largest KL",
+        f"windows with KL > {LARGE_KL:g}",
+        "entropy, last",
+        "lowest source after 3,000",
+        "source, last",
+    ]
+    return markdown(headers, rows)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -200,6 +248,8 @@ def main(argv: list[str] | None = None) -> int:
         " PPO: source ≥ 3,000):\n"
     )
     print(targets(acc, ppo, args.by_iteration))
+    print(f"\nStability (up to iteration {args.by_iteration}):\n")
+    print(stability(named, args.by_iteration))
     return 0
 
 

@@ -2,10 +2,12 @@
 
     python bench/update_speed.py              # ~15 s on 2 cores
     python bench/update_speed.py --repeats 3  # quicker
+    python bench/update_speed.py --max-grad-norm 0.5  # each step's gradient clipped (both backends)
 
 The thesis config on Hopper's shapes: GaussianPolicy(11, 3) and Critic(11), tanh 2x64, one Adam over
 both as `PPO.__init__` builds it, a random batch of B = 32768 samples (actions drawn from the policy,
-so ratios start at 1), 10 epochs of minibatch 1024 (320 steps), clip 0.2, entropy_coef 0, vf_coef 1.
+so ratios start at 1), 10 epochs of minibatch 1024 (320 steps), clip 0.2, entropy_coef 0, vf_coef 1,
+and with `--max-grad-norm` each step's gradient clipped to that global norm (the `max_grad_norm` key).
 Every variant runs on torch with one intra-op thread and starts from the same networks and Adam
 state; the variants alternate within each repeat, and each figure is seconds per `ppo_update` call
 (min and median over the repeats, after one warm-up call each).
@@ -13,6 +15,7 @@ state; the variants alternate within each repeat, and each figure is seconds per
   autograd      `ppo_update(backend="autograd")`: `update.autograd_epochs`, the reference
   fused         `ppo_update(backend="manual")` on one thread (ORCH_ENV_THREADS=1)
   fused_2thr    the same with the critic's steps on a helper thread: `ppo_update` with 2 CPUs
+                (a clipped update keeps both on one thread, so with `--max-grad-norm` it equals fused)
 
 (the variants keep the names of the figures recorded in BENCHMARKS.md)
 
@@ -46,7 +49,6 @@ from workers.fastenv import THREADS_ENV_VAR
 
 N, OBS, ACT, EPOCHS, MINIBATCH = 32768, 11, 3, 10, 1024
 CLIP, ENTROPY_COEF, VF_COEF = 0.2, 0.0, 1.0
-SETTINGS = UpdateSettings(CLIP, EPOCHS, MINIBATCH, ENTROPY_COEF, VF_COEF)
 
 
 def setup(seed: int):
@@ -61,10 +63,10 @@ def setup(seed: int):
     return policy, critic, optimizer, batch
 
 
-def run(variant: str, start, seed: int) -> tuple[float, list[torch.Tensor]]:
+def run(variant: str, start, seed: int, settings: UpdateSettings) -> tuple[float, list[torch.Tensor]]:
     policy, critic, optimizer, batch = copy.deepcopy(start)
     generator = torch.Generator().manual_seed(seed)
-    args = (policy, critic, optimizer, batch, SETTINGS)
+    args = (policy, critic, optimizer, batch, settings)
     backend = "autograd" if variant == "autograd" else "manual"
     threads = "2" if variant == "fused_2thr" else "1"
     with mock.patch.dict(os.environ, {THREADS_ENV_VAR: threads}):
@@ -79,19 +81,23 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--max-grad-norm", type=float, default=None, help="clip each step's gradient")
     args = parser.parse_args()
+    if args.max_grad_norm is not None and args.max_grad_norm <= 0:
+        parser.error("--max-grad-norm must be positive")
+    settings = UpdateSettings(CLIP, EPOCHS, MINIBATCH, ENTROPY_COEF, VF_COEF, args.max_grad_norm)
     torch.set_num_threads(1)
     start = setup(0)
     variants = ("autograd", "fused", "fused_2thr")
     for variant in variants:  # warm-up
-        run(variant, start, 1)
+        run(variant, start, 1, settings)
     times: dict[str, list[float]] = {v: [] for v in variants}
     for r in range(args.repeats):
         for variant in variants:
-            times[variant].append(run(variant, start, 1 + r)[0])
-    _, reference = run("autograd", start, 1)
-    _, fused = run("fused", start, 1)
-    _, fused_2thr = run("fused_2thr", start, 1)
+            times[variant].append(run(variant, start, 1 + r, settings)[0])
+    _, reference = run("autograd", start, 1, settings)
+    _, fused = run("fused", start, 1, settings)
+    _, fused_2thr = run("fused_2thr", start, 1, settings)
     max_diff = max(float((a - b).abs().max()) for a, b in zip(reference, fused, strict=True))
     bit_identical = all(torch.equal(a, b) for a, b in zip(fused, fused_2thr, strict=True))
 
@@ -113,6 +119,7 @@ def main() -> None:
             "hidden": [64, 64],
             "torch_threads": 1,
             "repeats": args.repeats,
+            "max_grad_norm": args.max_grad_norm,
         },
         "seconds_per_update": summary,
         "speedup_vs_autograd": {v: round(base / summary[v]["median_s"], 2) for v in ("fused", "fused_2thr")},

@@ -528,3 +528,29 @@ def test_thesis_reference_sets_orch_beside_table_5_3_and_checks_the_targets(
     )
     with pytest.raises(SystemExit, match="several settings"):
         thesis_reference.main(["--acc-rarl", str(both)])
+
+
+def test_thesis_reference_reports_each_runs_largest_kl_and_its_fall(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from bench import thesis_reference
+
+    def point(it: int, source: float, kl: float, entropy: float) -> dict[str, object]:
+        return {"iteration": it, "timesteps": it * 32768, "eval_return": source, "train_return": source,
+                "approx_kl_max": kl, "entropy": entropy, "targets": {}}  # fmt: skip
+
+    falls = [point(100, 3100.0, 0.2, 1.0), point(200, 40.0, 7.5, -2.0), point(300, 900.0, 1.5, -3.5),
+             point(400, 10.0, 30.0, -6.0)]  # fmt: skip
+    holds = [point(100, 2000.0, 0.1, 1.0), point(200, 2900.0, float("nan"), 0.5),
+             point(300, 2950.0, 0.3, 0.2)]  # fmt: skip
+    runs = [{"run": {"seed": s, "setting": "acc"}, "curve": c} for s, c in enumerate([falls, holds])]
+    acc = tmp_path / "acc.json"
+    acc.write_text(json.dumps({"runs": runs}))
+    assert thesis_reference.main(["--acc-rarl", str(acc), "--by-iteration", "300"]) == 0
+    out = capsys.readouterr().out
+    table = out[out.index("Stability (up to iteration 300)") :]
+    # iteration 400 is past --by-iteration: its KL of 30 and return of 10 are not counted
+    falling = "| ACC-RARL, 0 | 7.5 (window ending 200) | 2 of 3 | -3.50 | 40 (it 200) | 900 (it 300) |"
+    holding = "| ACC-RARL, 1 | 0.3 (window ending 300) | 0 of 2 | 0.20 | never at 3,000 | 2,950 (it 300) |"
+    assert falling in table
+    assert holding in table

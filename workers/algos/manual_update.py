@@ -434,6 +434,8 @@ class ManualRun:
             return
         policy_step, critic_step = self.policy_step, self.critic_step
         max_grad_norm = self.plan.max_grad_norm
+        stepped = self.flats[:1] if self.critic_apart else self.flats  # the networks stepped here
+        grads = [flat.grad for flat in stepped]
         with torch.inference_mode():
             i = 0
             for order in self.plan.orders:
@@ -442,9 +444,8 @@ class ManualRun:
                     policy_step.step(obs, actions, logp_old, adv, i)
                     if returns:
                         critic_step.step(obs, returns[0], i)  # type: ignore[union-attr]
-                    stepped = self.flats if returns else self.flats[:1]
                     if max_grad_norm is not None:
-                        clip_global_norm([flat.grad for flat in stepped], max_grad_norm)
+                        clip_global_norm(grads, max_grad_norm)
                     for flat in stepped:
                         flat.step()
                     i += 1

@@ -15,8 +15,12 @@ hidden widths, `epochs` passes over the batch in minibatches of `minibatch` rows
 Everything else (activations, the loss, Adam, GAE, the normaliser) is left out, so the limit is
 faster than any implementation can be: a fraction of it is a lower bound on how close one comes.
 Each product's time is measured here (`time_product`): a tight loop of the product into a
-preallocated output, the best of several repeats; the update's in torch on all threads, the
-rollout's in NumPy on one thread (one per env process). Pure functions but the timing ones.
+preallocated output, the best of several repeats; the update's in torch on one thread or on all
+threads, whichever is faster; the rollout's in NumPy on one thread (one per env process). A product
+C = A B can as well be computed as its transpose C^T = B^T A^T, and a library's speed on a shape
+depends on which (a thin [1024, 64] @ [64, 3] takes several times [3, 64] @ [64, 1024] here), so
+each is timed in both layouts and the faster counts: the limit is what the best layout allows.
+Pure functions but the timing ones.
 """
 
 from __future__ import annotations
@@ -117,10 +121,26 @@ def compute_limit(steps_per_iteration: int, stepping_limit: float, matmul_s: flo
 # --- timing (the only impure part) --------------------------------------------------------------------
 
 
-def time_product(shape: Shape, library: str, *, threads: int, min_s: float = 0.05, repeats: int = 5) -> float:
-    """Seconds per product of `shape` in `library` with `threads` threads: loops of at least
-    `min_s`, the best of `repeats` (float32, as the training job computes)."""
+LAYOUTS = ("direct", "transposed")
+"""C = A B as [m, k] @ [k, n], or as its transpose B^T A^T: [n, k] @ [k, m] (operands contiguous)."""
+
+
+def time_product(
+    shape: Shape,
+    library: str,
+    *,
+    threads: int,
+    layout: str = "direct",
+    min_s: float = 0.05,
+    repeats: int = 5,
+) -> float:
+    """Seconds per product of `shape` in `library` with `threads` threads, in `layout` (`LAYOUTS`):
+    loops of at least `min_s`, the best of `repeats` (float32, as the training job computes)."""
+    if layout not in LAYOUTS:
+        raise ValueError(f"unknown layout {layout!r}")
     m, k, n = shape
+    if layout == "transposed":
+        m, n = n, m
     if library == "torch":
         import torch
 
@@ -171,14 +191,24 @@ def _best(call: Callable[[], None], min_s: float, repeats: int) -> float:
     return best
 
 
-def measure(products: Sequence[Product], *, threads: int) -> dict[tuple[Shape, str], float]:
-    """The time of each distinct (shape, library): torch's on one thread or on `threads`, whichever
-    is faster for the shape; NumPy's on one (each env process computes its own share of the rollout)."""
+def measure(
+    products: Sequence[Product], *, threads: int, timer: Callable[..., float] = time_product
+) -> dict[tuple[Shape, str], float]:
+    """The time of each distinct (shape, library), the fastest of its layouts: torch's on one thread
+    or on `threads`, whichever is faster for the shape; NumPy's on one (each env process computes its
+    own share of the rollout). `timer` is `time_product`'s signature (a stand-in for tests).
+
+    Not measured: small products that run no faster on two threads than on one could run two at a
+    time in two processes, as the update's policy and critic steps do. Two Python threads do not
+    show it (each ~10 us product then waits for the GIL: 64^3 took 2.7x its time alone); it would
+    lower Hopper's floor by at most ~0.02 s an iteration (its products under ~25 us a step)."""
     timed: dict[tuple[Shape, str], float] = {}
     for p in products:
         key = (p.shape, p.library)
         if key in timed:
             continue
         counts = sorted({1, threads}) if p.library == "torch" else [1]
-        timed[key] = min(time_product(p.shape, p.library, threads=t) for t in counts)
+        timed[key] = min(
+            timer(p.shape, p.library, threads=t, layout=layout) for t in counts for layout in LAYOUTS
+        )
     return timed

@@ -54,7 +54,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.common import ROOT, machine, table, write_json
 
-THESIS = dict(num_envs=16, horizon=2048, batch_size=64, epochs=10, clip=0.2, lr=3e-4, gamma=0.99, lam=0.95)
+THESIS = dict(
+    num_envs=16, horizon=2048, batch_size=64, epochs=10, clip=0.2, lr=3e-4, gamma=0.99, lam=0.95,
+    tanh_kernel="torch",
+)  # fmt: skip
 TARGETS = {
     "ratio_vs_sb3": 3.0,
     "fraction_of_limit": 0.85,
@@ -438,6 +441,7 @@ train:
   epochs: {epochs}
   gamma: {gamma}
   lam: {lam}
+  tanh_kernel: {tanh_kernel}
   total_timesteps: {total}
   snapshot_every: 10000
 evaluate:
@@ -650,9 +654,16 @@ def main(argv: list[str] | None = None) -> int:
         default=2,
         help="scheduler runs, each between two direct runs (direct runs: one more)",
     )
+    parser.add_argument(
+        "--tanh-kernel",
+        choices=["torch", "numpy"],
+        default="torch",
+        help="orch's `tanh_kernel` (the direct and the scheduler's runs)",
+    )
     parser.add_argument("--json", type=Path, default=None, help="also write the results here")
     parser.add_argument("--memory-child", help=argparse.SUPPRESS)
     args = parser.parse_args(argv)
+    THESIS["tanh_kernel"] = args.tanh_kernel
     if args.memory_child:
         _memory_child(args.memory_child, args.horizon)
         return 0

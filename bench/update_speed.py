@@ -16,18 +16,23 @@ state; the variants alternate within each repeat, and each figure is seconds per
   fused         `ppo_update(backend="manual")` on one thread (ORCH_ENV_THREADS=1)
   fused_2thr    the same with the critic's steps on a helper thread: `ppo_update` with 2 CPUs
                 (a clipped update keeps both on one thread, so with `--max-grad-norm` it equals fused)
+  numpy_tanh, numpy_tanh_2thr
+                fused and fused_2thr with `tanh_kernel: numpy` (the hidden layers' tanh by numpy's
+                SIMD kernel instead of torch's)
 
 (the variants keep the names of the figures recorded in BENCHMARKS.md)
 
 The last line printed is one JSON object; `max_param_diff` is the largest absolute difference of any
 parameter after one update from the same start, fused against autograd, and
-`two_threads_bit_identical` whether fused_2thr gave the same parameters as fused to the bit.
+`two_threads_bit_identical` whether fused_2thr gave the same parameters as fused to the bit (and
+numpy_tanh_2thr as numpy_tanh); `numpy_tanh_max_param_diff` is numpy_tanh's difference from autograd.
 """
 
 from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import json
 import os
 import statistics
@@ -68,7 +73,9 @@ def run(variant: str, start, seed: int, settings: UpdateSettings) -> tuple[float
     generator = torch.Generator().manual_seed(seed)
     args = (policy, critic, optimizer, batch, settings)
     backend = "autograd" if variant == "autograd" else "manual"
-    threads = "2" if variant == "fused_2thr" else "1"
+    threads = "2" if variant.endswith("_2thr") else "1"
+    if variant.startswith("numpy_tanh"):
+        args = (*args[:4], dataclasses.replace(settings, tanh_kernel="numpy"))
     with mock.patch.dict(os.environ, {THREADS_ENV_VAR: threads}):
         started = time.perf_counter()
         ppo.ppo_update(*args, generator=generator, backend=backend)
@@ -88,7 +95,7 @@ def main() -> None:
     settings = UpdateSettings(CLIP, EPOCHS, MINIBATCH, ENTROPY_COEF, VF_COEF, args.max_grad_norm)
     torch.set_num_threads(1)
     start = setup(0)
-    variants = ("autograd", "fused", "fused_2thr")
+    variants = ("autograd", "fused", "fused_2thr", "numpy_tanh", "numpy_tanh_2thr")
     for variant in variants:  # warm-up
         run(variant, start, 1, settings)
     times: dict[str, list[float]] = {v: [] for v in variants}
@@ -98,8 +105,17 @@ def main() -> None:
     _, reference = run("autograd", start, 1, settings)
     _, fused = run("fused", start, 1, settings)
     _, fused_2thr = run("fused_2thr", start, 1, settings)
-    max_diff = max(float((a - b).abs().max()) for a, b in zip(reference, fused, strict=True))
-    bit_identical = all(torch.equal(a, b) for a, b in zip(fused, fused_2thr, strict=True))
+    _, numpy_tanh = run("numpy_tanh", start, 1, settings)
+    _, numpy_tanh_2thr = run("numpy_tanh_2thr", start, 1, settings)
+
+    def max_diff_of(params: list[torch.Tensor]) -> float:
+        return max(float((a - b).abs().max()) for a, b in zip(reference, params, strict=True))
+
+    def equal(first: list[torch.Tensor], second: list[torch.Tensor]) -> bool:
+        return all(torch.equal(a, b) for a, b in zip(first, second, strict=True))
+
+    max_diff = max_diff_of(fused)
+    bit_identical = equal(fused, fused_2thr) and equal(numpy_tanh, numpy_tanh_2thr)
 
     summary = {
         v: {"min_s": round(min(t), 4), "median_s": round(statistics.median(t), 4)} for v, t in times.items()
@@ -122,8 +138,9 @@ def main() -> None:
             "max_grad_norm": args.max_grad_norm,
         },
         "seconds_per_update": summary,
-        "speedup_vs_autograd": {v: round(base / summary[v]["median_s"], 2) for v in ("fused", "fused_2thr")},
+        "speedup_vs_autograd": {v: round(base / summary[v]["median_s"], 2) for v in variants[1:]},
         "max_param_diff": max_diff,
+        "numpy_tanh_max_param_diff": max_diff_of(numpy_tanh),
         "two_threads_bit_identical": bit_identical,
     }
     print(json.dumps(result))

@@ -230,10 +230,10 @@ def test_the_collection_normalizer_variant_batches_with_the_statistics_the_rollo
     counts: list[float] = []
 
     def spying(
-        rollout: object, advantages: object, returns: object, policy: object, obs_rms: object
+        rollout: object, advantages: object, returns: object, policy: object, obs_rms: object, *rest: str
     ) -> object:
         counts.append(obs_rms.count)  # type: ignore[attr-defined]
-        return original(rollout, advantages, returns, policy, obs_rms)  # type: ignore[arg-type]
+        return original(rollout, advantages, returns, policy, obs_rms, *rest)  # type: ignore[arg-type]
 
     monkeypatch.setattr(ppo, "make_ppo_batch", spying)
     spec = learning.RunSpec("orch", "thesis", 0, 2048, 2048, 1, 50, variant=variant)
@@ -254,11 +254,16 @@ def test_the_std_floor_variant_divides_by_ppo1s_floored_std_and_restores_it(
     scales: list[np.ndarray] = []
 
     def spying(
-        rollout: object, advantages: object, returns: object, policy: object, obs_rms: RunningMeanStd
+        rollout: object,
+        advantages: object,
+        returns: object,
+        policy: object,
+        obs_rms: RunningMeanStd,
+        *rest: str,
     ) -> object:
         scales.append(obs_rms.scale)
         np.testing.assert_array_equal(obs_rms.scale, np.sqrt(np.maximum(obs_rms.var, 1e-2)))
-        return original(rollout, advantages, returns, policy, obs_rms)  # type: ignore[arg-type]
+        return original(rollout, advantages, returns, policy, obs_rms, *rest)  # type: ignore[arg-type]
 
     monkeypatch.setattr(ppo, "make_ppo_batch", spying)
     learning.run_orch(learning.RunSpec("orch", "thesis", 0, 2048, 2048, 1, 50, variant="std-floor"))

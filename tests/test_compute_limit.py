@@ -65,3 +65,41 @@ def test_a_product_is_timed_in_its_library(library: str) -> None:
     assert 0 < seconds < 0.01
     with pytest.raises(ValueError, match="unknown library"):
         cl.time_product((1, 1, 1), "jax", threads=1)
+
+
+@pytest.mark.parametrize("library", ["torch", "numpy"])
+def test_a_product_is_timed_in_either_layout(library: str) -> None:
+    seconds = cl.time_product((64, 16, 2), library, threads=1, layout="transposed", min_s=0.001, repeats=2)
+    assert 0 < seconds < 0.01
+    with pytest.raises(ValueError, match="unknown layout"):
+        cl.time_product((1, 1, 1), library, threads=1, layout="columns")
+
+
+def test_the_floor_takes_each_products_fastest_layout_and_thread_count() -> None:
+    calls: list[tuple[tuple[int, int, int], str, int, str]] = []
+    fake = {
+        # a thin product: fastest transposed on 2 threads
+        ((8, 4, 1), "direct"): {1: 5.0, 2: 4.0},
+        ((8, 4, 1), "transposed"): {1: 3.0, 2: 2.0},
+        # a square one: fastest direct on 1
+        ((4, 4, 4), "direct"): {1: 1.0, 2: 1.5},
+        ((4, 4, 4), "transposed"): {1: 1.2, 2: 1.7},
+    }
+
+    def timer(shape: tuple[int, int, int], library: str, *, threads: int, layout: str) -> float:
+        calls.append((shape, library, threads, layout))
+        return fake[(shape, layout)][threads] + (10.0 if library == "numpy" else 0.0)
+
+    products = [
+        cl.Product("update", (8, 4, 1), 3, "torch"),
+        cl.Product("update", (4, 4, 4), 2, "torch"),
+        cl.Product("rollout policy", (8, 4, 1), 1, "numpy"),
+        cl.Product("update", (8, 4, 1), 5, "torch"),  # a shape seen before is not timed again
+    ]
+    timed = cl.measure(products, threads=2, timer=timer)
+    assert timed == {((8, 4, 1), "torch"): 2.0, ((4, 4, 4), "torch"): 1.0, ((8, 4, 1), "numpy"): 13.0}
+    assert len(calls) == 4 + 4 + 2
+    assert {threads for _, library, threads, _ in calls if library == "numpy"} == {1}
+    calls.clear()  # one core: one thread count
+    cl.measure(products[:1], threads=1, timer=timer)
+    assert len(calls) == 2

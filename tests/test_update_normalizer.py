@@ -67,12 +67,12 @@ ROLLOUT_COUNT = 2 * 16
 
 
 def _counts_batched_with(monkeypatch: pytest.MonkeyPatch, module: Any, name: str) -> list[float]:
-    """Wrap `module.name` (a batch builder taking the normaliser last) to record the normaliser's count."""
+    """Wrap `module.name` (a batch builder taking the normaliser fifth) to record the normaliser's count."""
     counts: list[float] = []
     original = getattr(module, name)
 
     def recording(*args: Any) -> Any:
-        rms: RunningMeanStd = args[-1]
+        rms: RunningMeanStd = args[4]
         counts.append(rms.count)
         return original(*args)
 

@@ -24,6 +24,7 @@ CURRICULA = ("none", "last_t", "ps")
 UPDATE_NORMALIZERS = ("updated", "collected")
 REWARD_NORMALIZERS = ("none", "return")
 TIMESTEPS_COUNTED = ("all", "protagonist")
+TANH_KERNELS = ("torch", "numpy")
 
 MAX_SAMPLES_PER_ITERATION = 2**20
 """num_envs * horizon: a Humanoid rollout buffer of 2^20 float64 observations (348 each) is ~2.9 GB"""
@@ -250,6 +251,13 @@ class TrainConfig:
             why="a norm is positive; SB3 uses 0.5",
         ),
     )
+    tanh_kernel: str = key(
+        "torch",
+        "the kernel of training's torch tanh (the update, the critic's values, the log-probs): torch "
+        "(orch's numbers to the bit) or numpy's SIMD one, which the rollout's policy uses (faster; "
+        "its last bit differs in a third of the values, both within 1 ulp)",
+        _choice(*TANH_KERNELS),
+    )
     reward_scale: float = key(
         1.0,
         "rewards multiplied by this before GAE and the value targets (training returns stay unscaled)",
@@ -465,6 +473,7 @@ ADDED_KEYS = (
     "timesteps_counted",
     "adversary_body",
     "max_grad_norm",
+    "tanh_kernel",
 )
 """keys added after runs were first recorded: a resolved config leaves them out while they are at
 their default (`without_added_defaults`), so the runs recorded before them keep their configs and

@@ -42,6 +42,8 @@ class UpdatePlan:
     vf_coef: float
     max_grad_norm: float | None = None
     """Each step's gradient, all networks together, clipped to this global norm (None: not clipped)."""
+    tanh_kernel: str = "torch"
+    """The manual backend's tanh: "torch" or "numpy" (`workers.config.TANH_KERNELS`)."""
 
     @property
     def steps(self) -> int:

@@ -33,9 +33,10 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import cast
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -44,6 +45,7 @@ from workers.algos.batch import PPOBatch, UpdatePlan
 from workers.algos.flat_buffers import FlatAdam, ShuffledBatch, Workspace, first_linear, scalar
 from workers.algos.networks import Critic, GaussianPolicy
 from workers.algos.policy_spec import Supports, UnsupportedPolicyError
+from workers.config import TANH_KERNELS
 
 LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
 """The constant Normal.log_prob subtracts per action dimension."""
@@ -154,7 +156,10 @@ class TanhMLP:
         workspace: Workspace,
         rows: int,
         transposed_out: bool,
+        tanh_kernel: str = "torch",
     ) -> None:
+        if tanh_kernel not in TANH_KERNELS:
+            raise ValueError(f"tanh_kernel must be one of {', '.join(TANH_KERNELS)}; got {tanh_kernel!r}")
         first, rest = linears[0], linears[1:]
         self.first = flat.block(flat.value, first)  # [in + 1, h_0]
         self.first_grad = flat.block(flat.grad, first)
@@ -175,11 +180,15 @@ class TanhMLP:
         if transposed_out:
             self.biases[-1] = self.biases[-1].unsqueeze(1)
         self._hidden_layers = list(zip(self.weights_t[:-1], self.biases[:-1], self.hidden[1:], strict=True))
+        self._tanhs = [_in_place_tanh(h, tanh_kernel) for h in self.hidden]
+        self._later_tanhs = self._tanhs[1:]
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        h = torch.mm(x, self.first, out=self.hidden[0]).tanh_()
-        for w_t, b, out in self._hidden_layers:
-            h = torch.addmm(b, h, w_t, out=out).tanh_()
+        h = torch.mm(x, self.first, out=self.hidden[0])
+        self._tanhs[0]()
+        for (w_t, b, out), tanh in zip(self._hidden_layers, self._later_tanhs, strict=True):
+            h = torch.addmm(b, h, w_t, out=out)
+            tanh()
         if self.transposed_out:
             return torch.addmm(self.biases[-1], self.weights[-1], self.hidden_t[-1], out=self.out)
         return torch.addmm(self.biases[-1], h, self.weights_t[-1], out=self.out)
@@ -202,6 +211,18 @@ class TanhMLP:
             g = torch.mm(d_pre, self.weights[k - 1], out=self.scratch[k - 1])
         _tanh_backward(g, self.hidden[0], grad_input=self.hidden[0])
         torch.mm(x.t(), self.hidden[0], out=self.first_grad)  # the bias's gradient in the last row
+
+
+def _in_place_tanh(buffer: torch.Tensor, kernel: str) -> Callable[[], object]:
+    """A call that replaces `buffer` (contiguous) by its tanh, in its own memory, by `kernel` (the
+    `tanh_kernel` key). torch's CPU tanh is the autograd reference's, within 1 ulp of the exact value,
+    but takes ~3 ns an element here, ~40% of a Hopper update; numpy's SIMD kernel (the one the
+    rollout's `NumpyActor` uses) takes ~0.2 ns, is also within 1 ulp, and differs from torch's in the
+    last bit of about a third of the values."""
+    if kernel == "numpy":
+        array = buffer.numpy()  # the same memory
+        return lambda: np.tanh(array, out=array)
+    return buffer.tanh_
 
 
 def surrogate_weight(
@@ -242,10 +263,11 @@ class PolicyStep:
         steps: int,
         clip: float,
         entropy_coef: float,
+        tanh_kernel: str = "torch",
     ) -> None:
         linears = tanh_linears(policy.mean_net)
         assert linears is not None
-        self.mlp = TanhMLP(linears, flat, workspace, rows, transposed_out=True)
+        self.mlp = TanhMLP(linears, flat, workspace, rows, transposed_out=True, tanh_kernel=tanh_kernel)
         self.log_std = flat.view(flat.value, policy.log_std)
         self.log_std_grad = flat.view(flat.grad, policy.log_std)
         self.lo, self.hi = 1.0 - clip, 1.0 + clip
@@ -333,11 +355,18 @@ class CriticStep:
     """
 
     def __init__(
-        self, critic: Critic, flat: FlatAdam, workspace: Workspace, rows: int, steps: int, vf_coef: float
+        self,
+        critic: Critic,
+        flat: FlatAdam,
+        workspace: Workspace,
+        rows: int,
+        steps: int,
+        vf_coef: float,
+        tanh_kernel: str = "torch",
     ) -> None:
         linears = tanh_linears(critic.value_net)
         assert linears is not None
-        self.mlp = TanhMLP(linears, flat, workspace, rows, transposed_out=False)
+        self.mlp = TanhMLP(linears, flat, workspace, rows, transposed_out=False, tanh_kernel=tanh_kernel)
         self.scale = scalar(2.0 * vf_coef / rows)  # d(vf mean(e^2))/de, as autograd's vf / m * 2e
         self.error = torch.empty(steps, rows)
         self._error_rows = self.error.unbind(0)
@@ -413,7 +442,14 @@ class ManualRun:
             )
             workspace = Workspace()
             self.policy_step = PolicyStep(
-                policy, self.flats[0], workspace, rows, self.steps, plan.clip, plan.entropy_coef
+                policy,
+                self.flats[0],
+                workspace,
+                rows,
+                self.steps,
+                plan.clip,
+                plan.entropy_coef,
+                plan.tanh_kernel,
             )
             if critic is not None:
                 flat = FlatAdam(
@@ -421,7 +457,9 @@ class ManualRun:
                 )
                 self.flats.append(flat)
                 critic_workspace = Workspace() if self.critic_apart else workspace
-                self.critic_step = CriticStep(critic, flat, critic_workspace, rows, self.steps, plan.vf_coef)
+                self.critic_step = CriticStep(
+                    critic, flat, critic_workspace, rows, self.steps, plan.vf_coef, plan.tanh_kernel
+                )
             fields = ["obs", "actions", "logp_old", "advantages"]
             if critic is not None and not self.critic_apart:
                 fields.append("returns")

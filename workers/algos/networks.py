@@ -9,11 +9,13 @@ from __future__ import annotations
 import itertools
 from collections.abc import Sequence
 
+import numpy as np
 import torch
 from torch import nn
 from torch.distributions import Normal
 
 from workers.algos.policy_spec import PolicySpec, Supports, UnsupportedPolicyError
+from workers.config import TANH_KERNELS
 
 ACTIVATION_MODULES: dict[str, type[nn.Module]] = {"tanh": nn.Tanh, "relu": nn.ReLU}
 
@@ -47,6 +49,22 @@ def tanh_mlp(
         normc_(linear.weight, out_std if i == len(linears) - 1 else 1.0, generator)
         nn.init.zeros_(linear.bias)
     return nn.Sequential(*layers)
+
+
+def forward_with(mlp: nn.Sequential, x: torch.Tensor, tanh_kernel: str) -> torch.Tensor:
+    """`mlp(x)` outside autograd, its Tanh layers by `tanh_kernel` (the `tanh_kernel` key): torch's is
+    `mlp(x)` itself; numpy's takes each Tanh in place on the Linear output before it."""
+    if tanh_kernel == "torch":
+        return mlp(x)
+    if tanh_kernel not in TANH_KERNELS:
+        raise ValueError(f"tanh_kernel must be one of {', '.join(TANH_KERNELS)}; got {tanh_kernel!r}")
+    for layer in mlp:
+        if type(layer) is nn.Tanh:
+            array = x.numpy()  # a Linear's fresh, contiguous output: the same memory
+            np.tanh(array, out=array)
+        else:
+            x = layer(x)
+    return x
 
 
 def batch_invariant_forward(mlp: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
@@ -120,8 +138,12 @@ class GaussianPolicy(nn.Module):
     def distribution(self, obs: torch.Tensor) -> Normal:
         return Normal(self.mean_net(obs), self.log_std.exp(), validate_args=False)
 
-    def log_prob(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        return self.distribution(obs).log_prob(actions).sum(-1)
+    def log_prob(self, obs: torch.Tensor, actions: torch.Tensor, tanh_kernel: str = "torch") -> torch.Tensor:
+        """Summed over action dimensions; `tanh_kernel` other than torch's only outside autograd."""
+        if tanh_kernel == "torch":
+            return self.distribution(obs).log_prob(actions).sum(-1)
+        mean = forward_with(self.mean_net, obs, tanh_kernel)
+        return Normal(mean, self.log_std.exp(), validate_args=False).log_prob(actions).sum(-1)
 
     def entropy(self, obs: torch.Tensor) -> torch.Tensor:
         return self.distribution(obs).entropy().sum(-1)
@@ -159,3 +181,9 @@ class Critic(nn.Module):
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
         """V(obs), [B] for obs [B, obs_dim] (leading dims are kept: [..., obs_dim] -> [...])."""
         return self.value_net(obs).squeeze(-1)
+
+    def values(self, obs: torch.Tensor, tanh_kernel: str) -> torch.Tensor:
+        """`self(obs)` outside autograd, its tanh by `tanh_kernel`."""
+        if tanh_kernel == "torch":
+            return self(obs)
+        return forward_with(self.value_net, obs, tanh_kernel).squeeze(-1)

@@ -87,14 +87,16 @@ def collect_rollout(
     obs_rms: RunningMeanStd,
     horizon: int,
     generator: torch.Generator | None = None,
+    tanh_kernel: str = "torch",
 ) -> RolloutBatch:
     """Step `vec_env` (already reset, built with this `horizon`) with actions sampled from `policy`:
-    a_t = mean(s_t) + std * noise_t, the noise drawn here, the stepping in the env processes."""
+    a_t = mean(s_t) + std * noise_t, the noise drawn here, the stepping in the env processes; the
+    critic's values with its tanh by `tanh_kernel`."""
     if vec_env.horizon != horizon:
         raise ValueError(f"the VecEnv collects {vec_env.horizon} steps, not {horizon}")
     noise = torch.randn(horizon, vec_env.num_envs, vec_env.act_dim, generator=generator)
     rollout = vec_env.collect([actor_params(policy, obs_rms)], noise)
-    values, next_values = rollout_values(critic, obs_rms, rollout.obs, rollout.next_obs)
+    values, next_values = rollout_values(critic, obs_rms, rollout.obs, rollout.next_obs, tanh_kernel)
 
     return RolloutBatch(
         obs=rollout.obs,
@@ -115,8 +117,10 @@ def make_ppo_batch(
     returns: torch.Tensor,
     policy: GaussianPolicy,
     obs_rms: RunningMeanStd,
+    tanh_kernel: str = "torch",
 ) -> PPOBatch:
-    """Flatten a rollout; observations normalised and `logp_old` computed with `obs_rms`.
+    """Flatten a rollout; observations normalised and `logp_old` computed with `obs_rms` (the
+    policy's tanh by `tanh_kernel`).
 
     ppo1 updates the normaliser before copying the policy into `oldpi`, so the ratio starts at 1 under
     the updated normaliser: `update_normalizer: updated` passes `obs_rms` after `obs_rms.update`.
@@ -128,7 +132,7 @@ def make_ppo_batch(
     obs = normalized_tensor(obs_rms, rollout.obs.reshape(horizon * n, obs_dim).numpy())
     actions = rollout.actions.reshape(horizon * n, -1)
     with torch.no_grad():
-        logp_old = policy.log_prob(obs, actions)
+        logp_old = policy.log_prob(obs, actions, tanh_kernel)
     return PPOBatch(obs, actions, logp_old, advantages.reshape(-1), returns.reshape(-1))
 
 
@@ -184,7 +188,7 @@ class PPO:
 
         started = time.perf_counter()
         rollout = collect_rollout(
-            self.vec_env, self.policy, self.critic, self.obs_rms, cfg.horizon, self.generator
+            self.vec_env, self.policy, self.critic, self.obs_rms, cfg.horizon, self.generator, cfg.tanh_kernel
         )
         collected = time.perf_counter()
         advantages, returns = compute_gae(
@@ -199,7 +203,7 @@ class PPO:
         batch_rms = update_before_batch(
             self.obs_rms, rollout.obs.reshape(-1, self.vec_env.obs_dim).numpy(), cfg.update_normalizer
         )
-        batch = make_ppo_batch(rollout, advantages, returns, self.policy, batch_rms)
+        batch = make_ppo_batch(rollout, advantages, returns, self.policy, batch_rms, cfg.tanh_kernel)
         metrics = ppo_update(
             self.policy,
             self.critic,

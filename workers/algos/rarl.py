@@ -156,9 +156,11 @@ def collect_joint_rollout(
     )
 
 
-def critic_values(critic: Critic, obs_rms: RunningMeanStd, rollout: JointRollout) -> CriticValues:
-    """V(s_t) and V(s_{t+1}) of a rollout, [T, N] each."""
-    return CriticValues(*rollout_values(critic, obs_rms, rollout.obs, rollout.next_obs))
+def critic_values(
+    critic: Critic, obs_rms: RunningMeanStd, rollout: JointRollout, tanh_kernel: str = "torch"
+) -> CriticValues:
+    """V(s_t) and V(s_{t+1}) of a rollout, [T, N] each (the critic's tanh by `tanh_kernel`)."""
+    return CriticValues(*rollout_values(critic, obs_rms, rollout.obs, rollout.next_obs, tanh_kernel))
 
 
 def make_batch(
@@ -167,13 +169,15 @@ def make_batch(
     targets: PhaseTargets,
     policy: GaussianPolicy,
     obs_rms: RunningMeanStd,
+    tanh_kernel: str = "torch",
 ) -> PPOBatch:
     """Flatten one side's samples ([T, N, ...] -> [T * N, ...]); as `ppo.make_ppo_batch`, observations
-    and `logp_old` use `obs_rms` (updated with this rollout, or as collected: `update_normalizer`)."""
+    and `logp_old` use `obs_rms` (updated with this rollout, or as collected: `update_normalizer`),
+    the policy's tanh by `tanh_kernel`."""
     flat_obs = normalized_tensor(obs_rms, obs.reshape(-1, obs.shape[-1]).numpy())
     flat_actions = actions.reshape(-1, actions.shape[-1])
     with torch.no_grad():
-        logp_old = policy.log_prob(flat_obs, flat_actions)
+        logp_old = policy.log_prob(flat_obs, flat_actions, tanh_kernel)
     return PPOBatch(
         flat_obs,
         flat_actions,
@@ -319,7 +323,7 @@ class RARL:
         )
         collected = time.perf_counter()
         values = {
-            name: critic_values(self.critics[name], self.obs_rms, rollout)
+            name: critic_values(self.critics[name], self.obs_rms, rollout, cfg.tanh_kernel)
             for name in critics_used(self.structure, phase)
         }
         targets = phase_targets(
@@ -336,7 +340,7 @@ class RARL:
             self.obs_rms, rollout.obs.reshape(-1, self.vec_env.obs_dim).numpy(), cfg.update_normalizer
         )
         actions = rollout.protagonist_actions if phase == PROTAGONIST else rollout.adversary_actions
-        batch = make_batch(rollout.obs, actions, targets, learner, batch_rms)
+        batch = make_batch(rollout.obs, actions, targets, learner, batch_rms, cfg.tanh_kernel)
         metrics = ppo_update(
             learner,
             self.critics[targets.trained_critic] if targets.trained_critic else None,

@@ -32,9 +32,14 @@ def normalized_tensor(obs_rms: RunningMeanStd, obs: np.ndarray) -> torch.Tensor:
 
 
 def rollout_values(
-    critic: Critic, obs_rms: RunningMeanStd, obs: torch.Tensor, next_obs: torch.Tensor
+    critic: Critic,
+    obs_rms: RunningMeanStd,
+    obs: torch.Tensor,
+    next_obs: torch.Tensor,
+    tanh_kernel: str = "torch",
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """V(obs) and V(next_obs) under `obs_rms`: [T, N] each for observations [T, N, obs_dim].
+    """V(obs) and V(next_obs) under `obs_rms`: [T, N] each for observations [T, N, obs_dim], the
+    critic's tanh by `tanh_kernel`.
 
     With a second CPU (`default_threads`) V(next_obs) is computed on a helper thread while this one
     computes V(obs): numpy's and torch's kernels release the GIL, and each result is the same
@@ -44,7 +49,7 @@ def rollout_values(
     def values(x: torch.Tensor, num_threads: int) -> torch.Tensor:
         torch.set_num_threads(num_threads)  # a new thread starts with torch's default
         with torch.no_grad():
-            return critic(normalized_tensor(obs_rms, x.numpy()))
+            return critic.values(normalized_tensor(obs_rms, x.numpy()), tanh_kernel)
 
     threads = torch.get_num_threads()
     if default_threads(2) < 2:

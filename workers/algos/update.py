@@ -54,12 +54,22 @@ class UpdateSettings:
     """Weight of the value loss in the loss."""
     max_grad_norm: float | None = None
     """Clip each step's gradient, policy and critic together, to this global norm (None: no clipping)."""
+    tanh_kernel: str = "torch"
+    """The manual backend's tanh (`workers.config.TANH_KERNELS`); autograd's is always torch's."""
 
     @classmethod
     def of(cls, config: TrainConfig, clip: float, entropy_coef: float) -> UpdateSettings:
         """A training run's settings for an iteration whose clip is `clip`, for a learner whose
         entropy coefficient is `entropy_coef` (RARL's adversary has its own)."""
-        return cls(clip, config.epochs, config.minibatch, entropy_coef, config.vf_coef, config.max_grad_norm)
+        return cls(
+            clip,
+            config.epochs,
+            config.minibatch,
+            entropy_coef,
+            config.vf_coef,
+            config.max_grad_norm,
+            config.tanh_kernel,
+        )
 
 
 def resolve_backend(
@@ -139,6 +149,7 @@ def plan_update(batch: PPOBatch, settings: UpdateSettings, generator: torch.Gene
         settings.entropy_coef,
         settings.vf_coef,
         settings.max_grad_norm,
+        settings.tanh_kernel,
     )
 
 

@@ -92,6 +92,7 @@ class CriticJob(NamedTuple):
     minibatch_size: int
     minibatches: int
     vf_coef: float
+    tanh_kernel: str = "torch"
 
 
 class CriticResult(NamedTuple):
@@ -160,6 +161,7 @@ def critic_job(critic: Critic, optimizer: AnyAdam, plan: UpdatePlan) -> CriticJo
         minibatch_size=minibatches[0].stop - minibatches[0].start,
         minibatches=len(minibatches),
         vf_coef=plan.vf_coef,
+        tanh_kernel=plan.tanh_kernel,
     )
 
 
@@ -193,7 +195,7 @@ def run_critic_job(buffers: LearnerBuffers, job: CriticJob) -> CriticResult:
     steps = len(orders) * len(minibatches)
     with torch.inference_mode():
         flat = FlatAdam(params, optimizer, steps, packed=[first_linear(critic.value_net)])
-        critic_step = CriticStep(critic, flat, Workspace(), m, steps, job.vf_coef)
+        critic_step = CriticStep(critic, flat, Workspace(), m, steps, job.vf_coef, job.tanh_kernel)
         critic_epochs(critic_step, flat, batch, orders, minibatches)
         totals = critic_step.totals()
     flat.write_back(optimizer)

@@ -614,6 +614,8 @@ def measure_memory(env_name: str, horizon: int) -> dict[str, Any]:
         env_name,
         "--horizon",
         str(horizon),
+        "--tanh-kernel",
+        THESIS["tanh_kernel"],
     ]
     out = subprocess.run(cmd, check=True, capture_output=True, text=True, cwd=ROOT).stdout
     return json.loads(out.strip().splitlines()[-1])

@@ -71,11 +71,11 @@ def setup(seed: int):
 def run(variant: str, start, seed: int, settings: UpdateSettings) -> tuple[float, list[torch.Tensor]]:
     policy, critic, optimizer, batch = copy.deepcopy(start)
     generator = torch.Generator().manual_seed(seed)
+    if variant.startswith("numpy_tanh"):
+        settings = dataclasses.replace(settings, tanh_kernel="numpy")
     args = (policy, critic, optimizer, batch, settings)
     backend = "autograd" if variant == "autograd" else "manual"
     threads = "2" if variant.endswith("_2thr") else "1"
-    if variant.startswith("numpy_tanh"):
-        args = (*args[:4], dataclasses.replace(settings, tanh_kernel="numpy"))
     with mock.patch.dict(os.environ, {THREADS_ENV_VAR: threads}):
         started = time.perf_counter()
         ppo.ppo_update(*args, generator=generator, backend=backend)

@@ -27,7 +27,7 @@ from workers.algos import manual_update, networks, ppo, update_parallel
 from workers.algos.flat_buffers import FlatAdam, Workspace, first_linear
 from workers.algos.networks import forward_with
 from workers.algos.update import UpdateSettings
-from workers.config import TrainConfig, recorded_config
+from workers.config import TANH_KERNELS, TrainConfig, recorded_config
 from workers.train import Trainer
 
 
@@ -45,7 +45,7 @@ def _forward(kernel: str, policy, obs: torch.Tensor):
         return out, [h.clone() for h in mlp.hidden], mlp, x
 
 
-@pytest.mark.parametrize("kernel", manual_update.TANH_KERNELS)
+@pytest.mark.parametrize("kernel", TANH_KERNELS)
 def test_each_hidden_layer_is_the_kernels_tanh_of_its_preactivation(kernel: str) -> None:
     policy, _, _ = learner(3)
     obs = 3 * torch.randn(257, 11, generator=torch.Generator().manual_seed(1))

@@ -33,19 +33,17 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import cast
 
-import numpy as np
 import torch
 from torch import nn
 
 from workers.algos.adam import Adam, AnyAdam
 from workers.algos.batch import PPOBatch, UpdatePlan
 from workers.algos.flat_buffers import FlatAdam, ShuffledBatch, Workspace, first_linear, scalar
-from workers.algos.networks import Critic, GaussianPolicy
+from workers.algos.networks import Critic, GaussianPolicy, in_place_tanh
 from workers.algos.policy_spec import Supports, UnsupportedPolicyError
-from workers.config import TANH_KERNELS
 
 LOG_SQRT_2PI = math.log(math.sqrt(2 * math.pi))
 """The constant Normal.log_prob subtracts per action dimension."""
@@ -158,8 +156,6 @@ class TanhMLP:
         transposed_out: bool,
         tanh_kernel: str = "torch",
     ) -> None:
-        if tanh_kernel not in TANH_KERNELS:
-            raise ValueError(f"tanh_kernel must be one of {', '.join(TANH_KERNELS)}; got {tanh_kernel!r}")
         first, rest = linears[0], linears[1:]
         self.first = flat.block(flat.value, first)  # [in + 1, h_0]
         self.first_grad = flat.block(flat.grad, first)
@@ -179,14 +175,16 @@ class TanhMLP:
         self._d_out_t = self.d_out.t()
         if transposed_out:
             self.biases[-1] = self.biases[-1].unsqueeze(1)
-        self._hidden_layers = list(zip(self.weights_t[:-1], self.biases[:-1], self.hidden[1:], strict=True))
-        self._tanhs = [_in_place_tanh(h, tanh_kernel) for h in self.hidden]
-        self._later_tanhs = self._tanhs[1:]
+        tanhs = [in_place_tanh(h, tanh_kernel) for h in self.hidden]  # each hidden buffer's, in place
+        self._first_tanh = tanhs[0]
+        self._hidden_layers = list(
+            zip(self.weights_t[:-1], self.biases[:-1], self.hidden[1:], tanhs[1:], strict=True)
+        )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         h = torch.mm(x, self.first, out=self.hidden[0])
-        self._tanhs[0]()
-        for (w_t, b, out), tanh in zip(self._hidden_layers, self._later_tanhs, strict=True):
+        self._first_tanh()
+        for w_t, b, out, tanh in self._hidden_layers:
             h = torch.addmm(b, h, w_t, out=out)
             tanh()
         if self.transposed_out:
@@ -211,18 +209,6 @@ class TanhMLP:
             g = torch.mm(d_pre, self.weights[k - 1], out=self.scratch[k - 1])
         _tanh_backward(g, self.hidden[0], grad_input=self.hidden[0])
         torch.mm(x.t(), self.hidden[0], out=self.first_grad)  # the bias's gradient in the last row
-
-
-def _in_place_tanh(buffer: torch.Tensor, kernel: str) -> Callable[[], object]:
-    """A call that replaces `buffer` (contiguous) by its tanh, in its own memory, by `kernel` (the
-    `tanh_kernel` key). torch's CPU tanh is the autograd reference's, within 1 ulp of the exact value,
-    but takes ~3 ns an element here, ~40% of a Hopper update; numpy's SIMD kernel (the one the
-    rollout's `NumpyActor` uses) takes ~0.2 ns, is also within 1 ulp, and differs from torch's in the
-    last bit of about a third of the values."""
-    if kernel == "numpy":
-        array = buffer.numpy()  # the same memory
-        return lambda: np.tanh(array, out=array)
-    return buffer.tanh_
 
 
 def surrogate_weight(

@@ -7,7 +7,7 @@ faster forms elsewhere are checked against it.
 from __future__ import annotations
 
 import itertools
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import torch
@@ -51,17 +51,28 @@ def tanh_mlp(
     return nn.Sequential(*layers)
 
 
+def in_place_tanh(buffer: torch.Tensor, kernel: str) -> Callable[[], object]:
+    """A call that replaces `buffer` (contiguous, outside autograd) by its tanh, in its own memory, by
+    `kernel` (the `tanh_kernel` key). torch's CPU tanh is the autograd reference's, within 1 ulp of
+    the exact value, but takes ~3 ns an element here, ~40% of a Hopper update; numpy's SIMD kernel
+    (the one the rollout's `NumpyActor` uses) takes ~0.2 ns, is also within 1 ulp, and differs from
+    torch's in the last bit of about a third of the values."""
+    if kernel not in TANH_KERNELS:
+        raise ValueError(f"tanh_kernel must be one of {', '.join(TANH_KERNELS)}; got {kernel!r}")
+    if kernel == "numpy":
+        array = buffer.numpy()  # the same memory
+        return lambda: np.tanh(array, out=array)
+    return buffer.tanh_
+
+
 def forward_with(mlp: nn.Sequential, x: torch.Tensor, tanh_kernel: str) -> torch.Tensor:
-    """`mlp(x)` outside autograd, its Tanh layers by `tanh_kernel` (the `tanh_kernel` key): torch's is
-    `mlp(x)` itself; numpy's takes each Tanh in place on the Linear output before it."""
+    """`mlp(x)`, its Tanh layers by `tanh_kernel`: torch's is `mlp(x)` itself; numpy's (outside
+    autograd only) takes each Tanh in place on the Linear output before it."""
     if tanh_kernel == "torch":
         return mlp(x)
-    if tanh_kernel not in TANH_KERNELS:
-        raise ValueError(f"tanh_kernel must be one of {', '.join(TANH_KERNELS)}; got {tanh_kernel!r}")
     for layer in mlp:
         if type(layer) is nn.Tanh:
-            array = x.numpy()  # a Linear's fresh, contiguous output: the same memory
-            np.tanh(array, out=array)
+            in_place_tanh(x, tanh_kernel)()  # x: a Linear's fresh, contiguous output
         else:
             x = layer(x)
     return x
@@ -135,15 +146,13 @@ class GaussianPolicy(nn.Module):
         """The mean action, [B, act_dim]."""
         return self.mean_net(obs)
 
-    def distribution(self, obs: torch.Tensor) -> Normal:
-        return Normal(self.mean_net(obs), self.log_std.exp(), validate_args=False)
+    def distribution(self, obs: torch.Tensor, tanh_kernel: str = "torch") -> Normal:
+        """`tanh_kernel` other than torch's only outside autograd (`forward_with`)."""
+        return Normal(forward_with(self.mean_net, obs, tanh_kernel), self.log_std.exp(), validate_args=False)
 
     def log_prob(self, obs: torch.Tensor, actions: torch.Tensor, tanh_kernel: str = "torch") -> torch.Tensor:
-        """Summed over action dimensions; `tanh_kernel` other than torch's only outside autograd."""
-        if tanh_kernel == "torch":
-            return self.distribution(obs).log_prob(actions).sum(-1)
-        mean = forward_with(self.mean_net, obs, tanh_kernel)
-        return Normal(mean, self.log_std.exp(), validate_args=False).log_prob(actions).sum(-1)
+        """Summed over action dimensions."""
+        return self.distribution(obs, tanh_kernel).log_prob(actions).sum(-1)
 
     def entropy(self, obs: torch.Tensor) -> torch.Tensor:
         return self.distribution(obs).entropy().sum(-1)

@@ -20,6 +20,8 @@ threads, whichever is faster; the rollout's in NumPy on one thread (one per env 
 C = A B can as well be computed as its transpose C^T = B^T A^T, and a library's speed on a shape
 depends on which (a thin [1024, 64] @ [64, 3] takes several times [3, 64] @ [64, 1024] here), so
 each is timed in both layouts and the faster counts: the limit is what the best layout allows.
+An evaluation job's floor (`evaluation_products`) is its physics at the raw limit plus the policy's
+forward pass of every stream at every step, on the job's one thread.
 Pure functions but the timing ones.
 """
 
@@ -96,6 +98,19 @@ def iteration_products(
         add("update", forward_shapes(minibatch, layers), steps, "torch")
         add("update", backward_shapes(minibatch, layers), steps, "torch")
     return products
+
+
+def evaluation_products(
+    *, obs_dim: int, act_dim: int, hidden: Sequence[int], streams: int, steps: int, library: str
+) -> list[Product]:
+    """The products an evaluation job of `streams` streams (S snapshots x E seeds) cannot skip over
+    `steps` steps: each step, every stream's policy mean. Each snapshot has its own weights, so the job
+    computes S products of [E, k] @ [k, n] a layer; they are counted as one [S E, k] @ [k, n], which
+    does the same work and runs no slower than S smaller ones (so the floor stays a floor)."""
+    if min(obs_dim, act_dim, streams, steps) < 1:
+        raise ValueError("every dimension and count must be positive")
+    shapes = forward_shapes(streams, layer_widths(obs_dim, act_dim, hidden))
+    return [Product("evaluation policy", shape, steps, library) for shape in shapes]
 
 
 def flops(products: Sequence[Product]) -> float:

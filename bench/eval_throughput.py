@@ -22,7 +22,13 @@ worker processes are started (and their imports done) before the clock starts, a
 The snapshots are random policies (with a random normaliser) whose output layer is scaled up by a
 factor drawn per snapshot: mean episode lengths from ~10 to ~150 steps, so many resets.
 
-The last line printed is a JSON object: limit_steps_per_s, eval_steps_per_s, fraction_of_limit, ...
+The compute-bound limit (`bench.compute_limit.evaluation_products`): each process's replay plus the
+matrix products of its policies' forward passes (every stream, every step) at the fastest rate this
+machine reaches on those shapes on one thread, NumPy's or torch's, either layout, timed after the
+evaluation. `fraction_of_compute_limit` compares the evaluation with it (`_cpu`: per CPU second).
+
+The last line printed is a JSON object: limit_steps_per_s, eval_steps_per_s, fraction_of_limit,
+fraction_of_compute_limit, ...
 """
 
 from __future__ import annotations
@@ -203,6 +209,24 @@ def evaluate_share(
     return len(share) * seeds * steps, time.perf_counter() - start, time.process_time() - cpu
 
 
+def forward_floor_seconds(streams: int, steps: int) -> float:
+    """Seconds of the matrix products that `streams` Hopper policy streams need over `steps` steps, each
+    shape at the faster of NumPy and torch on one thread (`bench.compute_limit`)."""
+    from bench import compute_limit as cl
+
+    def products(library: str) -> list[cl.Product]:
+        return cl.evaluation_products(
+            obs_dim=11, act_dim=3, hidden=(64, 64), streams=streams, steps=steps, library=library
+        )
+
+    numpy_times = cl.measure(products("numpy"), threads=1)
+    torch_times = cl.measure(products("torch"), threads=1)
+    return sum(
+        p.count * min(numpy_times[(p.shape, "numpy")], torch_times[(p.shape, "torch")])
+        for p in products("numpy")
+    )
+
+
 def warm_up() -> int:
     import workers.evaluate  # noqa: F401
 
@@ -282,16 +306,30 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
     finally:
         for pool in pools:
             pool.shutdown()
+    floors = [forward_floor_seconds(len(share) * args.seeds, args.steps) for share in shares]
 
     eval_steps = args.snapshots * args.seeds * args.steps
     eval_rate = eval_steps / eval_seconds
     limit = (rates(before).wall + rates(after).wall) / 2
     limit_cpu, eval_cpu = rates(before + after).cpu, rates(evals).cpu
+    # per process: its replay (the mean of before and after) plus its forward's products
+    compute_limit = sum(
+        b[0] / ((b[1] + a[1]) / 2 + floor) for b, a, floor in zip(before, after, floors, strict=True)
+    )
+    compute_limit_cpu = sum(b[0] for b in before) / (
+        sum((b[2] + a[2]) / 2 for b, a in zip(before, after, strict=True)) + sum(floors)
+    )
     jobs = ", ".join(f"{r[1]:.2f}" for r in evals)
     print(
         f"evaluation: {eval_steps:,} steps in {eval_seconds:.2f} s = {eval_rate:,.0f} steps/s "
         f"(jobs {jobs} s); "
         f"random controls: {random.wall:,.0f} steps/s",
+        flush=True,
+    )
+    print(
+        f"compute-bound limit: {compute_limit:,.0f} steps/s (the forward's products "
+        f"{', '.join(f'{f:.3f}' for f in floors)} s a process); evaluation at "
+        f"{eval_rate / compute_limit:.1%} of it, {eval_cpu / compute_limit_cpu:.1%} per CPU second",
         flush=True,
     )
     result = {
@@ -315,6 +353,11 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
         "limit_steps_per_s": round(limit),
         "eval_steps_per_s": round(eval_rate),
         "fraction_of_limit": round(eval_rate / limit, 3),
+        "forward_products_s": [round(f, 4) for f in floors],
+        "compute_limit_steps_per_s": round(compute_limit),
+        "compute_limit_cpu_steps_per_s": round(compute_limit_cpu),
+        "fraction_of_compute_limit_cpu": round(eval_cpu / compute_limit_cpu, 3),
+        "fraction_of_compute_limit": round(eval_rate / compute_limit, 3),
     }
     print(json.dumps(result))
     return result

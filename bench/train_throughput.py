@@ -20,6 +20,11 @@ per env, 10 epochs, tanh 2x64, clip 0.2), all measured in one run on this machin
                  products an iteration cannot skip (the rollout's policy means and critic values, the
                  update's forward and backward passes), each timed on its shapes on this machine right
                  after the direct runs; `fraction_of_compute_limit` compares (c) with it
+  (f) replay     each rollout of (c) replayed open-loop right after its iteration: the same physics,
+                 its clipped actions and seeded resets, raw `mj_step` (`bench/rollout_replay.py`),
+                 a stepping limit of the job's own states instead of random controls from the
+                 start; `fraction_of_compute_limit_replay` is (e) with it, `replay_exact` says the
+                 replays ended in the rollouts' recorded states
 
 Steps/s are env steps over whole iterations (rollout and update) after `--warmup` iterations, timed
 over `--iterations`. For (d) the iteration boundaries are the moments the scheduler has written each
@@ -62,6 +67,7 @@ TARGETS = {
     "ratio_vs_sb3": 3.0,
     "fraction_of_limit": 0.85,
     "fraction_of_compute_limit": 0.90,
+    "fraction_of_compute_limit_replay": 0.90,
     "scheduler_overhead": 0.10,
 }
 
@@ -256,9 +262,13 @@ def measure_orch(
     warmup: int,
     horizon: int,
     between: Callable[[], object] | None = None,
+    replay: Any = None,
 ) -> dict[str, Any]:
-    """The Trainer's timed iterations; `between()` runs before each and after the last, untimed."""
+    """The Trainer's timed iterations; `between()` runs before each and after the last, untimed;
+    `replay` (`bench.rollout_replay.ReplayWorkers`, seeded as the job) replays each iteration's
+    rollout right after it, recording the timed ones."""
     import workers.algos.ppo as ppo
+    from bench.rollout_replay import recording
     from workers.train import Trainer
 
     config = bench_config(env_name, warmup + iterations, horizon=horizon)
@@ -269,8 +279,25 @@ def measure_orch(
         Trainer(config, f"file://{tmp}") as trainer,
     ):
         vec_env = trainer.algorithm.vec_env
+        rollouts: list[Any] = []
+        stack_replay = contextlib.ExitStack()
+        if replay is not None:
+            replay.restart()
+            stack_replay.enter_context(recording(vec_env, rollouts))
+
+        # collect's own time and its env command's: what collect adds is copying the rollout out
+        collect_totals: dict[str, float] = {}
+        stack_replay.enter_context(_timed(vec_env, "collect", collect_totals))
+        stack_replay.enter_context(_timed(vec_env._runner, "run", collect_totals))
+
+        def replay_last(record: bool) -> None:
+            if replay is not None:
+                replay.replay(rollouts.pop(), record=record)
+
         for _ in range(warmup):
             trainer.run_iterations(1)
+            replay_last(record=False)
+        collect_totals.clear()
         processes: list[dict[str, float]] = [{} for _ in range(vec_env.processes)]
         wall = cpu = 0.0
         with contextlib.ExitStack() as stack:
@@ -289,8 +316,10 @@ def measure_orch(
                 for sums, part in zip(processes, vec_env.collect_profile(), strict=True):
                     for key, value in part.items():
                         sums[key] = sums.get(key, 0.0) + value / iterations
+                replay_last(record=True)
             if between is not None:
                 between()
+        stack_replay.close()
         env_processes, fast = vec_env.processes, vec_env.fast
         policy = trainer.algorithm.policy
         network = {"obs_dim": policy.obs_dim, "act_dim": policy.act_dim, "hidden": list(policy.hidden)}
@@ -306,6 +335,9 @@ def measure_orch(
         "sampling_s": busiest["sampling_s"],
         "storing_s": busiest["storing_s"],
         "rollout_other_s": rollout - sum(busiest.values()),
+        "waiting_s": collect_totals.get("run", 0.0) / n - sum(busiest.values()),
+        "copies_s": (collect_totals.get("collect", 0.0) - collect_totals.get("run", 0.0)) / n,
+        "after_collect_s": rollout - collect_totals.get("collect", 0.0) / n,
         "env_processes": processes,
         "update_s": update_total,
         "sgd_s": totals.get("ppo_update", 0.0) / n,
@@ -684,19 +716,25 @@ def main(argv: list[str] | None = None) -> int:
 
     results: dict[str, dict[str, Any]] = {}
     scheduler_runs = 0 if "scheduler" in args.skip else args.scheduler_runs
-    with LimitWorkers(env_name, THESIS["num_envs"], args.processes) as limit:
+    from bench.rollout_replay import ReplayWorkers
+
+    with (
+        LimitWorkers(env_name, THESIS["num_envs"], args.processes) as limit,
+        ReplayWorkers(env_name, THESIS["num_envs"], args.processes, seed=0) as replay,
+    ):
         # Direct runs and scheduler runs alternate, direct first and last; the limit is measured in
         # bursts of one rollout's steps before each timed iteration of a direct run and after its last.
         def limit_burst() -> None:
             limit.burst(horizon)
 
         for k in range(1, scheduler_runs + 2):
-            first = len(limit.bursts)
+            first, first_replay = len(limit.bursts), len(replay.bursts)
             results[f"orch_{k}"] = _run(
                 f"orch direct ({k}), limit between iterations",
-                lambda: measure_orch(env_name, its, warm, horizon, limit_burst),
+                lambda: measure_orch(env_name, its, warm, horizon, limit_burst, replay),
             )
             results[f"limit_{k}"] = limit.total(limit.bursts[first:])
+            results[f"replay_{k}"] = replay.total(replay.bursts[first_replay:])
             if k <= scheduler_runs:
                 results[f"scheduler_{k}"] = _run(
                     f"orch submit --wait ({k})",
@@ -752,10 +790,16 @@ def _summary(
 
     per_iteration = results["orch_1"]["steps_per_iteration"]
     compute = compute_limit(per_iteration, limit, floor["matmul_s"])
+    replayed = _combined(results, *_runs(results, "replay"))
+    compute_replay = compute_limit(per_iteration, replayed, floor["matmul_s"])
     summary = {
         "limit_steps_per_s": limit,
         "compute_limit_steps_per_s": compute,
         "fraction_of_compute_limit": orch / compute,
+        "replay_limit_steps_per_s": replayed,
+        "replay_exact": all(results[k]["exact"] for k in _runs(results, "replay")),
+        "compute_limit_replay_steps_per_s": compute_replay,
+        "fraction_of_compute_limit_replay": orch / compute_replay,
         "compute_floor_matmul_s": floor["matmul_s"],
         "compute_floor_parts_s": floor["parts_s"],
         "compute_floor_gflop": floor["gflop"],
@@ -802,6 +846,7 @@ def _print_report(
 ) -> None:
     names = {
         "limit": "limit: raw mj_step, all cores, between direct run {}'s iterations",
+        "replay": "limit: direct run {}'s rollouts replayed (raw mj_step), all cores",
         "orch": "orch Trainer, direct run {}",
         "scheduler": "orch submit --wait (local Ray), run {}",
         "sb3": "SB3 PPO, {}VecEnv",
@@ -833,6 +878,9 @@ def _print_report(
         ["  policy inference, in the env processes (busiest)", p["sampling_s"]],
         ["  rollout storage, in the env processes (busiest)", p["storing_s"]],
         ["  waiting for the other processes, copies, critic values", p["rollout_other_s"]],
+        ["    waiting for the slowest env process, and the commands", p["waiting_s"]],
+        ["    copying the rollout out of shared memory", p["copies_s"]],
+        ["    critic values, noise, actor parameters", p["after_collect_s"]],
         ["after the rollout (no stepping)", p["update_s"]],
         ["  PPO epochs (ppo_update)", p["sgd_s"]],
         ["  GAE", p["gae_s"]],
@@ -848,6 +896,12 @@ def _print_report(
         f"plus {summary['compute_floor_matmul_s']:.3f} s of matrix products an iteration: {parts}; "
         f"{summary['compute_floor_gflop']:.1f} GFLOP); "
         f"orch at {summary['fraction_of_compute_limit']:.1%} of it"
+    )
+    print(
+        f"on its own rollouts' physics (replayed{'' if summary['replay_exact'] else ', NOT exactly'}): "
+        f"{summary['replay_limit_steps_per_s']:,.0f} steps/s, compute-bound limit "
+        f"{summary['compute_limit_replay_steps_per_s']:,.0f}; orch at "
+        f"{summary['fraction_of_compute_limit_replay']:.1%} of it"
     )
     print(
         f"rollout at {summary['rollout_fraction_of_limit']:.0%} of the limit; with the rollout at the limit, "

@@ -116,6 +116,37 @@ def test_the_training_bench_trains_the_env_it_measures(env: str) -> None:
     assert config.total_timesteps == 3 * THESIS["num_envs"] * 64
 
 
+@pytest.mark.parametrize("env", ["hopper", "humanoid"])
+def test_the_replayed_limit_steps_the_very_physics_of_the_jobs_rollouts(env: str) -> None:
+    import torch
+
+    from bench.rollout_replay import ReplayWorkers
+    from workers.algos.networks import GaussianPolicy
+    from workers.algos.normalizer import RunningMeanStd
+    from workers.algos.rollout import actor_params
+    from workers.sampling import Rollout, VecEnv
+
+    horizon, n, seed = 40, 5, 3
+    with VecEnv(env, n, seed=seed, processes=2, horizon=horizon) as vec:
+        policy = GaussianPolicy(vec.obs_dim, vec.act_dim, generator=torch.Generator().manual_seed(0))
+        actors = [actor_params(policy, RunningMeanStd(vec.obs_dim))]
+        g = torch.Generator().manual_seed(1)
+        vec.reset()
+        rollouts = [
+            [t.clone() for t in vec.collect(actors, 3 * torch.randn(horizon, n, vec.act_dim, generator=g))]
+            for _ in range(3)
+        ]
+    first, second, third = (Rollout(*r) for r in rollouts)
+    assert int(first.dones.sum() + second.dones.sum()) > 0  # episodes ended: resets are replayed
+    with ReplayWorkers(env, n, processes=2, seed=seed) as replay:
+        assert replay.replay(first)["exact"] and replay.replay(second)["exact"]
+        burst = replay.replay(third._replace(actions=third.actions * 0.5))  # not the physics stepped
+        assert burst["steps"] == horizon * n and not burst["exact"]
+        assert replay.total()["bursts"] == 3 and not replay.total()["exact"]
+        replay.restart()  # a new job from the same seeds: its first rollout is the first again
+        assert replay.replay(first)["exact"]
+
+
 def test_both_steppers_start_from_the_same_state_and_step_every_env() -> None:
     group = Group("hopper", envs=2, steps=3, seed=0)
     loop, loop_s = group.per_env_loop()

@@ -103,3 +103,31 @@ def test_the_floor_takes_each_products_fastest_layout_and_thread_count() -> None
     calls.clear()  # one core: one thread count
     cl.measure(products[:1], threads=1, timer=timer)
     assert len(calls) == 2
+
+
+def test_an_evaluation_job_computes_every_streams_policy_mean_at_every_step() -> None:
+    # 6 streams (S snapshots x E seeds), obs 2 -> 3 -> act 1, 5 steps
+    products = cl.evaluation_products(obs_dim=2, act_dim=1, hidden=[3], streams=6, steps=5, library="numpy")
+    assert [(p.part, p.shape, p.count) for p in products] == [
+        ("evaluation policy", (6, 2, 3), 5),
+        ("evaluation policy", (6, 3, 1), 5),
+    ]
+    assert cl.flops(products) == 5 * 2 * (6 * 2 * 3 + 6 * 3 * 1)
+    with pytest.raises(ValueError, match="positive"):
+        cl.evaluation_products(obs_dim=2, act_dim=1, hidden=[3], streams=0, steps=5, library="numpy")
+
+
+def test_the_evaluation_floor_takes_each_shapes_faster_library(monkeypatch: pytest.MonkeyPatch) -> None:
+    from bench import eval_throughput
+
+    def measure(products: list[cl.Product], *, threads: int) -> dict[tuple[cl.Shape, str], float]:
+        assert threads == 1  # an evaluation job is one thread
+        # numpy faster on the first layer, torch on the others
+        return {
+            (p.shape, p.library): (1.0 if (i == 0) == (p.library == "numpy") else 3.0)
+            for i, p in enumerate(products)
+        }
+
+    monkeypatch.setattr(cl, "measure", measure)
+    # Hopper's policy (11 -> 64 -> 64 -> 3): 3 layers at 1 s each, 10 steps
+    assert eval_throughput.forward_floor_seconds(streams=4, steps=10) == pytest.approx(30.0)

@@ -8,7 +8,7 @@ import torch
 
 import workers.evaluate
 from db.store import SnapshotStore
-from workers.algos.networks import GaussianPolicy
+from workers.algos.networks import GaussianPolicy, batch_invariant_forward
 from workers.algos.normalizer import RunningMeanStd
 from workers.envs import make
 from workers.evaluate import (
@@ -16,6 +16,7 @@ from workers.evaluate import (
     FastStreams,
     GymStreams,
     SnapshotToEvaluate,
+    StackedPolicies,
     evaluate,
     make_streams,
 )
@@ -189,6 +190,24 @@ def test_batched_equals_each_snapshot_and_each_seed_alone(store_url: str) -> Non
         naive = naive_evaluation(policy, rms, lambda: make("hopper?gravity_scale=1.5"), 4, 300)
         assert list(result.episodes) == naive
     assert len({r.mean_return for r in batched}) == 3
+
+
+@pytest.mark.parametrize("activation", ["tanh", "relu"])
+def test_stacked_means_are_each_policys_batch_invariant_forward_to_the_bit(activation: str) -> None:
+    g = torch.Generator().manual_seed(3)
+    policies = [GaussianPolicy(11, 3, (32, 16), activation=activation, generator=g) for _ in range(3)]
+    rms = RunningMeanStd(11)
+    stacked = StackedPolicies.stack([(p, rms) for p in policies])
+    results = []
+    for streams in (5, 5, 2, 5):  # the buffers are reused, and remade when the batch changes
+        x = torch.randn(3, streams, 11, generator=g) * 3
+        with torch.no_grad():
+            means = stacked.mean_actions(x)
+            for s, policy in enumerate(policies):
+                assert torch.equal(means[s], batch_invariant_forward(policy.mean_net, x[s]))
+        results.append((means, means.clone()))
+    for means, copy in results:  # no result is a buffer that a later call overwrote
+        assert torch.equal(means, copy)
 
 
 def test_stochastic_batched_equals_each_snapshot_alone(store_url: str) -> None:

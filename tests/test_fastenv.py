@@ -361,6 +361,47 @@ def test_collect_does_not_depend_on_processes_or_on_the_path(name: str, env_kwar
     assert reference[0].episode_returns.numel() > 0  # episodes ended inside the rollout
 
 
+def test_a_held_rollout_is_never_overwritten_and_a_dropped_ones_arrays_are_reused() -> None:
+    import torch
+
+    def rollouts(hold_all: bool) -> tuple[list, int]:
+        with VecEnv("hopper", 4, seed=5, processes=1, horizon=60) as vec:
+            policy, rms = _policy(0, vec.obs_dim, vec.act_dim)
+            actors = [actor_params(policy, rms)]
+            g = torch.Generator().manual_seed(1)
+            vec.reset()
+            held = [vec.collect(actors, torch.randn(60, 4, vec.act_dim, generator=g))]
+            view, kept = held[0].obs[10:20], [t.clone() for t in held[0]]
+            # the first is held (a view of its obs, too): the second gets fresh arrays
+            held.append(vec.collect(actors, torch.randn(60, 4, vec.act_dim, generator=g)))
+            assert all(torch.equal(a, b) for a, b in zip(held[0], kept, strict=True))
+            assert torch.equal(view, kept[0][10:20])
+            second = [t.clone() for t in held[1]]
+            if not hold_all:
+                first = held.pop(0)
+                del first, view
+            held.append(vec.collect(actors, torch.randn(60, 4, vec.act_dim, generator=g)))
+            assert all(torch.equal(a, b) for a, b in zip(held[-2], second, strict=True))
+            assert not np.shares_memory(held[-1].obs.numpy(), held[-2].obs.numpy())
+            return [[t.clone() for t in r] for r in held], vec._copies.reused
+
+    everything, none_reused = rollouts(hold_all=True)
+    assert none_reused == 0
+    dropped, reused = rollouts(hold_all=False)
+    assert reused == 6  # the first's obs, next_obs, actions, rewards, terminated and dones
+    for ours, theirs in zip(everything[1:], dropped, strict=True):  # into reused arrays, the same bits
+        assert all(torch.equal(a, b) for a, b in zip(ours, theirs, strict=True))
+
+
+def test_rollout_copies_refuse_reuse_where_references_go_uncounted(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(workers.sampling, "_FREE_REFERENCES", 10**6)  # everything looks free
+    copies = workers.sampling.RolloutCopies()
+    assert not copies.counts_references
+    source = np.arange(4.0)
+    first = copies.copy("x", source)
+    assert copies.copy("x", source) is not first and copies.reused == 0
+
+
 def test_collect_equals_stepping_with_the_same_actions() -> None:
     import torch
 

@@ -15,6 +15,7 @@ inside those processes.
 
 from __future__ import annotations
 
+import sys
 import weakref
 from collections.abc import Callable, Mapping, Sequence
 from typing import Any, NamedTuple
@@ -71,6 +72,60 @@ class Rollout(NamedTuple):
     """[E] float64 returns of the episodes that ended in the rollout, in (t, env) order"""
     episode_lengths: torch.Tensor
     """[E] int64 their lengths"""
+
+
+class RolloutCopies:
+    """The arrays `VecEnv.collect` copies a rollout into, each reused once nothing refers to it.
+
+    A Humanoid rollout's observations are 91 MB, twice (s_t and s_t+1). A fresh array of that size
+    is fresh memory: its page faults (with transparent huge pages, their compaction) took 0.2-0.5 s
+    an iteration, against ~0.01 s to copy into memory already mapped. So the arrays handed out are
+    kept here and copied into again once the caller has dropped every tensor and view of them: a
+    `torch.from_numpy` tensor (and every view of it) holds a reference to its array, so an array that
+    only this pool refers to is free. Where the interpreter's reference counts cannot say so (the
+    check at start-up), every rollout gets fresh arrays, as before.
+    """
+
+    KEEP = 2
+    """arrays kept per name: the rollout in use, and the one before it if it is still held"""
+
+    def __init__(self) -> None:
+        self._pools: dict[str, list[np.ndarray]] = {}
+        self.reused = 0
+        """copies made into a kept array (for tests and benches)"""
+        self.counts_references = self._references_are_counted()
+
+    @staticmethod
+    def _free(pool: list[np.ndarray], i: int) -> bool:
+        return sys.getrefcount(pool[i]) <= _FREE_REFERENCES
+
+    @classmethod
+    def _references_are_counted(cls) -> bool:
+        """Whether `_free` tells an array only a pool holds from one held elsewhere too."""
+        probe = [np.empty(1)]
+        free_alone = cls._free(probe, 0)
+        held = probe[0]  # noqa: F841 (a second reference)
+        return free_alone and not cls._free(probe, 0)
+
+    def copy(self, name: str, source: np.ndarray) -> np.ndarray:
+        """A copy of `source` that nothing else refers to: a kept array if one is free."""
+        pool = self._pools.setdefault(name, [])
+        if self.counts_references:
+            for i in range(len(pool)):
+                if self._free(pool, i) and pool[i].shape == source.shape and pool[i].dtype == source.dtype:
+                    np.copyto(pool[i], source)
+                    self.reused += 1
+                    return pool[i]
+        copy = source.copy()
+        if self.counts_references:
+            if len(pool) >= self.KEEP:  # every kept one is held: keep the newest instead
+                pool.pop(0)
+            pool.append(copy)
+        return copy
+
+
+_FREE_REFERENCES = 2
+"""`sys.getrefcount(pool[i])` of an array only its pool holds: the list's and the call's own"""
 
 
 class LearnerBuffers(NamedTuple):
@@ -164,6 +219,7 @@ class VecEnv:
             episode_lengths=a["episode_lengths"],
         )
         self._needs_reset = True
+        self._copies = RolloutCopies()
         self.envs: list[gym.Env] = []
         """the Gymnasium envs stepped one by one (empty on the fast path)"""
         groups: list[EnvGroup] = []
@@ -296,13 +352,17 @@ class VecEnv:
         a["rollout.noise"][:] = noise.numpy()
         self._runner.run("collect", list(actors))
         dones = a["rollout.dones"]
+
+        def copy(name: str) -> torch.Tensor:
+            return torch.from_numpy(self._copies.copy(name, a[f"rollout.{name}"]))
+
         return Rollout(
-            obs=torch.from_numpy(a["rollout.obs"].copy()),
-            next_obs=torch.from_numpy(a["rollout.next_obs"].copy()),
-            actions=torch.from_numpy(a["rollout.actions"].copy()),
-            rewards=torch.from_numpy(a["rollout.rewards"].copy()),
-            terminated=torch.from_numpy(a["rollout.terminated"].copy()),
-            dones=torch.from_numpy(dones.copy()),
+            obs=copy("obs"),
+            next_obs=copy("next_obs"),
+            actions=copy("actions"),
+            rewards=copy("rewards"),
+            terminated=copy("terminated"),
+            dones=copy("dones"),
             episode_returns=torch.from_numpy(a["rollout.episode_returns"][dones]),
             episode_lengths=torch.from_numpy(a["rollout.episode_lengths"][dones]),
         )

@@ -4,8 +4,9 @@ Humanoid's physics costs several times Hopper's, so the per-env Python here is a
 reward is computed env by env with exactly the expressions of `HumanoidEnv` and its `mass_center`
 (the same einsum and sums over the same arrays), which keeps it bit-identical without reasoning about
 numpy reduction orders. What does not change between steps (the bodies' total mass) is computed
-once, intermediates go to preallocated buffers, and the contact cost's clip to its range is a
-scalar min/max (the same value as `np.clip`, NaN included).
+once, intermediates go to preallocated buffers, the sums call `np.add.reduce` (what `np.sum` calls),
+and the contact cost's clip to its range is a scalar min/max (the same value as `np.clip`, NaN
+included).
 """
 
 from __future__ import annotations
@@ -71,7 +72,8 @@ class HumanoidBatch(EnvBatch):
         b = self.buffers
         min_z, max_z = self.z_range
         min_cost, max_cost = self.contact_range
-        square, total = np.square, np.sum
+        # np.sum(a) is np.add.reduce(a, None) behind a Python wrapper that costs as much as the sum
+        square, total = np.square, np.add.reduce
         squared_ctrl, squared_cfrc = self.squared_ctrl, self.squared_cfrc
         for k in range(len(self.datas)):
             xy_after = self._mass_center(k)
@@ -83,8 +85,8 @@ class HumanoidBatch(EnvBatch):
             forward_reward = self.forward_weight * x_velocity
             healthy_reward = is_healthy * self.healthy_weight
             rewards = forward_reward + healthy_reward
-            ctrl_cost = self.ctrl_weight * total(square(self.ctrl[k], out=squared_ctrl))
-            contact_cost = self.contact_weight * total(square(self.cfrc_ext[k], out=squared_cfrc))
+            ctrl_cost = self.ctrl_weight * total(square(self.ctrl[k], out=squared_ctrl), None)
+            contact_cost = self.contact_weight * total(square(self.cfrc_ext[k], out=squared_cfrc), None)
             contact_cost = min(max(contact_cost, min_cost), max_cost)
             costs = ctrl_cost + contact_cost
             b.rewards[k] = rewards - costs

@@ -166,6 +166,22 @@ def test_the_memory_step_trains_one_iteration_of_the_env(capsys: pytest.CaptureF
     assert shown["env"] == "hopper" and shown["peak_rss_mib"] > 0 and shown["iteration_s"] > 0
 
 
+def test_the_training_bench_trains_on_the_tanh_kernel_it_is_given(monkeypatch: pytest.MonkeyPatch) -> None:
+    from bench import train_throughput
+
+    trained: list[str] = []
+
+    def memory_child(env_name: str, horizon: int) -> None:
+        trained.append(train_throughput.bench_config(env_name, 1, horizon=horizon).tanh_kernel)
+
+    monkeypatch.setattr(train_throughput, "_memory_child", memory_child)
+    monkeypatch.setitem(train_throughput.THESIS, "tanh_kernel", "torch")
+    for kernel in ("numpy", "torch"):
+        argv = ["--memory-child", "hopper", "--horizon", "8", "--tanh-kernel", kernel]
+        assert train_throughput.main(argv) == 0
+    assert trained == ["numpy", "torch"]
+
+
 def test_the_orthogonal_variant_starts_the_networks_as_sb3_does() -> None:
     import torch
 

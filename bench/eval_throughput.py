@@ -26,6 +26,9 @@ The compute-bound limit (`bench.compute_limit.evaluation_products`): each proces
 matrix products of its policies' forward passes (every stream, every step) at the fastest rate this
 machine reaches on those shapes on one thread, NumPy's or torch's, either layout, timed after the
 evaluation. `fraction_of_compute_limit` compares the evaluation with it (`_cpu`: per CPU second).
+The evaluation ends when its slower job does, and the shares' physics differ (their snapshots'
+episodes do), so `fraction_of_split_compute_limit` compares it with the time the slower share takes
+at the limit (`process_floor_s`), beside each job's own (`process_eval_s`).
 
 The last line printed is a JSON object: limit_steps_per_s, eval_steps_per_s, fraction_of_limit,
 fraction_of_compute_limit, ...
@@ -316,6 +319,9 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
     compute_limit = sum(
         b[0] / ((b[1] + a[1]) / 2 + floor) for b, a, floor in zip(before, after, floors, strict=True)
     )
+    # the same two jobs at the limit finish when the slower one does: that split's own limit
+    process_floor_s = [(b[1] + a[1]) / 2 + f for b, a, f in zip(before, after, floors, strict=True)]
+    split_limit = eval_steps / max(process_floor_s)
     compute_limit_cpu = sum(b[0] for b in before) / (
         sum((b[2] + a[2]) / 2 for b, a in zip(before, after, strict=True)) + sum(floors)
     )
@@ -330,6 +336,12 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
         f"compute-bound limit: {compute_limit:,.0f} steps/s (the forward's products "
         f"{', '.join(f'{f:.3f}' for f in floors)} s a process); evaluation at "
         f"{eval_rate / compute_limit:.1%} of it, {eval_cpu / compute_limit_cpu:.1%} per CPU second",
+        flush=True,
+    )
+    print(
+        f"each process at the limit: {', '.join(f'{x:.2f}' for x in process_floor_s)} s against "
+        f"{jobs} s evaluating; these shares' own limit (the slower one) {split_limit:,.0f} steps/s, "
+        f"evaluation at {eval_rate / split_limit:.1%} of it",
         flush=True,
     )
     result = {
@@ -358,6 +370,10 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
         "compute_limit_cpu_steps_per_s": round(compute_limit_cpu),
         "fraction_of_compute_limit_cpu": round(eval_cpu / compute_limit_cpu, 3),
         "fraction_of_compute_limit": round(eval_rate / compute_limit, 3),
+        "process_floor_s": [round(x, 2) for x in process_floor_s],
+        "process_eval_s": [round(r[1], 2) for r in evals],
+        "split_compute_limit_steps_per_s": round(split_limit),
+        "fraction_of_split_compute_limit": round(eval_rate / split_limit, 3),
     }
     print(json.dumps(result))
     return result

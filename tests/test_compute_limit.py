@@ -131,3 +131,17 @@ def test_the_evaluation_floor_takes_each_shapes_faster_library(monkeypatch: pyte
     monkeypatch.setattr(cl, "measure", measure)
     # Hopper's policy (11 -> 64 -> 64 -> 3): 3 layers at 1 s each, 10 steps
     assert eval_throughput.forward_floor_seconds(streams=4, steps=10) == pytest.approx(30.0)
+
+
+def test_the_evaluation_bench_reports_both_compute_bound_limits() -> None:
+    from bench import eval_throughput
+
+    result = eval_throughput.main(
+        ["--snapshots", "2", "--seeds", "2", "--steps", "32", "--random-seconds", "0.2"]
+    )
+    assert result["replay_exact"] and len(result["process_floor_s"]) == len(result["process_eval_s"]) == 2
+    # products cost time, so the compute-bound limit is below the stepping one
+    assert 0 < result["compute_limit_steps_per_s"] <= result["limit_steps_per_s"]
+    # the slower share bounds a split: its limit is at most the sum of the shares' rates
+    assert result["split_compute_limit_steps_per_s"] <= result["compute_limit_steps_per_s"] + 1
+    assert result["fraction_of_split_compute_limit"] >= result["fraction_of_compute_limit"] - 1e-3

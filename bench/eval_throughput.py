@@ -55,6 +55,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from bench.common import machine
 
+OBS_DIM, ACT_DIM, HIDDEN = 11, 3, (64, 64)
+"""the snapshots' policies: Hopper's"""
+
 
 def write_snapshots(store_url: str, count: int, seed: int = 0) -> list[tuple[int, str]]:
     """`count` random Hopper policies in the store: (snapshot_id, uri)."""
@@ -69,11 +72,11 @@ def write_snapshots(store_url: str, count: int, seed: int = 0) -> list[tuple[int
     rng = np.random.default_rng(seed)
     out = []
     for i in range(count):
-        policy = GaussianPolicy(11, 3, generator=torch.Generator().manual_seed(seed + i))
+        policy = GaussianPolicy(OBS_DIM, ACT_DIM, HIDDEN, generator=torch.Generator().manual_seed(seed + i))
         with torch.no_grad():
             policy.mean_net[-1].weight.mul_(float(10 ** rng.uniform(0.0, 2.0)))
-        rms = RunningMeanStd(11)
-        rms.update(rng.normal(scale=0.5, size=(64, 11)))
+        rms = RunningMeanStd(OBS_DIM)
+        rms.update(rng.normal(scale=0.5, size=(64, OBS_DIM)))
         out.append((i + 1, write_snapshot(store, *policy_state(policy, rms)).uri))
     return out
 
@@ -219,7 +222,7 @@ def forward_floor_seconds(streams: int, steps: int) -> float:
 
     def products(library: str) -> list[cl.Product]:
         return cl.evaluation_products(
-            obs_dim=11, act_dim=3, hidden=(64, 64), streams=streams, steps=steps, library=library
+            obs_dim=OBS_DIM, act_dim=ACT_DIM, hidden=HIDDEN, streams=streams, steps=steps, library=library
         )
 
     numpy_times = cl.measure(products("numpy"), threads=1)
@@ -315,12 +318,10 @@ def main(argv: list[str] | None = None) -> dict[str, object]:
     eval_rate = eval_steps / eval_seconds
     limit = (rates(before).wall + rates(after).wall) / 2
     limit_cpu, eval_cpu = rates(before + after).cpu, rates(evals).cpu
-    # per process: its replay (the mean of before and after) plus its forward's products
-    compute_limit = sum(
-        b[0] / ((b[1] + a[1]) / 2 + floor) for b, a, floor in zip(before, after, floors, strict=True)
-    )
-    # the same two jobs at the limit finish when the slower one does: that split's own limit
+    # per process at the limit: its replay (the mean of before and after) plus its forward's products
     process_floor_s = [(b[1] + a[1]) / 2 + f for b, a, f in zip(before, after, floors, strict=True)]
+    compute_limit = sum(b[0] / s for b, s in zip(before, process_floor_s, strict=True))
+    # the same jobs at the limit finish when the slower one does: that split's own limit
     split_limit = eval_steps / max(process_floor_s)
     compute_limit_cpu = sum(b[0] for b in before) / (
         sum((b[2] + a[2]) / 2 for b, a in zip(before, after, strict=True)) + sum(floors)

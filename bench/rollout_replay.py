@@ -16,24 +16,16 @@ env's positions equal those its recorded true next observation holds (`==`).
 from __future__ import annotations
 
 import contextlib
-import itertools
-import multiprocessing
-import queue
 import time
 from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
 
+from bench.burst_workers import BurstWorkers, env_shares
+
 OBS_SKIP = {"hopper": 1, "humanoid": 2}
 """qpos entries a default observation leaves out (the x, y position): obs[:nq - skip] = qpos[skip:]"""
-
-
-def env_shares(num_envs: int, processes: int) -> list[range]:
-    """The envs each process replays: consecutive runs of near-equal size, as the limit splits them."""
-    sizes = [num_envs // processes + (i < num_envs % processes) for i in range(processes)]
-    starts = np.cumsum([0, *sizes])
-    return [range(int(a), int(b)) for a, b in itertools.pairwise(starts)]
 
 
 def _replay_worker(env_name: str, envs: range, seed: int, commands: Any, results: Any) -> None:
@@ -43,7 +35,7 @@ def _replay_worker(env_name: str, envs: range, seed: int, commands: Any, results
     from gymnasium.utils import seeding
 
     from workers.envs import make
-    from workers.fastenv import SliceBuffers, fast_spec, make_batch
+    from workers.fastenv import batch_class, fast_spec
 
     env = make(env_name)
     spec = fast_spec(env)
@@ -51,8 +43,7 @@ def _replay_worker(env_name: str, envs: range, seed: int, commands: Any, results
         raise SystemExit(f"{env_name}: no fast path to replay")
     model, frame_skip = spec.model, spec.frame_skip
     k = len(envs)
-    empty = SliceBuffers(*(np.zeros((k, 1)) for _ in range(7)))
-    state_only = type(make_batch(spec, empty)).observation_is_state
+    state_only = batch_class(spec).observation_is_state
     low, high = env.action_space.low.astype(np.float64), env.action_space.high.astype(np.float64)
     post_step = env_name == "humanoid"
     skip = OBS_SKIP[env_name]
@@ -109,28 +100,20 @@ def _replay_worker(env_name: str, envs: range, seed: int, commands: Any, results
         results.put((horizon * k, started, started + elapsed, time.process_time() - cpu_started, exact))
 
 
-class ReplayWorkers:
+class ReplayWorkers(BurstWorkers):
     """One process per share of the envs, each replaying its envs' rows of every rollout it is given,
-    all started together; `replay` returns the burst, `total()` sums the recorded ones."""
+    all started together (`bench.burst_workers`); `replay` returns the burst, `total()` sums the
+    recorded ones."""
+
+    kind = "replay"
 
     def __init__(self, env_name: str, num_envs: int, processes: int, seed: int) -> None:
-        ctx = multiprocessing.get_context("spawn")
-        self.env_name = env_name
-        self.shares = env_shares(num_envs, processes)
-        self._results = ctx.Queue()
-        self._commands = [ctx.Queue() for _ in self.shares]
-        self._procs = [
-            ctx.Process(
-                target=_replay_worker, args=(env_name, share, seed, commands, self._results), daemon=True
-            )
-            for share, commands in zip(self.shares, self._commands, strict=True)
-        ]
-        for p in self._procs:
-            p.start()
-        self.bursts: list[dict[str, Any]] = []
+        super().__init__()
         from workers.envs import make
 
+        self.shares = env_shares(num_envs, processes)
         self._qpos_width = int(make(env_name).unwrapped.model.nq) - OBS_SKIP[env_name]
+        self._start(_replay_worker, [(env_name, share, seed) for share in self.shares])
 
     def restart(self) -> None:
         """The next rollout replayed is a new job's first (its envs from their seeded reset)."""
@@ -141,58 +124,17 @@ class ReplayWorkers:
         """Replay one `workers.sampling.Rollout` (the next one the job collected)."""
         actions, dones = rollout.actions.numpy(), rollout.dones.numpy()
         last = rollout.next_obs[-1].numpy()
-        width = self._qpos_width
-        for share, commands in zip(self.shares, self._commands, strict=True):
-            rows = slice(share.start, share.stop)
-            commands.put((actions[:, rows], dones[:, rows], last[rows, :width]))
-        outcomes = [self._result() for _ in self._procs]
-        burst = {
-            "steps": sum(o[0] for o in outcomes),
-            "wall_s": max(o[2] for o in outcomes) - min(o[1] for o in outcomes),
-            "cpu_s": sum(o[3] for o in outcomes),
-            "process_s": [o[2] - o[1] for o in outcomes],
-            "exact": all(o[4] for o in outcomes),
-        }
+        rows = [slice(share.start, share.stop) for share in self.shares]
+        commands = [(actions[:, r], dones[:, r], last[r, : self._qpos_width]) for r in rows]
+        burst, outcomes = self._burst(commands, record=False)
+        burst["exact"] = all(o[4] for o in outcomes)
         if record:
             self.bursts.append(burst)
         return burst
 
-    def _result(self) -> tuple[int, float, float, float, bool]:
-        while True:
-            try:
-                return self._results.get(timeout=1.0)
-            except queue.Empty:
-                dead = [p for p in self._procs if not p.is_alive()]
-                if dead:
-                    raise RuntimeError(f"a replay process exited with code {dead[0].exitcode}") from None
-
     def total(self, bursts: list[dict[str, Any]] | None = None) -> dict[str, Any]:
         bursts = self.bursts if bursts is None else bursts
-        steps = sum(b["steps"] for b in bursts)
-        wall = sum(b["wall_s"] for b in bursts)
-        return {
-            "steps_per_s": steps / wall,
-            "steps": steps,
-            "wall_s": wall,
-            "cpu_s": sum(b["cpu_s"] for b in bursts),
-            "bursts": len(bursts),
-            "processes": len(self._procs),
-            "exact": all(b["exact"] for b in bursts),
-        }
-
-    def close(self) -> None:
-        for commands in self._commands:
-            commands.put(None)
-        for p in self._procs:
-            p.join(timeout=30.0)
-            if p.is_alive():
-                p.kill()
-
-    def __enter__(self) -> ReplayWorkers:
-        return self
-
-    def __exit__(self, *exc_info: object) -> None:
-        self.close()
+        return {**super().total(bursts), "exact": all(b["exact"] for b in bursts)}
 
 
 @contextlib.contextmanager

@@ -43,9 +43,7 @@ import argparse
 import contextlib
 import functools
 import json
-import multiprocessing
 import os
-import queue
 import sqlite3
 import subprocess
 import sys
@@ -57,6 +55,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from bench.burst_workers import BurstWorkers, env_shares
 from bench.common import ROOT, machine, table, write_json
 
 THESIS = dict(
@@ -130,86 +129,26 @@ def _limit_worker(env_name: str, num_envs: int, seed: int, barrier: Any, command
         results.put((steps * num_envs, started, time.perf_counter(), time.process_time() - cpu_started))
 
 
-class LimitWorkers:
-    """Raw stepping of `num_envs` envs split over `processes` processes, in bursts on command.
+class LimitWorkers(BurstWorkers):
+    """Raw stepping of `num_envs` envs split over `processes` processes, in bursts on command
+    (`bench.burst_workers`); `total()` sums every burst so far."""
 
-    The processes stay up between bursts (idle, blocked on their queues), so the limit can be measured
-    in short bursts between the iterations of another measurement: both then see the same machine,
-    which on a shared VM drifts by ±10% within seconds. `total()` sums every burst so far.
-    """
+    kind = "limit"
 
     def __init__(self, env_name: str, num_envs: int, processes: int) -> None:
-        ctx = multiprocessing.get_context("spawn")
-        barrier, self._results = ctx.Barrier(processes), ctx.Queue()
-        shares = [num_envs // processes + (i < num_envs % processes) for i in range(processes)]
-        self._commands = [ctx.Queue() for _ in shares]
-        self._procs = [
-            ctx.Process(
-                target=_limit_worker, args=(env_name, share, i, barrier, commands, self._results), daemon=True
-            )
-            for i, (share, commands) in enumerate(zip(shares, self._commands, strict=True))
-        ]
-        for p in self._procs:
-            p.start()
-        self.processes = processes
-        self.bursts: list[dict[str, float]] = []
+        super().__init__()
+        barrier = self._ctx.Barrier(processes)
+        shares = env_shares(num_envs, processes)
+        self._start(_limit_worker, [(env_name, len(share), i, barrier) for i, share in enumerate(shares)])
         try:
             self.burst(64, record=False)  # imports, model compilation, first steps: not measured
         except BaseException:
             self.close()
             raise
 
-    def burst(self, steps_per_env: int, record: bool = True) -> dict[str, float]:
+    def burst(self, steps_per_env: int, record: bool = True) -> dict[str, Any]:
         """Every process steps its envs `steps_per_env` times, all started together."""
-        for commands in self._commands:
-            commands.put(steps_per_env)
-        outcomes = [self._result() for _ in self._procs]
-        burst = {
-            "steps": sum(o[0] for o in outcomes),
-            "wall_s": max(o[2] for o in outcomes) - min(o[1] for o in outcomes),
-            "cpu_s": sum(o[3] for o in outcomes),
-        }
-        if record:
-            self.bursts.append(burst)
-        return burst
-
-    def _result(self) -> tuple[int, float, float, float]:
-        while True:
-            try:
-                return self._results.get(timeout=1.0)
-            except queue.Empty:
-                dead = [p for p in self._procs if not p.is_alive()]
-                if dead:
-                    raise RuntimeError(f"a limit process exited with code {dead[0].exitcode}") from None
-
-    def total(self, bursts: list[dict[str, float]] | None = None) -> dict[str, Any]:
-        bursts = self.bursts if bursts is None else bursts
-        steps = sum(b["steps"] for b in bursts)
-        wall = sum(b["wall_s"] for b in bursts)
-        return {
-            "steps_per_s": steps / wall,
-            "steps": steps,
-            "wall_s": wall,
-            "cpu_s": sum(b["cpu_s"] for b in bursts),
-            "bursts": len(bursts),
-            "processes": self.processes,
-        }
-
-    def close(self) -> None:
-        for commands in self._commands:
-            commands.put(None)
-        # one that died leaves the others waiting at the barrier: no point waiting for them then
-        wait = 30.0 if all(p.is_alive() for p in self._procs) else 1.0
-        for p in self._procs:
-            p.join(timeout=wait)
-            if p.is_alive():
-                p.kill()
-
-    def __enter__(self) -> LimitWorkers:
-        return self
-
-    def __exit__(self, *exc_info: object) -> None:
-        self.close()
+        return self._burst([steps_per_env] * self.processes, record)[0]
 
 
 # --- (c) orch directly, with a profile ---------------------------------------------------------------
@@ -280,15 +219,15 @@ def measure_orch(
     ):
         vec_env = trainer.algorithm.vec_env
         rollouts: list[Any] = []
-        stack_replay = contextlib.ExitStack()
+        instruments = contextlib.ExitStack()
         if replay is not None:
             replay.restart()
-            stack_replay.enter_context(recording(vec_env, rollouts))
+            instruments.enter_context(recording(vec_env, rollouts))
 
         # collect's own time and its env command's: what collect adds is copying the rollout out
         collect_totals: dict[str, float] = {}
-        stack_replay.enter_context(_timed(vec_env, "collect", collect_totals))
-        stack_replay.enter_context(_timed(vec_env._runner, "run", collect_totals))
+        instruments.enter_context(_timed(vec_env, "collect", collect_totals))
+        instruments.enter_context(_timed(vec_env._runner, "run", collect_totals))
 
         def replay_last(record: bool) -> None:
             if replay is not None:
@@ -319,7 +258,7 @@ def measure_orch(
                 replay_last(record=True)
             if between is not None:
                 between()
-        stack_replay.close()
+        instruments.close()
         env_processes, fast = vec_env.processes, vec_env.fast
         policy = trainer.algorithm.policy
         network = {"obs_dim": policy.obs_dim, "act_dim": policy.act_dim, "hidden": list(policy.hidden)}

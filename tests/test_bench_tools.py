@@ -99,6 +99,13 @@ def test_agreement_is_relative_to_each_group_s_largest_magnitude(tmp_path: Path)
     assert np.isnan(d["adam"])  # neither code stored it under that name
 
 
+def test_the_limit_processes_share_the_envs_in_consecutive_near_equal_runs() -> None:
+    from bench.burst_workers import env_shares
+
+    assert env_shares(16, 2) == [range(0, 8), range(8, 16)]
+    assert env_shares(5, 3) == [range(0, 2), range(2, 4), range(4, 5)]  # the first ones larger
+
+
 @pytest.mark.parametrize("env", ["hopper", "humanoid"])
 def test_the_limit_steps_every_env_it_is_asked_to(env: str) -> None:
     with LimitWorkers(env, num_envs=3, processes=2) as limit:

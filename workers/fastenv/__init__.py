@@ -18,16 +18,21 @@ second thread. Default: the CPUs this process may run on, whatever Ray reserved 
 node runs as many jobs as it has CPUs."""
 
 
-def make_batch(spec: FastSpec, buffers: SliceBuffers) -> EnvBatch:
+def batch_class(spec: FastSpec) -> type[EnvBatch]:
+    """The `EnvBatch` subclass that steps envs of `spec`'s kind."""
     if spec.kind == "hopper":
         from workers.fastenv.hopper import HopperBatch
 
-        return HopperBatch(spec, buffers)
+        return HopperBatch
     if spec.kind == "humanoid":
         from workers.fastenv.humanoid import HumanoidBatch
 
-        return HumanoidBatch(spec, buffers)
+        return HumanoidBatch
     raise ValueError(f"no fast path for {spec.kind!r}")
+
+
+def make_batch(spec: FastSpec, buffers: SliceBuffers) -> EnvBatch:
+    return batch_class(spec)(spec, buffers)
 
 
 def default_threads(num_envs: int) -> int:
@@ -53,6 +58,7 @@ __all__ = [
     "EnvBatch",
     "FastSpec",
     "SliceBuffers",
+    "batch_class",
     "default_threads",
     "fast_spec",
     "make_batch",
